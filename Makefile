@@ -1,0 +1,40 @@
+# tagsight — the four commands a developer needs: setup, test, demo, bench.
+# Only the machine's python3 and cargo are required; everything else goes into .venv/.
+
+PYTHON ?= python3
+VENV   := $(CURDIR)/.venv
+PY     := $(VENV)/bin/python
+export VIRTUAL_ENV := $(VENV)
+export PATH := $(VENV)/bin:$(PATH)
+
+.PHONY: setup build test test-rust test-py demo bench clean
+
+setup: $(VENV)/.deps-stamp build
+
+$(VENV)/.deps-stamp: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "maturin>=1.7,<2" "numpy>=1.23" "av>=12" "matplotlib>=3.6" "pillow>=9" \
+		"pytest>=7" "hypothesis>=6" "opencv-python-headless>=4.8" "pupil-apriltags>=1.0.4"
+	touch $@
+
+# Builds the Rust extension (release) and installs tagsight into .venv in development mode.
+build: $(VENV)/.deps-stamp
+	$(VENV)/bin/maturin develop --release -q
+
+test: setup test-rust test-py
+
+test-rust:
+	cargo test --release -p tagsight -q
+
+test-py: setup
+	$(PY) -m pytest -q tests
+
+demo: setup
+	$(PY) -m tagsight demo
+
+bench: setup
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf target out .venv python/tagsight/*.so

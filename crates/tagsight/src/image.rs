@@ -1,0 +1,172 @@
+//! Image primitives: a borrowed strided view of 8-bit pixels and an owned buffer.
+//!
+//! Pixel (x, y) sits at `data[y * stride + x * channels + c]`; its centre is the point (x, y) in image
+//! coordinates (OpenCV's convention: the origin is the centre of the top-left pixel).
+
+use crate::error::{invalid, Result};
+
+/// A borrowed, possibly strided, 8-bit image with 1..=4 interleaved channels.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageView<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    /// Bytes from one row to the next (>= width * channels).
+    pub stride: usize,
+    pub channels: usize,
+}
+
+impl<'a> ImageView<'a> {
+    /// Checks that `data` holds `height` rows of `stride` bytes (the last row may be short).
+    pub fn new(data: &'a [u8], width: usize, height: usize, stride: usize, channels: usize) -> Result<Self> {
+        if channels == 0 || channels > 4 {
+            return invalid(format!("an image has 1 to 4 channels, not {channels}"));
+        }
+        if stride < width * channels {
+            return invalid(format!("row stride {stride} is shorter than width*channels = {}", width * channels));
+        }
+        let need = if height == 0 { 0 } else { (height - 1) * stride + width * channels };
+        if data.len() < need {
+            return invalid(format!("image buffer holds {} bytes, {need} needed", data.len()));
+        }
+        Ok(Self { data, width, height, stride, channels })
+    }
+
+    /// A gray view of a contiguous single-channel buffer.
+    pub fn gray(data: &'a [u8], width: usize, height: usize) -> Result<Self> {
+        Self::new(data, width, height, width, 1)
+    }
+
+    #[inline]
+    pub fn row(&self, y: usize) -> &'a [u8] {
+        let s = y * self.stride;
+        &self.data[s..s + self.width * self.channels]
+    }
+
+    /// Gray value of pixel (x, y); no bounds check beyond the slice's own.
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> u8 {
+        self.data[y * self.stride + x * self.channels]
+    }
+
+    /// Converts to an owned single-channel image. BGR(A) uses the ITU-R BT.601 weights OpenCV uses
+    /// (0.114 B + 0.587 G + 0.299 R), in fixed point.
+    pub fn to_gray(&self) -> ImageBuf {
+        let mut out = vec![0u8; self.width * self.height];
+        for y in 0..self.height {
+            let src = self.row(y);
+            let dst = &mut out[y * self.width..(y + 1) * self.width];
+            match self.channels {
+                1 => dst.copy_from_slice(src),
+                2 => {
+                    for (d, s) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                        *d = s[0];
+                    }
+                }
+                c => {
+                    for (d, s) in dst.iter_mut().zip(src.chunks_exact(c)) {
+                        let v = 1868u32 * s[0] as u32 + 9617u32 * s[1] as u32 + 4899u32 * s[2] as u32;
+                        *d = ((v + 8192) >> 14) as u8;
+                    }
+                }
+            }
+        }
+        ImageBuf { data: out, width: self.width, height: self.height, channels: 1 }
+    }
+}
+
+/// An owned contiguous 8-bit image (row stride = width * channels).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ImageBuf {
+    pub data: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+}
+
+impl ImageBuf {
+    pub fn new(width: usize, height: usize, channels: usize) -> Self {
+        Self { data: vec![0; width * height * channels], width, height, channels }
+    }
+
+    pub fn filled(width: usize, height: usize, channels: usize, value: u8) -> Self {
+        Self { data: vec![value; width * height * channels], width, height, channels }
+    }
+
+    pub fn view(&self) -> ImageView<'_> {
+        ImageView {
+            data: &self.data,
+            width: self.width,
+            height: self.height,
+            stride: self.width * self.channels,
+            channels: self.channels,
+        }
+    }
+
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> u8 {
+        self.data[(y * self.width + x) * self.channels]
+    }
+
+    #[inline]
+    pub fn set(&mut self, x: usize, y: usize, v: u8) {
+        let i = (y * self.width + x) * self.channels;
+        self.data[i] = v;
+    }
+}
+
+/// Bilinear sample of a gray view at a real position (pixel centres at integers); `None` outside.
+#[inline]
+pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {
+    if !(x >= 0.0 && y >= 0.0) {
+        return None;
+    }
+    let x0 = x.floor() as usize;
+    let y0 = y.floor() as usize;
+    if x0 + 1 >= img.width || y0 + 1 >= img.height {
+        // Exactly on the last row/column is still inside.
+        if x0 < img.width && y0 < img.height && (x - x0 as f64) == 0.0 && (y - y0 as f64) == 0.0 {
+            return Some(img.get(x0, y0) as f64);
+        }
+        return None;
+    }
+    let fx = x - x0 as f64;
+    let fy = y - y0 as f64;
+    let a = img.get(x0, y0) as f64;
+    let b = img.get(x0 + 1, y0) as f64;
+    let c = img.get(x0, y0 + 1) as f64;
+    let d = img.get(x0 + 1, y0 + 1) as f64;
+    Some((a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn view_checks_sizes() {
+        let d = vec![0u8; 10];
+        assert!(ImageView::new(&d, 4, 3, 4, 1).is_err());
+        assert!(ImageView::new(&d, 4, 2, 5, 1).is_ok());
+        assert!(ImageView::new(&d, 4, 2, 3, 1).is_err());
+        assert!(ImageView::new(&d, 1, 1, 1, 5).is_err());
+    }
+
+    #[test]
+    fn bgr_to_gray_matches_bt601() {
+        let d = [255u8, 0, 0, 0, 255, 0, 0, 0, 255, 255, 255, 255];
+        let v = ImageView::new(&d, 4, 1, 12, 3).unwrap();
+        let g = v.to_gray();
+        assert_eq!(g.data, vec![29, 150, 76, 255]);
+    }
+
+    #[test]
+    fn bilinear_interpolates() {
+        let d = [0u8, 100, 200, 100];
+        let v = ImageView::gray(&d, 2, 2).unwrap();
+        assert_eq!(sample_bilinear(&v, 0.5, 0.0), Some(50.0));
+        assert_eq!(sample_bilinear(&v, 0.5, 0.5), Some(100.0));
+        assert_eq!(sample_bilinear(&v, 1.0, 1.0), Some(100.0));
+        assert_eq!(sample_bilinear(&v, 1.5, 0.0), None);
+    }
+}

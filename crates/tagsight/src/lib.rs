@@ -1,0 +1,44 @@
+//! tagsight — planar-marker augmented reality.
+//!
+//! The detection pipeline is one module per stage, each with one entry point and a parameters struct,
+//! run in this order by [`detect::Detector`]:
+//!
+//! | stage | module | entry point |
+//! |---|---|---|
+//! | adaptive threshold | [`threshold`] | [`threshold::threshold`] |
+//! | connected components | [`segment`] | [`segment::segment`] |
+//! | quad fitting | [`quad`] | [`quad::fit_quads`] |
+//! | decoding | [`decode`] | [`decode::decode`] |
+//! | subpixel edge refinement | [`refine`] | [`refine::refine`] |
+//! | camera pose | [`pose`] | [`pose::estimate_pose`] |
+//!
+//! and then, for AR: [`render`] (template overlay, cube, axes) and [`track`] (frame-to-frame tracking).
+//! Geometry shared by all of them: [`homography`] (DLT + LM), [`camera`] (K, distortion, projection,
+//! Rodrigues).
+//!
+//! Conventions (kept everywhere): image coordinates x right, y down, origin at the centre of the
+//! top-left pixel (OpenCV's); tag corners in the order TL, TR, BR, BL of the upright tag; the world
+//! frame of the handout: origin at the tag's top-left corner, x towards the top-right corner, y towards
+//! the bottom-left corner, z into the tag (away from the camera).
+
+pub mod error;
+pub mod image;
+
+pub mod camera;
+pub mod homography;
+
+pub mod tag;
+
+pub mod threshold;
+pub mod segment;
+pub mod quad;
+pub mod decode;
+pub mod refine;
+pub mod pose;
+pub mod detect;
+
+pub mod render;
+pub mod track;
+
+pub use error::{Error, Result};
+pub use image::{ImageBuf, ImageView};

@@ -1,0 +1,76 @@
+"""The `tagsight` command line: `tagsight {detect,synth,ar,plot,demo} ...`.
+
+Each subcommand lives in the module of its stage and registers itself here through a
+``register_cli(subparsers)`` function that adds its parser and sets ``func`` to a callable taking the
+parsed arguments and returning the exit code.
+
+Errors: a bad input is reported as one line on stderr (``tagsight: error: ...``) and a non-zero exit code,
+never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Modules that provide a subcommand, in the order they appear in --help.
+_SUBCOMMAND_MODULES = ["detect", "synth", "ar", "plot", "demo"]
+
+
+class CliError(Exception):
+    """An error to report to the user as one line, with exit code 2 unless given."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+def error(message: str) -> None:
+    """Prints one error line to stderr (the run goes on)."""
+    print(f"tagsight: error: {message}", file=sys.stderr)
+
+
+def warn(message: str) -> None:
+    print(f"tagsight: warning: {message}", file=sys.stderr)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tagsight",
+        description="Planar-marker augmented reality: detect course AR tags, estimate pose, draw on video.",
+    )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"tagsight {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _SUBCOMMAND_MODULES:
+        try:
+            mod = importlib.import_module(f"tagsight.{name}")
+        except ImportError:
+            continue
+        reg = getattr(mod, "register_cli", None)
+        if reg is not None:
+            reg(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CliError as e:
+        error(str(e))
+        return e.code
+    except KeyboardInterrupt:
+        error("interrupted")
+        return 130
+    except BrokenPipeError:
+        return 0
+    except (ValueError, TypeError, OSError) as e:
+        error(str(e))
+        return 1
