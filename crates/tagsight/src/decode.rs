@@ -1,1 +1,294 @@
-//! (stage module; see lib.rs)
+//! Stage 4 — decoding: reads the 8x8 cells of a candidate quad at full resolution and accepts it only
+//! when every structural cell reads cleanly.
+//!
+//! Each cell's value is the mean of 3x3 bilinear samples over its central half. The black level is a
+//! plane fitted to the 28 border cells and the white level a plane fitted to the 8 ring cells, so a
+//! lighting gradient across the tag shifts both together; a cell is white when it is brighter than the
+//! local midpoint. Its margin is its signed distance from the midpoint in units of the local
+//! black-to-white contrast (+0.5 = as white as the ring, -0.5 = as black as the border). The quad is a
+//! tag only when: the contrast is high enough; every border cell is black and every ring cell white by
+//! at least `min_margin`; exactly one of the four orientation cells is white and the four ID cells are
+//! unambiguous, by at least `min_margin`. The white orientation cell fixes the rotation; the corners are
+//! re-ordered TL, TR, BR, BL of the upright tag.
+
+use crate::image::{sample_bilinear, ImageView};
+use crate::tag::{self, GRID, ID_CELLS, ORIENT_CELLS, RING_CELLS};
+use nalgebra::{Matrix3, Vector3};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodeParams {
+    /// Minimum local white-minus-black contrast (gray levels) at the tag.
+    pub min_contrast: f64,
+    /// Minimum |margin| of every structural and data cell (0..0.5).
+    pub min_margin: f64,
+}
+
+impl Default for DecodeParams {
+    fn default() -> Self {
+        Self { min_contrast: 20.0, min_margin: 0.12 }
+    }
+}
+
+/// A decoded tag.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decoded {
+    pub id: u32,
+    /// Corners TL, TR, BR, BL of the upright tag.
+    pub corners: [[f64; 2]; 4],
+    /// Smallest cell margin, scaled to 0..1 (1 = every cell as black/white as the reference levels).
+    pub margin: f64,
+    /// Number of quarter turns (clockwise) that were undone.
+    pub rotation: usize,
+}
+
+/// Homography mapping the unit square (0,0),(1,0),(1,1),(0,1) onto the quad `q` (closed form,
+/// Heckbert 1989). `None` for a degenerate quad.
+pub fn square_to_quad(q: &[[f64; 2]; 4]) -> Option<Matrix3<f64>> {
+    let [[x0, y0], [x1, y1], [x2, y2], [x3, y3]] = *q;
+    let sx = x0 - x1 + x2 - x3;
+    let sy = y0 - y1 + y2 - y3;
+    let (dx1, dx2, dy1, dy2) = (x1 - x2, x3 - x2, y1 - y2, y3 - y2);
+    let den = dx1 * dy2 - dx2 * dy1;
+    if den.abs() < 1e-12 {
+        return None;
+    }
+    let g = (sx * dy2 - dx2 * sy) / den;
+    let h = (dx1 * sy - sx * dy1) / den;
+    let m = Matrix3::new(x1 - x0 + g * x1, x3 - x0 + h * x3, x0, y1 - y0 + g * y1, y3 - y0 + h * y3, y0, g, h, 1.0);
+    m.iter().all(|v| v.is_finite()).then_some(m)
+}
+
+#[inline]
+fn apply(h: &Matrix3<f64>, u: f64, v: f64) -> Option<[f64; 2]> {
+    let p = h * Vector3::new(u, v, 1.0);
+    (p.z.abs() > 1e-12).then(|| [p.x / p.z, p.y / p.z])
+}
+
+/// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean).
+fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
+    let n = pts.len() as f64;
+    let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(u, v, z) in pts {
+        su += u;
+        sv += v;
+        sz += z;
+        suu += u * u;
+        svv += v * v;
+        suv += u * v;
+        suz += u * z;
+        svz += v * z;
+    }
+    let a = Matrix3::new(n, su, sv, su, suu, suv, sv, suv, svv);
+    match a.try_inverse() {
+        Some(inv) => {
+            let x = inv * Vector3::new(sz, suz, svz);
+            [x[0], x[1], x[2]]
+        }
+        None => [sz / n, 0.0, 0.0],
+    }
+}
+
+/// Reads the mean value of every cell (row-major, as seen in the image through `h`).
+fn read_cells(img: &ImageView, h: &Matrix3<f64>) -> Option<[[f64; GRID]; GRID]> {
+    let mut cells = [[0.0; GRID]; GRID];
+    let g = GRID as f64;
+    for (r, row) in cells.iter_mut().enumerate() {
+        for (c, cell) in row.iter_mut().enumerate() {
+            let mut acc = 0.0;
+            for j in 0..3 {
+                for i in 0..3 {
+                    let u = (c as f64 + 0.25 + 0.25 * i as f64) / g;
+                    let v = (r as f64 + 0.25 + 0.25 * j as f64) / g;
+                    let p = apply(h, u, v)?;
+                    acc += sample_bilinear(img, p[0], p[1])?;
+                }
+            }
+            *cell = acc / 9.0;
+        }
+    }
+    Some(cells)
+}
+
+/// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
+pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
+    let h = square_to_quad(corners)?;
+    let cells = read_cells(img, &h)?;
+    let g = GRID as f64;
+    let centre = |r: usize, c: usize| ((c as f64 + 0.5) / g - 0.5, (r as f64 + 0.5) / g - 0.5);
+    let mut border = Vec::with_capacity(28);
+    for r in 0..GRID {
+        for c in 0..GRID {
+            if tag::is_border(r, c) {
+                let (u, v) = centre(r, c);
+                border.push((u, v, cells[r][c]));
+            }
+        }
+    }
+    // The ring is symmetric under rotation, so it needs no orientation.
+    let ring: Vec<(f64, f64, f64)> = RING_CELLS.iter().map(|&(r, c)| {
+        let (u, v) = centre(r, c);
+        (u, v, cells[r][c])
+    }).collect();
+    let black = fit_plane(&border);
+    let white = fit_plane(&ring);
+    let level = |p: &[f64; 3], r: usize, c: usize| {
+        let (u, v) = centre(r, c);
+        p[0] + p[1] * u + p[2] * v
+    };
+    let margin_of = |r: usize, c: usize| -> Option<f64> {
+        let b = level(&black, r, c);
+        let w = level(&white, r, c);
+        let contrast = w - b;
+        if contrast < params.min_contrast {
+            return None;
+        }
+        Some((cells[r][c] - 0.5 * (b + w)) / contrast)
+    };
+    let mut min_abs = f64::INFINITY;
+    for r in 0..GRID {
+        for c in 0..GRID {
+            if tag::is_border(r, c) {
+                let m = margin_of(r, c)?;
+                if m > -params.min_margin {
+                    return None;
+                }
+                min_abs = min_abs.min(-m);
+            }
+        }
+    }
+    for &(r, c) in RING_CELLS.iter() {
+        let m = margin_of(r, c)?;
+        if m < params.min_margin {
+            return None;
+        }
+        min_abs = min_abs.min(m);
+    }
+    // Orientation: exactly one white corner of the inner 4x4 (in image order TL, TR, BR, BL).
+    let mut white_corner = None;
+    for (i, &(r, c)) in ORIENT_CELLS.iter().enumerate() {
+        let m = margin_of(r, c)?;
+        if m.abs() < params.min_margin {
+            return None;
+        }
+        min_abs = min_abs.min(m.abs());
+        if m > 0.0 {
+            if white_corner.is_some() {
+                return None;
+            }
+            white_corner = Some(i);
+        }
+    }
+    let wc = white_corner?;
+    // In the image, the white corner is at ORIENT_CELLS[wc]; upright it is at index 2 (BR). The image
+    // shows the upright tag turned clockwise by k = (wc + 2) % 4 quarter turns (TL->TR->BR->BL).
+    let k = (wc + 2) % 4;
+    let mut bits = [false; 4];
+    for (b, bit) in bits.iter_mut().enumerate() {
+        // Upright ID cell b sits, in the image, at ID position (b + k) % 4.
+        let (ri, ci) = ID_CELLS[(b + k) % 4];
+        let m = margin_of(ri, ci)?;
+        if m.abs() < params.min_margin {
+            return None;
+        }
+        min_abs = min_abs.min(m.abs());
+        *bit = m > 0.0;
+    }
+    let id = bits.iter().enumerate().map(|(b, &on)| (on as u32) << b).sum();
+    // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
+    let mut out = [[0.0; 2]; 4];
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = corners[(j + k) % 4];
+    }
+    Some(Decoded { id, corners: out, margin: (2.0 * min_abs).min(1.0), rotation: k })
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use super::*;
+
+    /// Renders tag `id` through `h` (unit square -> image), 8x8 supersampling, black 30 / white 220,
+    /// with a white margin of one cell around it.
+    pub fn render_tag(w: usize, hgt: usize, id: u32, h: &Matrix3<f64>) -> Vec<u8> {
+        let pat = tag::pattern(id).unwrap();
+        let hi = h.try_inverse().unwrap();
+        let ss = 8;
+        let mut out = vec![0u8; w * hgt];
+        for y in 0..hgt {
+            for x in 0..w {
+                let mut acc = 0.0;
+                for j in 0..ss {
+                    for i in 0..ss {
+                        let sx = x as f64 - 0.5 + (i as f64 + 0.5) / ss as f64;
+                        let sy = y as f64 - 0.5 + (j as f64 + 0.5) / ss as f64;
+                        let p = hi * Vector3::new(sx, sy, 1.0);
+                        let (u, v) = (p.x / p.z, p.y / p.z);
+                        let val = if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) {
+                            if pat[(v * 8.0) as usize][(u * 8.0) as usize] { 220.0 } else { 30.0 }
+                        } else {
+                            220.0
+                        };
+                        acc += val;
+                    }
+                }
+                out[y * w + x] = (acc / (ss * ss) as f64).round() as u8;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::render_tag;
+    use super::*;
+
+    #[test]
+    fn square_to_quad_maps_corners() {
+        let q = [[10.0, 12.0], [50.0, 9.0], [55.0, 48.0], [8.0, 44.0]];
+        let h = square_to_quad(&q).unwrap();
+        for (k, (u, v)) in [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)].iter().enumerate() {
+            let p = apply(&h, *u, *v).unwrap();
+            assert!((p[0] - q[k][0]).abs() < 1e-9 && (p[1] - q[k][1]).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn decodes_every_id_in_every_rotation() {
+        let base = [[14.0, 12.0], [62.0, 16.0], [60.0, 63.0], [11.0, 58.0]];
+        for id in 0..16 {
+            let h = square_to_quad(&base).unwrap();
+            let img = render_tag(76, 76, id, &h);
+            let view = ImageView::gray(&img, 76, 76).unwrap();
+            for k in 0..4 {
+                // Present the corners starting at a different one: the decoder must undo it.
+                let mut q = base;
+                q.rotate_left(k);
+                let d = decode(&view, &q, &DecodeParams::default()).expect("decoded");
+                assert_eq!(d.id, id);
+                assert_eq!(d.corners, base, "id {id} start {k}");
+                assert!(d.margin > 0.5, "margin {}", d.margin);
+            }
+        }
+    }
+
+    #[test]
+    fn rejects_blank_frame_and_flat_patch() {
+        // A black frame with a white inside: all four orientation cells white.
+        let (w, hh) = (60, 60);
+        let mut img = vec![220u8; w * hh];
+        for y in 10..50 {
+            for x in 10..50 {
+                let inner = (20..40).contains(&x) && (20..40).contains(&y);
+                if !inner {
+                    img[y * w + x] = 30;
+                }
+            }
+        }
+        let view = ImageView::gray(&img, w, hh).unwrap();
+        let q = [[9.5, 9.5], [49.5, 9.5], [49.5, 49.5], [9.5, 49.5]];
+        assert!(decode(&view, &q, &DecodeParams::default()).is_none());
+        let flat = vec![128u8; w * hh];
+        let view = ImageView::gray(&flat, w, hh).unwrap();
+        assert!(decode(&view, &q, &DecodeParams::default()).is_none());
+    }
+}

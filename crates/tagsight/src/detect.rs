@@ -1,1 +1,242 @@
-//! (stage module; see lib.rs)
+//! The detector: runs the stages in order —
+//! decimate → [`threshold`](crate::threshold) → [`segment`](crate::segment) → [`quad`](crate::quad)
+//! → [`refine`](crate::refine) (full resolution) → [`decode`](crate::decode) (full resolution)
+//! → de-duplication → optional [`pose`](crate::pose).
+//!
+//! Only the cheap search stages run on the decimated image; every measurement that ends up in a
+//! detection (edges, cells) is made on the full-resolution image, so decimation costs recall on tiny
+//! tags but no accuracy.
+
+use crate::decode::{self, DecodeParams};
+use crate::error::{invalid, Result};
+use crate::image::{ImageBuf, ImageView};
+use crate::quad::{self, QuadParams};
+use crate::refine::{self, RefineParams};
+use crate::segment::{self, SegmentParams};
+use crate::threshold::{self, ThresholdParams};
+use nalgebra::Matrix3;
+use rayon::prelude::*;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectorParams {
+    /// Integer decimation of the search stages (1 = full resolution). 2 finds tags from about 14 px.
+    pub decimate: usize,
+    /// Smallest tag side to report (full-resolution pixels).
+    pub min_tag_size: f64,
+    /// Subpixel edge refinement (off: corners straight from the decimated quad fit).
+    pub refine_edges: bool,
+    /// Worker threads (0 = all cores, 1 = run on the calling thread only).
+    pub threads: usize,
+    pub threshold: ThresholdParams,
+    pub quad: QuadParams,
+    pub refine: RefineParams,
+    pub decode: DecodeParams,
+}
+
+impl Default for DetectorParams {
+    fn default() -> Self {
+        Self {
+            decimate: 2,
+            min_tag_size: 12.0,
+            refine_edges: true,
+            threads: 0,
+            threshold: ThresholdParams::default(),
+            quad: QuadParams::default(),
+            refine: RefineParams::default(),
+            decode: DecodeParams::default(),
+        }
+    }
+}
+
+/// One detected tag.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Detection {
+    pub id: u32,
+    /// Outer corners of the black border, TL, TR, BR, BL of the upright tag (pixel centres at integers).
+    pub corners: [[f64; 2]; 4],
+    /// Homography from the unit tag square ((0,0)=TL, (1,0)=TR, (1,1)=BR, (0,1)=BL) to the image.
+    pub homography: Matrix3<f64>,
+    /// Decoding margin in 0..1: the weakest cell's distance from the black/white midpoint, relative to
+    /// the tag's own contrast (1 = every cell fully black or white).
+    pub margin: f64,
+}
+
+pub struct Detector {
+    pub params: DetectorParams,
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl Detector {
+    pub fn new(params: DetectorParams) -> Result<Self> {
+        if !(1..=8).contains(&params.decimate) {
+            return invalid(format!("decimate must be 1..=8, not {}", params.decimate));
+        }
+        if !(params.min_tag_size.is_finite() && params.min_tag_size >= 6.0) {
+            return invalid(format!("min_tag_size must be at least 6 px, not {}", params.min_tag_size));
+        }
+        if params.threshold.tile_size == 0 || params.threshold.tile_size > 64 {
+            return invalid(format!("tile_size must be 1..=64, not {}", params.threshold.tile_size));
+        }
+        if !(params.refine.search_radius > 0.0 && params.refine.search_radius <= 16.0) {
+            return invalid("refine search radius must be in (0, 16] px");
+        }
+        if !(0.0..0.5).contains(&params.decode.min_margin) {
+            return invalid("decode min_margin must be in [0, 0.5)");
+        }
+        let pool = if params.threads == 0 {
+            None
+        } else {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(params.threads)
+                    .build()
+                    .map_err(|e| crate::Error::Invalid(format!("cannot start {} threads: {e}", params.threads)))?,
+            )
+        };
+        Ok(Self { params, pool })
+    }
+
+    /// Detects all tags in an 8-bit image (1 to 4 channels; BGR(A) is converted to gray).
+    pub fn detect(&self, img: &ImageView) -> Vec<Detection> {
+        let gray_buf: ImageBuf;
+        let gray = if img.channels == 1 {
+            *img
+        } else {
+            gray_buf = img.to_gray();
+            gray_buf.view()
+        };
+        match &self.pool {
+            Some(p) if self.params.threads > 1 => p.install(|| self.run(&gray, true)),
+            Some(_) => self.run(&gray, false),
+            None => self.run(&gray, rayon::current_num_threads() > 1),
+        }
+    }
+
+    fn run(&self, gray: &ImageView, parallel: bool) -> Vec<Detection> {
+        let p = &self.params;
+        let f = p.decimate;
+        if gray.width < 8 || gray.height < 8 {
+            return Vec::new();
+        }
+        let dec_buf;
+        let dec = if f == 1 {
+            *gray
+        } else {
+            dec_buf = threshold::decimate(gray, f);
+            dec_buf.view()
+        };
+        let bin = threshold::threshold(&dec, &p.threshold);
+        let min_side_dec = (p.min_tag_size / f as f64 - 1.0).max(3.0);
+        let seg_params = SegmentParams {
+            min_area: ((min_side_dec * min_side_dec) * 0.4).max(8.0) as usize,
+            min_extent: (min_side_dec * 0.6).max(3.0) as usize,
+            drop_border: true,
+        };
+        let comps = segment::segment(&bin, &seg_params);
+        let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side.min(min_side_dec)), ..p.quad.clone() };
+        let quads = quad::fit_quads(&bin, &comps, &qp, parallel);
+        let fs = f as f64;
+        let off = (fs - 1.0) / 2.0;
+        let one = |q: &quad::Quad| -> Option<Detection> {
+            // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels lie
+            // half a decimated pixel inside the edge, so push the corners out from the centre.
+            let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
+            let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+            let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+            for p in c.iter_mut() {
+                let (dx, dy) = (p[0] - cx, p[1] - cy);
+                let d = (dx * dx + dy * dy).sqrt().max(1e-9);
+                let push = 0.5 * fs * std::f64::consts::SQRT_2;
+                p[0] += dx / d * push;
+                p[1] += dy / d * push;
+            }
+            let side = (0..4)
+                .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            if side < p.min_tag_size * 0.8 {
+                return None;
+            }
+            let refined = if p.refine_edges {
+                // Never search past about one and a half cells: the next dark-to-light edge inwards
+                // is three cells from the outer edge.
+                let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / 8.0).max(1.0);
+                let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
+                refine::refine(gray, &c, &rp)?
+            } else {
+                c
+            };
+            let d = decode::decode(gray, &refined, &p.decode)?;
+            let homography = decode::square_to_quad(&d.corners)?;
+            Some(Detection { id: d.id, corners: d.corners, homography, margin: d.margin })
+        };
+        let mut dets: Vec<Detection> =
+            if parallel { quads.par_iter().filter_map(one).collect() } else { quads.iter().filter_map(one).collect() };
+        dedupe(&mut dets);
+        dets.sort_by(|a, b| a.id.cmp(&b.id).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap()));
+        dets
+    }
+}
+
+fn centre(d: &Detection) -> [f64; 2] {
+    let x = d.corners.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+    let y = d.corners.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+    [x, y]
+}
+
+/// Drops detections whose centre lies within another, better-margin detection of the same tag.
+fn dedupe(dets: &mut Vec<Detection>) {
+    dets.sort_by(|a, b| b.margin.partial_cmp(&a.margin).unwrap());
+    let mut keep: Vec<Detection> = Vec::with_capacity(dets.len());
+    for d in dets.drain(..) {
+        let c = centre(&d);
+        let dup = keep.iter().any(|k| {
+            let kc = centre(k);
+            let side = ((k.corners[0][0] - k.corners[2][0]).powi(2) + (k.corners[0][1] - k.corners[2][1]).powi(2)).sqrt();
+            ((c[0] - kc[0]).powi(2) + (c[1] - kc[1]).powi(2)).sqrt() < 0.5 * side
+        });
+        if !dup {
+            keep.push(d);
+        }
+    }
+    *dets = keep;
+}
+
+/// Detects with default parameters.
+pub fn detect(img: &ImageView) -> Vec<Detection> {
+    Detector::new(DetectorParams::default()).expect("default parameters are valid").detect(img)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decode::square_to_quad;
+
+    #[test]
+    fn finds_rendered_tags_at_both_decimations() {
+        let (w, h) = (200, 160);
+        let quad = [[40.3, 30.6], [150.2, 42.1], [141.7, 131.4], [33.9, 120.2]];
+        let hm = square_to_quad(&quad).unwrap();
+        let img = crate::decode::tests_support::render_tag(w, h, 9, &hm);
+        let view = ImageView::gray(&img, w, h).unwrap();
+        for dec in [1, 2, 3] {
+            let det = Detector::new(DetectorParams { decimate: dec, ..Default::default() }).unwrap();
+            let d = det.detect(&view);
+            assert_eq!(d.len(), 1, "decimate {dec}");
+            assert_eq!(d[0].id, 9);
+            for i in 0..4 {
+                let e = ((d[0].corners[i][0] - quad[i][0]).powi(2) + (d[0].corners[i][1] - quad[i][1]).powi(2)).sqrt();
+                assert!(e < 0.05, "decimate {dec} corner {i} off by {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_and_empty_images_give_nothing() {
+        for (w, h) in [(0, 0), (1, 1), (7, 100), (100, 3)] {
+            let d = vec![0u8; w * h];
+            assert!(detect(&ImageView::gray(&d, w, h).unwrap()).is_empty());
+        }
+        let d = vec![255u8; 64 * 64];
+        assert!(detect(&ImageView::gray(&d, 64, 64).unwrap()).is_empty());
+    }
+}

@@ -1,1 +1,186 @@
-//! (stage module; see lib.rs)
+//! Stage 1 — adaptive threshold (and decimation).
+//!
+//! As in AprilTag 3: the (decimated) image is cut into square tiles; each tile's minimum and maximum
+//! are spread to the 3x3 neighbouring tiles, and a pixel is black when it is darker than the midpoint
+//! of its neighbourhood's min and max. Where the neighbourhood's contrast is below `min_contrast` the
+//! pixel is left white ("unknown"): flat regions, dark or bright, never form black components. The
+//! tag's black border against white paper is always high contrast, so its outer edge is kept whatever
+//! the lighting.
+
+use crate::image::{ImageBuf, ImageView};
+
+/// Value of a black pixel in the binary image; everything else is 255.
+pub const BLACK: u8 = 0;
+pub const WHITE: u8 = 255;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ThresholdParams {
+    /// Tile side in (decimated) pixels.
+    pub tile_size: usize,
+    /// Minimum max-min contrast of a neighbourhood for its pixels to be classified at all.
+    pub min_contrast: u8,
+}
+
+impl Default for ThresholdParams {
+    fn default() -> Self {
+        Self { tile_size: 4, min_contrast: 24 }
+    }
+}
+
+/// Box-filter decimation by an integer factor (1 = copy). Output pixel (i, j) averages the input
+/// pixels [f*i, f*i+f) x [f*j, f*j+f); its centre is at input coordinate f*i + (f-1)/2.
+pub fn decimate(img: &ImageView, factor: usize) -> ImageBuf {
+    let f = factor.max(1);
+    let w = img.width / f;
+    let h = img.height / f;
+    let mut out = ImageBuf::new(w, h, 1);
+    if f == 1 {
+        for y in 0..h {
+            out.data[y * w..(y + 1) * w].copy_from_slice(&img.row(y)[..w]);
+        }
+        return out;
+    }
+    let area = (f * f) as u32;
+    let mut acc = vec![0u32; w];
+    for oy in 0..h {
+        acc.iter_mut().for_each(|a| *a = 0);
+        for dy in 0..f {
+            let row = img.row(oy * f + dy);
+            for (ox, a) in acc.iter_mut().enumerate() {
+                let s = &row[ox * f..ox * f + f];
+                *a += s.iter().map(|&v| v as u32).sum::<u32>();
+            }
+        }
+        let dst = &mut out.data[oy * w..(oy + 1) * w];
+        for (d, a) in dst.iter_mut().zip(acc.iter()) {
+            *d = ((a + area / 2) / area) as u8;
+        }
+    }
+    out
+}
+
+/// Binarises a gray image: [`BLACK`] where the pixel is darker than its neighbourhood's midpoint
+/// (and the neighbourhood has enough contrast), [`WHITE`] elsewhere.
+pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
+    let (w, h) = (img.width, img.height);
+    let ts = params.tile_size.max(1);
+    let tw = w.div_ceil(ts);
+    let th = h.div_ceil(ts);
+    let mut out = ImageBuf::filled(w, h, 1, WHITE);
+    if w == 0 || h == 0 {
+        return out;
+    }
+    // Tile min/max.
+    let mut tmin = vec![255u8; tw * th];
+    let mut tmax = vec![0u8; tw * th];
+    for y in 0..h {
+        let row = img.row(y);
+        let ty = y / ts;
+        for tx in 0..tw {
+            let x0 = tx * ts;
+            let x1 = (x0 + ts).min(w);
+            let (mut lo, mut hi) = (tmin[ty * tw + tx], tmax[ty * tw + tx]);
+            for &v in &row[x0..x1] {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+            tmin[ty * tw + tx] = lo;
+            tmax[ty * tw + tx] = hi;
+        }
+    }
+    // Spread over 3x3 tiles (separable: rows then columns).
+    let spread = |src: &[u8], take_min: bool| -> Vec<u8> {
+        let pick = |a: u8, b: u8| if take_min { a.min(b) } else { a.max(b) };
+        let mut tmp = src.to_vec();
+        for ty in 0..th {
+            for tx in 0..tw {
+                let mut v = src[ty * tw + tx];
+                if tx > 0 {
+                    v = pick(v, src[ty * tw + tx - 1]);
+                }
+                if tx + 1 < tw {
+                    v = pick(v, src[ty * tw + tx + 1]);
+                }
+                tmp[ty * tw + tx] = v;
+            }
+        }
+        let mut res = tmp.clone();
+        for ty in 0..th {
+            for tx in 0..tw {
+                let mut v = tmp[ty * tw + tx];
+                if ty > 0 {
+                    v = pick(v, tmp[(ty - 1) * tw + tx]);
+                }
+                if ty + 1 < th {
+                    v = pick(v, tmp[(ty + 1) * tw + tx]);
+                }
+                res[ty * tw + tx] = v;
+            }
+        }
+        res
+    };
+    let lo = spread(&tmin, true);
+    let hi = spread(&tmax, false);
+    // Per-tile threshold (midpoint), 0 = "no decision" (never black).
+    let thr: Vec<u8> = lo
+        .iter()
+        .zip(hi.iter())
+        .map(|(&a, &b)| if b - a < params.min_contrast { 0 } else { ((a as u16 + b as u16 + 1) / 2) as u8 })
+        .collect();
+    for y in 0..h {
+        let row = img.row(y);
+        let ty = y / ts;
+        let dst = &mut out.data[y * w..(y + 1) * w];
+        for tx in 0..tw {
+            let t = thr[ty * tw + tx];
+            if t == 0 {
+                continue;
+            }
+            let x0 = tx * ts;
+            let x1 = (x0 + ts).min(w);
+            for x in x0..x1 {
+                if row[x] < t {
+                    dst[x] = BLACK;
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimate_averages_blocks() {
+        let d: Vec<u8> = (0..16).map(|i| (i * 10) as u8).collect();
+        let v = ImageView::gray(&d, 4, 4).unwrap();
+        let o = decimate(&v, 2);
+        assert_eq!((o.width, o.height), (2, 2));
+        // Block (0,0): 0,10,40,50 -> 25.
+        assert_eq!(o.data[0], 25);
+        assert_eq!(o.data[3], ((100 + 110 + 140 + 150) / 4) as u8);
+    }
+
+    #[test]
+    fn dark_square_on_light_is_black_flat_regions_are_not() {
+        let (w, h) = (40, 40);
+        let mut d = vec![200u8; w * h];
+        for y in 10..20 {
+            for x in 10..20 {
+                d[y * w + x] = 30;
+            }
+        }
+        let v = ImageView::gray(&d, w, h).unwrap();
+        let b = threshold(&v, &ThresholdParams::default());
+        assert_eq!(b.get(15, 15), BLACK);
+        assert_eq!(b.get(10, 10), BLACK);
+        assert_eq!(b.get(9, 10), WHITE);
+        assert_eq!(b.get(35, 35), WHITE);
+        // A flat dark image has no black pixels (no contrast anywhere).
+        let flat = vec![20u8; w * h];
+        let b = threshold(&ImageView::gray(&flat, w, h).unwrap(), &ThresholdParams::default());
+        assert!(b.data.iter().all(|&v| v == WHITE));
+    }
+}
