@@ -1,1 +1,493 @@
-//! (stage module; see lib.rs)
+//! Camera pose of a planar target (handout section 3.1, eq. 12–17), done better than the handout:
+//!
+//! * [`pose_from_homography`]: B = ±λ K⁻¹H with λ as eq. 16, the sign chosen so the target lies in
+//!   front of the camera (t_z > 0, valid in any axis convention), and [r1 r2 r1×r2] projected onto
+//!   the nearest rotation (SVD).
+//! * [`pose_from_homography_handout`]: the handout literally (det(B) sign rule, r3 = r1×r2, no
+//!   orthogonalisation), kept for comparison.
+//! * [`estimate_pose`]: undistort → homography → pose → the second solution of the planar ambiguity
+//!   (IPPE, Collins & Bartoli 2014) → Levenberg–Marquardt of both on the pixel reprojection error
+//!   through the distortion model → best = lower error; the other is returned as `alternative`.
+//!
+//! World frame (the handout's): origin at the tag's top-left corner, x towards its top-right corner,
+//! y towards its bottom-left corner, z into the tag (away from the camera). Camera frame: x right,
+//! y down, z forward. `Xc = R Xw + t`.
+
+use crate::camera::{nearest_rotation, rodrigues, skew, validate_k, Camera};
+use crate::error::{degenerate, Result};
+use crate::homography::{estimate_homography, levenberg_marquardt, HomographyParams};
+use nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
+
+/// A camera pose: world (tag) → camera, `Xc = R Xw + t`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    pub r: Matrix3<f64>,
+    pub t: Vector3<f64>,
+    /// RMS reprojection error in pixels, sqrt(mean ‖observed − projected‖²), when computed from points.
+    pub reprojection_error: Option<f64>,
+}
+
+/// Options of [`estimate_pose`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseParams {
+    /// Levenberg–Marquardt refinement of both ambiguity solutions on the reprojection error (default true).
+    pub refine: bool,
+    /// Iteration limit of each refinement (default 50).
+    pub max_iterations: usize,
+}
+
+impl Default for PoseParams {
+    fn default() -> Self {
+        PoseParams { refine: true, max_iterations: 50 }
+    }
+}
+
+/// Both solutions of the planar pose ambiguity: `best` has the lower reprojection error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseEstimate {
+    pub best: Pose,
+    pub alternative: Option<Pose>,
+}
+
+/// The tag's corners in the handout's world frame (z = 0 implied): TL (0,0), TR (side,0),
+/// BR (side,side), BL (0,side).
+pub fn tag_object_points(side: f64) -> [[f64; 2]; 4] {
+    [[0.0, 0.0], [side, 0.0], [side, side], [0.0, side]]
+}
+
+fn check_h(h: &Matrix3<f64>) -> Result<()> {
+    if h.iter().any(|v| !v.is_finite()) {
+        return degenerate("homography has non-finite entries");
+    }
+    Ok(())
+}
+
+/// K⁻¹H, its column norms and λ of eq. 16; errors for a singular H.
+fn scaled_b(h: &Matrix3<f64>, k: &Matrix3<f64>) -> Result<(Matrix3<f64>, f64)> {
+    check_h(h)?;
+    let k = validate_k(k)?;
+    let kinv = match k.try_inverse() {
+        Some(ki) => ki,
+        None => return degenerate("camera matrix K is singular"),
+    };
+    let b = kinv * h;
+    let n1 = b.column(0).norm();
+    let n2 = b.column(1).norm();
+    let sc = b.norm();
+    if !(sc > 0.0) || !(n1 > 1e-12 * sc) || !(n2 > 1e-12 * sc) {
+        return degenerate("homography is degenerate: a column of K⁻¹H is zero (the plane is seen edge-on)");
+    }
+    let bn = b / sc;
+    if !(bn.determinant().abs() > 1e-12) {
+        return degenerate("homography is singular: the plane passes through the camera centre (seen edge-on)");
+    }
+    Ok((b, 2.0 / (n1 + n2)))
+}
+
+/// The pose of the plane z = 0 from the homography H (plane (x, y) → pixels) and intrinsics K (any
+/// upper-triangular K, skew allowed): B = s λ K⁻¹H with λ = 2 / (‖K⁻¹h1‖ + ‖K⁻¹h2‖) (eq. 16) and the
+/// sign s making t_z > 0 (the plane's origin in front of the camera); R = the rotation nearest to
+/// [b1, b2, b1×b2]; t = b3. `reprojection_error` is `None`.
+pub fn pose_from_homography(h: &Matrix3<f64>, k: &Matrix3<f64>) -> Result<Pose> {
+    let (b, lambda) = scaled_b(h, k)?;
+    let tz = b[(2, 2)];
+    if !(tz.abs() > 1e-12 * b.column(2).norm()) {
+        return degenerate("homography puts the plane's origin in the camera plane (t_z = 0)");
+    }
+    let s = if tz > 0.0 { lambda } else { -lambda };
+    let r1: Vector3<f64> = b.column(0) * s;
+    let r2: Vector3<f64> = b.column(1) * s;
+    let r3 = r1.cross(&r2);
+    let m = Matrix3::from_columns(&[r1, r2, r3]);
+    let r = match nearest_rotation(&m) {
+        Some(r) => r,
+        None => return degenerate("homography does not give a rotation (numerical failure)"),
+    };
+    Ok(Pose { r, t: b.column(2) * s, reprojection_error: None })
+}
+
+/// The handout's method literally (eq. 14–17): B = λ K⁻¹H, negated if det(K⁻¹H) < 0, λ from eq. 16,
+/// r1 = b1, r2 = b2, r3 = r1×r2, t = b3 — no orthogonalisation, so R is only approximately a rotation
+/// on noisy input. The det rule puts the plane in front of the camera only when the world z axis
+/// points away from the camera (the handout's frame); compare [`pose_from_homography`].
+pub fn pose_from_homography_handout(h: &Matrix3<f64>, k: &Matrix3<f64>) -> Result<Pose> {
+    let (b, lambda) = scaled_b(h, k)?;
+    let s = if b.determinant() < 0.0 { -lambda } else { lambda };
+    let r1: Vector3<f64> = b.column(0) * s;
+    let r2: Vector3<f64> = b.column(1) * s;
+    let r3 = r1.cross(&r2);
+    Ok(Pose { r: Matrix3::from_columns(&[r1, r2, r3]), t: b.column(2) * s, reprojection_error: None })
+}
+
+/// Sum of squared pixel reprojection errors; `None` if a point is at or behind the camera.
+fn reproj_cost(cam: &Camera, r: &Matrix3<f64>, t: &Vector3<f64>, img: &[[f64; 2]], obj: &[[f64; 2]]) -> Option<f64> {
+    let mut c = 0.0;
+    for (p, o) in img.iter().zip(obj) {
+        let xc = r * Vector3::new(o[0], o[1], 0.0) + t;
+        if !(xc[2] > 0.0) {
+            return None;
+        }
+        let q = cam.project_camera_point(&xc);
+        c += (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+    }
+    if c.is_finite() {
+        Some(c)
+    } else {
+        None
+    }
+}
+
+type PoseState = (Matrix3<f64>, Vector3<f64>);
+
+/// LM over (R, t) with the local update R ← exp([δω]×) R, t ← t + δt.
+fn refine_pose(cam: &Camera, start: PoseState, img: &[[f64; 2]], obj: &[[f64; 2]], iters: usize) -> PoseState {
+    let lin = |s: &PoseState| -> Option<(f64, SMatrix<f64, 6, 6>, SVector<f64, 6>)> {
+        let (r, t) = s;
+        let mut jtj = SMatrix::<f64, 6, 6>::zeros();
+        let mut jtr = SVector::<f64, 6>::zeros();
+        let mut c = 0.0;
+        for (p, o) in img.iter().zip(obj) {
+            let rp = r * Vector3::new(o[0], o[1], 0.0);
+            let xc = rp + t;
+            let (q, jx) = cam.project_camera_point_with_jacobian(&xc)?;
+            let e = Vector2::new(q[0] - p[0], q[1] - p[1]);
+            c += e.norm_squared();
+            // d Xc / d δω = −[R p]×, d Xc / d δt = I.
+            let jw = jx * (-skew(&rp));
+            let mut j = SMatrix::<f64, 2, 6>::zeros();
+            j.fixed_view_mut::<2, 3>(0, 0).copy_from(&jw);
+            j.fixed_view_mut::<2, 3>(0, 3).copy_from(&jx);
+            jtj += j.transpose() * j;
+            jtr += j.transpose() * e;
+        }
+        if c.is_finite() {
+            Some((c, jtj, jtr))
+        } else {
+            None
+        }
+    };
+    let cost = |s: &PoseState| reproj_cost(cam, &s.0, &s.1, img, obj);
+    let retract = |s: &PoseState, d: &SVector<f64, 6>| -> PoseState {
+        let dw = Vector3::new(d[0], d[1], d[2]);
+        (rodrigues(&dw) * s.0, s.1 + Vector3::new(d[3], d[4], d[5]))
+    };
+    levenberg_marquardt(start, lin, cost, retract, iters)
+}
+
+/// Least-squares translation for a known rotation, from normalised (undistorted) image points.
+fn translation_for(r: &Matrix3<f64>, xn: &[[f64; 2]], obj: &[[f64; 2]]) -> Option<Vector3<f64>> {
+    let mut ata = Matrix3::<f64>::zeros();
+    let mut atb = Vector3::<f64>::zeros();
+    for (x, o) in xn.iter().zip(obj) {
+        let rp = r * Vector3::new(o[0], o[1], 0.0);
+        let rows = [
+            (Vector3::new(1.0, 0.0, -x[0]), x[0] * rp[2] - rp[0]),
+            (Vector3::new(0.0, 1.0, -x[1]), x[1] * rp[2] - rp[1]),
+        ];
+        for (a, b) in rows.iter() {
+            ata += a * a.transpose();
+            atb += a * *b;
+        }
+    }
+    let t = ata.try_inverse()? * atb;
+    if t.iter().all(|v| v.is_finite()) {
+        Some(t)
+    } else {
+        None
+    }
+}
+
+/// IPPE: the two rotations consistent with the homography's first-order behaviour at the object
+/// centroid (hn: object plane → normalised image coordinates).
+fn ippe_rotations(hn: &Matrix3<f64>, centroid: [f64; 2]) -> Option<[Matrix3<f64>; 2]> {
+    let (cx, cy) = (centroid[0], centroid[1]);
+    let w = hn[(2, 0)] * cx + hn[(2, 1)] * cy + hn[(2, 2)];
+    if !(w.abs() > 1e-300) {
+        return None;
+    }
+    let u = (hn[(0, 0)] * cx + hn[(0, 1)] * cy + hn[(0, 2)]) / w;
+    let v = (hn[(1, 0)] * cx + hn[(1, 1)] * cy + hn[(1, 2)]) / w;
+    // Jacobian of the homography at the centroid.
+    let j = Matrix2::new(
+        (hn[(0, 0)] - u * hn[(2, 0)]) / w,
+        (hn[(0, 1)] - u * hn[(2, 1)]) / w,
+        (hn[(1, 0)] - v * hn[(2, 0)]) / w,
+        (hn[(1, 1)] - v * hn[(2, 1)]) / w,
+    );
+    // Rv: the rotation taking the optical axis to the line of sight through (u, v).
+    let p = Vector3::new(u, v, 1.0).normalize();
+    let axis = Vector3::new(-p[1], p[0], 0.0);
+    let sn = axis.norm();
+    let rv = if sn < 1e-14 { Matrix3::identity() } else { rodrigues(&(axis / sn * sn.atan2(p[2]))) };
+    // B = [I2 | −v] Rv[:, 0:2]
+    let b = Matrix2::new(
+        rv[(0, 0)] - u * rv[(2, 0)],
+        rv[(0, 1)] - u * rv[(2, 1)],
+        rv[(1, 0)] - v * rv[(2, 0)],
+        rv[(1, 1)] - v * rv[(2, 1)],
+    );
+    let a = b.try_inverse()? * j;
+    let gamma = a.svd(false, false).singular_values.max();
+    if !(gamma > 0.0) || !gamma.is_finite() {
+        return None;
+    }
+    let r22 = a / gamma;
+    let bb = Matrix2::identity() - r22.transpose() * r22;
+    let b1 = bb[(0, 0)].max(0.0).sqrt();
+    let b2 = if bb[(0, 1)] >= 0.0 { 1.0 } else { -1.0 } * bb[(1, 1)].max(0.0).sqrt();
+    let mk = |sg: f64| -> Option<Matrix3<f64>> {
+        let c1 = Vector3::new(r22[(0, 0)], r22[(1, 0)], sg * b1);
+        let c2 = Vector3::new(r22[(0, 1)], r22[(1, 1)], sg * b2);
+        let m = Matrix3::from_columns(&[c1, c2, c1.cross(&c2)]);
+        nearest_rotation(&(rv * m))
+    };
+    Some([mk(1.0)?, mk(-1.0)?])
+}
+
+/// Rotation angle between two rotations (radians).
+pub fn rotation_angle(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    let c = (((a.transpose() * b).trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
+    c.acos()
+}
+
+/// The pose of a planar target (object points (x, y) on z = 0, N >= 4) from its image points (pixels,
+/// as observed, i.e. distorted). Both solutions of the planar ambiguity are computed and (with
+/// `refine`) refined on the pixel reprojection error; `best` is the one with the lower RMS error.
+pub fn estimate_pose(
+    image_points: &[[f64; 2]],
+    object_points: &[[f64; 2]],
+    camera: &Camera,
+    params: &PoseParams,
+) -> Result<PoseEstimate> {
+    let n = image_points.len();
+    if n != object_points.len() {
+        return degenerate(format!(
+            "image_points has {} points but object_points has {}",
+            n,
+            object_points.len()
+        ));
+    }
+    if n < 4 {
+        return degenerate(format!("pose estimation needs at least 4 points, got {n}"));
+    }
+    for (i, p) in image_points.iter().enumerate() {
+        if !p[0].is_finite() || !p[1].is_finite() {
+            return degenerate(format!("image point {i} is not finite ({}, {})", p[0], p[1]));
+        }
+    }
+    for (i, p) in object_points.iter().enumerate() {
+        if !p[0].is_finite() || !p[1].is_finite() {
+            return degenerate(format!("object point {i} is not finite ({}, {})", p[0], p[1]));
+        }
+    }
+    // Re-validate the camera (its fields are public).
+    let camera = Camera::new(camera.k, camera.dist)?;
+    let xn: Vec<[f64; 2]> = image_points.iter().map(|&p| camera.undistort_normalized(p)).collect();
+    let hp = HomographyParams::default();
+    let hn = estimate_homography(object_points, &xn, &hp).map_err(|e| match e {
+        crate::Error::Degenerate(m) => crate::Error::Degenerate(
+            m.replace("src point", "object point").replace("dst point", "image point")
+                .replace("all src", "all object").replace("all dst", "all image"),
+        ),
+        other => other,
+    })?;
+    let h_pose = pose_from_homography(&hn, &Matrix3::identity())?;
+
+    let mut centroid = [0.0, 0.0];
+    for o in object_points {
+        centroid[0] += o[0] / n as f64;
+        centroid[1] += o[1] / n as f64;
+    }
+    // The IPPE solution farther from the homography pose is the second solution of the ambiguity.
+    let alt_state: Option<PoseState> = ippe_rotations(&hn, centroid).and_then(|rs| {
+        let far = if rotation_angle(&rs[0], &h_pose.r) >= rotation_angle(&rs[1], &h_pose.r) { rs[0] } else { rs[1] };
+        translation_for(&far, &xn, object_points).map(|t| (far, t))
+    });
+
+    let finish = |s: PoseState| -> Option<Pose> {
+        let s = if params.refine { refine_pose(&camera, s, image_points, object_points, params.max_iterations) } else { s };
+        let c = reproj_cost(&camera, &s.0, &s.1, image_points, object_points)?;
+        Some(Pose { r: s.0, t: s.1, reprojection_error: Some((c / n as f64).sqrt()) })
+    };
+    let first = finish((h_pose.r, h_pose.t));
+    let second = alt_state.and_then(finish);
+    match (first, second) {
+        (Some(a), Some(b)) => {
+            if b.reprojection_error < a.reprojection_error {
+                Ok(PoseEstimate { best: b, alternative: Some(a) })
+            } else {
+                Ok(PoseEstimate { best: a, alternative: Some(b) })
+            }
+        }
+        (Some(a), None) => Ok(PoseEstimate { best: a, alternative: None }),
+        (None, Some(b)) => Ok(PoseEstimate { best: b, alternative: None }),
+        (None, None) => degenerate("no pose puts all points in front of the camera"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::{rvec_from_matrix, Distortion};
+    use crate::homography::homography_4pt;
+
+    fn k_skew() -> Matrix3<f64> {
+        Matrix3::new(1406.08415449821, 2.20679787308599, 1014.13643417416, 0.0, 1417.99930662800, 566.347754321696, 0.0, 0.0, 1.0)
+    }
+
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn normal(&mut self) -> f64 {
+            let u = self.uniform().max(1e-300);
+            let v = self.uniform();
+            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+        }
+    }
+
+    fn true_pose() -> (Matrix3<f64>, Vector3<f64>) {
+        (rodrigues(&Vector3::new(0.5, -0.3, 0.2)), Vector3::new(-0.3, 0.1, 4.0))
+    }
+
+    fn project_all(cam: &Camera, r: &Matrix3<f64>, t: &Vector3<f64>, obj: &[[f64; 2]]) -> Vec<[f64; 2]> {
+        obj.iter().map(|o| cam.project(r, t, &[o[0], o[1], 0.0])).collect()
+    }
+
+    #[test]
+    fn homography_pose_exact() {
+        let (r, t) = true_pose();
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        let img = project_all(&cam, &r, &t, &obj);
+        let h = homography_4pt(&obj, &[img[0], img[1], img[2], img[3]]).unwrap();
+        for f in [pose_from_homography, pose_from_homography_handout] {
+            let p = f(&h, &k_skew()).unwrap();
+            assert!((p.r - r).abs().max() < 1e-9, "{}", p.r);
+            assert!((p.t - t).abs().max() < 1e-9);
+        }
+        // Scale and sign of H do not matter for the fixed method.
+        for s in [-3.0, 0.01, 1e4] {
+            let p = pose_from_homography(&(h * s), &k_skew()).unwrap();
+            assert!((p.r - r).abs().max() < 1e-9 && (p.t - t).abs().max() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn det_rule_vs_tz_in_both_axis_conventions() {
+        let (r, t) = true_pose();
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        let img = project_all(&cam, &r, &t, &obj);
+        let img4 = [img[0], img[1], img[2], img[3]];
+        // Handout frame (z into the tag): both rules agree, t_z > 0.
+        let h = homography_4pt(&obj, &img4).unwrap();
+        assert!(pose_from_homography_handout(&h, &k_skew()).unwrap().t[2] > 0.0);
+        assert!(pose_from_homography(&h, &k_skew()).unwrap().t[2] > 0.0);
+        // y up, z out of the tag (towards the camera): same image, mirrored object y.
+        let obj_up = [[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]];
+        let h2 = homography_4pt(&obj_up, &img4).unwrap();
+        let handout = pose_from_homography_handout(&h2, &k_skew()).unwrap();
+        assert!(handout.t[2] < 0.0, "the det rule puts the tag behind the camera here");
+        let fixed = pose_from_homography(&h2, &k_skew()).unwrap();
+        assert!(fixed.t[2] > 0.0);
+        // ... and the fixed pose reproduces the image.
+        let back = project_all(&cam, &fixed.r, &fixed.t, &obj_up);
+        for (a, b) in back.iter().zip(img.iter()) {
+            assert!((a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn handout_r_not_orthonormal_on_noise_fixed_is() {
+        let (r, t) = true_pose();
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        let mut img = project_all(&cam, &r, &t, &obj);
+        img[1][0] += 2.0;
+        img[3][1] -= 2.0;
+        let h = homography_4pt(&obj, &[img[0], img[1], img[2], img[3]]).unwrap();
+        let ho = pose_from_homography_handout(&h, &k_skew()).unwrap();
+        assert!((ho.r.transpose() * ho.r - Matrix3::identity()).abs().max() > 1e-4);
+        let fx = pose_from_homography(&h, &k_skew()).unwrap();
+        assert!((fx.r.transpose() * fx.r - Matrix3::identity()).abs().max() < 1e-12);
+        assert!((fx.r.determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn estimate_pose_exact_noisy_and_distorted() {
+        let (r, t) = true_pose();
+        let d = Distortion { k1: -0.25, k2: 0.08, p1: 0.001, p2: -0.0015, k3: 0.0 };
+        for dist in [None, Some(d)] {
+            let cam = Camera::new(k_skew(), dist).unwrap();
+            let obj = tag_object_points(1.0);
+            let img = project_all(&cam, &r, &t, &obj);
+            let est = estimate_pose(&img, &obj, &cam, &PoseParams::default()).unwrap();
+            assert!((est.best.r - r).abs().max() < 1e-8, "{:?}", dist);
+            assert!((est.best.t - t).abs().max() < 1e-8);
+            assert!(est.best.reprojection_error.unwrap() < 1e-6);
+            let alt = est.alternative.unwrap();
+            assert!(rotation_angle(&alt.r, &r) > 1e-3, "the alternative is a different pose");
+            assert!(alt.reprojection_error.unwrap() >= est.best.reprojection_error.unwrap());
+        }
+        // Noisy, many points: close to the truth, refinement lowers the error.
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let mut rng = Rng(3);
+        let obj: Vec<[f64; 2]> = (0..40).map(|_| [rng.uniform(), rng.uniform()]).collect();
+        let img: Vec<[f64; 2]> =
+            project_all(&cam, &r, &t, &obj).iter().map(|p| [p[0] + 0.5 * rng.normal(), p[1] + 0.5 * rng.normal()]).collect();
+        let plain = estimate_pose(&img, &obj, &cam, &PoseParams { refine: false, ..Default::default() }).unwrap();
+        let refined = estimate_pose(&img, &obj, &cam, &PoseParams::default()).unwrap();
+        assert!(refined.best.reprojection_error.unwrap() <= plain.best.reprojection_error.unwrap());
+        assert!(rotation_angle(&refined.best.r, &r).to_degrees() < 1.0);
+        assert!((refined.best.t - t).norm() < 0.05);
+        let e = refined.best.reprojection_error.unwrap();
+        assert!(e > 0.3 && e < 0.8, "RMS error {e} should be about the noise level");
+    }
+
+    #[test]
+    fn ambiguity_both_solutions_fit_a_small_far_tag() {
+        // A small, far, nearly fronto-parallel tag: the two solutions have similar errors.
+        let r = rodrigues(&Vector3::new(0.15, 0.1, 0.0));
+        let t = Vector3::new(0.0, 0.0, 30.0);
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        let img = project_all(&cam, &r, &t, &obj);
+        let est = estimate_pose(&img, &obj, &cam, &PoseParams::default()).unwrap();
+        let alt = est.alternative.unwrap();
+        assert!(rotation_angle(&alt.r, &est.best.r).to_degrees() > 5.0);
+        assert!(alt.reprojection_error.unwrap() < 0.2);
+        // Both put the tag in front, with the same centre distance.
+        assert!(alt.t[2] > 0.0);
+        assert!(rvec_from_matrix(&est.best.r).iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn pose_degenerate_inputs() {
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        let msg = |r: Result<PoseEstimate>| r.unwrap_err().to_string();
+        let img = [[100.0, 100.0], [200.0, 100.0], [200.0, 200.0], [100.0, 200.0]];
+        assert!(msg(estimate_pose(&img[..3], &obj[..3], &cam, &PoseParams::default())).contains("at least 4 points, got 3"));
+        assert!(msg(estimate_pose(&img, &obj[..3], &cam, &PoseParams::default())).contains("but object_points has 3"));
+        let col = [[100.0, 100.0], [200.0, 200.0], [300.0, 300.0], [100.0, 200.0]];
+        assert!(msg(estimate_pose(&col, &obj, &cam, &PoseParams::default())).contains("image points 0, 1 and 2 are collinear"));
+        let mut nan = img;
+        nan[0][0] = f64::NAN;
+        assert!(msg(estimate_pose(&nan, &obj, &cam, &PoseParams::default())).contains("image point 0 is not finite"));
+        let e = pose_from_homography(&Matrix3::zeros(), &k_skew()).unwrap_err().to_string();
+        assert!(e.contains("degenerate"), "{e}");
+        let sing = Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0);
+        assert!(pose_from_homography(&sing, &k_skew()).unwrap_err().to_string().contains("singular"));
+        let mut kb = k_skew();
+        kb[(0, 0)] = 0.0;
+        assert!(pose_from_homography(&Matrix3::identity(), &kb).unwrap_err().to_string().contains("fx"));
+        let mut hn = Matrix3::identity();
+        hn[(1, 1)] = f64::INFINITY;
+        assert!(pose_from_homography(&hn, &k_skew()).unwrap_err().to_string().contains("non-finite"));
+    }
+}
