@@ -1,0 +1,165 @@
+//! Image filters for synthetic scenes: separable Gaussian blur and linear motion blur, in place,
+//! parallel by rows, borders replicated.
+
+use super::Canvas;
+use crate::error::{invalid, Result};
+use rayon::prelude::*;
+
+/// Copies the canvas into a contiguous f32 buffer (rows of width * channels).
+fn to_f32(c: &Canvas) -> Vec<f32> {
+    let rl = c.width * c.channels;
+    let mut out = vec![0f32; rl * c.height];
+    out.par_chunks_mut(rl.max(1)).enumerate().for_each(|(y, dst)| {
+        let src = &c.data[y * c.stride..y * c.stride + rl];
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = s as f32;
+        }
+    });
+    out
+}
+
+/// Applies a sparse 2-D kernel `(dx, dy, weight)` (weights summing to 1) with replicated borders.
+fn convolve_sparse(c: &mut Canvas, taps: &[(isize, isize, f32)]) {
+    let (w, h, ch) = (c.width as isize, c.height as isize, c.channels);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let src = to_f32(c);
+    let rl = c.width * ch;
+    let cols = c.width * taps.len();
+    c.for_rows(0, c.height, cols, |y, row| {
+        let mut acc = vec![0f32; rl];
+        for &(dx, dy, wt) in taps {
+            let sy = (y as isize + dy).clamp(0, h - 1) as usize;
+            let srow = &src[sy * rl..(sy + 1) * rl];
+            // Interior columns without clamping, borders clamped.
+            let lo = (-dx).clamp(0, w) as usize;
+            let hi = (w - dx).clamp(0, w) as usize;
+            for x in 0..lo {
+                let sx = (x as isize + dx).clamp(0, w - 1) as usize;
+                for k in 0..ch {
+                    acc[x * ch + k] += wt * srow[sx * ch + k];
+                }
+            }
+            if hi > lo {
+                let off = (lo as isize + dx) as usize * ch;
+                let n = (hi - lo) * ch;
+                for (a, s) in acc[lo * ch..lo * ch + n].iter_mut().zip(&srow[off..off + n]) {
+                    *a += wt * s;
+                }
+            }
+            for x in hi.max(lo)..w as usize {
+                let sx = (x as isize + dx).clamp(0, w - 1) as usize;
+                for k in 0..ch {
+                    acc[x * ch + k] += wt * srow[sx * ch + k];
+                }
+            }
+        }
+        for (d, a) in row.iter_mut().zip(&acc) {
+            *d = (a + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    });
+}
+
+/// Gaussian blur with standard deviation `sigma` pixels (0 = no-op), separable, kernel radius
+/// ceil(3σ), borders replicated. Alpha (a 4th channel) is blurred too.
+pub fn gaussian_blur(c: &mut Canvas, sigma: f64) -> Result<()> {
+    if !(sigma >= 0.0 && sigma <= 200.0) {
+        return invalid(format!("blur sigma must be in [0, 200] pixels, got {sigma}"));
+    }
+    if sigma == 0.0 || c.width == 0 || c.height == 0 {
+        return Ok(());
+    }
+    let r = (3.0 * sigma).ceil() as isize;
+    let mut k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32).collect();
+    let s: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= s);
+    let horiz: Vec<(isize, isize, f32)> = (-r..=r).zip(&k).map(|(i, &wt)| (i, 0, wt)).collect();
+    let vert: Vec<(isize, isize, f32)> = (-r..=r).zip(&k).map(|(i, &wt)| (0, i, wt)).collect();
+    // Two 8-bit passes: the intermediate rounding costs at most half a grey level.
+    convolve_sparse(c, &horiz);
+    convolve_sparse(c, &vert);
+    Ok(())
+}
+
+/// Linear motion blur: every pixel becomes the mean of the image along a segment of `length` pixels
+/// centred on it, at `angle_deg` (0 = along +x, 90 = along +y), bilinear between pixels, borders
+/// replicated. `length` < 1 px is a no-op.
+pub fn motion_blur(c: &mut Canvas, length: f64, angle_deg: f64) -> Result<()> {
+    if !(length >= 0.0 && length <= 500.0) {
+        return invalid(format!("motion blur length must be in [0, 500] pixels, got {length}"));
+    }
+    if !angle_deg.is_finite() {
+        return invalid("motion blur angle must be finite");
+    }
+    if length < 1.0 || c.width == 0 || c.height == 0 {
+        return Ok(());
+    }
+    let n = length.ceil() as usize + 1;
+    let (ca, sa) = (angle_deg.to_radians().cos(), angle_deg.to_radians().sin());
+    let mut taps: std::collections::BTreeMap<(isize, isize), f64> = Default::default();
+    for j in 0..n {
+        let t = -length / 2.0 + length * j as f64 / (n - 1) as f64;
+        let (x, y) = (t * ca, t * sa);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (ix, iy) = (x0 as isize, y0 as isize);
+        for (dx, dy, wt) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
+            if wt > 1e-9 {
+                *taps.entry((ix + dx, iy + dy)).or_insert(0.0) += wt / n as f64;
+            }
+        }
+    }
+    let taps: Vec<(isize, isize, f32)> = taps.into_iter().map(|((dx, dy), wt)| (dx, dy, wt as f32)).collect();
+    convolve_sparse(c, &taps);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blur_preserves_constant_and_mass() {
+        let (w, h) = (41, 31);
+        let mut d = vec![90u8; w * h * 3];
+        let mut c = Canvas::contiguous(&mut d, w, h, 3).unwrap();
+        gaussian_blur(&mut c, 2.0).unwrap();
+        motion_blur(&mut c, 7.5, 33.0).unwrap();
+        assert!(d.iter().all(|&v| v == 90));
+        // A white dot in the middle spreads with its mass preserved and a Gaussian profile.
+        let mut d = vec![0u8; w * h];
+        d[15 * w + 20] = 255;
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        // Scale the dot up to avoid 8-bit rounding wiping it: blur a 5x5 block instead.
+        for y in 13..18 {
+            for x in 18..23 {
+                c.data[y * w + x] = 255;
+            }
+        }
+        gaussian_blur(&mut c, 1.0).unwrap();
+        let mass: f64 = d.iter().map(|&v| v as f64).sum();
+        assert!((mass - 25.0 * 255.0).abs() < 0.02 * 25.0 * 255.0, "{mass}");
+        assert!(d[15 * w + 20] > d[15 * w + 17] && d[15 * w + 17] > d[15 * w + 16] && d[15 * w + 16] > 0);
+    }
+
+    #[test]
+    fn motion_blur_is_directional() {
+        let (w, h) = (40, 40);
+        let mut d = vec![0u8; w * h];
+        for y in 18..22 {
+            for x in 18..22 {
+                d[y * w + x] = 255;
+            }
+        }
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        motion_blur(&mut c, 8.0, 0.0).unwrap();
+        // Spread along x, not along y.
+        assert!(d[20 * w + 24] > 0 && d[20 * w + 14] > 0);
+        assert_eq!(d[24 * w + 20], 0);
+        assert_eq!(d[15 * w + 20], 0);
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        assert!(motion_blur(&mut c, -1.0, 0.0).is_err());
+        assert!(gaussian_blur(&mut c, f64::NAN).is_err());
+    }
+}

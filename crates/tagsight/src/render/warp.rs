@@ -1,0 +1,449 @@
+//! Warping through a homography: supersampled rendering of cell patterns (tags printed on paper) and
+//! bilinear template overlay with antialiased edges.
+
+use super::raster::HalfPlanes;
+use super::{hmul, prepare_homography, span, Canvas};
+use crate::error::{degenerate, invalid, Result};
+use crate::image::ImageView;
+use nalgebra::Matrix3;
+
+/// How [`render_pattern`] prints a cell pattern.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PatternStyle {
+    /// Intensity of a cell of value 0 (the ink).
+    pub black: f64,
+    /// Intensity of a cell of value 255 and of the paper around the pattern.
+    pub white: f64,
+    /// Width of the white paper margin around the pattern, in units of the pattern's side (0 = none).
+    pub margin: f64,
+    /// Samples per pixel along each axis (k x k per pixel), 1..=16.
+    pub supersample: usize,
+    /// Lighting gain over the sheet, affine in the tag coordinates: `g0 + gu * u + gv * v` (clamped at
+    /// 0), applied to pattern and paper alike. `[1, 0, 0]` is uniform light.
+    pub gain: [f64; 3],
+}
+
+impl Default for PatternStyle {
+    fn default() -> Self {
+        Self { black: 0.0, white: 255.0, margin: 0.0, supersample: 4, gain: [1.0, 0.0, 0.0] }
+    }
+}
+
+impl PatternStyle {
+    fn validate(&self) -> Result<()> {
+        if !(0.0..=255.0).contains(&self.black) || !(0.0..=255.0).contains(&self.white) {
+            return invalid(format!("black and white levels must be in [0, 255], got {} and {}", self.black, self.white));
+        }
+        if !(self.margin >= 0.0 && self.margin <= 100.0) {
+            return invalid(format!("paper margin must be in [0, 100] tag sides, got {}", self.margin));
+        }
+        if !(1..=16).contains(&self.supersample) {
+            return invalid(format!("supersample must be 1..=16 samples per axis, got {}", self.supersample));
+        }
+        if !self.gain.iter().all(|g| g.is_finite()) {
+            return invalid("lighting gain must be finite");
+        }
+        Ok(())
+    }
+}
+
+/// Renders a `cols x rows` grid of cell values (0..255, row-major, row 0 at the top of the upright
+/// pattern) through the homography `h` (pattern square [0,1]² → image), on white paper `style.margin`
+/// wide, antialiased by `k x k` supersampling with an exact cell lookup per sample (a pixel inside one
+/// cell is filled directly: a convex pixel footprint with its four corners in one convex cell lies in
+/// it). Pixels are blended by coverage with what is already there; only the bounding box of the paper's
+/// image is touched. Any grid size works: the 8x8 course tag, a 10x10 tag36h11 bitmap, or a whole
+/// image rendered with nearest-cell lookup.
+pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols: usize, rows: usize, style: &PatternStyle) -> Result<()> {
+    style.validate()?;
+    if cols == 0 || rows == 0 || cols > 1 << 16 || rows > 1 << 16 {
+        return invalid(format!("pattern must have 1 to 65536 cells per side, got {cols}x{rows}"));
+    }
+    if cells.len() != cols * rows {
+        return invalid(format!("pattern of {cols}x{rows} cells needs {} values, got {}", cols * rows, cells.len()));
+    }
+    let (hn, inv) = prepare_homography(h)?;
+    let (w, hgt, ch) = (canvas.width, canvas.height, canvas.channels);
+    if w == 0 || hgt == 0 {
+        return Ok(());
+    }
+    let m = style.margin;
+    // Bounding box of the paper's image; the whole image when the paper crosses the camera plane.
+    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut finite = true;
+    for (u, v) in [(-m, -m), (1.0 + m, -m), (1.0 + m, 1.0 + m), (-m, 1.0 + m)] {
+        let p = hmul(&hn, u, v);
+        if !(p[2] > 0.0) {
+            finite = false;
+            break;
+        }
+        let (x, y) = (p[0] / p[2], p[1] / p[2]);
+        bb = [bb[0].min(x), bb[1].min(y), bb[2].max(x), bb[3].max(y)];
+    }
+    let (xa, xb, ya, yb) = if finite {
+        let (xa, xb) = span(bb[0], bb[2], w);
+        let (ya, yb) = span(bb[1], bb[3], hgt);
+        (xa, xb, ya, yb)
+    } else {
+        (0, w, 0, hgt)
+    };
+    if xa >= xb || ya >= yb {
+        return Ok(());
+    }
+    let k = style.supersample;
+    let kk = (k * k) as f32;
+    let offs: Vec<f64> = (0..k).map(|i| (i as f64 + 0.5) / k as f64 - 0.5).collect();
+    let lut: Vec<f32> = cells.iter().map(|&g| (style.black + (style.white - style.black) * g as f64 / 255.0) as f32).collect();
+    let white = style.white as f32;
+    let [g0, gu, gv] = style.gain;
+    let uniform = gu == 0.0 && gv == 0.0;
+    let (fc, fr) = (cols as f64, rows as f64);
+    let (lo, hi) = (-m, 1.0 + m);
+
+    // Cell index of a tag point, or a negative code: -1 paper margin, -2 off the sheet.
+    let classify = move |u: f64, v: f64| -> i64 {
+        if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) {
+            let c = ((u * fc) as usize).min(cols - 1);
+            let r = ((v * fr) as usize).min(rows - 1);
+            (r * cols + c) as i64
+        } else if u >= lo && u <= hi && v >= lo && v <= hi {
+            -1
+        } else {
+            -2
+        }
+    };
+    // Half-planes of the sheet a point is outside of (bit set = outside that edge).
+    let outside_bits = move |u: f64, v: f64| -> u8 {
+        ((u < lo) as u8) | (((u > hi) as u8) << 1) | (((v < lo) as u8) << 2) | (((v > hi) as u8) << 3)
+    };
+    let gain = move |u: f64, v: f64| -> f32 { if uniform { g0.max(0.0) as f32 } else { (g0 + gu * u + gv * v).max(0.0) as f32 } };
+
+    canvas.for_rows(ya, yb, xb - xa, |y, row| {
+        let yf = y as f64;
+        // Tag coordinates of the pixel corners along the top and bottom edge of this pixel row.
+        let n = xb - xa + 1;
+        let mut top: Vec<(f64, f64, f64)> = Vec::with_capacity(n);
+        let mut bot: Vec<(f64, f64, f64)> = Vec::with_capacity(n);
+        for i in 0..n {
+            let x = (xa + i) as f64 - 0.5;
+            let a = hmul(&inv, x, yf - 0.5);
+            let b = hmul(&inv, x, yf + 0.5);
+            top.push((a[0] / a[2], a[1] / a[2], a[2]));
+            bot.push((b[0] / b[2], b[1] / b[2], b[2]));
+        }
+        for x in xa..xb {
+            let i = x - xa;
+            let px = &mut row[x * ch..x * ch + ch];
+            let corners = [top[i], top[i + 1], bot[i], bot[i + 1]];
+            if corners.iter().all(|c| c.2 > 0.0) {
+                let bits = corners.iter().fold(0xffu8, |acc, c| acc & outside_bits(c.0, c.1));
+                if bits != 0 {
+                    continue; // entirely off the sheet
+                }
+                let c0 = classify(corners[0].0, corners[0].1);
+                if c0 >= 0 && corners[1..].iter().all(|c| classify(c.0, c.1) == c0) {
+                    let g = if uniform {
+                        gain(0.0, 0.0)
+                    } else {
+                        let q = hmul(&inv, x as f64, yf);
+                        gain(q[0] / q[2], q[1] / q[2])
+                    };
+                    let val = (lut[c0 as usize] * g).clamp(0.0, 255.0);
+                    for c in px.iter_mut().take(ch.min(3)) {
+                        *c = (val + 0.5) as u8;
+                    }
+                    continue;
+                }
+            }
+            // Supersample.
+            let mut sum = 0.0f32;
+            let mut cnt = 0u32;
+            for &oy in &offs {
+                let base = hmul(&inv, 0.0, yf + oy);
+                for &ox in &offs {
+                    let xs = x as f64 + ox;
+                    let wq = base[2] + inv[(2, 0)] * xs;
+                    if !(wq > 0.0) {
+                        continue;
+                    }
+                    let u = (base[0] + inv[(0, 0)] * xs) / wq;
+                    let v = (base[1] + inv[(1, 0)] * xs) / wq;
+                    let cell = classify(u, v);
+                    if cell >= 0 {
+                        sum += lut[cell as usize] * gain(u, v);
+                        cnt += 1;
+                    } else if cell == -1 {
+                        sum += white * gain(u, v);
+                        cnt += 1;
+                    }
+                }
+            }
+            if cnt == 0 {
+                continue;
+            }
+            let rest = kk - cnt as f32;
+            for c in px.iter_mut().take(ch.min(3)) {
+                *c = ((sum + *c as f32 * rest) / kk).clamp(0.0, 255.0).round() as u8;
+            }
+        }
+    });
+    Ok(())
+}
+
+/// Warps `template` (gray, BGR or BGRA, any size) onto the image of the tag square under `h` (tag
+/// square [0,1]² → image): upright (the template's top edge along the tag's TL→TR edge), filling the
+/// square, by inverse mapping with bilinear interpolation; the quad's boundary pixels are blended by
+/// their coverage (signed distance to the quad's edges), the whole by `alpha` (and the template's own
+/// alpha channel when it has 4 channels). Only the quad's bounding box is touched.
+///
+/// Errors: a singular or non-finite `h`, a tag square that crosses the camera plane (its image is not a
+/// bounded quad), alpha outside [0, 1], an empty template or one with 2 channels.
+pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alpha: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&alpha) {
+        return invalid(format!("alpha must be in [0, 1], got {alpha}"));
+    }
+    let (tw, th, tc) = (template.width, template.height, template.channels);
+    if tw == 0 || th == 0 {
+        return invalid(format!("template is empty ({tw}x{th})"));
+    }
+    if !matches!(tc, 1 | 3 | 4) {
+        return invalid(format!("template must have 1, 3 or 4 channels, got {tc}"));
+    }
+    let (hn, inv) = prepare_homography(h)?;
+    let mut quad = [[0.0; 2]; 4];
+    for (q, (u, v)) in quad.iter_mut().zip([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]) {
+        let p = hmul(&hn, u, v);
+        if !(p[2] > 0.0) {
+            return degenerate("the homography maps part of the tag square to infinity (it crosses the camera plane)");
+        }
+        *q = [p[0] / p[2], p[1] / p[2]];
+    }
+    if alpha == 0.0 || canvas.width == 0 || canvas.height == 0 {
+        return Ok(());
+    }
+    let Some(hp) = HalfPlanes::new(&quad, &[]) else { return Ok(()) };
+    let (w, ch) = (canvas.width, canvas.channels);
+    let (y0, y1) = hp.rows(canvas.height);
+    let (xa, xb) = span(hp.bbox[0], hp.bbox[2], w);
+    let (twf, thf) = (tw as f64, th as f64);
+    let (maxx, maxy) = ((tw - 1) as f64, (th - 1) as f64);
+    let (tdata, tstride) = (template.data, template.stride);
+    let gray_out = ch == 1;
+    let alpha = alpha as f32;
+    canvas.for_rows(y0, y1, xb.saturating_sub(xa), |y, row| {
+        let yf = y as f64;
+        let (a, b) = hp.row_range(yf, w);
+        let (bx, by, bw) = (
+            inv[(0, 1)] * yf + inv[(0, 2)],
+            inv[(1, 1)] * yf + inv[(1, 2)],
+            inv[(2, 1)] * yf + inv[(2, 2)],
+        );
+        for x in a..b {
+            let cov = hp.coverage(x as f64, yf);
+            if cov <= 0.0 {
+                continue;
+            }
+            let xf = x as f64;
+            let wq = inv[(2, 0)] * xf + bw;
+            let u = (inv[(0, 0)] * xf + bx) / wq;
+            let v = (inv[(1, 0)] * xf + by) / wq;
+            let sx = (u * twf - 0.5).clamp(0.0, maxx);
+            let sy = (v * thf - 0.5).clamp(0.0, maxy);
+            let (x0, y0) = (sx as usize, sy as usize);
+            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+            let (fx, fy) = ((sx - x0 as f64) as f32, (sy - y0 as f64) as f32);
+            let (w00, w10, w01, w11) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
+            let (r0, r1) = (y0 * tstride, y1 * tstride);
+            let (i00, i10, i01, i11) = (r0 + x0 * tc, r0 + x1 * tc, r1 + x0 * tc, r1 + x1 * tc);
+            let tap = |c: usize| -> f32 {
+                w00 * tdata[i00 + c] as f32 + w10 * tdata[i10 + c] as f32 + w01 * tdata[i01 + c] as f32 + w11 * tdata[i11 + c] as f32
+            };
+            let mut a_px = alpha * cov;
+            if tc == 4 {
+                a_px *= tap(3) / 255.0;
+                if a_px <= 0.0 {
+                    continue;
+                }
+            }
+            let px = &mut row[x * ch..x * ch + ch];
+            let mut put = |c: usize, val: f32| {
+                let d = px[c] as f32;
+                px[c] = (d + (val - d) * a_px + 0.5).clamp(0.0, 255.0) as u8;
+            };
+            if tc == 1 {
+                let g = tap(0);
+                if gray_out {
+                    put(0, g);
+                } else {
+                    put(0, g);
+                    put(1, g);
+                    put(2, g);
+                }
+            } else if gray_out {
+                put(0, 0.114 * tap(0) + 0.587 * tap(1) + 0.299 * tap(2));
+            } else {
+                put(0, tap(0));
+                put(1, tap(1));
+                put(2, tap(2));
+            }
+        }
+    });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tag;
+
+    fn scale_h(s: f64, tx: f64, ty: f64) -> Matrix3<f64> {
+        Matrix3::new(s, 0.0, tx, 0.0, s, ty, 0.0, 0.0, 1.0)
+    }
+
+    fn tag_cells(id: u32) -> Vec<u8> {
+        let p = tag::pattern(id).unwrap();
+        p.iter().flat_map(|r| r.iter().map(|&b| if b { 255 } else { 0 })).collect()
+    }
+
+    #[test]
+    fn pattern_mean_equals_analytic_coverage() {
+        // White tag ID 5 rendered at side 37.3 px at a subpixel offset on black, no margin: the sum of
+        // intensities / 255 is the white area exactly (up to rounding and supersampling of edge pixels).
+        let (w, h) = (64, 64);
+        let cells = tag_cells(5);
+        let white_cells = cells.iter().filter(|&&c| c == 255).count() as f64;
+        let side = 37.3;
+        let mut d = vec![0u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        let st = PatternStyle { supersample: 8, ..Default::default() };
+        render_pattern(&mut c, &scale_h(side, 10.27, 11.61), &cells, 8, 8, &st).unwrap();
+        let area: f64 = d.iter().map(|&v| v as f64).sum::<f64>() / 255.0;
+        let want = white_cells * (side / 8.0).powi(2);
+        assert!((area - want).abs() / want < 0.005, "{area} vs {want}");
+        // Invert: black on white paper with margin: dark area = black cells.
+        let mut d = vec![255u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        let st = PatternStyle { supersample: 8, margin: 0.1, ..Default::default() };
+        render_pattern(&mut c, &scale_h(side, 10.27, 11.61), &cells, 8, 8, &st).unwrap();
+        let dark: f64 = d.iter().map(|&v| 255.0 - v as f64).sum::<f64>() / 255.0;
+        let want = (64.0 - white_cells) * (side / 8.0).powi(2);
+        assert!((dark - want).abs() / want < 0.005, "{dark} vs {want}");
+    }
+
+    #[test]
+    fn pixel_aligned_render_is_exact() {
+        // 8 px cells starting at the pixel boundary -0.5: every pixel is inside one cell.
+        let (w, h) = (64, 64);
+        let cells = tag_cells(9);
+        let mut d = vec![77u8; w * h * 3];
+        let mut c = Canvas::contiguous(&mut d, w, h, 3).unwrap();
+        render_pattern(&mut c, &scale_h(64.0, -0.5, -0.5), &cells, 8, 8, &PatternStyle::default()).unwrap();
+        for y in 0..h {
+            for x in 0..w {
+                let want = cells[(y / 8) * 8 + x / 8];
+                assert_eq!(&d[(y * w + x) * 3..(y * w + x) * 3 + 3], &[want; 3]);
+            }
+        }
+    }
+
+    #[test]
+    fn margin_gain_and_untouched_outside() {
+        let (w, h) = (60, 60);
+        let cells = vec![0u8; 4];
+        let mut d = vec![30u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        let st = PatternStyle { margin: 0.25, gain: [0.5, 0.5, 0.0], ..Default::default() };
+        render_pattern(&mut c, &scale_h(20.0, 19.5, 19.5), &cells, 2, 2, &st).unwrap();
+        // Paper margin spans [14.5, 44.5]; outside untouched.
+        assert_eq!(d[5 * w + 5], 30);
+        assert_eq!(d[30 * w + 50], 30);
+        // Paper on the left (u ≈ -0.2: gain 0.4) vs right (u ≈ 1.2: gain 1.1 → clamps at 255).
+        assert_eq!(d[30 * w + 16], (255.0f64 * (0.5 + 0.5 * (-0.175))).round() as u8);
+        assert_eq!(d[30 * w + 43], 255);
+        assert_eq!(d[30 * w + 30], 0);
+    }
+
+    #[test]
+    fn degenerate_and_off_image_geometry() {
+        let (w, h) = (40, 30);
+        let cells = tag_cells(0);
+        let mut d = vec![0u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        let st = PatternStyle::default();
+        assert!(render_pattern(&mut c, &Matrix3::zeros(), &cells, 8, 8, &st).is_err());
+        assert!(render_pattern(&mut c, &scale_h(10.0, 0.0, 0.0), &cells, 8, 7, &st).is_err());
+        assert!(render_pattern(&mut c, &scale_h(10.0, 0.0, 0.0), &cells, 8, 8, &PatternStyle { supersample: 0, ..st.clone() }).is_err());
+        // Far off the image, huge, and crossing the horizon: fine, no panic.
+        render_pattern(&mut c, &scale_h(10.0, 1e9, -1e9), &cells, 8, 8, &st).unwrap();
+        render_pattern(&mut c, &scale_h(1e7, -5e6, -5e6), &cells, 8, 8, &st).unwrap();
+        let horizon = Matrix3::new(30.0, 0.0, 5.0, 0.0, 30.0, 5.0, 0.0, 1.5, -0.4);
+        render_pattern(&mut c, &horizon, &cells, 8, 8, &PatternStyle { supersample: 2, ..st.clone() }).unwrap();
+        let tpl = vec![200u8; 16];
+        let tv = ImageView::gray(&tpl, 4, 4).unwrap();
+        assert!(overlay(&mut c, &horizon, &tv, 1.0).is_err());
+        assert!(overlay(&mut c, &Matrix3::zeros(), &tv, 1.0).is_err());
+        assert!(overlay(&mut c, &scale_h(10.0, 0.0, 0.0), &tv, 2.0).is_err());
+        overlay(&mut c, &scale_h(1e8, -1e7, -1e7), &tv, 1.0).unwrap();
+        overlay(&mut c, &scale_h(10.0, -1e12, 0.0), &tv, 1.0).unwrap();
+    }
+
+    #[test]
+    fn overlay_constant_template() {
+        let (w, h) = (80, 60);
+        let tpl: Vec<u8> = (0..5 * 7).flat_map(|_| [10u8, 120, 250]).collect();
+        let tv = ImageView::new(&tpl, 5, 7, 15, 3).unwrap();
+        let mut d = vec![0u8; w * h * 3];
+        let mut c = Canvas::contiguous(&mut d, w, h, 3).unwrap();
+        // A perspective quad.
+        let hm = Matrix3::new(40.0, 5.0, 20.0, -3.0, 35.0, 10.0, 0.002, 0.003, 1.0);
+        overlay(&mut c, &hm, &tv, 1.0).unwrap();
+        let centre = hmul(&hm, 0.5, 0.5);
+        let (cx, cy) = ((centre[0] / centre[2]).round() as usize, (centre[1] / centre[2]).round() as usize);
+        assert_eq!(&d[(cy * w + cx) * 3..(cy * w + cx) * 3 + 3], &[10, 120, 250]);
+        // Every pixel is a blend of the constant and black: channel ratios fixed; some are partial.
+        let mut partial = 0;
+        let mut covered = 0.0;
+        for p in d.chunks(3) {
+            if p[2] > 0 && p[2] < 250 {
+                partial += 1;
+                assert!((p[1] as f64 - p[2] as f64 * 120.0 / 250.0).abs() <= 1.0, "{p:?}");
+            }
+            covered += p[2] as f64 / 250.0;
+        }
+        assert!(partial > 20);
+        // Covered area = the quad's area.
+        let q: Vec<[f64; 2]> = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+            .iter()
+            .map(|&(u, v)| {
+                let p = hmul(&hm, u, v);
+                [p[0] / p[2], p[1] / p[2]]
+            })
+            .collect();
+        let area: f64 = (0..4).map(|i| q[i][0] * q[(i + 1) % 4][1] - q[i][1] * q[(i + 1) % 4][0]).sum::<f64>().abs() / 2.0;
+        assert!((covered - area).abs() < 2.0, "{covered} vs {area}");
+    }
+
+    #[test]
+    fn overlay_is_upright_and_interpolates() {
+        // A 2x2 template: top-left 0, top-right 100, bottom 200 / 200; on an axis-aligned 40 px square.
+        let tpl = [0u8, 100, 200, 200];
+        let tv = ImageView::gray(&tpl, 2, 2).unwrap();
+        let (w, h) = (60, 60);
+        let mut d = vec![255u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        overlay(&mut c, &scale_h(40.0, 9.5, 9.5), &tv, 1.0).unwrap();
+        // Template pixel centres are at u = 0.25, 0.75 → image x = 19.5, 39.5.
+        assert_eq!(d[12 * w + 12], 0);
+        assert_eq!(d[12 * w + 47], 100);
+        assert_eq!(d[47 * w + 12], 200);
+        // Halfway between the top two texel centres (x = 29.5 → between pixels 29 and 30).
+        let mid = (d[12 * w + 29] as f64 + d[12 * w + 30] as f64) / 2.0;
+        assert!((mid - 50.0).abs() <= 1.0, "{mid}");
+        // Outside untouched; half-alpha blends.
+        assert_eq!(d[5 * w + 5], 255);
+        let mut d = vec![255u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        overlay(&mut c, &scale_h(40.0, 9.5, 9.5), &tv, 0.5).unwrap();
+        assert_eq!(d[12 * w + 12], 128);
+    }
+}
