@@ -1,3 +1,174 @@
-"""(module under construction)"""
+"""Course AR-tag detection: `detect(image)` and the tunable `Detector`.
 
-__all__: list = []
+The pipeline runs in the Rust core (one module per stage: threshold, segment, quad, refine, decode;
+see ``crates/tagsight/src/lib.rs``); this module is the Python face of it, plus the ``tagsight detect``
+command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from typing import Any, Optional
+
+import numpy as np
+
+from . import _core
+
+__all__ = ["Detection", "Detector", "detect"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Detection:
+    """One detected tag.
+
+    Attributes:
+        id: the tag's ID, 0..15.
+        corners: (4, 2) float64, the outer corners of the black border, TL, TR, BR, BL of the upright
+            tag, in pixels (origin at the centre of the top-left pixel).
+        homography: (3, 3) float64 mapping the unit tag square ((0,0) = TL, (1,0) = TR, (1,1) = BR,
+            (0,1) = BL) to the image, H[2,2] = 1.
+        margin: decoding confidence in 0..1: the weakest cell's distance from the black/white midpoint
+            relative to the tag's own contrast (1 = every cell as black or white as the tag's border/ring).
+        pose: the camera pose (`tagsight.Pose`, R and t in units of ``tag_size``, handout world frame:
+            origin at the TL corner, x to TR, y to BL, z into the tag) when a camera was given, else None.
+            ``pose.alternative`` is the second solution of the planar ambiguity.
+    """
+
+    id: int
+    corners: np.ndarray
+    homography: np.ndarray
+    margin: float
+    pose: Optional[Any] = None
+
+    @property
+    def center(self) -> np.ndarray:
+        """The tag's centre: the image of the square's centre (not the corners' mean)."""
+        p = self.homography @ np.array([0.5, 0.5, 1.0])
+        return p[:2] / p[2]
+
+    def to_dict(self) -> dict:
+        d = {
+            "id": int(self.id),
+            "corners": [[float(x), float(y)] for x, y in self.corners],
+            "margin": round(float(self.margin), 4),
+        }
+        if self.pose is not None:
+            d["pose"] = self.pose.to_dict()
+        return d
+
+    def __repr__(self) -> str:
+        c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
+        pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
+        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose})"
+
+
+def _as_image(image) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"image must be a numpy array, not {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise TypeError(f"image must be uint8 (gray HxW or BGR HxWx3), not {image.dtype}")
+    if image.ndim not in (2, 3):
+        raise ValueError(f"image must be HxW (gray) or HxWxC (BGR), got shape {image.shape}")
+    if image.ndim == 3 and not 1 <= image.shape[2] <= 4:
+        raise ValueError(f"image must have 1 to 4 channels, got shape {image.shape}")
+    return image
+
+
+class Detector:
+    """A configured detector. The defaults need no tuning.
+
+    Parameters:
+        decimate: the search stages (threshold, components, quads) run on the image shrunk by this
+            integer factor; corners and cells are always measured at full resolution. 2 (default) finds
+            tags from about 14 px; 1 for tinier tags, 3-4 for speed on large frames with big tags.
+        min_tag_size: smallest tag side reported, in pixels.
+        refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
+        threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
+        tile_size: adaptive threshold tile side (decimated pixels).
+        min_contrast: minimum local contrast (gray levels) for a pixel to be classified at all.
+        refine_radius: half-width of the edge search window in pixels.
+        decode_min_margin: every cell must read at least this far (relative contrast, 0..0.5) from the
+            black/white midpoint, or the quad is rejected.
+        decode_min_contrast: minimum white-minus-black contrast at the tag (gray levels).
+    """
+
+    def __init__(
+        self,
+        decimate: int = 2,
+        min_tag_size: float = 12.0,
+        refine_edges: bool = True,
+        threads: int = 0,
+        tile_size: int = 4,
+        min_contrast: int = 24,
+        refine_radius: float = 2.5,
+        decode_min_margin: float = 0.12,
+        decode_min_contrast: float = 20.0,
+    ):
+        for name, v in (("decimate", decimate), ("threads", threads), ("tile_size", tile_size), ("min_contrast", min_contrast)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be a non-negative integer, not {v!r}")
+        if min_contrast > 255:
+            raise ValueError(f"min_contrast must be 0..255, not {min_contrast}")
+        self._core = _core.Detector(
+            decimate=int(decimate),
+            min_tag_size=float(min_tag_size),
+            refine_edges=bool(refine_edges),
+            threads=int(threads),
+            tile_size=int(tile_size),
+            min_contrast=int(min_contrast),
+            refine_radius=float(refine_radius),
+            decode_min_margin=float(decode_min_margin),
+            decode_min_contrast=float(decode_min_contrast),
+        )
+
+    @property
+    def params(self) -> dict:
+        return dict(self._core.params())
+
+    def __repr__(self) -> str:
+        return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in self.params.items()) + ")"
+
+    def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
+        """Finds every course AR tag in `image`.
+
+        Args:
+            image: 2-D uint8 (gray) or HxWx3 uint8 (BGR, as OpenCV and tagsight's video reader give
+                it); HxWx4 (BGRA) is accepted too. Any size, any strides.
+            camera: None, a 3x3 intrinsic matrix K, or (fx, fy, cx, cy): when given, each detection
+                carries its pose.
+            tag_size: side of the tag's black square, in the units you want t in.
+            dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) for the pose, optional.
+        Returns:
+            detections sorted by id (then by x).
+        """
+        image = _as_image(image)
+        raw = self._core.detect(image)
+        K = None
+        if camera is not None:
+            from .geometry import camera_matrix
+
+            K = camera_matrix(camera)
+            if not (np.isfinite(tag_size) and tag_size > 0):
+                raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
+        out = []
+        for tag_id, corners, H, margin in raw:
+            pose = None
+            if K is not None:
+                from .geometry import estimate_pose
+
+                pose = estimate_pose(corners, K, side=tag_size, dist=dist)
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose))
+        return out
+
+
+_default: Optional[Detector] = None
+
+
+def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
+    """Detects course AR tags with a default `Detector` (see `Detector.detect`)."""
+    global _default
+    if _default is None:
+        _default = Detector()
+    return _default.detect(image, camera=camera, tag_size=tag_size, dist=dist)

@@ -1,5 +1,101 @@
-use pyo3::prelude::*;
+//! Bindings of the detector: `Detector(...)` with `detect(image) -> list[(id, corners, H, margin)]`.
+//! The Python wrapper (python/tagsight/detect.py) turns the tuples into `Detection` objects.
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::convert::{detached, image_arg};
+use numpy::{PyArray1, PyArray2, PyArrayMethods};
+use pyo3::prelude::*;
+use tagsight::detect::{Detector, DetectorParams};
+
+type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64);
+
+#[pyclass(name = "Detector", module = "tagsight._core", frozen)]
+pub struct PyDetector {
+    inner: Detector,
+}
+
+#[pymethods]
+impl PyDetector {
+    #[new]
+    #[pyo3(signature = (decimate=2, min_tag_size=12.0, refine_edges=true, threads=0, tile_size=4, min_contrast=24, refine_radius=2.5, decode_min_margin=0.12, decode_min_contrast=20.0))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        decimate: usize,
+        min_tag_size: f64,
+        refine_edges: bool,
+        threads: usize,
+        tile_size: usize,
+        min_contrast: u8,
+        refine_radius: f64,
+        decode_min_margin: f64,
+        decode_min_contrast: f64,
+    ) -> PyResult<Self> {
+        crate::convert::guard(|| {
+            let mut p = DetectorParams { decimate, min_tag_size, refine_edges, threads, ..Default::default() };
+            p.threshold.tile_size = tile_size;
+            p.threshold.min_contrast = min_contrast;
+            p.refine.search_radius = refine_radius;
+            p.decode.min_margin = decode_min_margin;
+            p.decode.min_contrast = decode_min_contrast;
+            Detector::new(p).map(|inner| Self { inner }).map_err(crate::convert::to_py)
+        })
+    }
+
+    /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin).
+    fn detect<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Vec<RawDetection<'py>>> {
+        let arg = image_arg(image)?;
+        let view = arg.view();
+        let dets = detached(py, || Ok(self.inner.detect(&view)))?;
+        Ok(dets
+            .into_iter()
+            .map(|d| {
+                let corners = PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>())
+                    .expect("4x2");
+                let h: Vec<Vec<f64>> = (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
+                let h = PyArray2::from_vec2(py, &h).expect("3x3");
+                (d.id, corners, h, d.margin)
+            })
+            .collect())
+    }
+
+    /// The effective parameters, as a dict-friendly list of (name, value).
+    fn params(&self, py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>)>> {
+        let p = &self.inner.params;
+        Ok(vec![
+            ("decimate".into(), p.decimate.into_pyobject(py)?.into_any().unbind()),
+            ("min_tag_size".into(), p.min_tag_size.into_pyobject(py)?.into_any().unbind()),
+            ("refine_edges".into(), pyo3::types::PyBool::new(py, p.refine_edges).to_owned().into_any().unbind()),
+            ("threads".into(), p.threads.into_pyobject(py)?.into_any().unbind()),
+            ("tile_size".into(), p.threshold.tile_size.into_pyobject(py)?.into_any().unbind()),
+            ("min_contrast".into(), p.threshold.min_contrast.into_pyobject(py)?.into_any().unbind()),
+            ("refine_radius".into(), p.refine.search_radius.into_pyobject(py)?.into_any().unbind()),
+            ("decode_min_margin".into(), p.decode.min_margin.into_pyobject(py)?.into_any().unbind()),
+            ("decode_min_contrast".into(), p.decode.min_contrast.into_pyobject(py)?.into_any().unbind()),
+        ])
+    }
+}
+
+/// The upright 8x8 cell pattern of tag `id` (1 = white), for renderers and tests.
+#[pyfunction]
+fn tag_pattern<'py>(py: Python<'py>, id: u32) -> PyResult<Bound<'py, PyArray2<u8>>> {
+    let p = tagsight::tag::pattern(id)
+        .ok_or_else(|| pyo3::exceptions::PyValueError::new_err(format!("tag id must be 0..15, not {id}")))?;
+    let rows: Vec<Vec<u8>> = p.iter().map(|r| r.iter().map(|&b| b as u8).collect()).collect();
+    Ok(PyArray2::from_vec2(py, &rows).expect("8x8"))
+}
+
+/// Gray conversion the detector uses (BT.601 weights on BGR), exposed for consistency checks.
+#[pyfunction]
+fn to_gray<'py>(py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<u8>>> {
+    let arg = image_arg(image)?;
+    let view = arg.view();
+    let g = detached(py, || Ok(view.to_gray()))?;
+    let flat = PyArray1::from_vec(py, g.data);
+    Ok(flat.reshape([g.height, g.width])?)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyDetector>()?;
+    m.add_function(wrap_pyfunction!(tag_pattern, m)?)?;
+    m.add_function(wrap_pyfunction!(to_gray, m)?)?;
     Ok(())
 }
