@@ -1,5 +1,236 @@
-use pyo3::prelude::*;
+//! Bindings of the tracking core (`tagsight::track`): the One-Euro filter, the bridging aligner and the
+//! per-tag tracker. The Python wrappers with the documented API are in python/tagsight/track.py.
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::convert::{detached, guard, image_arg, to_py};
+use nalgebra::Matrix3;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use tagsight::track::{self as core, AlignParams, OneEuroParams, Quad, TrackParams};
+
+type QuadV = [[f64; 2]; 4];
+
+fn quad_arg(v: Vec<Vec<f64>>, what: &str) -> PyResult<Quad> {
+    if v.len() != 4 || v.iter().any(|p| p.len() != 2) {
+        return Err(PyValueError::new_err(format!("{what} must be 4 points (x, y), shape (4, 2)")));
+    }
+    let q = [[v[0][0], v[0][1]], [v[1][0], v[1][1]], [v[2][0], v[2][1]], [v[3][0], v[3][1]]];
+    if q.iter().flatten().any(|x| !x.is_finite()) {
+        return Err(PyValueError::new_err(format!("{what} must be finite")));
+    }
+    Ok(q)
+}
+
+fn mat3_arg(v: &[Vec<f64>]) -> PyResult<Matrix3<f64>> {
+    if v.len() != 3 || v.iter().any(|r| r.len() != 3) {
+        return Err(PyValueError::new_err("a rotation must be a 3x3 matrix"));
+    }
+    Ok(Matrix3::new(v[0][0], v[0][1], v[0][2], v[1][0], v[1][1], v[1][2], v[2][0], v[2][1], v[2][2]))
+}
+
+fn mat3_out(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]]
+}
+
+/// One-Euro filter over `dim` values grouped in points of `group` (low-level; see tagsight.OneEuroFilter).
+#[pyclass(module = "tagsight._core", name = "OneEuro")]
+pub struct PyOneEuro {
+    inner: core::OneEuro,
+}
+
+#[pymethods]
+impl PyOneEuro {
+    #[new]
+    #[pyo3(signature = (min_cutoff, beta, d_cutoff, dim, group=1, link=false))]
+    fn new(min_cutoff: f64, beta: f64, d_cutoff: f64, dim: usize, group: usize, link: bool) -> PyResult<Self> {
+        guard(|| {
+            let inner = core::OneEuro::new(OneEuroParams { min_cutoff, beta, d_cutoff }, dim, group, link).map_err(to_py)?;
+            Ok(Self { inner })
+        })
+    }
+
+    fn filter(&mut self, t: f64, x: Vec<f64>) -> PyResult<Vec<f64>> {
+        guard(|| self.inner.filter(t, &x).map_err(to_py))
+    }
+
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+
+    #[getter]
+    fn last_time(&self) -> Option<f64> {
+        self.inner.last_time()
+    }
+}
+
+/// align(prev, prev_corners, next, init_corners, margin, template_size, levels, max_iters, eps)
+/// -> (corners, homography, score, coverage, iterations, converged). Images: uint8 gray or BGR.
+#[pyfunction]
+#[pyo3(signature = (prev, prev_corners, next, init_corners, margin=0.25, template_size=192, levels=0, max_iters=40, eps=0.01))]
+#[allow(clippy::too_many_arguments)]
+fn align(
+    py: Python<'_>,
+    prev: &Bound<'_, PyAny>,
+    prev_corners: Vec<Vec<f64>>,
+    next: &Bound<'_, PyAny>,
+    init_corners: Vec<Vec<f64>>,
+    margin: f64,
+    template_size: usize,
+    levels: usize,
+    max_iters: usize,
+    eps: f64,
+) -> PyResult<(QuadV, [[f64; 3]; 3], f64, f64, usize, bool)> {
+    let pc = quad_arg(prev_corners, "prev_corners")?;
+    let ic = quad_arg(init_corners, "init_corners")?;
+    let a = image_arg(prev)?;
+    let b = image_arg(next)?;
+    let (va, vb) = (a.view(), b.view());
+    let params = AlignParams { margin, template_size, levels, max_iters, eps };
+    let r = detached(py, move || core::align(&va, &pc, &vb, &ic, &params))?;
+    Ok((r.corners, mat3_out(&r.homography), r.score, r.coverage, r.iterations, r.converged))
+}
+
+/// choose_pose(previous, rotations, errors, ambiguity_ratio, ambiguity_px) -> index.
+#[pyfunction]
+#[pyo3(signature = (previous, rotations, errors, ambiguity_ratio=3.0, ambiguity_px=1.0))]
+fn choose_pose(
+    previous: Option<Vec<Vec<f64>>>,
+    rotations: Vec<Vec<Vec<f64>>>,
+    errors: Vec<f64>,
+    ambiguity_ratio: f64,
+    ambiguity_px: f64,
+) -> PyResult<usize> {
+    guard(|| {
+        if rotations.len() != errors.len() {
+            return Err(PyValueError::new_err("rotations and errors differ in length"));
+        }
+        let prev = previous.as_deref().map(mat3_arg).transpose()?;
+        let cands = rotations.iter().zip(&errors).map(|(r, e)| Ok((mat3_arg(r)?, *e))).collect::<PyResult<Vec<_>>>()?;
+        let params = TrackParams { ambiguity_ratio, ambiguity_px, ..Default::default() };
+        params.validate().map_err(to_py)?;
+        core::choose_pose(prev.as_ref(), &cands, &params).map_err(to_py)
+    })
+}
+
+/// Per-tag-ID tracks (low-level; see tagsight.Tracker).
+#[pyclass(module = "tagsight._core", name = "Tracker")]
+pub struct PyTracker {
+    inner: core::Tracker,
+}
+
+impl PyTracker {
+    fn get(&self, id: u32) -> PyResult<&core::TagTrack> {
+        self.inner.track(id).ok_or_else(|| PyValueError::new_err(format!("no track for tag {id}")))
+    }
+}
+
+#[pymethods]
+impl PyTracker {
+    #[new]
+    #[pyo3(signature = (min_cutoff=1.5, beta=0.05, d_cutoff=1.0, smooth=true, max_bridge=10, ambiguity_ratio=3.0, ambiguity_px=1.0, jump=0.5))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        min_cutoff: f64,
+        beta: f64,
+        d_cutoff: f64,
+        smooth: bool,
+        max_bridge: usize,
+        ambiguity_ratio: f64,
+        ambiguity_px: f64,
+        jump: f64,
+    ) -> PyResult<Self> {
+        let params = TrackParams {
+            filter: OneEuroParams { min_cutoff, beta, d_cutoff },
+            smooth,
+            max_bridge,
+            ambiguity_ratio,
+            ambiguity_px,
+            jump,
+        };
+        Ok(Self { inner: core::Tracker::new(params).map_err(to_py)? })
+    }
+
+    fn detected(&mut self, id: u32, t: f64, corners: Vec<Vec<f64>>) -> PyResult<QuadV> {
+        let q = quad_arg(corners, "corners")?;
+        guard(|| self.inner.detected(id, t, &q).map_err(to_py))
+    }
+
+    fn bridged(&mut self, id: u32, t: f64, corners: Vec<Vec<f64>>) -> PyResult<Option<QuadV>> {
+        let q = quad_arg(corners, "corners")?;
+        guard(|| self.inner.bridged(id, t, &q).map_err(to_py))
+    }
+
+    fn missed(&mut self, id: u32) {
+        self.inner.missed(id)
+    }
+
+    fn prune(&mut self) {
+        self.inner.prune()
+    }
+
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+
+    /// IDs of the live tracks.
+    fn ids(&self) -> Vec<u32> {
+        self.inner.ids()
+    }
+
+    fn has(&self, id: u32) -> bool {
+        self.inner.track(id).is_some()
+    }
+
+    fn state(&self, id: u32) -> PyResult<&'static str> {
+        Ok(self.get(id)?.state.as_str())
+    }
+
+    fn predict(&self, id: u32, t: f64) -> PyResult<QuadV> {
+        Ok(self.get(id)?.predict(t))
+    }
+
+    fn raw(&self, id: u32) -> PyResult<QuadV> {
+        Ok(self.get(id)?.raw)
+    }
+
+    fn corners(&self, id: u32) -> PyResult<QuadV> {
+        Ok(self.get(id)?.corners)
+    }
+
+    fn time(&self, id: u32) -> PyResult<f64> {
+        Ok(self.get(id)?.time)
+    }
+
+    fn bridged_count(&self, id: u32) -> PyResult<usize> {
+        Ok(self.get(id)?.bridged)
+    }
+
+    fn rotation(&self, id: u32) -> PyResult<Option<[[f64; 3]; 3]>> {
+        Ok(self.get(id)?.rotation.as_ref().map(mat3_out))
+    }
+
+    /// choose_pose(id, rotations, errors) -> index; remembers the chosen rotation.
+    fn choose_pose(&mut self, id: u32, rotations: Vec<Vec<Vec<f64>>>, errors: Vec<f64>) -> PyResult<usize> {
+        guard(|| {
+            if rotations.len() != errors.len() {
+                return Err(PyValueError::new_err("rotations and errors differ in length"));
+            }
+            let cands = rotations.iter().zip(&errors).map(|(r, e)| Ok((mat3_arg(r)?, *e))).collect::<PyResult<Vec<_>>>()?;
+            let params = self.inner.params;
+            let tr = self.inner.track_mut(id).ok_or_else(|| PyValueError::new_err(format!("no track for tag {id}")))?;
+            tr.choose_pose(&cands, &params).map_err(to_py)
+        })
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyOneEuro>()?;
+    m.add_class::<PyTracker>()?;
+    m.add_function(wrap_pyfunction!(align, m)?)?;
+    m.add_function(wrap_pyfunction!(choose_pose, m)?)?;
     Ok(())
 }
