@@ -1,3 +1,426 @@
-"""(module under construction)"""
+"""Geometry of the handout: homography (DLT + Levenberg–Marquardt), camera pose from a planar tag,
+projection P = K[R|t], lens distortion (OpenCV's k1, k2, p1, p2, k3) and Rodrigues vectors.
 
-__all__: list = []
+The work is done in the Rust core (``tagsight._core``); this module checks and converts arguments and
+builds `Pose` objects.
+
+Frames: world = the handout's (origin at the tag's top-left corner, x towards its top-right corner, y
+towards its bottom-left corner, z into the tag); camera: x right, y down, z forward; ``Xc = R Xw + t``.
+Pixels: origin at the centre of the top-left pixel (OpenCV's convention).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from . import _core
+from ._core import DegenerateError
+
+__all__ = [
+    "Pose",
+    "homography",
+    "homographies",
+    "pose_from_homography",
+    "estimate_pose",
+    "project",
+    "projection_matrix",
+    "undistort_points",
+    "rodrigues",
+    "rvec_from_matrix",
+    "tag_object_points",
+    "camera_matrix",
+    "load_camera",
+    "parse_camera",
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# argument helpers
+
+
+def _shape(a: np.ndarray) -> str:
+    return "(" + ", ".join(str(d) for d in a.shape) + ("," if a.ndim == 1 else "") + ")"
+
+
+def _array(x, name: str) -> np.ndarray:
+    """x as a float64 array; DegenerateError if it is not numeric."""
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise DegenerateError(f"{name} must be an array of numbers ({e})") from None
+    return a
+
+
+def _points(x, name: str, cols: int = 2) -> np.ndarray:
+    a = _array(x, name)
+    if a.ndim != 2 or a.shape[1] != cols:
+        raise DegenerateError(f"{name} must have shape (N, {cols}), got {_shape(a)}")
+    return a
+
+
+def _mat3(x, name: str) -> np.ndarray:
+    a = _array(x, name)
+    if a.shape != (3, 3):
+        raise DegenerateError(f"{name} must have shape (3, 3), got {_shape(a)}")
+    return a
+
+
+def _vec3(x, name: str) -> np.ndarray:
+    a = _array(x, name)
+    if a.size == 3 and a.ndim <= 2:
+        a = a.reshape(3)
+    if a.shape != (3,):
+        raise DegenerateError(f"{name} must have 3 elements, got shape {_shape(a)}")
+    return a
+
+
+def _rotation(R, name: str = "R") -> np.ndarray:
+    """R as a 3x3 matrix; a 3-vector is taken as a Rodrigues vector."""
+    a = _array(R, name)
+    if a.size == 3 and a.ndim <= 2 and a.shape != (3, 3):
+        return _core.rodrigues(a.reshape(3))
+    return _mat3(a, name)
+
+
+def _dist(dist) -> Optional[list]:
+    """OpenCV distortion coefficients → [k1, k2, p1, p2, k3] or None (None / all zero)."""
+    if dist is None:
+        return None
+    a = _array(dist, "dist").reshape(-1)
+    if a.size in (4, 5):
+        pass
+    elif a.size > 5 and not np.any(a[5:]):
+        a = a[:5]
+    else:
+        raise DegenerateError(
+            f"dist must hold OpenCV's (k1, k2, p1, p2[, k3]): 4 or 5 coefficients, got {a.size}"
+            + (" (the rational/thin-prism models are not supported)" if a.size > 5 else "")
+        )
+    if not np.all(np.isfinite(a)):
+        raise DegenerateError("distortion coefficients must be finite")
+    if not np.any(a):
+        return None
+    return [float(v) for v in a]
+
+
+# --------------------------------------------------------------------------------------------------
+# Pose
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """A camera pose with respect to the tag: ``Xc = R Xw + t`` (handout frame, units of the tag side).
+
+    Attributes:
+        R: (3, 3) rotation, world → camera.
+        t: (3,) translation: the world origin (the tag's top-left corner) in camera coordinates.
+        rvec: (3,) Rodrigues vector of R (as ``cv2.Rodrigues``).
+        P: (3, 4) projection matrix K [R | t], or None when K is unknown.
+        K: (3, 3) intrinsics or None.
+        reprojection_error: RMS pixel error sqrt(mean ‖observed − projected‖²) when computed from
+            points, else None.
+        alternative: the other solution of the planar pose ambiguity (a Pose, with its own error), or None.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    K: Optional[np.ndarray] = None
+    reprojection_error: Optional[float] = None
+    alternative: Optional["Pose"] = None
+    rvec: np.ndarray = field(init=False, repr=False)
+    P: Optional[np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        R = _mat3(self.R, "R").copy()
+        t = _vec3(self.t, "t").copy()
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            raise DegenerateError("pose R and t must be finite")
+        K = None if self.K is None else _mat3(self.K, "K").copy()
+        rvec = _core.rvec_from_matrix(R)
+        P = None if K is None else K @ np.hstack([R, t[:, None]])
+        for a in (R, t, K, rvec, P):
+            if a is not None:
+                a.setflags(write=False)
+        err = self.reprojection_error
+        if err is not None:
+            err = float(err)
+        if self.alternative is not None and not isinstance(self.alternative, Pose):
+            raise TypeError("alternative must be a Pose or None")
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "rvec", rvec)
+        object.__setattr__(self, "P", P)
+        object.__setattr__(self, "reprojection_error", err)
+
+    @property
+    def camera_center(self) -> np.ndarray:
+        """The camera's position in the world (tag) frame: −Rᵀ t."""
+        return -self.R.T @ self.t
+
+    def project(self, points3d, dist=None) -> np.ndarray:
+        """Projects world points (N, 3) with this pose and its K (see `project`)."""
+        if self.K is None:
+            raise ValueError("this Pose has no camera matrix K; use tagsight.project(points, K, R, t)")
+        return project(points3d, self.K, self.R, self.t, dist)
+
+    def to_dict(self) -> dict:
+        """A JSON-friendly dict: {"R": 3x3 list, "t": list, "rvec": list, "reprojection_error": float|None}."""
+        return {
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "rvec": self.rvec.tolist(),
+            "reprojection_error": self.reprojection_error,
+        }
+
+    def __repr__(self) -> str:
+        err = "None" if self.reprojection_error is None else f"{self.reprojection_error:.4g}"
+        alt = "" if self.alternative is None else f", alternative=<Pose err={self.alternative.reprojection_error}>"
+        return (
+            f"Pose(rvec={np.array2string(self.rvec, precision=5)}, t={np.array2string(self.t, precision=5)}, "
+            f"reprojection_error={err}{alt})"
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# homography
+
+
+def homography(src, dst, normalize: bool = True, refine: bool = True) -> np.ndarray:
+    """The homography H (3, 3) float64 with H[2,2] = 1 mapping ``src`` to ``dst`` (H [x, y, 1]ᵀ ∝ [u, v, 1]ᵀ).
+
+    Args:
+        src, dst: (N, 2) array-likes of corresponding points, N >= 4, any float dtype.
+        normalize: Hartley-normalise both point sets (default). False is the handout literally: the
+            DLT on raw coordinates (badly conditioned in pixel units).
+        refine: for N > 4, Levenberg–Marquardt on the reprojection error Σ‖dst − H(src)‖² from the DLT
+            start (never worse than ``cv2.findHomography(src, dst, 0)``). 4 points give the exact solution.
+    Raises:
+        DegenerateError: fewer than 4 points, mismatched or wrong shapes, non-finite values, coincident
+            points, 3 of 4 collinear or all collinear points.
+    If h33 ≈ 0 (src's origin maps to infinity) H is scaled to unit norm instead of H[2,2] = 1.
+    """
+    s = _points(src, "src")
+    d = _points(dst, "dst")
+    if s.shape[0] != d.shape[0]:
+        raise DegenerateError(f"src has {s.shape[0]} points but dst has {d.shape[0]}")
+    return _core.homography(s, d, bool(normalize), bool(refine))
+
+
+def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error: str = "raise") -> np.ndarray:
+    """Many homographies at once, in parallel in Rust with the GIL released: (B, N, 2) → (B, 3, 3).
+
+    float32 input is accepted as is (computation in float64). ``on_error="raise"`` raises
+    DegenerateError naming the first degenerate item; ``"nan"`` fills its H with NaN instead.
+    """
+    if on_error not in ("raise", "nan"):
+        raise ValueError(f"on_error must be 'raise' or 'nan', not {on_error!r}")
+
+    def arr(x, name):
+        a = np.asarray(x)
+        if a.dtype not in (np.float32, np.float64):
+            a = _array(a, name)
+        if a.ndim != 3 or a.shape[2] != 2:
+            raise DegenerateError(f"{name} must have shape (B, N, 2), got {_shape(a)}")
+        return a
+
+    s = arr(src, "src")
+    d = arr(dst, "dst")
+    if s.shape != d.shape:
+        raise DegenerateError(f"src and dst shapes differ: {_shape(s)} vs {_shape(d)}")
+    if s.dtype != d.dtype:
+        d = d.astype(s.dtype)
+    return _core.homographies(s, d, bool(normalize), bool(refine), 50, on_error == "nan")
+
+
+# --------------------------------------------------------------------------------------------------
+# rotations, projection
+
+
+def rodrigues(rvec) -> np.ndarray:
+    """Rotation matrix (3, 3) of a Rodrigues vector (axis · angle), as ``cv2.Rodrigues``."""
+    return _core.rodrigues(_vec3(rvec, "rvec"))
+
+
+def rvec_from_matrix(R) -> np.ndarray:
+    """Rodrigues vector (3,) of a rotation matrix, as ``cv2.Rodrigues`` (angle in [0, π])."""
+    return _core.rvec_from_matrix(_mat3(R, "R"))
+
+
+def tag_object_points(side: float = 1.0) -> np.ndarray:
+    """The tag's corners TL, TR, BR, BL in the handout's world frame, (4, 3) with z = 0."""
+    s = float(side)
+    return np.array([[0, 0, 0], [s, 0, 0], [s, s, 0], [0, s, 0]], dtype=np.float64)
+
+
+def project(points3d, K, R, t, dist=None) -> np.ndarray:
+    """Projects world points into pixels: K · distort((R X + t) / z) (handout eq. 10–12 with OpenCV's
+    distortion model). points3d: (N, 3) → (N, 2), or (3,) → (2,). R may be a Rodrigues vector (3,).
+    Points at or behind the camera plane (z <= 0) project to NaN."""
+    p = _array(points3d, "points3d")
+    single = p.shape == (3,)
+    if single:
+        p = p[None, :]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise DegenerateError(f"points3d must have shape (N, 3), got {_shape(p)}")
+    out = _core.project(p, _k_array(K), _rotation(R), _vec3(t, "t"), _dist(dist))
+    return out[0] if single else out
+
+
+def projection_matrix(K, R, t) -> np.ndarray:
+    """P = K [R | t], (3, 4). R may be a Rodrigues vector (3,)."""
+    return _core.projection_matrix(_k_array(K), _rotation(R), _vec3(t, "t"))
+
+
+def undistort_points(points, K, dist) -> np.ndarray:
+    """Observed (distorted) pixels (N, 2) → ideal pixels of the undistorted camera with the same K."""
+    return _core.undistort_points(_points(points, "points"), _k_array(K), _dist(dist))
+
+
+# --------------------------------------------------------------------------------------------------
+# pose
+
+
+def pose_from_homography(H, K, method: str = "fixed") -> Pose:
+    """The camera pose from the homography H of the tag plane (tag (x, y) → pixels) and intrinsics K.
+
+    ``method="fixed"`` (default): B = ±λ K⁻¹H with λ as the handout's eq. 16, the sign putting the
+    tag in front of the camera (t_z > 0), and [r1 r2 r1×r2] projected onto the nearest rotation.
+    ``method="handout"``: the handout literally (det(B) sign rule, r3 = r1×r2, no orthogonalisation; R
+    is then only approximately a rotation).
+    """
+    if method not in ("fixed", "handout"):
+        raise ValueError(f"method must be 'fixed' or 'handout', not {method!r}")
+    Km = camera_matrix(K)
+    R, t = _core.pose_from_homography(_mat3(H, "H"), Km, method == "handout")
+    return Pose(R, t, K=Km)
+
+
+def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = True, object_points=None) -> Pose:
+    """The camera pose from the tag's 4 image corners (TL, TR, BR, BL, pixels as observed).
+
+    Undistort → homography → pose → the second solution of the planar ambiguity (IPPE) →
+    Levenberg–Marquardt refinement of both on the pixel reprojection error (through the distortion
+    model). Returns the solution with the lower RMS error; ``.alternative`` holds the other.
+
+    Args:
+        image_points: (4, 2) corners, or (N, 2) with ``object_points``.
+        K: intrinsics (anything `camera_matrix` accepts).
+        side: the tag side (t comes out in this unit).
+        dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) or None.
+        refine: run the LM refinement (default True).
+        object_points: optional (N, 2) or (N, 3) (z = 0) planar points instead of the tag corners.
+    """
+    img = _points(image_points, "image_points")
+    if object_points is None:
+        if img.shape[0] != 4:
+            raise DegenerateError(
+                f"image_points must be the tag's 4 corners, shape (4, 2), got {_shape(img)} "
+                "(pass object_points for other point sets)"
+            )
+        side = float(side)
+        if not (math.isfinite(side) and side > 0):
+            raise DegenerateError(f"side must be a positive number, not {side!r}")
+        obj = tag_object_points(side)[:, :2]
+    else:
+        obj = _array(object_points, "object_points")
+        if obj.ndim != 2 or obj.shape[1] not in (2, 3):
+            raise DegenerateError(f"object_points must have shape (N, 2) or (N, 3), got {_shape(obj)}")
+        if obj.shape[1] == 3:
+            if np.any(obj[:, 2] != 0):
+                raise DegenerateError("object_points must be planar with z = 0")
+            obj = obj[:, :2]
+        if obj.shape[0] != img.shape[0]:
+            raise DegenerateError(f"image_points has {img.shape[0]} points but object_points has {obj.shape[0]}")
+    Km = camera_matrix(K)
+    best, alt = _core.estimate_pose(np.ascontiguousarray(img), np.ascontiguousarray(obj), Km, _dist(dist), bool(refine))
+    alternative = None if alt is None else Pose(alt[0], alt[1], K=Km, reprojection_error=alt[2])
+    return Pose(best[0], best[1], K=Km, reprojection_error=best[2], alternative=alternative)
+
+
+# --------------------------------------------------------------------------------------------------
+# camera specs
+
+
+def _k_array(K) -> np.ndarray:
+    return _mat3(K, "K") if isinstance(K, np.ndarray) and K.shape == (3, 3) else camera_matrix(K)
+
+
+_NUM = re.compile(r"[\s,;]+")
+
+
+def camera_matrix(spec) -> np.ndarray:
+    """An intrinsic matrix K (3, 3) float64 from a 3x3 array-like, a (fx, fy, cx, cy) or
+    (fx, fy, cx, cy, skew) sequence, or a string "fx,fy,cx,cy" (commas or spaces).
+
+    Raises ValueError (DegenerateError for an unusable K: not finite, not upper triangular, fx or
+    fy <= 0)."""
+    if isinstance(spec, (str, bytes)):
+        text = spec.decode() if isinstance(spec, bytes) else spec
+        parts = [p for p in _NUM.split(text.strip()) if p]
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(
+                f"camera {text!r}: expected 'fx,fy,cx,cy' (4 numbers, optionally a 5th: skew) or a JSON file"
+            ) from None
+        if len(vals) not in (4, 5, 9):
+            raise ValueError(f"camera {text!r}: expected 4 numbers fx,fy,cx,cy (or 5 with skew), got {len(vals)}")
+        spec = vals if len(vals) != 9 else np.reshape(vals, (3, 3))
+    try:
+        a = np.asarray(spec, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"camera matrix must be a 3x3 array or (fx, fy, cx, cy), not {spec!r}") from None
+    if a.shape in ((4,), (5,)):
+        fx, fy, cx, cy = a[:4]
+        skew = a[4] if a.size == 5 else 0.0
+        a = np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif a.shape != (3, 3):
+        raise ValueError(f"camera matrix must be a 3x3 array or (fx, fy, cx, cy), got shape {_shape(a)}")
+    return _core.check_camera(np.ascontiguousarray(a))
+
+
+def load_camera(path) -> tuple:
+    """Reads a camera JSON file ``{"K": 3x3, "dist": [k1, k2, p1, p2, k3]}`` ("dist" optional or null).
+    Returns (K (3,3) float64, dist list of 5 floats or None). Raises ValueError with the file name and
+    the problem."""
+    p = os.fspath(path)
+    try:
+        with open(p, "r", encoding="utf-8") as f:
+            data = json.load(f)
+    except OSError as e:
+        raise ValueError(f"camera file {p!r}: cannot read it ({e.strerror or e})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"camera file {p!r}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or "K" not in data:
+        raise ValueError(f'camera file {p!r}: expected a JSON object with a "K" entry (3x3), e.g. {{"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "dist": [k1,k2,p1,p2,k3]}}')
+    try:
+        K = camera_matrix(data["K"])
+    except ValueError as e:
+        raise ValueError(f"camera file {p!r}: K: {e}") from None
+    dist = data.get("dist")
+    if dist is not None:
+        try:
+            dist = _dist(dist)
+        except ValueError as e:
+            raise ValueError(f"camera file {p!r}: dist: {e}") from None
+        if dist is not None and len(dist) == 4:
+            dist = dist + [0.0]
+    return K, dist
+
+
+def parse_camera(spec) -> tuple:
+    """(K, dist) from a command-line style camera spec: a path to a JSON camera file (see
+    `load_camera`), "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
+    if isinstance(spec, (str, os.PathLike)) and (
+        str(spec).lower().endswith(".json") or (isinstance(spec, os.PathLike)) or os.path.isfile(str(spec))
+    ):
+        return load_camera(spec)
+    return camera_matrix(spec), None

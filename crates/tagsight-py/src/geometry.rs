@@ -1,5 +1,333 @@
-use pyo3::prelude::*;
+//! Bindings of the geometry core (homography, camera, pose). The Python wrapper
+//! (python/tagsight/geometry.py) is the public API; these functions take float64 numpy arrays (the
+//! batch homography also float32) and check shapes themselves, raising `DegenerateError` for a wrong
+//! shape so that no input reaches the core unchecked.
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::convert::{detached, guard, to_py};
+use nalgebra::{Matrix3, Vector3};
+use numpy::{PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use tagsight::camera::{self as cm, Camera, Distortion};
+use tagsight::homography::{self as hg, HomographyParams};
+use tagsight::pose::{self as ps, PoseParams};
+use tagsight::Error;
+
+fn bad(msg: String) -> PyErr {
+    to_py(Error::Degenerate(msg))
+}
+
+fn shape_str(s: &[usize]) -> String {
+    let parts: Vec<String> = s.iter().map(|d| d.to_string()).collect();
+    if parts.len() == 1 {
+        format!("({},)", parts[0])
+    } else {
+        format!("({})", parts.join(", "))
+    }
+}
+
+fn mat3(name: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Matrix3<f64>> {
+    if a.shape() != [3, 3] {
+        return Err(bad(format!("{name} must have shape (3, 3), got {}", shape_str(a.shape()))));
+    }
+    let v = a.as_array();
+    Ok(Matrix3::from_fn(|r, c| v[[r, c]]))
+}
+
+fn vec3(name: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vector3<f64>> {
+    if a.len() != 3 || !(a.ndim() == 1 || (a.ndim() == 2 && (a.shape()[0] == 1 || a.shape()[1] == 1))) {
+        return Err(bad(format!("{name} must have 3 elements (shape (3,)), got shape {}", shape_str(a.shape()))));
+    }
+    let v: Vec<f64> = a.as_array().iter().copied().collect();
+    Ok(Vector3::new(v[0], v[1], v[2]))
+}
+
+fn points2(name: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 2]>> {
+    if a.ndim() != 2 || a.shape()[1] != 2 {
+        return Err(bad(format!("{name} must have shape (N, 2), got {}", shape_str(a.shape()))));
+    }
+    let v = a.as_array();
+    Ok((0..a.shape()[0]).map(|i| [v[[i, 0]], v[[i, 1]]]).collect())
+}
+
+fn distortion(dist: Option<Vec<f64>>) -> PyResult<Option<Distortion>> {
+    match dist {
+        None => Ok(None),
+        Some(d) => {
+            if d.len() != 4 && d.len() != 5 {
+                return Err(bad(format!(
+                    "dist must hold OpenCV's (k1, k2, p1, p2[, k3]): 4 or 5 coefficients, got {}",
+                    d.len()
+                )));
+            }
+            let k3 = if d.len() == 5 { d[4] } else { 0.0 };
+            Ok(Some(Distortion { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3 }))
+        }
+    }
+}
+
+fn camera_of(k: &PyReadonlyArrayDyn<'_, f64>, dist: Option<Vec<f64>>) -> PyResult<Camera> {
+    Camera::new(mat3("K", k)?, distortion(dist)?).map_err(to_py)
+}
+
+fn out_mat3<'py>(py: Python<'py>, m: &Matrix3<f64>) -> Bound<'py, PyArray2<f64>> {
+    let v: Vec<f64> = (0..3).flat_map(|r| (0..3).map(move |c| m[(r, c)])).collect();
+    PyArray1::from_vec(py, v).reshape([3, 3]).expect("3x3")
+}
+
+fn out_vec3<'py>(py: Python<'py>, v: &Vector3<f64>) -> Bound<'py, PyArray1<f64>> {
+    PyArray1::from_slice(py, &[v[0], v[1], v[2]])
+}
+
+fn out_points<'py>(py: Python<'py>, pts: Vec<[f64; 2]>) -> Bound<'py, PyArray2<f64>> {
+    let n = pts.len();
+    let flat: Vec<f64> = pts.into_iter().flatten().collect();
+    PyArray1::from_vec(py, flat).reshape([n, 2]).expect("Nx2")
+}
+
+/// homography(src (N,2), dst (N,2), normalize, refine, max_iterations) -> (3,3)
+#[pyfunction]
+#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50))]
+fn homography<'py>(
+    py: Python<'py>,
+    src: PyReadonlyArrayDyn<'py, f64>,
+    dst: PyReadonlyArrayDyn<'py, f64>,
+    normalize: bool,
+    refine: bool,
+    max_iterations: usize,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let s = points2("src", &src)?;
+    let d = points2("dst", &dst)?;
+    let p = HomographyParams { normalize, refine, max_iterations };
+    let h = detached(py, || hg::estimate_homography(&s, &d, &p))?;
+    Ok(out_mat3(py, &h))
+}
+
+/// Points of a (B, N, 2) float64 or float32 array as a flat Vec (a zero-copy borrow is not possible
+/// across the GIL release for float32, so both are copied; this is a memcpy-speed pass).
+fn batch_points(name: &str, a: &Bound<'_, PyAny>) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
+    fn from<T: Copy + Into<f64> + numpy::Element>(name: &str, ro: PyReadonlyArrayDyn<'_, T>) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
+        let sh = ro.shape().to_vec();
+        if sh.len() != 3 || sh[2] != 2 {
+            return Err(bad(format!("{name} must have shape (B, N, 2), got {}", shape_str(&sh))));
+        }
+        let pts: Vec<[f64; 2]> = match ro.as_slice() {
+            Ok(s) => s.chunks_exact(2).map(|c| [c[0].into(), c[1].into()]).collect(),
+            Err(_) => {
+                let v = ro.as_array();
+                let mut out = Vec::with_capacity(sh[0] * sh[1]);
+                for b in 0..sh[0] {
+                    for i in 0..sh[1] {
+                        out.push([v[[b, i, 0]].into(), v[[b, i, 1]].into()]);
+                    }
+                }
+                out
+            }
+        };
+        Ok((pts, sh[0], sh[1]))
+    }
+    if let Ok(x) = a.cast::<PyArrayDyn<f64>>() {
+        return from(name, x.readonly());
+    }
+    if let Ok(x) = a.cast::<PyArrayDyn<f32>>() {
+        return from(name, x.readonly());
+    }
+    Err(pyo3::exceptions::PyTypeError::new_err(format!("{name} must be a float64 or float32 numpy array")))
+}
+
+/// homographies(src (B,N,2), dst (B,N,2), normalize, refine, max_iterations, nan_on_error) -> (B,3,3)
+#[pyfunction]
+#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50, nan_on_error=false))]
+fn homographies<'py>(
+    py: Python<'py>,
+    src: &Bound<'py, PyAny>,
+    dst: &Bound<'py, PyAny>,
+    normalize: bool,
+    refine: bool,
+    max_iterations: usize,
+    nan_on_error: bool,
+) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    let (s, bs, ns) = batch_points("src", src)?;
+    let (d, bd, nd) = batch_points("dst", dst)?;
+    if (bs, ns) != (bd, nd) {
+        return Err(bad(format!(
+            "src and dst shapes differ: ({bs}, {ns}, 2) vs ({bd}, {nd}, 2)"
+        )));
+    }
+    if ns < 4 {
+        return Err(bad(format!("a homography needs at least 4 point pairs, got {ns}")));
+    }
+    let p = HomographyParams { normalize, refine, max_iterations };
+    let flat = detached(py, move || {
+        if bs == 0 {
+            return Ok(Vec::new());
+        }
+        let res = hg::estimate_homographies(&s, &d, ns, &p);
+        let mut out = vec![f64::NAN; bs * 9];
+        for (b, r) in res.into_iter().enumerate() {
+            match r {
+                Ok(h) => {
+                    for rr in 0..3 {
+                        for cc in 0..3 {
+                            out[b * 9 + rr * 3 + cc] = h[(rr, cc)];
+                        }
+                    }
+                }
+                Err(e) if !nan_on_error => {
+                    return Err(Error::Degenerate(format!("homography {b} of the batch: {e}")));
+                }
+                Err(_) => {}
+            }
+        }
+        Ok(out)
+    })?;
+    PyArray1::from_vec(py, flat).reshape([bs, 3, 3])
+}
+
+/// pose_from_homography(H, K, handout) -> (R, t)
+#[pyfunction]
+#[pyo3(signature = (h, k, handout=false))]
+fn pose_from_homography<'py>(
+    py: Python<'py>,
+    h: PyReadonlyArrayDyn<'py, f64>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    handout: bool,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let hm = mat3("H", &h)?;
+    let km = mat3("K", &k)?;
+    let p = guard(|| {
+        if handout {
+            ps::pose_from_homography_handout(&hm, &km)
+        } else {
+            ps::pose_from_homography(&hm, &km)
+        }
+        .map_err(to_py)
+    })?;
+    Ok((out_mat3(py, &p.r), out_vec3(py, &p.t)))
+}
+
+type RawPose<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Option<f64>);
+
+/// estimate_pose(image_points (N,2), object_points (N,2), K, dist, refine, max_iterations)
+///   -> ((R, t, err), (R, t, err) | None)
+#[pyfunction]
+#[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=50))]
+fn estimate_pose<'py>(
+    py: Python<'py>,
+    image_points: PyReadonlyArrayDyn<'py, f64>,
+    object_points: PyReadonlyArrayDyn<'py, f64>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    dist: Option<Vec<f64>>,
+    refine: bool,
+    max_iterations: usize,
+) -> PyResult<(RawPose<'py>, Option<RawPose<'py>>)> {
+    let img = points2("image_points", &image_points)?;
+    let obj = points2("object_points", &object_points)?;
+    let cam = camera_of(&k, dist)?;
+    let params = PoseParams { refine, max_iterations };
+    let est = guard(|| ps::estimate_pose(&img, &obj, &cam, &params).map_err(to_py))?;
+    let conv = |p: &ps::Pose| (out_mat3(py, &p.r), out_vec3(py, &p.t), p.reprojection_error);
+    Ok((conv(&est.best), est.alternative.as_ref().map(conv)))
+}
+
+/// project(points (N,3), K, R, t, dist) -> (N,2); NaN for points at or behind the camera plane.
+#[pyfunction]
+#[pyo3(signature = (points, k, r, t, dist=None))]
+fn project<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArrayDyn<'py, f64>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    r: PyReadonlyArrayDyn<'py, f64>,
+    t: PyReadonlyArrayDyn<'py, f64>,
+    dist: Option<Vec<f64>>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    if points.ndim() != 2 || points.shape()[1] != 3 {
+        return Err(bad(format!("points3d must have shape (N, 3), got {}", shape_str(points.shape()))));
+    }
+    let cam = camera_of(&k, dist)?;
+    let rm = mat3("R", &r)?;
+    let tv = vec3("t", &t)?;
+    if rm.iter().chain(tv.iter()).any(|v| !v.is_finite()) {
+        return Err(bad("R and t must be finite".into()));
+    }
+    let v = points.as_array();
+    let pts: Vec<[f64; 3]> = (0..points.shape()[0]).map(|i| [v[[i, 0]], v[[i, 1]], v[[i, 2]]]).collect();
+    let out = detached(py, move || Ok(pts.iter().map(|p| cam.project(&rm, &tv, p)).collect::<Vec<_>>()))?;
+    Ok(out_points(py, out))
+}
+
+/// undistort_points(points (N,2), K, dist) -> (N,2): observed pixels → ideal (undistorted) pixels.
+#[pyfunction]
+#[pyo3(signature = (points, k, dist=None))]
+fn undistort_points<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArrayDyn<'py, f64>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    dist: Option<Vec<f64>>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let pts = points2("points", &points)?;
+    let cam = camera_of(&k, dist)?;
+    let out = detached(py, move || Ok(pts.iter().map(|&p| cam.undistort_point(p)).collect::<Vec<_>>()))?;
+    Ok(out_points(py, out))
+}
+
+/// rodrigues(rvec (3,)) -> R (3,3)
+#[pyfunction]
+fn rodrigues<'py>(py: Python<'py>, rvec: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let v = vec3("rvec", &rvec)?;
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(bad("rvec must be finite".into()));
+    }
+    Ok(out_mat3(py, &cm::rodrigues(&v)))
+}
+
+/// rvec_from_matrix(R (3,3)) -> rvec (3,)
+#[pyfunction]
+fn rvec_from_matrix<'py>(py: Python<'py>, r: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let m = mat3("R", &r)?;
+    if m.iter().any(|x| !x.is_finite()) {
+        return Err(bad("R must be finite".into()));
+    }
+    Ok(out_vec3(py, &cm::rvec_from_matrix(&m)))
+}
+
+/// projection_matrix(K, R, t) -> (3,4)
+#[pyfunction]
+fn projection_matrix<'py>(
+    py: Python<'py>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    r: PyReadonlyArrayDyn<'py, f64>,
+    t: PyReadonlyArrayDyn<'py, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let km = cm::validate_k(&mat3("K", &k)?).map_err(to_py)?;
+    let rm = mat3("R", &r)?;
+    let tv = vec3("t", &t)?;
+    let p = cm::projection_matrix(&km, &rm, &tv);
+    let v: Vec<f64> = (0..3).flat_map(|rr| (0..4).map(move |c| p[(rr, c)])).collect();
+    PyArray1::from_vec(py, v).reshape([3, 4])
+}
+
+/// check_camera(K, dist) -> K with K[2,2] = 1; raises DegenerateError for an unusable camera.
+#[pyfunction]
+#[pyo3(signature = (k, dist=None))]
+fn check_camera<'py>(
+    py: Python<'py>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    dist: Option<Vec<f64>>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let cam = camera_of(&k, dist)?;
+    Ok(out_mat3(py, &cam.k))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(homography, m)?)?;
+    m.add_function(wrap_pyfunction!(homographies, m)?)?;
+    m.add_function(wrap_pyfunction!(pose_from_homography, m)?)?;
+    m.add_function(wrap_pyfunction!(estimate_pose, m)?)?;
+    m.add_function(wrap_pyfunction!(project, m)?)?;
+    m.add_function(wrap_pyfunction!(undistort_points, m)?)?;
+    m.add_function(wrap_pyfunction!(rodrigues, m)?)?;
+    m.add_function(wrap_pyfunction!(rvec_from_matrix, m)?)?;
+    m.add_function(wrap_pyfunction!(projection_matrix, m)?)?;
+    m.add_function(wrap_pyfunction!(check_camera, m)?)?;
     Ok(())
 }
