@@ -1,3 +1,597 @@
-"""(module under construction)"""
+"""Augmented reality on video: the frame-by-frame :class:`ARPipeline` and the ``tagsight ar`` command.
 
-__all__: list = []
+Per frame, the pipeline finds the tags (first near where tracking predicts them, on a zero-copy crop of
+the frame; on the full frame when that fails and every ``full_every`` frames to discover new tags),
+bridges short detection drop-outs by aligning the tag's last appearance to the new frame, smooths the
+corners with a One-Euro filter, estimates the camera pose from the corners and keeps, of the two poses of
+the planar ambiguity, the one consistent with the previous frame (so the cube never flips); then it draws
+the template on the tag, the cube standing on it and/or the axes.
+
+``tagsight ar INPUT -o OUTPUT ...`` runs it over a video, an image or a folder of frames and writes the
+result (mp4 or images), optionally the poses (JSON lines or CSV) and a plot.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import pathlib
+import sys
+import time as _time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from .track import Tracker, align_tag
+
+__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record"]
+
+
+def default_camera(width: int, height: int) -> np.ndarray:
+    """A guess of K for an unknown camera: f = 0.9 * max(width, height) px (about a 58° horizontal field of
+    view for a landscape frame, typical of phones and webcams), principal point at the image centre."""
+    f = 0.9 * max(width, height)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _square_homography(c) -> np.ndarray:
+    """The homography mapping the unit square (TL=(0,0), TR=(1,0), BR=(1,1), BL=(0,1)) to corners c."""
+    c = np.asarray(c, dtype=np.float64)
+    A = np.zeros((8, 8))
+    b = np.zeros(8)
+    for i, (u, v) in enumerate(((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))):
+        x, y = c[i]
+        A[2 * i] = [u, v, 1, 0, 0, 0, -u * x, -v * x]
+        A[2 * i + 1] = [0, 0, 0, u, v, 1, -u * y, -v * y]
+        b[2 * i], b[2 * i + 1] = x, y
+    h = np.linalg.solve(A, b)
+    return np.append(h, 1.0).reshape(3, 3)
+
+
+def pose_record(pose) -> dict | None:
+    """The poses-file form of a pose: R (3x3), t, rvec, reprojection_error (px)."""
+    if pose is None:
+        return None
+    err = getattr(pose, "reprojection_error", None)
+    return {
+        "R": np.asarray(pose.R, dtype=float).round(9).tolist(),
+        "t": np.asarray(pose.t, dtype=float).round(9).tolist(),
+        "rvec": np.asarray(pose.rvec, dtype=float).round(9).tolist(),
+        "reprojection_error": None if err is None or not math.isfinite(err) else round(float(err), 5),
+    }
+
+
+def _template_image(t, what: str) -> np.ndarray:
+    if isinstance(t, (str, os.PathLike)):
+        from .video import read_image
+
+        return read_image(t)
+    a = np.asarray(t)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{what} must be a uint8 image (HxW, HxWx3 BGR or HxWx4), got {a.dtype} {a.shape}")
+    if a.shape[0] < 2 or a.shape[1] < 2:
+        raise ValueError(f"{what} is too small: {a.shape}")
+    return a
+
+
+class ARPipeline:
+    """Frame-by-frame AR: ``out, records = pipe.process(frame, time)``.
+
+    Parameters:
+        camera: 3x3 K, (fx, fy, cx, cy) or None. None: poses use :func:`default_camera` of the first
+            frame's size (``camera_guessed`` is then True; the cube's shape is only as right as the guess).
+        dist: OpenCV distortion (k1, k2, p1, p2[, k3]) or None.
+        tag_size: the side of the tag's black square; t is in these units.
+        template: None, an image (uint8 BGR array or a path) drawn on every tag, or ``{id: image}``.
+        cube, axes, outline: what else to draw. ``outline=None`` draws the outline only when nothing else
+            is drawn.
+        track: tracking on (default): crop search, bridging, smoothing, temporally consistent poses.
+            Off: every frame is detected on its own and each pose is the lower-error solution.
+        detector: a :class:`tagsight.Detector` (default settings otherwise).
+        max_bridge: frames a lost detection may be bridged by alignment in a row.
+        min_score: the least normalised correlation an alignment needs to be accepted.
+        full_every: with tracking, the full frame is searched at least every this many frames.
+        smoothing: dict of One-Euro parameters (min_cutoff, beta, d_cutoff) for the corners.
+
+    Each record is a dict: ``id``, ``corners`` (4x2 list), ``pose`` (:func:`pose_record` or None),
+    ``tracked`` (True when the corners are filtered or bridged rather than the raw detection), ``state``
+    ("detected" or "bridged"), ``margin`` (decoding confidence; None when bridged), and the live objects
+    ``_pose`` (a Pose) and ``_homography`` for callers who want them (not written to files).
+    """
+
+    def __init__(self, camera=None, dist=None, tag_size: float = 1.0, template=None, cube: bool = True,
+                 axes: bool = False, outline: bool | None = None, track: bool = True, detector=None,
+                 max_bridge: int = 10, min_score: float = 0.85, full_every: int = 15,
+                 smoothing: dict | None = None, cube_style: dict | None = None):
+        from .detect import Detector
+
+        if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
+            raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
+        self.tag_size = float(tag_size)
+        self.K = None if camera is None else self._camera_matrix(camera)
+        self.camera_guessed = camera is None
+        self.dist = None if dist is None else [float(v) for v in np.asarray(dist, dtype=float).ravel()]
+        if self.dist is not None and len(self.dist) not in (4, 5, 8):
+            raise ValueError(f"dist must have 4, 5 or 8 coefficients (OpenCV order), got {len(self.dist)}")
+        self.templates: dict[int, np.ndarray] = {}
+        self.template: np.ndarray | None = None
+        if isinstance(template, dict):
+            for k, v in template.items():
+                self.templates[int(k)] = _template_image(v, f"template for tag {k}")
+        elif template is not None:
+            self.template = _template_image(template, "template")
+        self.cube = bool(cube)
+        self.axes = bool(axes)
+        self.outline = outline
+        self.track = bool(track)
+        self.detector = detector if detector is not None else Detector()
+        if not (0.0 < min_score <= 1.0):
+            raise ValueError(f"min_score must be in (0, 1], got {min_score}")
+        self.min_score = float(min_score)
+        self.full_every = max(1, int(full_every))
+        self.cube_style = dict(cube_style or {})
+        sm = dict(smoothing or {})
+        self.tracker = Tracker(max_bridge=max_bridge, smooth=True, **sm)
+        self._prev: np.ndarray | None = None
+        self._frame_no = 0
+        self._since_full = 0
+        self._last_time: float | None = None
+        self.stats = {"frames": 0, "detected": 0, "bridged": 0, "crop_hits": 0, "full_searches": 0}
+
+    @staticmethod
+    def _camera_matrix(camera) -> np.ndarray:
+        try:
+            from .geometry import camera_matrix
+
+            return np.asarray(camera_matrix(camera), dtype=np.float64)
+        except ImportError:  # pragma: no cover - geometry always ships
+            pass
+        a = np.asarray(camera, dtype=np.float64)
+        if a.shape == (4,):
+            fx, fy, cx, cy = a
+            a = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+            raise ValueError(f"camera must be a 3x3 K or (fx, fy, cx, cy), got shape {a.shape}")
+        return a
+
+    def reset(self) -> None:
+        """Forgets all tracks (e.g. after a cut in the video)."""
+        self.tracker.reset()
+        self._prev = None
+        self._since_full = 0
+        self._last_time = None
+
+    # -- detection ------------------------------------------------------------------------------------
+
+    def _detect_full(self, frame):
+        self.stats["full_searches"] += 1
+        return list(self.detector.detect(frame))
+
+    def _detect_crop(self, frame, quad: np.ndarray):
+        """Detects on the crop around `quad` (grown by 60% of its size); corners in frame coordinates."""
+        from .detect import Detection
+
+        h, w = frame.shape[:2]
+        size = max(np.ptp(quad[:, 0]), np.ptp(quad[:, 1]))
+        pad = 0.6 * size + 16
+        x0 = int(max(0, math.floor(quad[:, 0].min() - pad)))
+        y0 = int(max(0, math.floor(quad[:, 1].min() - pad)))
+        x1 = int(min(w, math.ceil(quad[:, 0].max() + pad) + 1))
+        y1 = int(min(h, math.ceil(quad[:, 1].max() + pad) + 1))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return []
+        crop = frame[y0:y1, x0:x1]  # a view: no copy
+        out = []
+        T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+        for d in self.detector.detect(crop):
+            c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
+            # A tag touching the crop border may be cut by it: not trusted (the full frame decides).
+            if (c[:, 0].min() < x0 + 2 and x0 > 0) or (c[:, 1].min() < y0 + 2 and y0 > 0) \
+                    or (c[:, 0].max() > x1 - 3 and x1 < w) or (c[:, 1].max() > y1 - 3 and y1 < h):
+                continue
+            H = T @ np.asarray(d.homography, dtype=np.float64)
+            out.append(Detection(d.id, c, H / H[2, 2], d.margin, None))
+        return out
+
+    # -- pose -----------------------------------------------------------------------------------------
+
+    def _pose(self, corners: np.ndarray, tag_id: int | None):
+        from .geometry import estimate_pose
+
+        try:
+            pose = estimate_pose(corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
+        except ValueError:
+            return None
+        alt = getattr(pose, "alternative", None)
+        if tag_id is None or alt is None:
+            return pose
+        e0 = getattr(pose, "reprojection_error", None)
+        e1 = getattr(alt, "reprojection_error", None)
+        e0 = float("inf") if e0 is None else float(e0)
+        e1 = float("inf") if e1 is None else float(e1)
+        i = self.tracker.choose_pose(tag_id, [pose.R, alt.R], [e0, e1])
+        return pose if i == 0 else alt
+
+    # -- drawing --------------------------------------------------------------------------------------
+
+    def _draw(self, out: np.ndarray, records: list[dict]) -> None:
+        from . import render
+
+        for r in records:
+            tid = r["id"]
+            tpl = self.templates.get(tid, self.template)
+            if tpl is not None:
+                render.overlay(out, r["_homography"], tpl, inplace=True)
+            pose = r["_pose"]
+            if pose is not None and self.cube:
+                render.draw_cube(out, pose, self.K, self.tag_size, inplace=True, **self.cube_style)
+            if pose is not None and self.axes:
+                render.draw_axes(out, pose, self.K, self.tag_size, inplace=True)
+            outline = self.outline if self.outline is not None else (tpl is None and not self.cube and not self.axes)
+            if outline:
+                render.draw_outline(out, np.asarray(r["corners"]), inplace=True)
+
+    # -- the frame step -------------------------------------------------------------------------------
+
+    def process(self, frame: np.ndarray, time: float | None = None, draw: bool = True):
+        """Processes one BGR (or gray) uint8 frame taken at ``time`` seconds (default: the monotonic clock,
+        for live sources). Returns ``(out, records)``: ``out`` is a drawn copy of the frame, or the frame
+        itself when no tag is seen (passed through unchanged)."""
+        if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim not in (2, 3):
+            raise ValueError("frame must be a uint8 numpy array, HxW or HxWx3")
+        t = float(_time.monotonic() if time is None else time)
+        if self._last_time is not None and t < self._last_time:
+            self.reset()  # time went backwards (a new clip): start afresh
+        self._last_time = t
+        h, w = frame.shape[:2]
+        if self.K is None:
+            self.K = default_camera(w, h)
+        self.stats["frames"] += 1
+        records: list[dict] = []
+
+        if not self.track:
+            for d in self._detect_full(frame):
+                c = np.asarray(d.corners, dtype=np.float64)
+                pose = self._pose(c, None)
+                records.append(self._record(d.id, c, d.homography, pose, False, "detected", d.margin))
+            self.stats["detected"] += len(records)
+        else:
+            records = self._process_tracked(frame, t)
+        self._prev = frame
+        self._frame_no += 1
+        if not records or not draw:
+            return frame, records
+        out = frame.copy() if frame.ndim == 3 else np.repeat(frame[:, :, None], 3, axis=2)
+        self._draw(out, records)
+        return out, records
+
+    def _process_tracked(self, frame, t):
+        live = self.tracker.ids()
+        found: dict[int, Any] = {}
+        extra: list = []
+        full = not live or self._since_full + 1 >= self.full_every
+        if not full:
+            for tid in live:
+                if tid in found:
+                    continue
+                pred = self.tracker.predict(tid, t)
+                for d in self._detect_crop(frame, pred):
+                    if d.id == tid or d.id not in found:
+                        self._keep(found, d, pred if d.id == tid else None)
+                if tid in found:
+                    self.stats["crop_hits"] += 1
+            if any(tid not in found for tid in live):
+                full = True
+        if full:
+            self._since_full = 0
+            found_full: dict[int, Any] = {}
+            for d in self._detect_full(frame):
+                pred = self.tracker.predict(d.id, t) if d.id in self.tracker else None
+                self._keep(found_full, d, pred, extra)
+            # Full-frame results override crop results (they saw the crop's tags too).
+            for tid, d in found_full.items():
+                found[tid] = d
+        else:
+            self._since_full += 1
+
+        records = []
+        for tid, d in sorted(found.items()):
+            c = self.tracker.detected(tid, t, d.corners)
+            H = _square_homography(c)
+            pose = self._pose(c, tid)
+            raw = np.asarray(d.corners, dtype=np.float64)
+            tracked = bool(np.abs(c - raw).max() > 1e-9)
+            records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin))
+            self.stats["detected"] += 1
+        for tid in live:
+            if tid in found:
+                continue
+            c = None
+            if self._prev is not None and self._prev.shape == frame.shape:
+                try:
+                    a = align_tag(self._prev, self.tracker.raw(tid), frame, self.tracker.predict(tid, t))
+                except ValueError:
+                    a = None
+                if a is not None and a.score >= self.min_score and a.coverage >= 0.6:
+                    c = self.tracker.bridged(tid, t, a.corners)
+            if c is None:
+                self.tracker.missed(tid)
+                continue
+            H = _square_homography(c)
+            pose = self._pose(c, tid)
+            records.append(self._record(tid, c, H, pose, True, "bridged", None))
+            self.stats["bridged"] += 1
+        self.tracker.prune()
+        # Tags sharing an ID with a tracked one: reported as they are (untracked).
+        for d in extra:
+            c = np.asarray(d.corners, dtype=np.float64)
+            records.append(self._record(d.id, c, d.homography, self._pose(c, None), False, "detected", d.margin))
+        return records
+
+    @staticmethod
+    def _keep(found: dict, d, pred, extra: list | None = None) -> None:
+        """Keeps one detection per ID: the one nearest the prediction (or the most confident)."""
+        old = found.get(d.id)
+        if old is None:
+            found[d.id] = d
+            return
+        if pred is not None:
+            better = np.abs(d.corners - pred).max() < np.abs(old.corners - pred).max()
+        else:
+            better = d.margin > old.margin
+        if better:
+            found[d.id] = d
+            old, d = d, old
+        if extra is not None:
+            extra.append(d)
+
+    def _record(self, tid, corners, H, pose, tracked, state, margin) -> dict:
+        return {
+            "id": int(tid),
+            "corners": np.asarray(corners, dtype=float).round(4).tolist(),
+            "pose": pose_record(pose),
+            "tracked": bool(tracked),
+            "state": state,
+            "margin": None if margin is None else round(float(margin), 4),
+            "_pose": pose,
+            "_homography": np.asarray(H, dtype=np.float64),
+        }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Poses file
+# ---------------------------------------------------------------------------------------------------
+
+_CSV_FIELDS = ["frame", "time", "id", "state", "tracked",
+               *[f"{c}{i}" for i in range(4) for c in ("x", "y")],
+               *[f"R{i}{j}" for i in range(3) for j in range(3)],
+               "tx", "ty", "tz", "rx", "ry", "rz", "reprojection_error"]
+
+
+class PosesWriter:
+    """Writes per-frame records as JSON lines (one object per frame) or CSV (``.csv``: one row per tag per
+    frame; a frame without tags gets a row with only frame and time). Flushed after every frame."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        self.csv = self.path.lower().endswith(".csv")
+        parent = pathlib.Path(self.path).parent
+        parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._f = open(self.path, "w", newline="" if self.csv else None, encoding="utf-8")
+        except OSError as e:
+            raise OSError(f"{self.path}: cannot write poses file ({e.strerror})") from None
+        self._w = None
+        if self.csv:
+            self._w = csv.writer(self._f)
+            self._w.writerow(_CSV_FIELDS)
+
+    def write(self, frame: int, time: float, records: list[dict]) -> None:
+        if self.csv:
+            if not records:
+                self._w.writerow([frame, round(time, 6)] + [""] * (len(_CSV_FIELDS) - 2))
+            for r in records:
+                row: list = [frame, round(time, 6), r["id"], r.get("state", ""), int(bool(r.get("tracked")))]
+                row += [v for p in r["corners"] for v in p]
+                p = r.get("pose")
+                if p:
+                    row += [v for rr in p["R"] for v in rr] + list(p["t"]) + list(p["rvec"])
+                    row.append("" if p["reprojection_error"] is None else p["reprojection_error"])
+                else:
+                    row += [""] * 16
+                self._w.writerow(row)
+        else:
+            dets = [{k: v for k, v in r.items() if not k.startswith("_")} for r in records]
+            self._f.write(json.dumps({"frame": frame, "time": round(time, 6), "detections": dets},
+                                     separators=(",", ":")) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command
+# ---------------------------------------------------------------------------------------------------
+
+def _parse_camera(spec: str):
+    """--camera fx,fy,cx,cy or FILE.json → (K, dist). Raises CliError with one line on bad input."""
+    from .cli import CliError
+
+    if spec is None:
+        return None, None
+    if not os.path.exists(spec) and not spec.lower().endswith(".json"):
+        from .geometry import camera_matrix
+
+        try:
+            return camera_matrix(spec), None
+        except ValueError as e:
+            raise CliError(f"--camera {spec!r}: {str(e).splitlines()[0]}") from None
+    if not os.path.exists(spec):
+        raise CliError(f"--camera {spec}: no such file (give fx,fy,cx,cy or a JSON file with K and dist)")
+    from .geometry import load_camera
+
+    try:
+        K, dist = load_camera(spec)
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        raise CliError(f"bad camera file: {msg}") from None
+    return np.asarray(K, dtype=float), (None if dist is None else list(np.asarray(dist, dtype=float).ravel()))
+
+
+def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: bool = False, camera=None,
+           dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
+           fps: float | None = None, preset: str = "ultrafast", crf: int = 20, progress: bool | None = None,
+           on_warning=None, max_frames: int | None = None) -> dict:
+    """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
+    (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, outputs).
+
+    ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`).
+    Raises ValueError / OSError (with the path) on unreadable input.
+    """
+    from .progress import Progress
+    from .video import TruncatedVideoWarning, open_sink, open_source, read_image
+
+    tpl = read_image(template) if isinstance(template, (str, os.PathLike)) else template
+    src = open_source(input_path, fps=fps)
+    pipe = ARPipeline(camera=camera, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
+                      track=track)
+    sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf)
+    poses = PosesWriter(poses_path) if poses_path else None
+    history: list[dict] = [] if plot_path else None
+    bar = Progress(src.frame_count, desc="tagsight ar", enabled=progress)
+    n = with_pose = 0
+    t0 = _time.perf_counter()
+    truncated = False
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TruncatedVideoWarning)
+            for fr in src:
+                out, recs = pipe.process(fr.image, fr.time)
+                sink.write(out)
+                if poses is not None:
+                    poses.write(fr.index, fr.time, recs)
+                if history is not None:
+                    history.append({"frame": fr.index, "time": fr.time,
+                                    "detections": [{k: v for k, v in r.items() if not k.startswith("_")}
+                                                   for r in recs]})
+                n += 1
+                with_pose += any(r["pose"] is not None for r in recs)
+                bar.update()
+                if max_frames is not None and n >= max_frames:
+                    break
+        for w in caught:
+            if issubclass(w.category, TruncatedVideoWarning):
+                truncated = True
+            if on_warning is not None:
+                on_warning(str(w.message))
+            else:
+                warnings.warn(str(w.message), w.category, stacklevel=2)
+    finally:
+        bar.close()
+        try:
+            sink.close()
+        finally:
+            src.close()
+            if poses is not None:
+                poses.close()
+    seconds = _time.perf_counter() - t0
+    if n == 0:
+        raise ValueError(f"{input_path}: no frame could be decoded")
+    outputs = [os.fspath(output_path)] + ([os.fspath(poses_path)] if poses_path else [])
+    if plot_path:
+        from .plot import plot_poses
+
+        plot_poses(history, plot_path, tag_size=tag_size, title=f"tagsight ar {os.path.basename(os.fspath(input_path))}")
+        outputs.append(os.fspath(plot_path))
+    return {
+        "frames": n,
+        "frames_with_pose": with_pose,
+        "detected": pipe.stats["detected"],
+        "bridged": pipe.stats["bridged"],
+        "seconds": seconds,
+        "fps": n / seconds if seconds > 0 else float("inf"),
+        "truncated": truncated,
+        "camera_guessed": pipe.camera_guessed,
+        "outputs": outputs,
+    }
+
+
+def _cmd_ar(args) -> int:
+    from .cli import CliError, warn
+    from .video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, read_image
+
+    if not (math.isfinite(args.tag_size) and args.tag_size > 0):
+        raise CliError(f"--tag-size must be a positive number, got {args.tag_size}")
+    K, dist = _parse_camera(args.camera)
+    template = None
+    if args.template:
+        try:
+            template = read_image(args.template)
+        except (ValueError, OSError) as e:
+            raise CliError(f"cannot read template: {e}") from None
+    if not os.path.exists(args.input):
+        raise CliError(f"{args.input}: no such file or folder")
+    ext = pathlib.Path(args.output).suffix.lower()
+    if ext and ext not in VIDEO_EXTENSIONS and ext not in IMAGE_EXTENSIONS:
+        raise CliError(f"{args.output}: unknown output type {ext!r} (use .mp4 or an image extension)")
+    if args.plot and pathlib.Path(args.plot).suffix.lower() not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
+        raise CliError(f"--plot {args.plot}: use a .png, .svg, .pdf or .jpg file name")
+    if K is None and (args.cube or args.axes or args.poses or args.plot):
+        warn("no --camera given: guessing K with f = 0.9 * max(width, height) px and the principal point at "
+             "the centre; poses and the cube are approximate (pass --camera fx,fy,cx,cy or FILE.json)")
+    try:
+        summary = run_ar(args.input, args.output, template=template, cube=args.cube, axes=args.axes, camera=K,
+                         dist=dist, tag_size=args.tag_size, poses_path=args.poses, plot_path=args.plot,
+                         track=not args.no_track, fps=args.fps, preset=args.preset, crf=args.crf,
+                         progress=None if not args.quiet else False, on_warning=warn)
+    except (ValueError, OSError) as e:
+        raise CliError(str(e).splitlines()[0] if str(e) else e.__class__.__name__) from None
+    if not args.quiet:
+        s = summary
+        print(f"tagsight ar: {s['frames']} frames in {s['seconds']:.1f} s ({s['fps']:.1f} fps), a pose in "
+              f"{s['frames_with_pose']} ({100.0 * s['frames_with_pose'] / s['frames']:.1f}%), "
+              f"{s['bridged']} bridged; wrote {', '.join(s['outputs'])}", file=sys.stderr)
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "ar",
+        help="draw a template and/or a cube on the tags of a video, image or folder of frames",
+        description="Augmented reality on a video, an image or a folder of frames: every input frame is "
+                    "written to OUTPUT (same size and frame rate; frames without a tag unchanged), with the "
+                    "template warped onto each tag and/or a cube standing on it.",
+    )
+    p.add_argument("input", metavar="INPUT", help="video file, image, or folder of images (sorted by name)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTPUT",
+                   help="output: .mp4 (H.264), an image (single-frame input), or a folder / name_%%06d.png")
+    p.add_argument("--template", metavar="IMG", help="image warped onto each tag (top edge along TL->TR)")
+    p.add_argument("--cube", action="store_true", help="draw a cube (side = tag side) standing on each tag")
+    p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
+    p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
+                   help="intrinsics: four numbers or a JSON file {\"K\": 3x3, \"dist\": [k1,k2,p1,p2,k3]}; "
+                        "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
+    p.add_argument("--tag-size", type=float, default=1.0, metavar="S",
+                   help="side of the tag's black square (the unit of t in the poses); default 1")
+    p.add_argument("--poses", metavar="FILE", help="write per-frame poses: JSON lines, or CSV if FILE ends in .csv")
+    p.add_argument("--plot", metavar="FILE.png", help="plot the camera trajectory and detection status")
+    p.add_argument("--no-track", action="store_true",
+                   help="detect every frame independently (no bridging, smoothing or flip resolution)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate for image/folder inputs (default 30)")
+    p.add_argument("--preset", default="ultrafast",
+                   help="libx264 preset (ultrafast, superfast, veryfast, ..., default ultrafast)")
+    p.add_argument("--crf", type=int, default=20, help="libx264 quality, 0-51, lower is better (default 20)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    p.set_defaults(func=_cmd_ar)

@@ -1,0 +1,184 @@
+"""Frame-to-frame tracking: One-Euro smoothing, the bridging aligner, per-tag tracks.
+
+The work is done in the Rust core (``tagsight::track``); these are thin typed wrappers.
+
+* :class:`OneEuroFilter` — time-stamped One-Euro filter over an array of any shape (e.g. 4x2 corners,
+  whose points share one cutoff from their mean speed).
+* :func:`align_tag` — aligns the tag's appearance in the previous frame to the new frame
+  (inverse-compositional Lucas–Kanade on a homography, coarse to fine) and returns an
+  :class:`Alignment` with the new corners and a normalised-correlation ``score``.
+* :class:`Tracker` — one track per tag ID: *detected → bridged (at most ``max_bridge`` frames) → lost*,
+  constant-velocity prediction, corner smoothing, and :meth:`Tracker.choose_pose`, which picks among the
+  planar-ambiguity solutions the one whose rotation is closest to the previous frame's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import _core
+
+__all__ = ["OneEuroFilter", "Alignment", "align_tag", "Tracker", "choose_pose"]
+
+
+class OneEuroFilter:
+    """One-Euro filter (Casiez et al. 2012) over an array of fixed shape.
+
+    ``min_cutoff`` (Hz) sets the smoothing at rest, ``beta`` how fast the cutoff rises with speed (per
+    unit/s), ``d_cutoff`` (Hz) the smoothing of the speed estimate. When the array's last axis has
+    length 2 or 3 and ``link_points`` is true (default), the rows are points: the cutoff follows the
+    mean point speed, so a quad moves as a whole.
+    """
+
+    def __init__(self, min_cutoff: float = 1.5, beta: float = 0.05, d_cutoff: float = 1.0,
+                 link_points: bool = True):
+        self.min_cutoff = float(min_cutoff)
+        self.beta = float(beta)
+        self.d_cutoff = float(d_cutoff)
+        self.link_points = link_points
+        self._f = None
+        self._shape = None
+        # Validate now rather than at the first sample.
+        _core.OneEuro(self.min_cutoff, self.beta, self.d_cutoff, 1)
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """Filters sample ``x`` taken at time ``t`` (seconds, non-decreasing); returns the filtered array."""
+        a = np.asarray(x, dtype=np.float64)
+        if self._f is None:
+            if a.size == 0:
+                raise ValueError("cannot filter an empty array")
+            group = a.shape[-1] if (a.ndim >= 2 and a.shape[-1] in (2, 3) and self.link_points) else 1
+            self._f = _core.OneEuro(self.min_cutoff, self.beta, self.d_cutoff, a.size, group, group > 1)
+            self._shape = a.shape
+        elif a.shape != self._shape:
+            raise ValueError(f"filter was started on shape {self._shape}, got {a.shape}")
+        out = self._f.filter(float(t), a.ravel().tolist())
+        return np.asarray(out, dtype=np.float64).reshape(self._shape)
+
+    def reset(self) -> None:
+        """Forgets the past (the next sample passes through)."""
+        if self._f is not None:
+            self._f.reset()
+
+
+@dataclasses.dataclass
+class Alignment:
+    corners: np.ndarray
+    """(4, 2) corners of the tag in the new frame, TL, TR, BR, BL."""
+    homography: np.ndarray
+    """(3, 3) unit tag square → new image."""
+    score: float
+    """Normalised cross-correlation of the aligned patches, in [-1, 1]; ~1 = the same appearance."""
+    coverage: float
+    """Fraction of the template that fell inside the new frame."""
+    iterations: int
+    converged: bool
+
+
+def _quad_list(q, name: str) -> list:
+    a = np.asarray(q, dtype=np.float64)
+    if a.shape != (4, 2):
+        raise ValueError(f"{name} must have shape (4, 2), got {a.shape}")
+    return a.tolist()
+
+
+def align_tag(prev, prev_corners, next, init_corners=None, *, margin: float = 0.25,
+              template_size: int = 192, levels: int = 0, max_iters: int = 40, eps: float = 0.01) -> Alignment:
+    """Aligns the tag at ``prev_corners`` in frame ``prev`` to frame ``next``.
+
+    ``init_corners``: a guess in ``next`` (e.g. a constant-velocity prediction; default the previous
+    corners). Images: uint8 gray (H, W) or BGR (H, W, 3), same size. ``margin``: the template includes
+    this fraction of the tag side around it (the paper's white border). ``template_size``: samples per side
+    of the canonical template, at most. ``levels``: pyramid levels (0 = automatic).
+    Raises ``tagsight.DegenerateError`` when the tag region is degenerate, flat or off the frame.
+    """
+    pc = _quad_list(prev_corners, "prev_corners")
+    ic = pc if init_corners is None else _quad_list(init_corners, "init_corners")
+    c, h, score, cov, it, conv = _core.align(prev, pc, next, ic, margin, template_size, levels, max_iters, eps)
+    return Alignment(np.asarray(c, dtype=np.float64), np.asarray(h, dtype=np.float64), float(score),
+                     float(cov), int(it), bool(conv))
+
+
+def choose_pose(previous_R, rotations, errors, ambiguity_ratio: float = 3.0, ambiguity_px: float = 1.0) -> int:
+    """Index of the pose to keep: among ``rotations`` whose reprojection error is at most
+    ``max(ambiguity_ratio * best, best + ambiguity_px)``, the one closest (geodesic angle) to
+    ``previous_R``; the lowest error when ``previous_R`` is None."""
+    prev = None if previous_R is None else np.asarray(previous_R, dtype=np.float64).tolist()
+    rots = [np.asarray(r, dtype=np.float64).tolist() for r in rotations]
+    return int(_core.choose_pose(prev, rots, [float(e) for e in errors], ambiguity_ratio, ambiguity_px))
+
+
+class Tracker:
+    """Tracks of tag IDs across frames (state machine, prediction, smoothing, pose choice).
+
+    Per frame: for each detected tag call :meth:`detected` (returns smoothed corners); for each live track
+    not detected, try :func:`align_tag` from its :meth:`raw` corners and call :meth:`bridged` with the
+    result (returns smoothed corners, or None once bridged ``max_bridge`` frames in a row) or
+    :meth:`missed`; finally :meth:`prune`. ``smooth=False`` passes corners through unfiltered.
+    ``jump``: a detection farther than this many tag sides from the prediction restarts the track.
+    """
+
+    def __init__(self, min_cutoff: float = 1.5, beta: float = 0.05, d_cutoff: float = 1.0, smooth: bool = True,
+                 max_bridge: int = 10, ambiguity_ratio: float = 3.0, ambiguity_px: float = 1.0, jump: float = 0.5):
+        if int(max_bridge) < 0:
+            raise ValueError(f"max_bridge must be >= 0, got {max_bridge}")
+        self._t = _core.Tracker(float(min_cutoff), float(beta), float(d_cutoff), bool(smooth), int(max_bridge),
+                                float(ambiguity_ratio), float(ambiguity_px), float(jump))
+        self.max_bridge = int(max_bridge)
+
+    def detected(self, tag_id: int, t: float, corners) -> np.ndarray:
+        return np.asarray(self._t.detected(int(tag_id), float(t), _quad_list(corners, "corners")))
+
+    def bridged(self, tag_id: int, t: float, corners) -> np.ndarray | None:
+        r = self._t.bridged(int(tag_id), float(t), _quad_list(corners, "corners"))
+        return None if r is None else np.asarray(r)
+
+    def missed(self, tag_id: int) -> None:
+        self._t.missed(int(tag_id))
+
+    def prune(self) -> None:
+        """Drops lost tracks."""
+        self._t.prune()
+
+    def reset(self) -> None:
+        self._t.reset()
+
+    def ids(self) -> list[int]:
+        """IDs of the live (detected or bridged) tracks."""
+        return list(self._t.ids())
+
+    def __contains__(self, tag_id: int) -> bool:
+        return self._t.has(int(tag_id))
+
+    def state(self, tag_id: int) -> str:
+        """"detected", "bridged" or "lost"."""
+        return self._t.state(int(tag_id))
+
+    def predict(self, tag_id: int, t: float) -> np.ndarray:
+        """Constant-velocity prediction of the raw corners at time ``t``."""
+        return np.asarray(self._t.predict(int(tag_id), float(t)))
+
+    def raw(self, tag_id: int) -> np.ndarray:
+        """Last measured (unsmoothed) corners."""
+        return np.asarray(self._t.raw(int(tag_id)))
+
+    def corners(self, tag_id: int) -> np.ndarray:
+        """Last output (smoothed) corners."""
+        return np.asarray(self._t.corners(int(tag_id)))
+
+    def time(self, tag_id: int) -> float:
+        return self._t.time(int(tag_id))
+
+    def bridged_count(self, tag_id: int) -> int:
+        return self._t.bridged_count(int(tag_id))
+
+    def rotation(self, tag_id: int) -> np.ndarray | None:
+        r = self._t.rotation(int(tag_id))
+        return None if r is None else np.asarray(r)
+
+    def choose_pose(self, tag_id: int, rotations, errors) -> int:
+        """Index of the pose to keep for this track (see :func:`choose_pose`); remembered for the next frame."""
+        rots = [np.asarray(r, dtype=np.float64).tolist() for r in rotations]
+        return int(self._t.choose_pose(int(tag_id), rots, [float(e) for e in errors]))
