@@ -57,6 +57,25 @@ impl PyDetector {
             .collect())
     }
 
+    /// Intermediate results: (binary image of the search stage, [(coarse corners (4,2), outcome)]) where
+    /// outcome is the detected id or the reason the candidate was rejected.
+    fn debug<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>)> {
+        let arg = image_arg(image)?;
+        let view = arg.view();
+        let (bin, cands) = detached(py, || Ok(self.inner.debug(&view)))?;
+        let bin_arr = PyArray1::from_vec(py, bin.data).reshape([bin.height, bin.width])?;
+        let mut out = Vec::new();
+        for (c, r) in cands {
+            let corners = PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("4x2");
+            let outcome = match r {
+                Ok(d) => d.id.into_pyobject(py)?.into_any().unbind(),
+                Err(why) => why.into_pyobject(py)?.into_any().unbind(),
+            };
+            out.push((corners, outcome));
+        }
+        Ok((bin_arr, out))
+    }
+
     /// The effective parameters, as a dict-friendly list of (name, value).
     fn params(&self, py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>)>> {
         let p = &self.inner.params;
@@ -93,7 +112,45 @@ fn to_gray<'py>(py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'p
     Ok(flat.reshape([g.height, g.width])?)
 }
 
+fn quad_arg(corners: &Bound<'_, PyAny>) -> PyResult<[[f64; 2]; 4]> {
+    let v: Vec<Vec<f64>> = corners.extract()?;
+    if v.len() != 4 || v.iter().any(|r| r.len() != 2 || r.iter().any(|x| !x.is_finite())) {
+        return Err(pyo3::exceptions::PyValueError::new_err("corners must be 4x2 finite numbers"));
+    }
+    Ok([[v[0][0], v[0][1]], [v[1][0], v[1][1]], [v[2][0], v[2][1]], [v[3][0], v[3][1]]])
+}
+
+/// Debug/introspection: the stage-5 refinement of 4 corners (clockwise on screen) on a gray image.
+#[pyfunction]
+#[pyo3(signature = (image, corners, radius=2.5))]
+fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, radius: f64) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+    let q = quad_arg(corners)?;
+    let arg = image_arg(image)?;
+    let view = arg.view();
+    if view.channels != 1 {
+        return Err(pyo3::exceptions::PyValueError::new_err("refine_corners takes a gray image"));
+    }
+    let params = tagsight::refine::RefineParams { search_radius: radius, ..Default::default() };
+    let r = detached(py, || Ok(tagsight::refine::refine(&view, &q, &params)))?;
+    Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("4x2")))
+}
+
+/// Debug/introspection: the mean value of each of the 8x8 cells of the quad (gray image).
+#[pyfunction]
+fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+    let q = quad_arg(corners)?;
+    let arg = image_arg(image)?;
+    let view = arg.view();
+    if view.channels != 1 {
+        return Err(pyo3::exceptions::PyValueError::new_err("read_cells takes a gray image"));
+    }
+    let r = detached(py, || Ok(tagsight::decode::square_to_quad(&q).and_then(|h| tagsight::decode::read_cells(&view, &h, tagsight::decode::estimate_bloom(&view, &h)))))?;
+    Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("8x8")))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(refine_corners, m)?)?;
+    m.add_function(wrap_pyfunction!(read_cells, m)?)?;
     m.add_class::<PyDetector>()?;
     m.add_function(wrap_pyfunction!(tag_pattern, m)?)?;
     m.add_function(wrap_pyfunction!(to_gray, m)?)?;

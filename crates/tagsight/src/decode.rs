@@ -19,13 +19,16 @@ use nalgebra::{Matrix3, Vector3};
 pub struct DecodeParams {
     /// Minimum local white-minus-black contrast (gray levels) at the tag.
     pub min_contrast: f64,
-    /// Minimum |margin| of every structural and data cell (0..0.5).
+    /// Minimum distance of every orientation and ID cell from the threshold, in units of the local
+    /// black-to-white contrast.
     pub min_margin: f64,
+    /// Minimum gap between the brightest border cell and the darkest ring cell, same units.
+    pub min_gap: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25 }
     }
 }
 
@@ -35,7 +38,7 @@ pub struct Decoded {
     pub id: u32,
     /// Corners TL, TR, BR, BL of the upright tag.
     pub corners: [[f64; 2]; 4],
-    /// Smallest cell margin, scaled to 0..1 (1 = every cell as black/white as the reference levels).
+    /// Smallest distance of a cell (or half the border/ring gap) from the threshold, scaled to 0..1.
     pub margin: f64,
     /// Number of quarter turns (clockwise) that were undone.
     pub rotation: usize,
@@ -88,17 +91,19 @@ fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
     }
 }
 
-/// Reads the mean value of every cell (row-major, as seen in the image through `h`).
-fn read_cells(img: &ImageView, h: &Matrix3<f64>) -> Option<[[f64; GRID]; GRID]> {
+/// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
+/// stretched by `bloom` (tag units, see [`estimate_bloom`]).
+pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: f64) -> Option<[[f64; GRID]; GRID]> {
     let mut cells = [[0.0; GRID]; GRID];
     let g = GRID as f64;
+    let scale = 1.0 + 2.0 * bloom;
     for (r, row) in cells.iter_mut().enumerate() {
         for (c, cell) in row.iter_mut().enumerate() {
             let mut acc = 0.0;
             for j in 0..3 {
                 for i in 0..3 {
-                    let u = (c as f64 + 0.25 + 0.25 * i as f64) / g;
-                    let v = (r as f64 + 0.25 + 0.25 * j as f64) / g;
+                    let u = -bloom + scale * (c as f64 + 0.3 + 0.2 * i as f64) / g;
+                    let v = -bloom + scale * (r as f64 + 0.3 + 0.2 * j as f64) / g;
                     let p = apply(h, u, v)?;
                     acc += sample_bilinear(img, p[0], p[1])?;
                 }
@@ -109,10 +114,59 @@ fn read_cells(img: &ImageView, h: &Matrix3<f64>) -> Option<[[f64; GRID]; GRID]> 
     Some(cells)
 }
 
+/// Estimates "bloom": how far the white paper and the white ring have spread into the black border
+/// (over-exposure, lens glare and soft video codecs make white areas grow, by a third of a cell and
+/// more in real footage). The inner edge of the border is measured where it always exists (along the
+/// two white ring cells in the middle of each side) and compared with its nominal depth of two cells:
+/// when white grows by δ on both sides of the border, the measured square shrinks by δ and the
+/// border's measured thickness is 2/8 − 1.5·δ in units of the measured square. Returns δ (measured
+/// square units, clamped to [-0.03, 0.08]) or 0 when the inner edges cannot be measured.
+pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> f64 {
+    let g = GRID as f64;
+    let nominal = 2.0 / g;
+    let mut depths: Vec<f64> = Vec::with_capacity(32);
+    for side in 0..4 {
+        for k in 0..5 {
+            let s = 3.0 / g + (2.0 / g) * (k as f64 + 0.5) / 5.0;
+            // (u, v) of the nominal inner-edge point and the inward unit direction in tag coordinates.
+            let (u, v, du, dv) = match side {
+                0 => (s, nominal, 0.0, 1.0),
+                1 => (1.0 - nominal, s, -1.0, 0.0),
+                2 => (1.0 - s, 1.0 - nominal, 0.0, -1.0),
+                _ => (nominal, 1.0 - s, 1.0, 0.0),
+            };
+            let (Some(p0), Some(p1)) = (apply(h, u, v), apply(h, u + 0.01 * du, v + 0.01 * dv)) else { continue };
+            let (dx, dy) = (p1[0] - p0[0], p1[1] - p0[1]);
+            let px_per_unit = (dx * dx + dy * dy).sqrt() / 0.01;
+            if px_per_unit < 1e-6 {
+                continue;
+            }
+            let n = [dx / (0.01 * px_per_unit), dy / (0.01 * px_per_unit)];
+            let radius = 0.9 * px_per_unit / g;
+            let step = (radius / 12.0).clamp(0.1, 0.5);
+            if let Some((off, _)) = crate::refine::edge_offset(img, p0, n, radius, step) {
+                depths.push(nominal + off / px_per_unit);
+            }
+        }
+    }
+    if depths.len() < 8 {
+        return 0.0;
+    }
+    depths.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let med = depths[depths.len() / 2];
+    ((nominal - med) / 1.5).clamp(-0.03, 0.08)
+}
+
 /// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
 pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
-    let h = square_to_quad(corners)?;
-    let cells = read_cells(img, &h)?;
+    decode_verbose(img, corners, params).ok()
+}
+
+/// [`decode`], saying why a quad was rejected.
+pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+    let h = square_to_quad(corners).ok_or("degenerate quad")?;
+    let bloom = estimate_bloom(img, &h);
+    let cells = read_cells(img, &h, bloom).ok_or("cells outside the image")?;
     let g = GRID as f64;
     let centre = |r: usize, c: usize| ((c as f64 + 0.5) / g - 0.5, (r as f64 + 0.5) / g - 0.5);
     let mut border = Vec::with_capacity(28);
@@ -131,54 +185,53 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
     }).collect();
     let black = fit_plane(&border);
     let white = fit_plane(&ring);
-    let level = |p: &[f64; 3], r: usize, c: usize| {
-        let (u, v) = centre(r, c);
-        p[0] + p[1] * u + p[2] * v
-    };
-    let margin_of = |r: usize, c: usize| -> Option<f64> {
-        let b = level(&black, r, c);
-        let w = level(&white, r, c);
-        let contrast = w - b;
-        if contrast < params.min_contrast {
-            return None;
+    // Normalised cell values: 0 at the local black level, 1 at the local white level.
+    let mut z = [[0.0; GRID]; GRID];
+    for (r, row) in z.iter_mut().enumerate() {
+        for (c, zc) in row.iter_mut().enumerate() {
+            let (u, v) = centre(r, c);
+            let b = black[0] + black[1] * u + black[2] * v;
+            let w = white[0] + white[1] * u + white[2] * v;
+            if w - b < params.min_contrast {
+                return Err("too little contrast");
+            }
+            *zc = (cells[r][c] - b) / (w - b);
         }
-        Some((cells[r][c] - 0.5 * (b + w)) / contrast)
-    };
-    let mut min_abs = f64::INFINITY;
-    for r in 0..GRID {
-        for c in 0..GRID {
+    }
+    // The threshold sits in the gap between the known-black (border) and known-white (ring) cells.
+    // Blur and bloom lift the border cells next to white ones, so the gap's midpoint, not the
+    // black/white midpoint, is the threshold; the gap must be wide.
+    let mut max_black = f64::NEG_INFINITY;
+    for (r, row) in z.iter().enumerate() {
+        for (c, &zc) in row.iter().enumerate() {
             if tag::is_border(r, c) {
-                let m = margin_of(r, c)?;
-                if m > -params.min_margin {
-                    return None;
-                }
-                min_abs = min_abs.min(-m);
+                max_black = max_black.max(zc);
             }
         }
     }
-    for &(r, c) in RING_CELLS.iter() {
-        let m = margin_of(r, c)?;
-        if m < params.min_margin {
-            return None;
-        }
-        min_abs = min_abs.min(m);
+    let min_white = RING_CELLS.iter().map(|&(r, c)| z[r][c]).fold(f64::INFINITY, f64::min);
+    let gap = min_white - max_black;
+    if gap < params.min_gap {
+        return Err(if max_black > 0.5 { "a border cell is not black" } else { "a ring cell is not white" });
     }
+    let tau = 0.5 * (min_white + max_black);
+    let mut min_abs = 0.5 * gap;
     // Orientation: exactly one white corner of the inner 4x4 (in image order TL, TR, BR, BL).
     let mut white_corner = None;
     for (i, &(r, c)) in ORIENT_CELLS.iter().enumerate() {
-        let m = margin_of(r, c)?;
+        let m = z[r][c] - tau;
         if m.abs() < params.min_margin {
-            return None;
+            return Err("an orientation cell is ambiguous");
         }
         min_abs = min_abs.min(m.abs());
         if m > 0.0 {
             if white_corner.is_some() {
-                return None;
+                return Err("more than one white orientation cell");
             }
             white_corner = Some(i);
         }
     }
-    let wc = white_corner?;
+    let wc = white_corner.ok_or("no white orientation cell")?;
     // In the image, the white corner is at ORIENT_CELLS[wc]; upright it is at index 2 (BR). The image
     // shows the upright tag turned clockwise by k = (wc + 2) % 4 quarter turns (TL->TR->BR->BL).
     let k = (wc + 2) % 4;
@@ -186,9 +239,9 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
     for (b, bit) in bits.iter_mut().enumerate() {
         // Upright ID cell b sits, in the image, at ID position (b + k) % 4.
         let (ri, ci) = ID_CELLS[(b + k) % 4];
-        let m = margin_of(ri, ci)?;
+        let m = z[ri][ci] - tau;
         if m.abs() < params.min_margin {
-            return None;
+            return Err("an ID cell is ambiguous");
         }
         min_abs = min_abs.min(m.abs());
         *bit = m > 0.0;
@@ -199,7 +252,7 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
     for (j, o) in out.iter_mut().enumerate() {
         *o = corners[(j + k) % 4];
     }
-    Some(Decoded { id, corners: out, margin: (2.0 * min_abs).min(1.0), rotation: k })
+    Ok(Decoded { id, corners: out, margin: (2.0 * min_abs).min(1.0), rotation: k })
 }
 
 #[cfg(test)]

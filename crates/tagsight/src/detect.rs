@@ -113,11 +113,24 @@ impl Detector {
     }
 
     fn run(&self, gray: &ImageView, parallel: bool) -> Vec<Detection> {
-        let p = &self.params;
-        let f = p.decimate;
         if gray.width < 8 || gray.height < 8 {
             return Vec::new();
         }
+        let (_, quads) = self.search(gray, parallel);
+        let mut dets: Vec<Detection> = if parallel {
+            quads.par_iter().filter_map(|q| self.measure(gray, q).ok()).collect()
+        } else {
+            quads.iter().filter_map(|q| self.measure(gray, q).ok()).collect()
+        };
+        dedupe(&mut dets);
+        dets.sort_by(|a, b| a.id.cmp(&b.id).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap()));
+        dets
+    }
+
+    /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
+    fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<[[f64; 2]; 4]>) {
+        let p = &self.params;
+        let f = p.decimate;
         let dec_buf;
         let dec = if f == 1 {
             *gray
@@ -137,43 +150,70 @@ impl Detector {
         let quads = quad::fit_quads(&bin, &comps, &qp, parallel);
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
-        let one = |q: &quad::Quad| -> Option<Detection> {
-            // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels lie
-            // half a decimated pixel inside the edge, so push the corners out from the centre.
-            let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
+        let full = quads
+            .iter()
+            .map(|q| {
+                // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
+                // lie half a decimated pixel inside the edge, so push the corners out from the centre.
+                let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
             let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
             let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
-            for p in c.iter_mut() {
-                let (dx, dy) = (p[0] - cx, p[1] - cy);
-                let d = (dx * dx + dy * dy).sqrt().max(1e-9);
-                let push = 0.5 * fs * std::f64::consts::SQRT_2;
-                p[0] += dx / d * push;
-                p[1] += dy / d * push;
-            }
+                for p in c.iter_mut() {
+                    let (dx, dy) = (p[0] - cx, p[1] - cy);
+                    let d = (dx * dx + dy * dy).sqrt().max(1e-9);
+                    let push = 0.5 * fs * std::f64::consts::SQRT_2;
+                    p[0] += dx / d * push;
+                    p[1] += dy / d * push;
+                }
+                c
+            })
+            .collect();
+        (bin, full)
+    }
+
+    /// Full-resolution stages for one candidate: refine, decode. The error says which stage rejected it.
+    fn measure(&self, gray: &ImageView, c: &[[f64; 2]; 4]) -> std::result::Result<Detection, &'static str> {
+        let p = &self.params;
+        let fs = p.decimate as f64;
+        let c = *c;
+        {
             let side = (0..4)
                 .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
                 .fold(f64::INFINITY, f64::min);
             if side < p.min_tag_size * 0.8 {
-                return None;
+                return Err("smaller than min_tag_size");
             }
             let refined = if p.refine_edges {
                 // Never search past about one and a half cells: the next dark-to-light edge inwards
                 // is three cells from the outer edge.
                 let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / 8.0).max(1.0);
                 let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
-                refine::refine(gray, &c, &rp)?
+                refine::refine(gray, &c, &rp).ok_or("edge refinement failed")?
             } else {
                 c
             };
-            let d = decode::decode(gray, &refined, &p.decode)?;
-            let homography = decode::square_to_quad(&d.corners)?;
-            Some(Detection { id: d.id, corners: d.corners, homography, margin: d.margin })
+            let d = decode::decode_verbose(gray, &refined, &p.decode)?;
+            let homography = decode::square_to_quad(&d.corners).ok_or("degenerate quad")?;
+            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin })
+        }
+    }
+
+    /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
+    /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome.
+    pub fn debug(&self, img: &ImageView) -> (ImageBuf, Vec<([[f64; 2]; 4], std::result::Result<Detection, &'static str>)>) {
+        let gray_buf: ImageBuf;
+        let gray = if img.channels == 1 {
+            *img
+        } else {
+            gray_buf = img.to_gray();
+            gray_buf.view()
         };
-        let mut dets: Vec<Detection> =
-            if parallel { quads.par_iter().filter_map(one).collect() } else { quads.iter().filter_map(one).collect() };
-        dedupe(&mut dets);
-        dets.sort_by(|a, b| a.id.cmp(&b.id).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap()));
-        dets
+        if gray.width < 8 || gray.height < 8 {
+            return (ImageBuf::new(0, 0, 1), Vec::new());
+        }
+        let (bin, quads) = self.search(&gray, false);
+        let out = quads.iter().map(|q| (*q, self.measure(&gray, q))).collect();
+        (bin, out)
     }
 }
 

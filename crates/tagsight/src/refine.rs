@@ -49,7 +49,7 @@ fn intersect(a: &Line, b: &Line) -> Option<P2> {
 
 /// Centroid of the positive derivative of the profile across the edge through `p` along `n`, within
 /// `±radius`. Returns the offset along n and the total positive gradient mass.
-fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64)> {
+pub fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64)> {
     let k = (radius / step).ceil() as i32;
     let mut prev: Option<f64> = None;
     let mut num = 0.0;
