@@ -259,7 +259,7 @@ fn check_not_all_collinear(pts: &[[f64; 2]], nrm: &Norm, what: &str) -> Result<(
 /// The DLT (handout eq. 5–9) on the given (possibly normalised) points: the right singular vector of
 /// the smallest singular value of A, reshaped row-major. The 2N×9 matrix is padded with zero rows to
 /// at least 9 rows so that the SVD has all nine right singular vectors.
-fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<Matrix3<f64>> {
+fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]], check_rank: bool) -> Result<Matrix3<f64>> {
     let n = src.len();
     let rows = (2 * n).max(9);
     let mut a = DMatrix::<f64>::zeros(rows, 9);
@@ -290,9 +290,10 @@ fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<Matrix3<f64>> {
     order.sort_by(|&i, &j| sv[i].partial_cmp(&sv[j]).unwrap_or(std::cmp::Ordering::Equal));
     let imin = order[0];
     // Rank test: the second smallest singular value must be clearly non-zero (else the solution is
-    // not unique: fewer than 4 points in general position).
+    // not unique: fewer than 4 points in general position). Only meaningful on normalised points: the
+    // raw matrix of pixel coordinates can be this ill-conditioned without being degenerate.
     let smax = sv[order[sv.len() - 1]];
-    if !(sv[order[1]] > 1e-12 * smax) {
+    if check_rank && !(sv[order[1]] > 1e-12 * smax) {
         return degenerate("points do not determine a homography: fewer than 4 of them in general position (collinear or coincident points)");
     }
     let h = vt.row(imin);
@@ -319,7 +320,7 @@ pub fn estimate_homography(src: &[[f64; 2]], dst: &[[f64; 2]], params: &Homograp
             check_not_all_collinear(src, &ns, "src")?;
             check_not_all_collinear(dst, &nd, "dst")?;
         }
-        let h = finish(dlt(src, dst)?)?;
+        let h = finish(dlt(src, dst, false)?)?;
         check_nonsingular(&(nd.matrix() * h * ns.inverse_matrix()))?;
         if params.refine && src.len() > 4 {
             return refine_homography(src, dst, &h, &Norm::identity(), &Norm::identity(), params.max_iterations);
@@ -339,7 +340,7 @@ pub fn estimate_homography(src: &[[f64; 2]], dst: &[[f64; 2]], params: &Homograp
     check_not_all_collinear(dst, &nd, "dst")?;
     let sn: Vec<[f64; 2]> = src.iter().map(|&p| ns.apply(p)).collect();
     let dn: Vec<[f64; 2]> = dst.iter().map(|&p| nd.apply(p)).collect();
-    let hn = finish(dlt(&sn, &dn)?)?;
+    let hn = finish(dlt(&sn, &dn, true)?)?;
     check_nonsingular(&hn)?;
     let hn = if params.refine {
         refine_normalized(&sn, &dn, &hn, params.max_iterations)

@@ -42,7 +42,10 @@ impl Default for PoseParams {
     }
 }
 
-/// Both solutions of the planar pose ambiguity: `best` has the lower reprojection error.
+/// Both solutions of the planar pose ambiguity: `best` has the lower reprojection error. The
+/// `alternative` is the other local minimum of the reprojection error when there is one (refined like
+/// `best`); where the error has a single minimum it is the unrefined IPPE mirror solution, with its
+/// (larger) error. `None` only if the mirror solution puts points behind the camera.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseEstimate {
     pub best: Pose,
@@ -304,20 +307,27 @@ pub fn estimate_pose(
         translation_for(&far, &xn, object_points).map(|t| (far, t))
     });
 
-    let finish = |s: PoseState| -> Option<Pose> {
-        let s = if params.refine { refine_pose(&camera, s, image_points, object_points, params.max_iterations) } else { s };
+    let finish = |s: PoseState, refine: bool| -> Option<Pose> {
+        let s = if refine { refine_pose(&camera, s, image_points, object_points, params.max_iterations) } else { s };
         let c = reproj_cost(&camera, &s.0, &s.1, image_points, object_points)?;
         Some(Pose { r: s.0, t: s.1, reprojection_error: Some((c / n as f64).sqrt()) })
     };
-    let first = finish((h_pose.r, h_pose.t));
-    let second = alt_state.and_then(finish);
+    let first = finish((h_pose.r, h_pose.t), params.refine);
+    let second = alt_state.and_then(|s| finish(s, params.refine));
     match (first, second) {
         (Some(a), Some(b)) => {
-            if b.reprojection_error < a.reprojection_error {
-                Ok(PoseEstimate { best: b, alternative: Some(a) })
-            } else {
-                Ok(PoseEstimate { best: a, alternative: Some(b) })
+            let (best, mut alt) = if b.reprojection_error < a.reprojection_error { (b, a) } else { (a, b) };
+            // Where the reprojection error has a single minimum (near, strongly perspective views) both
+            // refinements end in it; the alternative is then the unrefined mirror solution, whose
+            // larger error says how unlikely it is.
+            if params.refine && rotation_angle(&best.r, &alt.r) < 1e-3 {
+                if let Some(unrefined) = alt_state.and_then(|s| finish(s, false)) {
+                    if rotation_angle(&best.r, &unrefined.r) >= 1e-3 {
+                        alt = unrefined;
+                    }
+                }
             }
+            Ok(PoseEstimate { best, alternative: Some(alt) })
         }
         (Some(a), None) => Ok(PoseEstimate { best: a, alternative: None }),
         (None, Some(b)) => Ok(PoseEstimate { best: b, alternative: None }),
