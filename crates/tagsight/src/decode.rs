@@ -93,17 +93,17 @@ fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
 
 /// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
 /// stretched by `bloom` (tag units, see [`estimate_bloom`]).
-pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: f64) -> Option<[[f64; GRID]; GRID]> {
+pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
     let mut cells = [[0.0; GRID]; GRID];
     let g = GRID as f64;
-    let scale = 1.0 + 2.0 * bloom;
+    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
     for (r, row) in cells.iter_mut().enumerate() {
         for (c, cell) in row.iter_mut().enumerate() {
             let mut acc = 0.0;
             for j in 0..3 {
                 for i in 0..3 {
-                    let u = -bloom + scale * (c as f64 + 0.3 + 0.2 * i as f64) / g;
-                    let v = -bloom + scale * (r as f64 + 0.3 + 0.2 * j as f64) / g;
+                    let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
+                    let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
                     let p = apply(h, u, v)?;
                     acc += sample_bilinear(img, p[0], p[1])?;
                 }
@@ -119,13 +119,19 @@ pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: f64) -> Option<[[f64
 /// more in real footage). The inner edge of the border is measured where it always exists (along the
 /// two white ring cells in the middle of each side) and compared with its nominal depth of two cells:
 /// when white grows by δ on both sides of the border, the measured square shrinks by δ and the
-/// border's measured thickness is 2/8 − 1.5·δ in units of the measured square. Returns δ (measured
-/// square units, clamped to [-0.03, 0.08]) or 0 when the inner edges cannot be measured.
-pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> f64 {
+/// border's measured thickness is 2/8 − 1.5·δ in units of the measured square. Motion blur spreads
+/// white along one direction only, so δ is estimated separately across the left/right sides (δu) and
+/// the top/bottom sides (δv). Returns [δu, δv] (measured square units, each clamped to [-0.03, 0.1];
+/// 0 where the inner edges cannot be measured).
+pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> [f64; 2] {
+    [estimate_bloom_axis(img, h, [1, 3]), estimate_bloom_axis(img, h, [0, 2])]
+}
+
+fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> f64 {
     let g = GRID as f64;
     let nominal = 2.0 / g;
-    let mut depths: Vec<f64> = Vec::with_capacity(32);
-    for side in 0..4 {
+    let mut depths: Vec<f64> = Vec::with_capacity(16);
+    for side in sides {
         for k in 0..5 {
             let s = 3.0 / g + (2.0 / g) * (k as f64 + 0.5) / 5.0;
             // (u, v) of the nominal inner-edge point and the inward unit direction in tag coordinates.
@@ -149,12 +155,12 @@ pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> f64 {
             }
         }
     }
-    if depths.len() < 8 {
+    if depths.len() < 4 {
         return 0.0;
     }
     depths.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let med = depths[depths.len() / 2];
-    ((nominal - med) / 1.5).clamp(-0.03, 0.08)
+    ((nominal - med) / 1.5).clamp(-0.03, 0.1)
 }
 
 /// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
