@@ -198,10 +198,18 @@ class _VideoSource(FrameSource):
                 i += 1
         finally:
             pass
-        if self.frame_count and i < self.frame_count and not self.truncated:
-            # The header promised more frames than the stream held: the file was cut off.
-            self.truncated = True
-            _warn(f"{self.path}: video ends after {i} of {self.frame_count} frames (truncated?)")
+        if not self.truncated:
+            expected = self.frame_count
+            if not expected:
+                # Fragmented files have no frame count; their fragment index still gives the duration.
+                st = self._stream
+                if st.duration and st.time_base:
+                    expected = int(round(float(st.duration * st.time_base) * self.fps))
+            if expected and i < expected - 1:
+                # The container promised more frames than the stream held: the file was cut off (the
+                # threaded decoder drops a partial last packet silently).
+                self.truncated = True
+                _warn(f"{self.path}: video ends after {i} of {expected} frames (truncated?)")
 
     def close(self) -> None:
         try:
@@ -312,8 +320,8 @@ class _VideoSink(FrameSink):
         from fractions import Fraction
 
         opts = {}
-        if self.fragmented and pathlib.Path(self.path).suffix.lower() in (".mp4", ".m4v", ".mov"):
-            opts["movflags"] = "frag_keyframe+empty_moov+default_base_moof"
+        if pathlib.Path(self.path).suffix.lower() in (".mp4", ".m4v", ".mov"):
+            opts["movflags"] = "frag_keyframe+empty_moov+default_base_moof" if self.fragmented else "+faststart"
         try:
             self._container = av.open(self.path, "w", options=opts)
         except (av.FFmpegError, OSError) as e:

@@ -750,6 +750,8 @@ pub struct TagTrack {
     pub rotation: Option<Matrix3<f64>>,
     /// Frames since the track started (measurements).
     pub age: usize,
+    /// Running evidence (EMA of log error ratios) that the unchosen pose branch is the right one.
+    pub evidence: f64,
     filter: OneEuro,
 }
 
@@ -781,6 +783,7 @@ impl TagTrack {
             bridged: 0,
             rotation: None,
             age: 1,
+            evidence: 0.0,
             filter,
         })
     }
@@ -834,14 +837,33 @@ impl TagTrack {
         self.time = t;
         self.age = 1;
         self.rotation = None;
+        self.evidence = 0.0;
         Ok(())
     }
 
     /// Chooses among pose solutions `(R, reprojection error)`: of those with a plausible error, the one
     /// whose rotation is closest to the previous choice; the lowest error when there is no previous
     /// choice. Remembers the choice. Returns its index.
+    ///
+    /// Hysteresis against locking onto the wrong branch (when the first frames picked it by noise): the
+    /// log ratio of the chosen branch's error to the other's is averaged over recent frames (EMA, about
+    /// 10 frames); when the other branch has been clearly better (mean ratio > 1.6) the track switches
+    /// to it once and the average restarts.
     pub fn choose_pose(&mut self, candidates: &[(Matrix3<f64>, f64)], params: &TrackParams) -> Result<usize> {
-        let i = choose_pose(self.rotation.as_ref(), candidates, params)?;
+        let mut i = choose_pose(self.rotation.as_ref(), candidates, params)?;
+        if candidates.len() == 2 && self.rotation.is_some() {
+            let (ec, eo) = (candidates[i].1, candidates[1 - i].1);
+            if ec.is_finite() && eo.is_finite() {
+                let r = ((ec + 0.05) / (eo + 0.05)).ln();
+                self.evidence = 0.9 * self.evidence + 0.1 * r;
+                if self.evidence > 1.6f64.ln() {
+                    i = 1 - i;
+                    self.evidence = 0.0;
+                }
+            }
+        } else {
+            self.evidence = 0.0;
+        }
         self.rotation = Some(candidates[i].0);
         Ok(i)
     }
@@ -1154,6 +1176,26 @@ mod tests {
         // ... but not when a's error is implausible.
         assert_eq!(choose_pose(Some(&rot_x(0.28)), &[(a, 9.0), (b, 0.4)], &p).unwrap(), 1);
         assert!(choose_pose(None, &[], &p).is_err());
+    }
+
+    #[test]
+    fn track_leaves_a_wrong_branch_when_the_other_stays_better() {
+        let mut tr = Tracker::new(TrackParams::default()).unwrap();
+        let q = [[10.0, 10.0], [50.0, 10.0], [50.0, 50.0], [10.0, 50.0]];
+        tr.detected(1, 0.0, &q).unwrap();
+        let (a, b) = (rot_x(0.3), rot_x(-0.3));
+        let t = tr.track_mut(1).unwrap();
+        // First frame: a by a hair.
+        assert_eq!(t.choose_pose(&[(a, 0.30), (b, 0.31)], &p_default()).unwrap(), 0);
+        // Then b is consistently 2x better (still "plausible" for a): a is kept a few frames, then left.
+        let picks: Vec<usize> = (0..30).map(|_| t.choose_pose(&[(a, 0.6), (b, 0.3)], &p_default()).unwrap()).collect();
+        assert_eq!(picks[0], 0);
+        let switch = picks.iter().position(|&k| k == 1).expect("never switched");
+        assert!(switch > 2 && picks[switch..].iter().all(|&k| k == 1), "{picks:?}");
+    }
+
+    fn p_default() -> TrackParams {
+        TrackParams::default()
     }
 
     #[test]

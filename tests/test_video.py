@@ -1,0 +1,137 @@
+"""Video and image I/O: round trips, truncated and unreadable files."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from tagsight import video
+
+
+def _frames(n, h=120, w=160, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        img = np.full((h, w, 3), 40, np.uint8)
+        x = (5 * i) % (w - 30)
+        img[20:70, x:x + 30] = (30, 200, 250)  # a moving block: frames differ
+        img[80:, :, 0] = rng.integers(0, 255, (h - 80, w), dtype=np.uint8) // 8 + 100
+        out.append(img)
+    return out
+
+
+@pytest.mark.parametrize("fragmented", [True, False])
+@pytest.mark.parametrize("size,fps", [((160, 120), 30.0), ((161, 97), 25.0)])
+def test_video_round_trip(tmp_path, size, fps, fragmented):
+    w, h = size
+    frames = _frames(12, h, w)
+    p = tmp_path / "rt.mp4"
+    with video.open_sink(p, fps=fps, fragmented=fragmented, crf=12) as sink:
+        for f in frames:
+            sink.write(f)
+    assert sink.frames_written == 12
+    src = video.open_source(p)
+    assert (src.width, src.height) == (w, h)
+    assert src.fps == pytest.approx(fps)
+    back = list(src)
+    assert len(back) == 12
+    assert [f.index for f in back] == list(range(12))
+    # Timestamps from the container: 1/fps apart, starting at 0.
+    assert np.allclose([f.time for f in back], np.arange(12) / fps, atol=1e-3)
+    for a, b in zip(frames, back):
+        assert b.image.shape == (h, w, 3) and b.image.dtype == np.uint8
+        # Lossy but close (the block is where it was).
+        assert np.abs(a.astype(int) - b.image.astype(int)).mean() < 6
+
+
+def test_truncated_video_yields_decodable_frames_and_warns(tmp_path):
+    p = tmp_path / "full.mp4"
+    with video.open_sink(p, fps=30, fragmented=False) as sink:
+        for f in _frames(60):
+            sink.write(f)
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: len(data) // 2])
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        src = video.open_source(cut)
+        n = sum(1 for _ in src)
+    assert 5 < n < 60
+    assert src.truncated
+    msgs = [str(x.message) for x in w if issubclass(x.category, video.TruncatedVideoWarning)]
+    assert len(msgs) == 1 and "cut.mp4" in msgs[0] and "\n" not in msgs[0]
+
+
+def test_truncated_fragmented_video_warns(tmp_path):
+    p = tmp_path / "frag.mp4"
+    with video.open_sink(p, fps=30) as sink:
+        for f in _frames(90):
+            sink.write(f)
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        n = sum(1 for _ in video.open_source(cut))
+    assert 10 < n < 90
+    assert any(issubclass(x.category, video.TruncatedVideoWarning) for x in w)
+
+
+def test_unreadable_inputs_raise_with_the_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.mp4"):
+        video.open_source(tmp_path / "nope.mp4")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"this is not a video" * 100)
+    with pytest.raises(ValueError, match="junk.mp4"):
+        video.open_source(junk)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"\x89PNG not really")
+    with pytest.raises(ValueError, match="bad.png"):
+        video.open_source(bad)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no images"):
+        video.open_source(empty)
+
+
+def test_image_and_folder_sources(tmp_path):
+    frames = _frames(3)
+    d = tmp_path / "frames"
+    d.mkdir()
+    # Written out of order: the folder source sorts by name.
+    for i in (2, 0, 1):
+        video.write_image(d / f"f{i:03d}.png", frames[i])
+    src = video.open_source(d, fps=10)
+    got = list(src)
+    assert src.kind == "folder" and len(got) == 3
+    for i, f in enumerate(got):
+        assert np.array_equal(f.image, frames[i])  # PNG is lossless
+        assert f.time == pytest.approx(i / 10)
+    one = video.open_source(d / "f001.png")
+    (f,) = list(one)
+    assert one.kind == "image" and np.array_equal(f.image, frames[1])
+
+
+def test_image_sinks(tmp_path):
+    frames = _frames(3)
+    single = video.open_sink(tmp_path / "one.png")
+    single.write(frames[0])
+    with pytest.raises(ValueError, match="one frame"):
+        single.write(frames[1])
+    assert np.array_equal(video.read_image(tmp_path / "one.png"), frames[0])
+    with video.open_sink(tmp_path / "seq_%03d.png") as s:
+        for f in frames:
+            s.write(f)
+    assert np.array_equal(video.read_image(tmp_path / "seq_002.png"), frames[2])
+    with pytest.raises(ValueError, match="unknown output"):
+        video.open_sink(tmp_path / "x.docx")
+
+
+def test_sink_rejects_bad_frames(tmp_path):
+    with video.open_sink(tmp_path / "v.mp4") as s:
+        s.write(_frames(1)[0])
+        with pytest.raises(ValueError, match="differs"):
+            s.write(np.zeros((10, 10, 3), np.uint8))
+        with pytest.raises(ValueError, match="uint8"):
+            s.write(np.zeros((120, 160, 3), np.float32))
+    assert len(list(video.open_source(tmp_path / "v.mp4"))) == 1
