@@ -77,6 +77,29 @@ impl HalfPlanes {
         (a.max(0.0) as usize, (b.min(w as f64)) as usize)
     }
 
+    /// Like [`row_range`](Self::row_range) for the polygon shrunk by `inset` (coverage offsets
+    /// included): with `inset = 1` the pixels whose coverage is exactly 1.
+    #[inline]
+    pub fn row_range_inset(&self, y: f64, w: usize, inset: f64) -> (usize, usize) {
+        let mut lo = -0.5f64;
+        let mut hi = w as f64 - 0.5;
+        for &[nx, ny, c] in &self.n {
+            let r = ny * y + c - inset; // need nx*x + r >= 0
+            if nx > 1e-12 {
+                lo = lo.max(-r / nx);
+            } else if nx < -1e-12 {
+                hi = hi.min(-r / nx);
+            } else if r < 0.0 {
+                return (0, 0);
+            }
+        }
+        let (a, b) = (lo.ceil().max(0.0), (hi.floor() + 1.0).min(w as f64));
+        if !(b > a) {
+            return (0, 0);
+        }
+        (a as usize, b as usize)
+    }
+
     #[inline]
     pub fn coverage(&self, x: f64, y: f64) -> f32 {
         let mut cov = 1.0f64;

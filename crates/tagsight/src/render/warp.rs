@@ -225,70 +225,145 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     let (w, ch) = (canvas.width, canvas.channels);
     let (y0, y1) = hp.rows(canvas.height);
     let (xa, xb) = span(hp.bbox[0], hp.bbox[2], w);
+    // Inverse map pre-scaled to template pixel coordinates: sx = U/W, sy = V/W with the template's
+    // pixel centres at integers (u = 0 is the left edge of texel 0, i.e. sx = -0.5).
     let (twf, thf) = (tw as f64, th as f64);
-    let (maxx, maxy) = ((tw - 1) as f64, (th - 1) as f64);
-    let (tdata, tstride) = (template.data, template.stride);
-    let gray_out = ch == 1;
-    let alpha = alpha as f32;
-    canvas.for_rows(y0, y1, xb.saturating_sub(xa), |y, row| {
-        let yf = y as f64;
-        let (a, b) = hp.row_range(yf, w);
-        let (bx, by, bw) = (
-            inv[(0, 1)] * yf + inv[(0, 2)],
-            inv[(1, 1)] * yf + inv[(1, 2)],
-            inv[(2, 1)] * yf + inv[(2, 2)],
-        );
-        for x in a..b {
-            let cov = hp.coverage(x as f64, yf);
-            if cov <= 0.0 {
-                continue;
+    let map = InvMap {
+        u: [inv[(0, 0)] * twf - 0.5 * inv[(2, 0)], inv[(0, 1)] * twf - 0.5 * inv[(2, 1)], inv[(0, 2)] * twf - 0.5 * inv[(2, 2)]],
+        v: [inv[(1, 0)] * thf - 0.5 * inv[(2, 0)], inv[(1, 1)] * thf - 0.5 * inv[(2, 1)], inv[(1, 2)] * thf - 0.5 * inv[(2, 2)]],
+        w: [inv[(2, 0)], inv[(2, 1)], inv[(2, 2)]],
+    };
+    // Exactly the bytes the template view covers.
+    let need = (th - 1) * template.stride + tw * tc;
+    let tpl = Tpl { data: &template.data[..need], w: tw, h: th, stride: template.stride };
+    let a256 = (alpha * 256.0).round() as u32;
+    let rows = xb.saturating_sub(xa);
+    macro_rules! run {
+        ($tc:literal, $ch:literal) => {
+            canvas.for_rows(y0, y1, rows, |y, row| overlay_row::<$tc, $ch>(row, y, w, &hp, &map, &tpl, a256))
+        };
+    }
+    match (tc, ch) {
+        (1, 1) => run!(1, 1),
+        (1, 3) => run!(1, 3),
+        (1, 4) => run!(1, 4),
+        (3, 1) => run!(3, 1),
+        (3, 3) => run!(3, 3),
+        (3, 4) => run!(3, 4),
+        (4, 1) => run!(4, 1),
+        (4, 3) => run!(4, 3),
+        _ => run!(4, 4),
+    }
+    Ok(())
+}
+
+/// The inverse homography as three rows (U, V, W) giving template coordinates sx = U/W, sy = V/W.
+struct InvMap {
+    u: [f64; 3],
+    v: [f64; 3],
+    w: [f64; 3],
+}
+
+impl InvMap {
+    /// Template coordinates of image point (x, y) in 16.16 fixed point, clamped to a safe range.
+    #[inline]
+    fn fixed(&self, x: f64, y: f64) -> (i64, i64) {
+        let r = 1.0 / (self.w[0] * x + self.w[1] * y + self.w[2]);
+        let sx = (self.u[0] * x + self.u[1] * y + self.u[2]) * r;
+        let sy = (self.v[0] * x + self.v[1] * y + self.v[2]) * r;
+        const LIM: f64 = (1u64 << 40) as f64;
+        ((sx * 65536.0).clamp(-LIM, LIM) as i64, (sy * 65536.0).clamp(-LIM, LIM) as i64)
+    }
+}
+
+struct Tpl<'a> {
+    data: &'a [u8],
+    w: usize,
+    h: usize,
+    stride: usize,
+}
+
+/// Pixels per span over which the inverse map is interpolated linearly between exact end points. The
+/// deviation from the exact projective map inside a span is (SPAN²/8)·|s''| — below 0.01 texel for
+/// tags viewed up to ~70° off-axis — and saves a division and most float work per pixel.
+const SPAN: usize = 8;
+
+/// One output row of [`overlay`]: template with `TC` channels onto a canvas with `CH` channels.
+#[inline(always)]
+fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: usize, hp: &HalfPlanes, map: &InvMap, tpl: &Tpl, a256: u32) {
+    let yf = y as f64;
+    let (a, b) = hp.row_range(yf, w);
+    if a >= b {
+        return;
+    }
+    // Pixels whose coverage is 1 (every edge at least half a pixel away).
+    let (ia, ib) = hp.row_range_inset(yf, w, 1.0);
+    let maxx = ((tpl.w - 1) as i64) << 16;
+    let maxy = ((tpl.h - 1) as i64) << 16;
+    let (tw, th, ts, td) = (tpl.w, tpl.h, tpl.stride, tpl.data);
+    let mut x = a;
+    let (mut sx, mut sy) = map.fixed(x as f64, yf);
+    while x < b {
+        let n = SPAN.min(b - x);
+        let (ex, ey) = map.fixed((x + n) as f64, yf);
+        let (dsx, dsy) = ((ex - sx) / n as i64, (ey - sy) / n as i64);
+        for k in 0..n {
+            let xi = x + k;
+            let mut alpha = a256;
+            if !(xi >= ia && xi < ib) {
+                let cov = hp.coverage(xi as f64, yf);
+                alpha = (cov * a256 as f32 + 0.5) as u32;
             }
-            let xf = x as f64;
-            let wq = inv[(2, 0)] * xf + bw;
-            let u = (inv[(0, 0)] * xf + bx) / wq;
-            let v = (inv[(1, 0)] * xf + by) / wq;
-            let sx = (u * twf - 0.5).clamp(0.0, maxx);
-            let sy = (v * thf - 0.5).clamp(0.0, maxy);
-            let (x0, y0) = (sx as usize, sy as usize);
-            let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
-            let (fx, fy) = ((sx - x0 as f64) as f32, (sy - y0 as f64) as f32);
-            let (w00, w10, w01, w11) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
-            let (r0, r1) = (y0 * tstride, y1 * tstride);
-            let (i00, i10, i01, i11) = (r0 + x0 * tc, r0 + x1 * tc, r1 + x0 * tc, r1 + x1 * tc);
-            let tap = |c: usize| -> f32 {
-                w00 * tdata[i00 + c] as f32 + w10 * tdata[i10 + c] as f32 + w01 * tdata[i01 + c] as f32 + w11 * tdata[i11 + c] as f32
-            };
-            let mut a_px = alpha * cov;
-            if tc == 4 {
-                a_px *= tap(3) / 255.0;
-                if a_px <= 0.0 {
-                    continue;
+            if alpha > 0 {
+                let cx = (sx + dsx * k as i64).clamp(0, maxx);
+                let cy = (sy + dsy * k as i64).clamp(0, maxy);
+                let (x0, y0) = ((cx >> 16) as usize, (cy >> 16) as usize);
+                let fx = ((cx >> 8) & 0xff) as u32;
+                let fy = ((cy >> 8) & 0xff) as u32;
+                let dx1 = if x0 + 1 < tw { TC } else { 0 };
+                let dy1 = if y0 + 1 < th { ts } else { 0 };
+                let i00 = y0 * ts + x0 * TC;
+                let t0 = &td[i00..i00 + dx1 + TC];
+                let t1 = &td[i00 + dy1..i00 + dy1 + dx1 + TC];
+                let tap = |c: usize| -> u32 {
+                    let top = t0[c] as u32 * (256 - fx) + t0[dx1 + c] as u32 * fx;
+                    let bot = t1[c] as u32 * (256 - fx) + t1[dx1 + c] as u32 * fx;
+                    (top * (256 - fy) + bot * fy + 32768) >> 16
+                };
+                if TC == 4 {
+                    alpha = (alpha * tap(3) + 127) / 255;
                 }
-            }
-            let px = &mut row[x * ch..x * ch + ch];
-            let mut put = |c: usize, val: f32| {
-                let d = px[c] as f32;
-                px[c] = (d + (val - d) * a_px + 0.5).clamp(0.0, 255.0) as u8;
-            };
-            if tc == 1 {
-                let g = tap(0);
-                if gray_out {
-                    put(0, g);
-                } else {
-                    put(0, g);
-                    put(1, g);
-                    put(2, g);
+                if alpha > 0 {
+                    let px = &mut row[xi * CH..xi * CH + CH];
+                    let mut put = |c: usize, val: u32| {
+                        if alpha >= 256 {
+                            px[c] = val as u8;
+                        } else {
+                            let d = px[c] as i32;
+                            px[c] = (d + (((val as i32 - d) * alpha as i32 + 128) >> 8)) as u8;
+                        }
+                    };
+                    if TC == 1 {
+                        let g = tap(0);
+                        put(0, g);
+                        if CH > 1 {
+                            put(1, g);
+                            put(2, g);
+                        }
+                    } else if CH == 1 {
+                        put(0, (1868 * tap(0) + 9617 * tap(1) + 4899 * tap(2) + 8192) >> 14);
+                    } else {
+                        put(0, tap(0));
+                        put(1, tap(1));
+                        put(2, tap(2));
+                    }
                 }
-            } else if gray_out {
-                put(0, 0.114 * tap(0) + 0.587 * tap(1) + 0.299 * tap(2));
-            } else {
-                put(0, tap(0));
-                put(1, tap(1));
-                put(2, tap(2));
             }
         }
-    });
-    Ok(())
+        x += n;
+        sx = ex;
+        sy = ey;
+    }
 }
 
 #[cfg(test)]
