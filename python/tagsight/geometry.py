@@ -81,6 +81,14 @@ def _vec3(x, name: str) -> np.ndarray:
     return a
 
 
+def _as_f64(x, shape: tuple, name: str) -> np.ndarray:
+    """A private float64 copy of x with the given shape (fast path for arrays that already fit)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == shape:
+        return x.copy()
+    a = _mat3(x, name) if shape == (3, 3) else _vec3(x, name)
+    return a.copy()
+
+
 def _rotation(R, name: str = "R") -> np.ndarray:
     """R as a 3x3 matrix; a 3-vector is taken as a Rodrigues vector."""
     a = _array(R, name)
@@ -138,16 +146,21 @@ class Pose:
     P: Optional[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self):
-        R = _mat3(self.R, "R").copy()
-        t = _vec3(self.t, "t").copy()
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        R = _as_f64(self.R, (3, 3), "R")
+        t = _as_f64(self.t, (3,), "t")
+        if not math.isfinite(float(R.sum()) + float(t.sum())) and not (np.isfinite(R).all() and np.isfinite(t).all()):
             raise DegenerateError("pose R and t must be finite")
-        K = None if self.K is None else _mat3(self.K, "K").copy()
+        K = None if self.K is None else _as_f64(self.K, (3, 3), "K")
         rvec = _core.rvec_from_matrix(R)
-        P = None if K is None else K @ np.hstack([R, t[:, None]])
+        P = None
+        if K is not None:
+            Rt = np.empty((3, 4))
+            Rt[:, :3] = R
+            Rt[:, 3] = t
+            P = K @ Rt
         for a in (R, t, K, rvec, P):
             if a is not None:
-                a.setflags(write=False)
+                a.flags.writeable = False
         err = self.reprojection_error
         if err is not None:
             err = float(err)
@@ -159,6 +172,17 @@ class Pose:
         object.__setattr__(self, "rvec", rvec)
         object.__setattr__(self, "P", P)
         object.__setattr__(self, "reprojection_error", err)
+
+    @classmethod
+    def _from_core(cls, raw, K, alternative=None) -> "Pose":
+        """Builds a Pose from the core's checked (R, t, err, rvec, P) without re-validating."""
+        self = object.__new__(cls)
+        R, t, err, rvec, P = raw
+        for a in (R, t, rvec, P):
+            a.flags.writeable = False
+        for name, v in (("R", R), ("t", t), ("K", K), ("reprojection_error", err), ("alternative", alternative), ("rvec", rvec), ("P", P)):
+            object.__setattr__(self, name, v)
+        return self
 
     @property
     def camera_center(self) -> np.ndarray:
@@ -340,9 +364,10 @@ def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = 
         if obj.shape[0] != img.shape[0]:
             raise DegenerateError(f"image_points has {img.shape[0]} points but object_points has {obj.shape[0]}")
     Km = camera_matrix(K)
-    best, alt = _core.estimate_pose(np.ascontiguousarray(img), np.ascontiguousarray(obj), Km, _dist(dist), bool(refine))
-    alternative = None if alt is None else Pose(alt[0], alt[1], K=Km, reprojection_error=alt[2])
-    return Pose(best[0], best[1], K=Km, reprojection_error=best[2], alternative=alternative)
+    Km.flags.writeable = False
+    best, alt = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine))
+    alternative = None if alt is None else Pose._from_core(alt, Km)
+    return Pose._from_core(best, Km, alternative)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -205,10 +205,22 @@ fn pose_from_homography<'py>(
     Ok((out_mat3(py, &p.r), out_vec3(py, &p.t)))
 }
 
-type RawPose<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Option<f64>);
+/// (R, t, reprojection error, rvec, P = K[R|t])
+type RawPose<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Option<f64>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+);
+
+fn out_mat34<'py>(py: Python<'py>, p: &nalgebra::Matrix3x4<f64>) -> Bound<'py, PyArray2<f64>> {
+    let v: Vec<f64> = (0..3).flat_map(|r| (0..4).map(move |c| p[(r, c)])).collect();
+    PyArray1::from_vec(py, v).reshape([3, 4]).expect("3x4")
+}
 
 /// estimate_pose(image_points (N,2), object_points (N,2), K, dist, refine, max_iterations)
-///   -> ((R, t, err), (R, t, err) | None)
+///   -> ((R, t, err, rvec, P), (R, t, err, rvec, P) | None)
 #[pyfunction]
 #[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=50))]
 fn estimate_pose<'py>(
@@ -225,7 +237,15 @@ fn estimate_pose<'py>(
     let cam = camera_of(&k, dist)?;
     let params = PoseParams { refine, max_iterations };
     let est = guard(|| ps::estimate_pose(&img, &obj, &cam, &params).map_err(to_py))?;
-    let conv = |p: &ps::Pose| (out_mat3(py, &p.r), out_vec3(py, &p.t), p.reprojection_error);
+    let conv = |p: &ps::Pose| {
+        (
+            out_mat3(py, &p.r),
+            out_vec3(py, &p.t),
+            p.reprojection_error,
+            out_vec3(py, &cm::rvec_from_matrix(&p.r)),
+            out_mat34(py, &cm::projection_matrix(&cam.k, &p.r, &p.t)),
+        )
+    };
     Ok((conv(&est.best), est.alternative.as_ref().map(conv)))
 }
 
@@ -302,8 +322,7 @@ fn projection_matrix<'py>(
     let rm = mat3("R", &r)?;
     let tv = vec3("t", &t)?;
     let p = cm::projection_matrix(&km, &rm, &tv);
-    let v: Vec<f64> = (0..3).flat_map(|rr| (0..4).map(move |c| p[(rr, c)])).collect();
-    PyArray1::from_vec(py, v).reshape([3, 4])
+    Ok(out_mat34(py, &p))
 }
 
 /// check_camera(K, dist) -> K with K[2,2] = 1; raises DegenerateError for an unusable camera.
