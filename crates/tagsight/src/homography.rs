@@ -260,6 +260,9 @@ fn check_not_all_collinear(pts: &[[f64; 2]], nrm: &Norm, what: &str) -> Result<(
 /// the smallest singular value of A, reshaped row-major. The 2N×9 matrix is padded with zero rows to
 /// at least 9 rows so that the SVD has all nine right singular vectors.
 fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]], check_rank: bool) -> Result<Matrix3<f64>> {
+    if check_rank {
+        return dlt_normal(src, dst);
+    }
     let n = src.len();
     let rows = (2 * n).max(9);
     let mut a = DMatrix::<f64>::zeros(rows, 9);
@@ -297,6 +300,41 @@ fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]], check_rank: bool) -> Result<Matrix3<f
         return degenerate("points do not determine a homography: fewer than 4 of them in general position (collinear or coincident points)");
     }
     let h = vt.row(imin);
+    Ok(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]))
+}
+
+/// The DLT on Hartley-normalised points through the 9x9 matrix AᵀA (accumulated, no 2N×9 matrix):
+/// its eigenvector of the smallest eigenvalue is A's right singular vector of the smallest singular
+/// value. Squaring the condition number is harmless here: normalised, cond(A) is ~10.
+fn dlt_normal(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<Matrix3<f64>> {
+    let mut ata = SMatrix::<f64, 9, 9>::zeros();
+    for (s, d) in src.iter().zip(dst) {
+        let (x, y) = (s[0], s[1]);
+        let (u, v) = (d[0], d[1]);
+        let r1 = SVector::<f64, 9>::from([x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u]);
+        let r2 = SVector::<f64, 9>::from([0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v]);
+        ata.syger(1.0, &r1, &r1, 1.0);
+        ata.syger(1.0, &r2, &r2, 1.0);
+    }
+    // syger fills the lower triangle only.
+    for i in 0..9 {
+        for j in i + 1..9 {
+            ata[(i, j)] = ata[(j, i)];
+        }
+    }
+    if ata.iter().any(|v| !v.is_finite()) {
+        return degenerate("homography is not determined by these points (numerical failure)");
+    }
+    let eig = ata.symmetric_eigen();
+    let ev = &eig.eigenvalues;
+    let mut order: [usize; 9] = [0, 1, 2, 3, 4, 5, 6, 7, 8];
+    order.sort_by(|&i, &j| ev[i].partial_cmp(&ev[j]).unwrap_or(std::cmp::Ordering::Equal));
+    let lmax = ev[order[8]];
+    // Rank test on σ² = eigenvalues: σ8/σ1 below 1e-7 means fewer than 4 points in general position.
+    if !(ev[order[1]] > 1e-14 * lmax) {
+        return degenerate("points do not determine a homography: fewer than 4 of them in general position (collinear or coincident points)");
+    }
+    let h = eig.eigenvectors.column(order[0]);
     Ok(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]))
 }
 
@@ -473,6 +511,9 @@ pub(crate) fn levenberg_marquardt<S: Clone, const P: usize>(
                     continue;
                 }
             };
+            if step.amax() < 1e-13 {
+                return s; // converged: the step is below double precision of the parameters
+            }
             let cand = retract(&s, &step);
             match cost(&cand) {
                 Some(cc) if cc < c => {
@@ -492,6 +533,9 @@ pub(crate) fn levenberg_marquardt<S: Clone, const P: usize>(
                         return s;
                     }
                     break;
+                }
+                Some(cc) if cc <= c * (1.0 + 1e-15) && mu < 1e-2 => {
+                    return s; // an undamped step no longer changes the cost: at the minimum
                 }
                 _ => mu *= 10.0,
             }
