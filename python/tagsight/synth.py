@@ -32,6 +32,7 @@ import math
 import numbers
 import os
 import pathlib
+import zlib
 from typing import Callable, Iterator, Optional
 
 import numpy as np
@@ -799,7 +800,7 @@ def _check_n(n) -> int:
 
 def make_dataset(preset: str, n: int, seed: int = 0, size=None) -> Iterator:
     """Yields ``n`` frames ``(image, truth)`` of the named preset; frame ``i`` depends only on
-    ``(seed, i)`` (so any frame can be regenerated alone). ``size``: (width, height) to override the
+    ``(seed, i)`` and the preset (so any frame can be regenerated alone). ``size``: (width, height) to override the
     preset's image size. ``truth`` also holds ``preset``, ``seed``, ``index``."""
     p = _check_preset(preset)
     n = _check_n(n)
@@ -807,7 +808,7 @@ def make_dataset(preset: str, n: int, seed: int = 0, size=None) -> Iterator:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     w, h = p.size if size is None else _check_size(size)
     for i in range(n):
-        rng = np.random.default_rng([int(seed), i])
+        rng = np.random.default_rng([int(seed), i, zlib.crc32(preset.encode())])
         kw = p.make(rng, w, h)
         img, truth = render_scene(seed=rng, **kw)
         truth.update(preset=preset, seed=int(seed), index=i)
