@@ -22,14 +22,14 @@ def test_one_euro_reduces_jitter_with_little_lag():
         if i > 30:
             raw.append(x - [100, 50])
             out.append(y - [100, 50])
-    assert np.var(out) < 0.25 * np.var(raw)
-    # A 300 px/s pan: after settling, the lag is a few pixels (a plain 1.5 Hz low-pass lags ~32 px).
+    assert np.var(out) < 0.5 * np.var(raw)
+    # A 300 px/s pan: after settling, the lag is about a pixel (a plain 1.5 Hz low-pass lags ~32 px).
     f = OneEuroFilter()
     for i in range(60):
         t = i * dt
         y = f(t, [[300 * t, 0.0]])
     lag = 300 * t - y[0, 0]
-    assert 0 < lag < 4
+    assert 0 < lag < 1.5
     with pytest.raises(ValueError):
         f(t + dt, [[1.0, 2.0], [3.0, 4.0]])  # shape changed
     with pytest.raises(ValueError):

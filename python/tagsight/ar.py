@@ -90,6 +90,7 @@ class ARPipeline:
             is drawn.
         track: tracking on (default): crop search, bridging, smoothing, temporally consistent poses.
             Off: every frame is detected on its own and each pose is the lower-error solution.
+        smooth: with tracking, smooth the corners with the One-Euro filter (default True).
         detector: a :class:`tagsight.Detector` (default settings otherwise).
         max_bridge: frames a lost detection may be bridged by alignment in a row.
         min_score: the least normalised correlation an alignment needs to be accepted.
@@ -103,7 +104,8 @@ class ARPipeline:
     """
 
     def __init__(self, camera=None, dist=None, tag_size: float = 1.0, template=None, cube: bool = True,
-                 axes: bool = False, outline: bool | None = None, track: bool = True, detector=None,
+                 axes: bool = False, outline: bool | None = None, track: bool = True, smooth: bool = True,
+                 detector=None,
                  max_bridge: int = 10, min_score: float = 0.85, full_every: int = 15,
                  smoothing: dict | None = None, cube_style: dict | None = None):
         from .detect import Detector
@@ -134,7 +136,7 @@ class ARPipeline:
         self.full_every = max(1, int(full_every))
         self.cube_style = dict(cube_style or {})
         sm = dict(smoothing or {})
-        self.tracker = Tracker(max_bridge=max_bridge, smooth=True, **sm)
+        self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
         self._prev: np.ndarray | None = None
         self._frame_no = 0
         self._since_full = 0
@@ -452,6 +454,7 @@ def _parse_camera(spec: str):
 
 def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: bool = False, camera=None,
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
+           smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int = 20, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
@@ -466,7 +469,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     tpl = read_image(template) if isinstance(template, (str, os.PathLike)) else template
     src = open_source(input_path, fps=fps)
     pipe = ARPipeline(camera=camera, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                      track=track)
+                      track=track, smooth=smooth)
     sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf)
     poses = PosesWriter(poses_path) if poses_path else None
     history: list[dict] = [] if plot_path else None
@@ -554,7 +557,7 @@ def _cmd_ar(args) -> int:
     try:
         summary = run_ar(args.input, args.output, template=template, cube=args.cube, axes=args.axes, camera=K,
                          dist=dist, tag_size=args.tag_size, poses_path=args.poses, plot_path=args.plot,
-                         track=not args.no_track, fps=args.fps, preset=args.preset, crf=args.crf,
+                         track=not args.no_track, smooth=not args.no_smooth, fps=args.fps, preset=args.preset, crf=args.crf,
                          progress=None if not args.quiet else False, on_warning=warn)
     except (ValueError, OSError) as e:
         raise CliError(str(e).splitlines()[0] if str(e) else e.__class__.__name__) from None
@@ -589,6 +592,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="plot the camera trajectory and detection status")
     p.add_argument("--no-track", action="store_true",
                    help="detect every frame independently (no bridging, smoothing or flip resolution)")
+    p.add_argument("--no-smooth", action="store_true",
+                   help="with tracking, do not smooth the corners (bridging and flip resolution stay on)")
     p.add_argument("--fps", type=float, default=None, help="frame rate for image/folder inputs (default 30)")
     p.add_argument("--preset", default="ultrafast",
                    help="libx264 preset (ultrafast, superfast, veryfast, ..., default ultrafast)")

@@ -138,7 +138,7 @@ def plot_poses(frames_or_path, out_path, tag_size: float = 1.0, title: str | Non
     ax3.set_ylabel("y (tag TL→BL)")
     ax3.set_zlabel("height above tag (−z)")
     ax3.set_title("camera centre C = −Rᵀt in the tag frame")
-    if ids:
+    if ax3.get_legend_handles_labels()[0]:
         ax3.legend(loc="upper left", fontsize=8)
     axtop.set_aspect("equal", adjustable="datalim")
     axtop.invert_yaxis()
@@ -176,7 +176,7 @@ def plot_poses(frames_or_path, out_path, tag_size: float = 1.0, title: str | Non
     axe.set_xlabel("frame")
     axe.set_ylabel("reprojection error (px)")
     axe.grid(alpha=0.3)
-    if ids:
+    if axe.get_legend_handles_labels()[0]:
         axe.legend(loc="upper right", fontsize=8)
     with_pose = sum(1 for fr in frames if any(d.get("pose") for d in fr["detections"]))
     fig.suptitle((title or "tagsight poses") + f" — {len(frames)} frames, a pose in {with_pose} "

@@ -42,7 +42,7 @@ pub struct OneEuroParams {
 
 impl Default for OneEuroParams {
     fn default() -> Self {
-        Self { min_cutoff: 1.5, beta: 0.05, d_cutoff: 1.0 }
+        Self { min_cutoff: 1.5, beta: 0.5, d_cutoff: 1.0 }
     }
 }
 
@@ -1136,9 +1136,21 @@ mod tests {
                 out_var += (y - 100.0).powi(2);
             }
         }
-        assert!(out_var < 0.25 * raw_var, "variance {} vs raw {}", out_var, raw_var);
-        // A ramp at 300 px/s (a fast hand-held pan): the lag settles to a few pixels (< 1/3 frame of motion
-        // would be 3.3 px; the plain low-pass at min_cutoff would lag 300/(2π·1.5) = 32 px).
+        assert!(out_var < 0.5 * raw_var, "variance {} vs raw {}", out_var, raw_var);
+        // A lower beta smooths a still signal harder.
+        let mut f = OneEuro::new(OneEuroParams { beta: 0.05, ..params }, 1, 1, false).unwrap();
+        let mut v2 = 0.0;
+        let mut rng = Rng(7);
+        for i in 0..n {
+            let x = 100.0 + 0.5 * rng.normal();
+            let y = f.filter(i as f64 * dt, &[x]).unwrap()[0];
+            if i >= 30 {
+                v2 += (y - 100.0).powi(2);
+            }
+        }
+        assert!(v2 < 0.25 * raw_var && v2 < out_var);
+        // A ramp at 300 px/s (a fast hand-held pan): the lag settles to about a pixel (the plain low-pass
+        // at min_cutoff would lag 300/(2π·1.5) = 32 px).
         let mut f = OneEuro::new(params, 1, 1, false).unwrap();
         let mut lag = 0.0;
         for i in 0..90 {
@@ -1146,7 +1158,7 @@ mod tests {
             let y = f.filter(t, &[300.0 * t]).unwrap()[0];
             lag = 300.0 * t - y;
         }
-        assert!(lag > 0.0 && lag < 4.0, "ramp lag {lag} px");
+        assert!(lag > 0.0 && lag < 1.5, "ramp lag {lag} px");
     }
 
     #[test]
