@@ -163,6 +163,40 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
     ((nominal - med) / 1.5).clamp(-0.03, 0.1)
 }
 
+/// A cheap test before the refine stage: with one sample per cell centre on the coarse corners,
+/// the 8 ring cells must be clearly brighter than the 48 border cells (medians compared). Rejects
+/// the solid dark blobs that most textures produce without spending an edge fit on them; lenient
+/// enough for corners a pixel or two off.
+pub fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
+    let Some(h) = square_to_quad(corners) else { return false };
+    let g = GRID as f64;
+    let mut border = [0.0f64; 48];
+    let mut nb = 0;
+    let mut ring = [0.0f64; 8];
+    let value = |r: usize, c: usize| -> Option<f64> {
+        let p = apply(&h, (c as f64 + 0.5) / g, (r as f64 + 0.5) / g)?;
+        sample_bilinear(img, p[0], p[1])
+    };
+    for r in 0..GRID {
+        for c in 0..GRID {
+            if tag::is_border(r, c) {
+                let Some(v) = value(r, c) else { return false };
+                border[nb] = v;
+                nb += 1;
+            }
+        }
+    }
+    for (k, &(r, c)) in RING_CELLS.iter().enumerate() {
+        let Some(v) = value(r, c) else { return false };
+        ring[k] = v;
+    }
+    let median = |a: &mut [f64]| {
+        a.sort_by(|x, y| x.partial_cmp(y).unwrap());
+        a[a.len() / 2]
+    };
+    median(&mut ring) - median(&mut border[..nb]) > 0.5 * min_contrast
+}
+
 /// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
 pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
     decode_verbose(img, corners, params).ok()

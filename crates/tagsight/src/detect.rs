@@ -183,6 +183,9 @@ impl Detector {
             if side < p.min_tag_size * 0.8 {
                 return Err("smaller than min_tag_size");
             }
+            if !decode::quick_check(gray, &c, p.decode.min_contrast) {
+                return Err("no tag-like contrast inside");
+            }
             let refined = if p.refine_edges {
                 // Never search past about one and a half cells: the next dark-to-light edge inwards
                 // is three cells from the outer edge.

@@ -26,7 +26,7 @@ pub struct RefineParams {
 
 impl Default for RefineParams {
     fn default() -> Self {
-        Self { search_radius: 2.5, iterations: 3, step: 0.25, max_samples: 96 }
+        Self { search_radius: 2.5, iterations: 2, step: 0.25, max_samples: 64 }
     }
 }
 
@@ -47,41 +47,68 @@ fn intersect(a: &Line, b: &Line) -> Option<P2> {
     Some([(a.c * b.n[1] - b.c * a.n[1]) / det, (a.n[0] * b.c - b.n[0] * a.c) / det])
 }
 
-/// Centroid of the positive derivative of the profile across the edge through `p` along `n`, within
-/// `±radius`. Returns the offset along n and the total positive gradient mass.
+/// Centroid of the dark-to-light derivative of the profile across the edge through `p` along `n`.
+///
+/// The profile is read over `±radius`; the edge is the contiguous run of positive derivative around
+/// the strongest one (down to 10% of the peak), so the estimate does not depend on where the window
+/// sits as long as it holds the whole run: other edges nearby (the border's inner edge has the
+/// opposite sign) and wide blur profiles (motion blur makes a plateau) are handled alike. Returns the
+/// offset along `n`, the run's total gradient (a weight) and the run's half-width.
 pub fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64)> {
-    let k = (radius / step).ceil() as i32;
-    let mut prev: Option<f64> = None;
-    let mut num = 0.0;
-    let mut den = 0.0;
-    let mut gmax: f64 = 0.0;
-    let mut grads: [(f64, f64); 128] = [(0.0, 0.0); 128];
-    let mut ng = 0usize;
+    edge_run(img, p, n, radius, step).map(|(o, m, _)| (o, m))
+}
+
+fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64)> {
+    const MAX: usize = 160;
+    let k = ((radius / step).ceil() as i32).min((MAX as i32 - 1) / 2);
+    let mut vals = [0.0f64; MAX];
+    let mut nv = 0usize;
     for i in -k..=k {
         let s = i as f64 * step;
-        let v = sample_bilinear(img, p[0] + s * n[0], p[1] + s * n[1])?;
-        if let Some(pv) = prev {
-            let g = v - pv;
-            if ng < grads.len() {
-                grads[ng] = (s - 0.5 * step, g);
-                ng += 1;
-            }
-            gmax = gmax.max(g);
-        }
-        prev = Some(v);
+        vals[nv] = sample_bilinear(img, p[0] + s * n[0], p[1] + s * n[1])?;
+        nv += 1;
     }
+    if nv < 3 {
+        return None;
+    }
+    let ng = nv - 1;
+    let mut grads = [0.0f64; MAX];
+    let mut peak = 0usize;
+    for i in 0..ng {
+        grads[i] = vals[i + 1] - vals[i];
+        if grads[i] > grads[peak] {
+            peak = i;
+        }
+    }
+    let gmax = grads[peak];
     if gmax <= 0.0 {
         return None;
     }
-    // Ignore small positive wiggles (noise, the paper's texture) below 20% of the peak.
-    let floor = 0.2 * gmax;
-    for &(s, g) in grads[..ng].iter() {
-        if g > floor {
-            num += (g - floor) * s;
-            den += g - floor;
-        }
+    let floor = 0.1 * gmax;
+    let (mut lo, mut hi) = (peak, peak);
+    while lo > 0 && grads[lo - 1] > floor {
+        lo -= 1;
     }
-    (den > 0.0).then(|| (num / den, den))
+    while hi + 1 < ng && grads[hi + 1] > floor {
+        hi += 1;
+    }
+    // One more interval on each side takes in the tails that fell below the floor (the closed form
+    // below is exact whatever the run holds, so a flat extra interval adds nothing but its noise).
+    lo = lo.saturating_sub(1);
+    hi = (hi + 1).min(ng - 1);
+    // Centroid of the derivative over [L, R] in closed form, by parts: (R·v(R) − L·v(L) − ∫v) / (v(R) − v(L)),
+    // with the trapezoid rule for ∫v — exact for the piecewise-linear profile bilinear sampling gives,
+    // so there is no bias from where the samples fall relative to the pixel grid.
+    let pos = |i: usize| (i as f64 - k as f64) * step;
+    let (l, r) = (lo, hi + 1);
+    let mut integral = 0.0;
+    for i in l..r {
+        integral += 0.5 * (vals[i] + vals[i + 1]) * step;
+    }
+    let den = vals[r] - vals[l];
+    let num = pos(r) * vals[r] - pos(l) * vals[l] - integral;
+    let half = 0.5 * (hi - lo + 1) as f64 * step;
+    (den > 0.0).then(|| (num / den, den, half))
 }
 
 /// Robust TLS line through weighted points; normal oriented like `n_hint`.
@@ -132,7 +159,7 @@ fn fit_line(pts: &[(P2, f64)], n_hint: P2) -> Option<Line> {
 
 /// Measures one edge from corner `a` to corner `b` (the black side on the right of a→b when walking
 /// clockwise on screen, i.e. the outward normal is to the left in y-down coordinates).
-fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, params: &RefineParams) -> Option<Line> {
+fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, step: f64, params: &RefineParams) -> Option<(Line, f64)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
     if len < 2.0 {
@@ -148,6 +175,7 @@ fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, 
     // Stay clear of the corners, where the other edge's gradient mixes in.
     let margin = (radius + 0.5).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
+    let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
     for i in 0..n_samples {
         let t = margin + (len - 2.0 * margin) * (i as f64 + 0.5) / n_samples as f64;
         let mut p = [a[0] + t * u[0], a[1] + t * u[1]];
@@ -156,8 +184,9 @@ fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, 
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
             p = [p[0] - d * l.n[0], p[1] - d * l.n[1]];
         }
-        if let Some((off, mass)) = edge_offset(img, p, n, radius, params.step) {
+        if let Some((off, mass, half)) = edge_run(img, p, n, radius, step) {
             pts.push(([p[0] + off * n[0], p[1] + off * n[1]], mass));
+            halves.push(half);
         }
     }
     if pts.len() < 3 {
@@ -174,7 +203,8 @@ fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, 
     if kept.len() >= 3 && kept.len() < pts.len() {
         l = fit_line(&kept, n)?;
     }
-    Some(l)
+    halves.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    Some((l, halves[halves.len() / 2]))
 }
 
 /// Stage entry point: refines four corners (clockwise on screen) on the full-resolution gray image.
@@ -183,11 +213,16 @@ fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, 
 pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Option<[P2; 4]> {
     let mut lines: [Option<Line>; 4] = [None; 4];
     let mut c = *corners;
+    // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
+    // that holds the measured edge profile (half-width + 1.5 px) and a fine step.
+    let mut radius = [params.search_radius; 4];
     for it in 0..params.iterations.max(1) {
-        let radius = if it == 0 { params.search_radius } else { (0.6 * params.search_radius).max(1.5) };
+        let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
         for i in 0..4 {
-            new_lines[i] = Some(measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius, params)?);
+            let (l, half) = measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius[i], step, params)?;
+            new_lines[i] = Some(l);
+            radius[i] = (half + 1.5).clamp(1.5, params.search_radius.max(2.0) * 2.0);
         }
         let mut nc = c;
         for i in 0..4 {

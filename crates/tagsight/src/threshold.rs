@@ -40,6 +40,17 @@ pub fn decimate(img: &ImageView, factor: usize) -> ImageBuf {
         }
         return out;
     }
+    if f == 2 {
+        for oy in 0..h {
+            let r0 = &img.row(2 * oy)[..2 * w];
+            let r1 = &img.row(2 * oy + 1)[..2 * w];
+            let dst = &mut out.data[oy * w..(oy + 1) * w];
+            for ((d, a), b) in dst.iter_mut().zip(r0.chunks_exact(2)).zip(r1.chunks_exact(2)) {
+                *d = ((a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16 + 2) >> 2) as u8;
+            }
+        }
+        return out;
+    }
     let area = (f * f) as u32;
     let mut acc = vec![0u32; w];
     for oy in 0..h {
