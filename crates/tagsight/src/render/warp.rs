@@ -49,7 +49,7 @@ impl PatternStyle {
 
 /// Renders a `cols x rows` grid of cell values (0..255, row-major, row 0 at the top of the upright
 /// pattern) through the homography `h` (pattern square [0,1]² → image), on white paper `style.margin`
-/// wide, antialiased by `k x k` supersampling with an exact cell lookup per sample (a pixel inside one
+/// wide, antialiased by `k x k` supersampling (N-rooks pattern) with an exact cell lookup per sample (a pixel inside one
 /// cell is filled directly: a convex pixel footprint with its four corners in one convex cell lies in
 /// it). Pixels are blended by coverage with what is already there; only the bounding box of the paper's
 /// image is touched. Any grid size works: the 8x8 course tag, a 10x10 tag36h11 bitmap, or a whole
@@ -92,7 +92,15 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
     }
     let k = style.supersample;
     let kk = (k * k) as f32;
-    let offs: Vec<f64> = (0..k).map(|i| (i as f64 + 0.5) / k as f64 - 0.5).collect();
+    // k² samples on an "N-rooks" pattern: a k x k grid of strata, each sample shifted inside its
+    // stratum so that all k² samples have distinct x and distinct y. An axis-aligned edge then sees
+    // k² sample positions (coverage quantised to 1/k², not 1/k), which keeps edge positions — and the
+    // ground-truth corners built on them — unbiased to ~1/(2k²) px.
+    let kk2 = (k * k) as f64;
+    let offs: Vec<(f64, f64)> = (0..k)
+        .flat_map(|i| (0..k).map(move |j| (i, j)))
+        .map(|(i, j)| (((i * k + j) as f64 + 0.5) / kk2 - 0.5, ((j * k + i) as f64 + 0.5) / kk2 - 0.5))
+        .collect();
     let lut: Vec<f32> = cells.iter().map(|&g| (style.black + (style.white - style.black) * g as f64 / 255.0) as f32).collect();
     let white = style.white as f32;
     let [g0, gu, gv] = style.gain;
@@ -158,24 +166,20 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
             // Supersample.
             let mut sum = 0.0f32;
             let mut cnt = 0u32;
-            for &oy in &offs {
-                let base = hmul(&inv, 0.0, yf + oy);
-                for &ox in &offs {
-                    let xs = x as f64 + ox;
-                    let wq = base[2] + inv[(2, 0)] * xs;
-                    if !(wq > 0.0) {
-                        continue;
-                    }
-                    let u = (base[0] + inv[(0, 0)] * xs) / wq;
-                    let v = (base[1] + inv[(1, 0)] * xs) / wq;
-                    let cell = classify(u, v);
-                    if cell >= 0 {
-                        sum += lut[cell as usize] * gain(u, v);
-                        cnt += 1;
-                    } else if cell == -1 {
-                        sum += white * gain(u, v);
-                        cnt += 1;
-                    }
+            for &(ox, oy) in &offs {
+                let (xs, ys) = (x as f64 + ox, yf + oy);
+                let q = hmul(&inv, xs, ys);
+                if !(q[2] > 0.0) {
+                    continue;
+                }
+                let (u, v) = (q[0] / q[2], q[1] / q[2]);
+                let cell = classify(u, v);
+                if cell >= 0 {
+                    sum += lut[cell as usize] * gain(u, v);
+                    cnt += 1;
+                } else if cell == -1 {
+                    sum += white * gain(u, v);
+                    cnt += 1;
                 }
             }
             if cnt == 0 {
@@ -403,6 +407,23 @@ mod tests {
         let dark: f64 = d.iter().map(|&v| 255.0 - v as f64).sum::<f64>() / 255.0;
         let want = (64.0 - white_cells) * (side / 8.0).powi(2);
         assert!((dark - want).abs() / want < 0.005, "{dark} vs {want}");
+    }
+
+    #[test]
+    fn edge_coverage_is_quantised_to_one_over_k_squared() {
+        // A black square over x in [10.3, 30.3]: pixel 10 is 20% covered, pixel 30 80%.
+        let (w, h) = (40, 40);
+        for k in [4usize, 8] {
+            let mut d = vec![255u8; w * h];
+            let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+            let st = PatternStyle { supersample: k, ..Default::default() };
+            render_pattern(&mut c, &scale_h(20.0, 10.3, 10.3), &[0], 1, 1, &st).unwrap();
+            let cov = |x: usize| (255.0 - d[20 * w + x] as f64) / 255.0;
+            let tol = 0.5 / (k * k) as f64 + 0.003;
+            assert!((cov(10) - 0.2).abs() <= tol, "k={k}: {}", cov(10));
+            assert!((cov(30) - 0.8).abs() <= tol, "k={k}: {}", cov(30));
+            assert_eq!(cov(20), 1.0);
+        }
     }
 
     #[test]
