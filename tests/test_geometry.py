@@ -578,6 +578,8 @@ def test_load_and_parse_camera(tmp_path):
     np.testing.assert_allclose(K2, K_REAL) and np.testing.assert_allclose(d2, DIST)
     f.write_text(json.dumps({"K": K_REAL.tolist()}))
     assert ts.load_camera(f)[1] is None
+    f.write_text(json.dumps({"camera_matrix": K_REAL.tolist(), "distortion_coefficients": [DIST.tolist()]}))
+    np.testing.assert_allclose(ts.load_camera(f)[1], DIST)
     f.write_text(json.dumps({"K": K_REAL.tolist(), "dist": [0.1, 0.0, 0.0, 0.0]}))
     assert ts.load_camera(f)[1] == [0.1, 0.0, 0.0, 0.0, 0.0]
     assert ts.parse_camera("1000,1000,640,360")[1] is None
@@ -594,6 +596,19 @@ def test_load_and_parse_camera(tmp_path):
             ts.load_camera(f)
     with pytest.raises(ValueError, match="cannot read it"):
         ts.load_camera(tmp_path / "missing.json")
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+@pytest.mark.skipif(not (DATA / "aruco_photos").is_dir(), reason="shared test data not present")
+def test_load_opencv_calibration_yaml():
+    K, dist = ts.load_camera(DATA / "aruco_photos" / "tutorial_camera_params.yml")
+    fs = cv2.FileStorage(str(DATA / "aruco_photos" / "tutorial_camera_params.yml"), cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(K, fs.getNode("camera_matrix").mat())
+    np.testing.assert_allclose(dist, fs.getNode("distortion_coefficients").mat().ravel())
+    with pytest.raises(ValueError, match="no camera_matrix"):
+        ts.load_camera(DATA / "aruco_photos" / "detector_params.yml")
 
 
 def test_public_api_exported():

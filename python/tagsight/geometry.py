@@ -260,7 +260,7 @@ def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error
     if s.shape != d.shape:
         raise DegenerateError(f"src and dst shapes differ: {_shape(s)} vs {_shape(d)}")
     if s.dtype != d.dtype:
-        d = d.astype(s.dtype)
+        s, d = s.astype(np.float64), d.astype(np.float64)
     return _core.homographies(s, d, bool(normalize), bool(refine), 50, on_error == "nan")
 
 
@@ -412,25 +412,62 @@ def camera_matrix(spec) -> np.ndarray:
     return _core.check_camera(np.ascontiguousarray(a))
 
 
+_CV_MATRIX = re.compile(
+    r"^(\w+):\s*!!opencv-matrix\s*rows:\s*(\d+)\s*cols:\s*(\d+)\s*dt:\s*\w+\s*data:\s*\[([^\]]*)\]",
+    re.MULTILINE,
+)
+
+
+def _opencv_yaml(text: str, p: str) -> dict:
+    """The matrices of an OpenCV FileStorage YAML file (cv2 calibration output) as {name: nested list}."""
+    out = {}
+    for m in _CV_MATRIX.finditer(text):
+        name, rows, cols, data = m.group(1), int(m.group(2)), int(m.group(3)), m.group(4)
+        try:
+            vals = [float(v) for v in data.replace("\n", " ").split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"camera file {p!r}: {name}: non-numeric data") from None
+        if len(vals) != rows * cols:
+            raise ValueError(f"camera file {p!r}: {name}: {len(vals)} values for a {rows}x{cols} matrix")
+        out[name] = np.reshape(vals, (rows, cols)).tolist()
+    return out
+
+
 def load_camera(path) -> tuple:
-    """Reads a camera JSON file ``{"K": 3x3, "dist": [k1, k2, p1, p2, k3]}`` ("dist" optional or null).
-    Returns (K (3,3) float64, dist list of 5 floats or None). Raises ValueError with the file name and
-    the problem."""
+    """Reads a camera file. JSON: ``{"K": 3x3, "dist": [k1, k2, p1, p2, k3]}`` ("dist" optional or null;
+    OpenCV's names "camera_matrix" and "distortion_coefficients" / "dist_coeffs" are accepted too).
+    ``.yml`` / ``.yaml``: OpenCV's calibration output (FileStorage, ``camera_matrix`` and
+    ``distortion_coefficients``). Returns (K (3,3) float64, dist list of 5 floats or None). Raises
+    ValueError with the file name and the problem."""
     p = os.fspath(path)
     try:
         with open(p, "r", encoding="utf-8") as f:
-            data = json.load(f)
+            text = f.read()
     except OSError as e:
         raise ValueError(f"camera file {p!r}: cannot read it ({e.strerror or e})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"camera file {p!r}: not valid JSON ({e})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"camera file {p!r}: not a text file") from None
+    if text.lstrip().startswith("%YAML") or p.lower().endswith((".yml", ".yaml")):
+        data = _opencv_yaml(text, p)
+        if "camera_matrix" not in data:
+            raise ValueError(f"camera file {p!r}: no camera_matrix !!opencv-matrix entry (OpenCV calibration YAML expected)")
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"camera file {p!r}: not valid JSON ({e})") from None
+    if isinstance(data, dict) and "K" not in data and "camera_matrix" in data:
+        data = dict(data, K=data["camera_matrix"])
     if not isinstance(data, dict) or "K" not in data:
-        raise ValueError(f'camera file {p!r}: expected a JSON object with a "K" entry (3x3), e.g. {{"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "dist": [k1,k2,p1,p2,k3]}}')
+        raise ValueError(
+            f'camera file {p!r}: expected a JSON object with a "K" entry (3x3), e.g. '
+            '{"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "dist": [k1,k2,p1,p2,k3]}'
+        )
     try:
         K = camera_matrix(data["K"])
     except ValueError as e:
         raise ValueError(f"camera file {p!r}: K: {e}") from None
-    dist = data.get("dist")
+    dist = next((data[k] for k in ("dist", "distortion_coefficients", "dist_coeffs") if k in data), None)
     if dist is not None:
         try:
             dist = _dist(dist)
@@ -442,10 +479,10 @@ def load_camera(path) -> tuple:
 
 
 def parse_camera(spec) -> tuple:
-    """(K, dist) from a command-line style camera spec: a path to a JSON camera file (see
-    `load_camera`), "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
-    if isinstance(spec, (str, os.PathLike)) and (
-        str(spec).lower().endswith(".json") or (isinstance(spec, os.PathLike)) or os.path.isfile(str(spec))
+    """(K, dist) from a command-line style camera spec: a path to a camera file (JSON or OpenCV YAML,
+    see `load_camera`), "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
+    if isinstance(spec, os.PathLike) or (
+        isinstance(spec, str) and (spec.lower().endswith((".json", ".yml", ".yaml")) or os.path.isfile(spec))
     ):
         return load_camera(spec)
     return camera_matrix(spec), None
