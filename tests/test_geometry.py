@@ -611,6 +611,29 @@ def test_load_opencv_calibration_yaml():
         ts.load_camera(DATA / "aruco_photos" / "detector_params.yml")
 
 
+@pytest.mark.skipif(not (DATA / "aruco_photos").is_dir(), reason="shared test data not present")
+def test_real_marker_corners_fit_at_least_as_well_as_ippe_square():
+    """Real photos (OpenCV's ArUco tutorial, its calibration with distortion, its gold corners ±1 px):
+    our best solution's reprojection error is never above IPPE_SQUARE's, and the poses agree."""
+    K, dist = ts.load_camera(DATA / "aruco_photos" / "tutorial_camera_params.yml")
+    rows = [ln.split() for ln in (DATA / "aruco_photos" / "gold_corners.txt").read_text().splitlines()
+            if ln.strip() and not ln.startswith("#") and len(ln.split()) == 11]
+    assert len(rows) > 50
+    agree = 0
+    for r in rows:
+        img = np.array(r[3:11], dtype=float).reshape(4, 2)
+        p = ts.estimate_pose(img, K, side=1.0, dist=dist)
+        Ri, ti = ippe_square(img, K, np.array(dist))
+        proj = ts.project(ts.tag_object_points(1.0), K, Ri, ti, dist)
+        e_ippe = np.sqrt(((proj - img) ** 2).sum(1).mean())
+        assert p.reprojection_error <= e_ippe + 1e-9, (r[:3], p.reprojection_error, e_ippe)
+        assert p.reprojection_error < 1.5  # integer corners
+        candidates = [p] + ([p.alternative] if p.alternative is not None else [])
+        agree += min(rot_err_deg(c.R, Ri) for c in candidates) < 5.0
+    # IPPE's choice is one of our two solutions (small markers: the two can swap order).
+    assert agree == len(rows)
+
+
 def test_public_api_exported():
     for name in ts.geometry.__all__:
         assert hasattr(ts, name), name
