@@ -113,7 +113,7 @@ def test_lighting_gradient_and_noise_levels():
 
 
 def test_degradations_change_the_image_and_jpeg_round_trips():
-    R, t = np.eye(3), np.array([-0.5, -0.5, 3.0])
+    R, t = rot(0.2, 0.1, 0.3), np.array([-0.47, -0.52, 3.1])  # not aligned with JPEG's 8x8 blocks
     tags = [dict(id=3, R=R, t=t)]
     base, _ = synth.render_scene(W, H, K, tags, background=128, seed=0)
     for kw in (dict(gaussian_blur=1.5), dict(motion_blur=(9, 30)), dict(jpeg_quality=60)):
