@@ -137,7 +137,7 @@ class ARPipeline:
         self.cube_style = dict(cube_style or {})
         sm = dict(smoothing or {})
         self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
-        self._prev: np.ndarray | None = None
+        self._keys: dict[int, tuple] = {}
         self._frame_no = 0
         self._since_full = 0
         self._last_time: float | None = None
@@ -162,7 +162,7 @@ class ARPipeline:
     def reset(self) -> None:
         """Forgets all tracks (e.g. after a cut in the video)."""
         self.tracker.reset()
-        self._prev = None
+        self._keys = {}
         self._since_full = 0
         self._last_time = None
 
@@ -262,7 +262,6 @@ class ARPipeline:
             self.stats["detected"] += len(records)
         else:
             records = self._process_tracked(frame, t)
-        self._prev = frame
         self._frame_no += 1
         if not records or not draw:
             return frame, records
@@ -302,6 +301,7 @@ class ARPipeline:
         records = []
         for tid, d in sorted(found.items()):
             c = self.tracker.detected(tid, t, d.corners)
+            self._keys[tid] = self._key_crop(frame, np.asarray(d.corners, dtype=np.float64))
             H = _square_homography(c)
             pose = self._pose(c, tid)
             raw = np.asarray(d.corners, dtype=np.float64)
@@ -312,9 +312,13 @@ class ARPipeline:
             if tid in found:
                 continue
             c = None
-            if self._prev is not None and self._prev.shape == frame.shape:
+            key = self._keys.get(tid)
+            if key is not None:
+                # Align the tag's appearance at its last detection (a clean, drift-free template) to this
+                # frame, starting from the constant-velocity prediction.
+                crop, kc = key
                 try:
-                    a = align_tag(self._prev, self.tracker.raw(tid), frame, self.tracker.predict(tid, t))
+                    a = align_tag(crop, kc, frame, self.tracker.predict(tid, t))
                 except ValueError:
                     a = None
                 if a is not None and a.score >= self.min_score and a.coverage >= 0.6:
@@ -327,11 +331,26 @@ class ARPipeline:
             records.append(self._record(tid, c, H, pose, True, "bridged", None))
             self.stats["bridged"] += 1
         self.tracker.prune()
+        for tid in list(self._keys):
+            if tid not in self.tracker:
+                del self._keys[tid]
         # Tags sharing an ID with a tracked one: reported as they are (untracked).
         for d in extra:
             c = np.asarray(d.corners, dtype=np.float64)
             records.append(self._record(d.id, c, d.homography, self._pose(c, None), False, "detected", d.margin))
         return records
+
+    @staticmethod
+    def _key_crop(frame: np.ndarray, corners: np.ndarray):
+        """A copy of the frame around the tag (the aligner's template source) and the corners in it."""
+        h, w = frame.shape[:2]
+        size = max(np.ptp(corners[:, 0]), np.ptp(corners[:, 1]))
+        pad = 0.45 * size + 16
+        x0 = int(max(0, math.floor(corners[:, 0].min() - pad)))
+        y0 = int(max(0, math.floor(corners[:, 1].min() - pad)))
+        x1 = int(min(w, math.ceil(corners[:, 0].max() + pad) + 1))
+        y1 = int(min(h, math.ceil(corners[:, 1].max() + pad) + 1))
+        return np.array(frame[y0:y1, x0:x1], copy=True), corners - (x0, y0)
 
     @staticmethod
     def _keep(found: dict, d, pred, extra: list | None = None) -> None:

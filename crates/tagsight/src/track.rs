@@ -77,6 +77,8 @@ pub struct OneEuro {
     x: Vec<f64>,
     dx: Vec<f64>,
     t: Option<f64>,
+    /// Samples taken since the last reset.
+    n: usize,
 }
 
 impl OneEuro {
@@ -88,7 +90,7 @@ impl OneEuro {
         if dim == 0 || group == 0 || dim % group != 0 {
             return invalid(format!("filter dimension {dim} must be a positive multiple of the group size {group}"));
         }
-        Ok(Self { params, dim, group, link, x: vec![0.0; dim], dx: vec![0.0; dim], t: None })
+        Ok(Self { params, dim, group, link, x: vec![0.0; dim], dx: vec![0.0; dim], t: None, n: 0 })
     }
 
     pub fn dim(&self) -> usize {
@@ -98,6 +100,7 @@ impl OneEuro {
     /// Forgets the past: the next sample passes through unchanged.
     pub fn reset(&mut self) {
         self.t = None;
+        self.n = 0;
         self.dx.iter_mut().for_each(|v| *v = 0.0);
     }
 
@@ -124,6 +127,7 @@ impl OneEuro {
             self.x.copy_from_slice(x);
             self.dx.iter_mut().for_each(|v| *v = 0.0);
             self.t = Some(t);
+            self.n = 1;
             return Ok(self.x.clone());
         };
         let dt = t - t0;
@@ -133,11 +137,14 @@ impl OneEuro {
         if dt == 0.0 {
             return Ok(self.x.clone());
         }
-        let ad = smoothing_alpha(self.params.d_cutoff, dt);
+        // The second sample seeds the derivative with its raw value (from zero it would ramp up over
+        // ~1/d_cutoff seconds, and a track that starts on a moving tag would lag meanwhile).
+        let ad = if self.n == 1 { 1.0 } else { smoothing_alpha(self.params.d_cutoff, dt) };
         for i in 0..self.dim {
             let raw = (x[i] - self.x[i]) / dt;
             self.dx[i] += ad * (raw - self.dx[i]);
         }
+        self.n += 1;
         let ng = self.dim / self.group;
         let speeds: Vec<f64> = (0..ng)
             .map(|g| self.dx[g * self.group..(g + 1) * self.group].iter().map(|v| v * v).sum::<f64>().sqrt())
@@ -518,14 +525,9 @@ fn ncc(tpl: &Template, warped: &[f64]) -> (f64, usize) {
 
 /// Aligns the tag seen at `prev_corners` in `prev` to the frame `next`, starting from `init` (the
 /// predicted corners in `next`; pass `prev_corners` when there is no prediction). Images: gray or
-/// BGR(A) views of the same size. See the module documentation for the method.
+/// BGR(A) views; they may differ in size (`prev` can be a crop around the tag, its corners in the
+/// crop's coordinates). See the module documentation for the method.
 pub fn align(prev: &ImageView, prev_corners: &Quad, next: &ImageView, init: &Quad, p: &AlignParams) -> Result<Alignment> {
-    if prev.width != next.width || prev.height != next.height {
-        return invalid(format!(
-            "aligner frames differ in size: {}x{} and {}x{}",
-            prev.width, prev.height, next.width, next.height
-        ));
-    }
     if !(p.margin >= 0.0 && p.margin <= 2.0) {
         return invalid(format!("margin must be in [0, 2], got {}", p.margin));
     }
@@ -1095,15 +1097,39 @@ mod tests {
     #[test]
     fn aligner_rejects_bad_input() {
         let img = ImageBuf::new(100, 100, 1);
-        let other = ImageBuf::new(90, 100, 1);
         let q = [[10.0, 10.0], [50.0, 10.0], [50.0, 50.0], [10.0, 50.0]];
-        assert!(align(&img.view(), &q, &other.view(), &q, &AlignParams::default()).is_err());
+        // The tag far outside the new frame.
+        let off = q.map(|p| [p[0] + 500.0, p[1]]);
+        assert!(align(&img.view(), &q, &img.view(), &off, &AlignParams::default()).is_err());
         let line = [[10.0, 10.0], [20.0, 10.0], [30.0, 10.0], [40.0, 10.0]];
         assert!(align(&img.view(), &line, &img.view(), &q, &AlignParams::default()).is_err());
         // A flat image has nothing to align.
         assert!(align(&img.view(), &q, &img.view(), &q, &AlignParams::default()).is_err());
         let nan = [[f64::NAN, 10.0], [50.0, 10.0], [50.0, 50.0], [10.0, 50.0]];
         assert!(align(&img.view(), &nan, &img.view(), &q, &AlignParams::default()).is_err());
+        let bad = AlignParams { template_size: 4, ..Default::default() };
+        assert!(align(&img.view(), &q, &img.view(), &q, &bad).is_err());
+    }
+
+    #[test]
+    fn aligner_takes_a_crop_as_the_previous_frame() {
+        let (w, h) = (560, 460);
+        let tag = [[200.0, 150.0], [360.0, 150.0], [360.0, 310.0], [200.0, 310.0]];
+        let prev = render(w, h, &Matrix3::identity());
+        let hm = Matrix3::new(1.0, 0.0, 5.2, 0.0, 1.0, 3.1, 0.0, 0.0, 1.0);
+        let next = render(w, h, &hm);
+        let truth = warp_quad(&hm, &tag);
+        // Crop [120, 440) x [70, 390) of prev.
+        let mut crop = ImageBuf::new(320, 320, 1);
+        for y in 0..320 {
+            for x in 0..320 {
+                crop.set(x, y, prev.get(x + 120, y + 70));
+            }
+        }
+        let tag_c = tag.map(|p| [p[0] - 120.0, p[1] - 70.0]);
+        let a = align(&crop.view(), &tag_c, &next.view(), &tag, &AlignParams::default()).unwrap();
+        let err = (0..4).map(|i| (a.corners[i][0] - truth[i][0]).abs().max((a.corners[i][1] - truth[i][1]).abs())).fold(0.0, f64::max);
+        assert!(err < 0.1, "{err}");
     }
 
     /// Deterministic Gaussian noise (Box–Muller on an LCG).

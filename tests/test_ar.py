@@ -1,0 +1,262 @@
+"""The AR pipeline and the `tagsight ar` / `tagsight plot` commands, on synthetic video with ground truth."""
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import tagsight
+from tagsight import synth, video
+from tagsight.ar import ARPipeline, PosesWriter
+
+W, H = 320, 240
+N = 16
+
+
+def _angle(A, B):
+    return math.degrees(math.acos(np.clip((np.trace(np.asarray(A).T @ np.asarray(B)) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return list(synth.handheld_sequence(N, W, H, seed=3))
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory, seq):
+    """The sequence as an mp4 (near-lossless), plus K as a camera file."""
+    d = tmp_path_factory.mktemp("clip")
+    p = d / "in.mp4"
+    with video.open_sink(p, fps=30, crf=10, fragmented=False) as s:
+        for f, _ in seq:
+            s.write(f)
+    cam = d / "cam.json"
+    cam.write_text(json.dumps({"K": np.asarray(seq[0][1]["K"]).tolist()}))
+    return p, cam
+
+
+def _occlude(frame, corners):
+    """A grey bar across the tag: the detector loses it, the aligner does not."""
+    img = frame.copy()
+    c = np.asarray(corners)
+    x0, y0 = c.min(0).astype(int)
+    x1, y1 = c.max(0).astype(int)
+    xm = (x0 + x1) // 2
+    img[y0 - 3:y1 + 3, xm - 4:xm + 4] = 128
+    return img
+
+
+def test_pipeline_follows_the_ground_truth(seq):
+    K = seq[0][1]["K"]
+    tpl = synth.make_template_image(64)
+    pipe = ARPipeline(camera=K, template=tpl, cube=True)
+    for i, (frame, truth) in enumerate(seq):
+        gt = truth["tags"][0]
+        out, recs = pipe.process(frame, truth["time"])
+        assert len(recs) == 1 and recs[0]["id"] == 15
+        r = recs[0]
+        assert np.abs(np.asarray(r["corners"]) - gt["corners"]).max() < 1.0
+        assert r["pose"] is not None and r["pose"]["reprojection_error"] < 1.0
+        assert _angle(r["pose"]["R"], gt["R"]) < 3.0
+        assert np.linalg.norm(np.asarray(r["pose"]["t"]) - gt["t"]) < 0.1 * np.linalg.norm(gt["t"])
+        assert r["state"] == "detected" and r["tracked"] == (i > 0)
+        # Drawn: the tag's centre changed; the frame border (far from tag and cube) did not.
+        cx, cy = np.asarray(gt["corners"]).mean(0).round().astype(int)
+        assert np.abs(out[cy, cx].astype(int) - frame[cy, cx].astype(int)).max() > 0
+        assert np.array_equal(out[:3], frame[:3])
+        assert out.shape == frame.shape and out is not frame
+    assert pipe.stats["crop_hits"] > 0  # later frames were found in the crop around the prediction
+
+
+def test_frame_without_tag_passes_through(seq):
+    pipe = ARPipeline(camera=seq[0][1]["K"])
+    blank = np.full((H, W, 3), 120, np.uint8)
+    out, recs = pipe.process(blank, 0.0)
+    assert recs == [] and out is blank
+
+
+def test_detection_dropout_is_bridged(seq):
+    K = seq[0][1]["K"]
+    pipe = ARPipeline(camera=K, cube=True)
+    for i, (frame, truth) in enumerate(seq[:8]):
+        gt = truth["tags"][0]["corners"]
+        img = _occlude(frame, gt) if i in (5, 6) else frame
+        if i in (5, 6):
+            assert tagsight.detect(img) == []  # the detector really loses it
+        out, recs = pipe.process(img, truth["time"])
+        assert len(recs) == 1
+        assert recs[0]["state"] == ("bridged" if i in (5, 6) else "detected")
+        assert np.abs(np.asarray(recs[0]["corners"]) - gt).max() < 1.0
+    # Without tracking the same frames have no tag.
+    raw = ARPipeline(camera=K, track=False)
+    for i, (frame, truth) in enumerate(seq[:7]):
+        img = _occlude(frame, truth["tags"][0]["corners"]) if i in (5, 6) else frame
+        _, recs = raw.process(img, truth["time"])
+        assert len(recs) == (0 if i in (5, 6) else 1)
+        assert all(not r["tracked"] for r in recs)
+
+
+def test_bridging_stops_after_max_bridge(seq):
+    pipe = ARPipeline(camera=seq[0][1]["K"], max_bridge=1, cube=False)
+    states = []
+    for i, (frame, truth) in enumerate(seq[:8]):
+        img = _occlude(frame, truth["tags"][0]["corners"]) if i >= 4 else frame
+        _, recs = pipe.process(img, truth["time"])
+        states.append(recs[0]["state"] if recs else None)
+    assert states[:4] == ["detected"] * 4
+    assert states[4] == "bridged" and states[5:] == [None, None, None]
+
+
+def test_pipeline_rejects_bad_arguments():
+    with pytest.raises(ValueError):
+        ARPipeline(tag_size=0)
+    with pytest.raises(ValueError):
+        ARPipeline(template=np.zeros((4, 4), np.float32))
+    with pytest.raises(ValueError):
+        ARPipeline(camera=[[1, 2], [3, 4]])
+    with pytest.raises(ValueError):
+        ARPipeline().process(np.zeros((10, 10), np.float64))
+
+
+def test_poses_writer_csv_and_jsonl(tmp_path, seq):
+    pipe = ARPipeline(camera=seq[0][1]["K"], cube=False)
+    recs = [pipe.process(f, tr["time"])[1] for f, tr in seq[:3]]
+    for name in ("p.jsonl", "p.csv"):
+        with PosesWriter(tmp_path / name) as w:
+            for i, r in enumerate(recs):
+                w.write(i, i / 30, r)
+            w.write(3, 0.1, [])
+    lines = (tmp_path / "p.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    d = json.loads(lines[1])
+    assert d["frame"] == 1 and d["time"] == pytest.approx(1 / 30, abs=1e-6)
+    (det,) = d["detections"]
+    assert set(det) >= {"id", "corners", "pose", "tracked"}
+    assert set(det["pose"]) == {"R", "t", "rvec", "reprojection_error"}
+    assert json.loads(lines[3])["detections"] == []
+    rows = list(csv.DictReader(open(tmp_path / "p.csv")))
+    assert len(rows) == 4 and rows[3]["id"] == ""
+    assert float(rows[1]["x0"]) == pytest.approx(det["corners"][0][0])
+    assert float(rows[1]["tz"]) == pytest.approx(det["pose"]["t"][2])
+    # Both forms read back the same.
+    from tagsight.plot import read_poses
+
+    a, b = read_poses(tmp_path / "p.jsonl"), read_poses(tmp_path / "p.csv")
+    assert [len(f["detections"]) for f in a] == [len(f["detections"]) for f in b] == [1, 1, 1, 0]
+    assert np.allclose(a[2]["detections"][0]["pose"]["R"], b[2]["detections"][0]["pose"]["R"])
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+def _run(*args, cwd=None):
+    env = dict(os.environ, PYTHONWARNINGS="default")
+    return subprocess.run([sys.executable, "-m", "tagsight", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=120)
+
+
+def _one_line_error(r):
+    assert r.returncode != 0
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("tagsight: error: ") and "Traceback" not in r.stderr
+    return lines[0]
+
+
+def test_cli_ar_video_with_poses_and_plot(tmp_path, clip, seq):
+    inp, cam = clip
+    out = tmp_path / "out.mp4"
+    poses = tmp_path / "poses.jsonl"
+    plot = tmp_path / "traj.png"
+    tpl = tmp_path / "tpl.png"
+    video.write_image(tpl, synth.make_template_image(64))
+    r = _run("ar", inp, "-o", out, "--template", tpl, "--cube", "--camera", cam, "--poses", poses,
+             "--plot", plot)
+    assert r.returncode == 0, r.stderr
+    src = video.open_source(out)
+    assert (src.width, src.height) == (W, H) and src.fps == pytest.approx(30)
+    assert len(list(src)) == N
+    lines = [json.loads(x) for x in poses.read_text().splitlines()]
+    assert [d["frame"] for d in lines] == list(range(N))
+    for d, (_, truth) in zip(lines, seq):
+        (det,) = d["detections"]
+        assert det["id"] == 15 and isinstance(det["tracked"], bool)
+        assert np.abs(np.asarray(det["corners"]) - truth["tags"][0]["corners"]).max() < 1.5
+        assert _angle(det["pose"]["R"], truth["tags"][0]["R"]) < 3.0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The poses file plots on its own too.
+    r = _run("plot", poses, "-o", tmp_path / "p2.png")
+    assert r.returncode == 0, r.stderr and (tmp_path / "p2.png").exists()
+
+
+def test_cli_ar_csv_and_guessed_camera_warns(tmp_path, clip):
+    inp, _ = clip
+    r = _run("ar", inp, "-o", tmp_path / "o.mp4", "--cube", "--poses", tmp_path / "p.csv", "--no-track")
+    assert r.returncode == 0, r.stderr
+    assert "guessing K" in r.stderr
+    rows = list(csv.DictReader(open(tmp_path / "p.csv")))
+    assert len(rows) == N and all(row["tracked"] == "0" for row in rows)
+
+
+def test_cli_image_and_folder_inputs(tmp_path, seq):
+    img = tmp_path / "one.png"
+    video.write_image(img, seq[0][0])
+    r = _run("ar", img, "-o", tmp_path / "one_out.png", "--cube", "--camera", "288,288,159.5,119.5")
+    assert r.returncode == 0, r.stderr
+    o = video.read_image(tmp_path / "one_out.png")
+    assert o.shape == (H, W, 3) and not np.array_equal(o, seq[0][0])
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(3):
+        video.write_image(frames / f"{i:03d}.png", seq[i][0])
+    video.write_image(frames / "003.png", np.full((H, W, 3), 90, np.uint8))  # no tag: passes unchanged
+    r = _run("ar", frames, "-o", tmp_path / "f.mp4", "--fps", "10")
+    assert r.returncode == 0, r.stderr
+    src = video.open_source(tmp_path / "f.mp4")
+    assert src.fps == pytest.approx(10) and len(list(src)) == 4
+
+
+def test_cli_truncated_input_leaves_valid_output(tmp_path, clip):
+    inp, cam = clip
+    data = inp.read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "o.mp4"
+    r = _run("ar", cut, "-o", out, "--cube", "--camera", cam, "--poses", tmp_path / "p.jsonl")
+    assert r.returncode == 0, r.stderr
+    warns = [x for x in r.stderr.splitlines() if x.startswith("tagsight: warning:")]
+    assert len(warns) == 1 and "truncated" in warns[0]
+    n = len(list(video.open_source(out)))
+    assert 0 < n < N
+    assert len((tmp_path / "p.jsonl").read_text().splitlines()) == n
+
+
+def test_cli_errors_are_one_line(tmp_path, clip):
+    inp, _ = clip
+    o = tmp_path / "o.mp4"
+    assert "nope.mp4" in _one_line_error(_run("ar", tmp_path / "nope.mp4", "-o", o))
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"\x00not a video" * 50)
+    assert "junk.mp4" in _one_line_error(_run("ar", junk, "-o", o))
+    badimg = tmp_path / "bad.png"
+    badimg.write_bytes(b"nope")
+    assert "template" in _one_line_error(_run("ar", inp, "-o", o, "--template", badimg))
+    assert "template" in _one_line_error(_run("ar", inp, "-o", o, "--template", tmp_path / "missing.png"))
+    badcam = tmp_path / "cam.json"
+    badcam.write_text("{not json")
+    assert "camera" in _one_line_error(_run("ar", inp, "-o", o, "--camera", badcam))
+    badcam.write_text(json.dumps({"K": [[1, 2], [3, 4]]}))
+    assert "camera" in _one_line_error(_run("ar", inp, "-o", o, "--camera", badcam))
+    assert "camera" in _one_line_error(_run("ar", inp, "-o", o, "--camera", "1,2,x"))
+    assert "missing.json" in _one_line_error(_run("ar", inp, "-o", o, "--camera", tmp_path / "missing.json"))
+    assert ".docx" in _one_line_error(_run("ar", inp, "-o", tmp_path / "o.docx"))
+    assert "tag-size" in _one_line_error(_run("ar", inp, "-o", o, "--tag-size", "-1"))
+    notposes = tmp_path / "x.jsonl"
+    notposes.write_text("hello\n")
+    assert "x.jsonl" in _one_line_error(_run("plot", notposes, "-o", tmp_path / "p.png"))
+    assert "nothere" in _one_line_error(_run("plot", tmp_path / "nothere.jsonl", "-o", tmp_path / "p.png"))
