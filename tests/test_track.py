@@ -78,8 +78,12 @@ def test_aligner_recovers_a_known_homography():
         pass
     with pytest.raises(ValueError):
         align_tag(f0, c0[:3], f1)
+    # The previous frame may be a crop around the tag (corners in its coordinates).
+    crop = f0[90:300, 110:320]
+    c = align_tag(crop, c0 - (110, 90), f1, c0)
+    assert np.abs(c.corners - truth).max() < 0.1
     with pytest.raises(ValueError):
-        align_tag(f0, c0, f1[:100])
+        align_tag(f0, c0, f1, c0 + 1000)  # predicted far off the frame
 
 
 def test_tracker_states_and_prediction():
