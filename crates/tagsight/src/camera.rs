@@ -4,6 +4,9 @@
 //! Frames: a world point `p` maps to camera coordinates `Xc = R p + t`; the camera looks along +z,
 //! image x right, y down, pixel origin at the centre of the top-left pixel (OpenCV's convention).
 
+// `!(x > y)` is deliberate throughout: it is also true for NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::error::{degenerate, Result};
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x4, Vector2, Vector3};
 

@@ -13,6 +13,9 @@
 //! Degenerate input (fewer than 4 points, non-finite values, coincident points, 3 of 4 collinear, all
 //! points collinear) is an [`Error::Degenerate`](crate::Error) naming the problem; nothing panics.
 
+// `!(x > y)` is deliberate throughout: it is also true for NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::error::{degenerate, Result};
 use nalgebra::{DMatrix, Matrix3, SMatrix, SVector};
 use rayon::prelude::*;
@@ -433,7 +436,7 @@ fn refine_normalized(src: &[[f64; 2]], dst: &[[f64; 2]], h: &Matrix3<f64>, iters
         return *h;
     }
     let h = h / h[(2, 2)];
-    let x0 = SVector::<f64, 8>::from_iterator(h.iter().copied().take(8).collect::<Vec<_>>().into_iter());
+    let x0 = SVector::<f64, 8>::from_iterator(h.iter().copied().take(8));
     // nalgebra stores column-major: x0 = [h11, h21, h31, h12, h22, h32, h13, h23].
     let to_h = |x: &SVector<f64, 8>| Matrix3::new(x[0], x[3], x[6], x[1], x[4], x[7], x[2], x[5], 1.0);
     let cost = |x: &SVector<f64, 8>| {

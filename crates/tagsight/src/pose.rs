@@ -13,6 +13,9 @@
 //! y towards its bottom-left corner, z into the tag (away from the camera). Camera frame: x right,
 //! y down, z forward. `Xc = R Xw + t`.
 
+// `!(x > y)` is deliberate throughout: it is also true for NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::camera::{nearest_rotation, rodrigues, skew, validate_k, Camera};
 use crate::error::{degenerate, Result};
 use crate::homography::{estimate_homography, levenberg_marquardt, HomographyParams};
