@@ -114,7 +114,7 @@ impl Ink {
     }
 
     /// Blends this colour over pixel `px` (its first `n` channels) with opacity `a` in [0, 1].
-    #[inline]
+    #[inline(always)]
     pub fn blend(&self, px: &mut [u8], a: f32) {
         if a >= 1.0 {
             for c in 0..self.n {

@@ -137,14 +137,36 @@ pub(crate) fn fill_half_planes(canvas: &mut Canvas, hp: &HalfPlanes, ink: Ink, a
     let (y0, y1) = hp.rows(canvas.height);
     let (w, ch) = (canvas.width, canvas.channels);
     let cols = span(hp.bbox[0], hp.bbox[2], w);
+    let solid: [u8; 4] = [(ink.v[0] + 0.5) as u8, (ink.v[1] + 0.5) as u8, (ink.v[2] + 0.5) as u8, 0];
     canvas.for_rows(y0, y1, cols.1 - cols.0, |y, row| {
         let yf = y as f64;
         let (a, b) = hp.row_range(yf, w);
-        for x in a..b {
+        if a >= b {
+            return;
+        }
+        // Fully covered run: every edge at least half a pixel away.
+        let (ia, ib) = hp.row_range_inset(yf, w, 1.0);
+        let (ia, ib) = if ia < ib { (ia.max(a), ib.min(b)) } else { (b, b) };
+        let edge = |x: usize, row: &mut [u8]| {
             let cov = hp.coverage(x as f64, yf);
             if cov > 0.0 {
                 ink.blend(&mut row[x * ch..x * ch + ch], cov * alpha);
             }
+        };
+        for x in a..ia {
+            edge(x, row);
+        }
+        if alpha >= 1.0 {
+            for px in row[ia * ch..ib * ch].chunks_exact_mut(ch) {
+                px[..ink.n].copy_from_slice(&solid[..ink.n]);
+            }
+        } else {
+            for px in row[ia * ch..ib * ch].chunks_exact_mut(ch) {
+                ink.blend(px, alpha);
+            }
+        }
+        for x in ib.max(ia)..b {
+            edge(x, row);
         }
     });
 }
