@@ -11,7 +11,7 @@ maps to the image by the homography H (u along TL→TR, v along TL→BL); the wo
 z = -side.
 
 Lower-level helpers used by :mod:`tagsight.synth` (not re-exported at the package top level):
-:func:`render_pattern`, :func:`fill_polygon`, :func:`gaussian_blur`, :func:`motion_blur`.
+:func:`render_pattern`, :func:`fill_polygon`, :func:`gaussian_blur`, :func:`motion_blur`, :func:`add_noise`.
 """
 
 from __future__ import annotations
@@ -340,4 +340,16 @@ def motion_blur(frame, length: float, angle_deg: float = 0.0, *, inplace: bool =
         raise ValueError(f"motion blur angle must be a finite number, got {angle_deg!r}")
     target = _Target(frame, inplace)
     _call(_core.motion_blur, target.work, float(length), float(angle_deg))
+    return target.result()
+
+
+def add_noise(frame, sigma: float, seed: int = 0, *, inplace: bool = False) -> np.ndarray:
+    """Adds zero-mean sensor-like noise of standard deviation ``sigma`` (an Irwin-Hall approximation of
+    a Gaussian: exact mean and variance, tails cut at 3.46 sigma), reproducibly from ``seed``."""
+    if not isinstance(sigma, numbers.Real) or not 0 <= sigma <= 128:
+        raise ValueError(f"noise sigma must be in [0, 128], got {sigma!r}")
+    if not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**64:
+        raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}")
+    target = _Target(frame, inplace)
+    _call(_core.add_noise, target.work, float(sigma), int(seed))
     return target.result()

@@ -410,7 +410,9 @@ def make_background(width: int, height: int, kind: Optional[str] = None, rng=Non
     if kind not in BACKGROUND_KINDS:
         raise ValueError(f"unknown background kind {kind!r}; expected one of {', '.join(BACKGROUND_KINDS)}")
     c1, c2 = rng.integers(0, 256, size=3), rng.integers(0, 256, size=3)
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    if kind in ("checker", "stripes", "gradient"):
+        yy, xx = np.ogrid[0:height, 0:width]
+        yy, xx = yy.astype(np.float32), xx.astype(np.float32)
     if kind == "photo":
         paths = _photo_paths()
         if not paths:
@@ -622,8 +624,7 @@ def render_scene(
     if motion_blur is not None and mb_len >= 1:
         _render.motion_blur(img, mb_len, mb_ang, inplace=True)
     if noise_sigma > 0:
-        noisy = img.astype(np.float32) + rng.standard_normal(img.shape, dtype=np.float32) * float(noise_sigma)
-        img = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+        _render.add_noise(img, float(noise_sigma), int(rng.integers(0, 2**63)), inplace=True)
     if jpeg_quality is not None:
         img = _jpeg(img, jpeg_quality)
     truth = dict(

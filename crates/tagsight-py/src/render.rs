@@ -212,6 +212,14 @@ fn motion_blur(py: Python<'_>, image: &Bound<'_, PyAny>, length: f64, angle_deg:
     detached(py, move || render::motion_blur(&mut cv, length, angle_deg))
 }
 
+/// Adds zero-mean noise of standard deviation sigma in place, reproducibly from seed.
+#[pyfunction]
+fn add_noise(py: Python<'_>, image: &Bound<'_, PyAny>, sigma: f64, seed: u64) -> PyResult<()> {
+    let img = mut_image(image)?;
+    let mut cv = img.canvas().map_err(crate::convert::to_py)?;
+    detached(py, move || render::add_noise(&mut cv, sigma, seed))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_pattern, m)?)?;
     m.add_function(wrap_pyfunction!(overlay, m)?)?;
@@ -221,5 +229,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fill_convex_polygon, m)?)?;
     m.add_function(wrap_pyfunction!(gaussian_blur, m)?)?;
     m.add_function(wrap_pyfunction!(motion_blur, m)?)?;
+    m.add_function(wrap_pyfunction!(add_noise, m)?)?;
     Ok(())
 }

@@ -115,6 +115,42 @@ pub fn motion_blur(c: &mut Canvas, length: f64, angle_deg: f64) -> Result<()> {
     Ok(())
 }
 
+/// SplitMix64: a tiny, fast, well-mixed generator; one stream per row keeps the noise parallel and
+/// reproducible.
+#[inline]
+fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Adds zero-mean noise of standard deviation `sigma` to every channel (alpha too), reproducibly from
+/// `seed`. Each value is an Irwin–Hall sum of four uniforms, rescaled: a close approximation of a
+/// Gaussian (exact mean and variance, tails cut at ±3.46 σ), at a fraction of the cost.
+pub fn add_noise(c: &mut Canvas, sigma: f64, seed: u64) -> Result<()> {
+    if !(sigma >= 0.0 && sigma <= 128.0) {
+        return invalid(format!("noise sigma must be in [0, 128], got {sigma}"));
+    }
+    if sigma == 0.0 {
+        return Ok(());
+    }
+    let k = (sigma * 3f64.sqrt()) as f32;
+    let cols = c.width * c.channels;
+    c.for_rows(0, c.height, cols, |y, row| {
+        let mut st = seed ^ (y as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
+        splitmix64(&mut st);
+        for v in row.iter_mut() {
+            let r = splitmix64(&mut st);
+            let s = (r & 0xffff) + ((r >> 16) & 0xffff) + ((r >> 32) & 0xffff) + (r >> 48);
+            let z = s as f32 * (1.0 / 65536.0) - 2.0; // mean 0, variance 1/3
+            *v = (*v as f32 + z * k + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    });
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,6 +177,25 @@ mod tests {
         let mass: f64 = d.iter().map(|&v| v as f64).sum();
         assert!((mass - 25.0 * 255.0).abs() < 0.02 * 25.0 * 255.0, "{mass}");
         assert!(d[15 * w + 20] > d[15 * w + 17] && d[15 * w + 17] > d[15 * w + 16] && d[15 * w + 16] > 0);
+    }
+
+    #[test]
+    fn noise_has_the_right_spread_and_is_reproducible() {
+        let (w, h) = (200, 100);
+        let mut a = vec![128u8; w * h];
+        let mut c = Canvas::contiguous(&mut a, w, h, 1).unwrap();
+        add_noise(&mut c, 6.0, 42).unwrap();
+        let n = a.len() as f64;
+        let mean = a.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let sd = (a.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+        assert!((mean - 128.0).abs() < 0.1, "{mean}");
+        assert!((sd - 6.0).abs() < 0.1, "{sd}");
+        let mut b = vec![128u8; w * h];
+        let mut c = Canvas::contiguous(&mut b, w, h, 1).unwrap();
+        add_noise(&mut c, 6.0, 42).unwrap();
+        assert_eq!(a, b);
+        let mut c = Canvas::contiguous(&mut b, w, h, 1).unwrap();
+        assert!(add_noise(&mut c, -1.0, 0).is_err());
     }
 
     #[test]
