@@ -164,6 +164,7 @@ PROMISES = {
     "lighting": dict(px=(40, 400), tilt=60, n=1, size=(1280, 720)),
     "multi": dict(px=(40, 300), tilt=60, n=3, size=(1920, 1080)),
     "decoys": dict(px=None, tilt=None, n=0, size=(1280, 720)),
+    "cut": dict(px=(60, 400), tilt=60, n=1, size=(1280, 720)),
 }
 
 
@@ -179,7 +180,12 @@ def test_presets_deliver_what_they_promise(preset):
             c = np.asarray(tag["corners"])
             assert pr["px"][0] * 0.999 <= tag["side_px"] <= pr["px"][1] * 1.001
             assert tag["tilt_deg"] <= pr["tilt"] + 1e-6
-            assert c.min() >= 0 and c[:, 0].max() <= w - 1 and c[:, 1].max() <= h - 1
+            inside = c.min() >= 0 and c[:, 0].max() <= w - 1 and c[:, 1].max() <= h - 1
+            assert inside == tag["inside"] == (preset != "cut")
+            if preset == "cut":
+                centre = tag["homography"] @ np.array([0.5, 0.5, 1.0])
+                cx, cy = centre[:2] / centre[2]
+                assert 0 <= cx <= w - 1 and 0 <= cy <= h - 1
             assert 0 <= tag["id"] <= 15
         if preset == "hard":
             assert truth["gaussian_blur"] <= 1.5 and truth["noise_sigma"] <= 8 and 60 <= truth["jpeg_quality"] <= 95

@@ -14,7 +14,8 @@ Entry points:
 * :func:`render_scene` — one frame from explicit tags / poses / degradations;
 * :func:`random_tag_pose` — a pose with a given projected size and tilt, fully inside the image;
 * :data:`PRESETS`, :func:`make_dataset`, :func:`write_dataset` — the named sets of issue 3
-  (``standard``, ``hard``, ``motion``, ``lighting``, ``multi``, ``decoys``);
+  (``standard``, ``hard``, ``motion``, ``lighting``, ``multi``, ``decoys``) and ``cut`` (tags cut by
+  the image border);
 * :func:`camera_path`, :func:`handheld_sequence` — a hand-held camera moving over a tag on a textured
   floor (the demo's input); :func:`make_template_image` — the demo's template;
 * ``tagsight synth`` — the command line (:func:`register_cli`).
@@ -156,12 +157,15 @@ def _tilt_deg(R, t, side) -> float:
 
 def random_tag_pose(
     K, width: int, height: int, side_px_range=(40, 400), max_tilt_deg: float = 60.0, rng=None, *,
-    side: float = 1.0, min_tilt_deg: float = 0.0, border: float = 2.0, max_tries: int = 2000,
+    side: float = 1.0, min_tilt_deg: float = 0.0, border: float = 2.0, max_tries: int = 2000, inside: bool = True,
 ):
     """A random pose (R, t) of a tag of side ``side`` whose image is fully inside the image (``border``
     pixels clear), with projected size sqrt(area of the image quad) in ``side_px_range`` (sampled
     log-uniformly) and tilt — the angle between the tag's normal and the viewing ray to its centre —
     uniform in [min_tilt_deg, max_tilt_deg]; tilt axis and in-plane rotation uniform.
+
+    ``inside=False`` asks for the opposite: a tag cut by the image border (its centre inside the image,
+    at least one corner outside), for testing that cut tags are not reported with wrong corners.
 
     Raises ValueError when no such pose exists (e.g. a 600 px tag in a 640x480 image)."""
     K = _check_K(K)
@@ -182,7 +186,7 @@ def random_tag_pose(
         target = math.exp(rng.uniform(math.log(lo), math.log(hi)))
         tilt = math.radians(rng.uniform(min_tilt_deg, max_tilt_deg))
         phi, psi = rng.uniform(0, 2 * math.pi, size=2)
-        r_px = target * 0.5
+        r_px = target * 0.5 if inside else 0.0
         cx = rng.uniform(min(r_px, width / 2), max(width - 1 - r_px, width / 2))
         cy = rng.uniform(min(r_px, height / 2), max(height - 1 - r_px, height / 2))
         d = Kinv @ np.array([cx, cy, 1.0])
@@ -208,11 +212,10 @@ def random_tag_pose(
         s_px = math.sqrt(_quad_area(corners))
         if not (lo * 0.999 <= s_px <= hi * 1.001):
             continue
-        if corners[:, 0].min() < border or corners[:, 1].min() < border:
-            continue
-        if corners[:, 0].max() > width - 1 - border or corners[:, 1].max() > height - 1 - border:
-            continue
-        return R, t
+        fits = (corners[:, 0].min() >= border and corners[:, 1].min() >= border
+                and corners[:, 0].max() <= width - 1 - border and corners[:, 1].max() <= height - 1 - border)
+        if fits == bool(inside):
+            return R, t
     raise ValueError(
         f"could not place a tag of {lo:g}-{hi:g} px with tilt <= {max_tilt_deg:g} deg in a {width}x{height} image"
     )
@@ -562,7 +565,7 @@ def render_scene(
 
     ``truth``: ``width``, ``height``, ``K``; ``tags``: per tag ``id``, ``corners`` (4x2, TL, TR, BR, BL,
     exact), ``homography`` (unit square → image), ``R``, ``t``, ``side``, ``margin``, ``side_px``
-    (sqrt of the quad's area), ``tilt_deg``, ``gain``; ``decoys``: ``kind`` and ``corners``; and the
+    (sqrt of the quad's area), ``inside`` (all four corners in the image), ``tilt_deg``, ``gain``; ``decoys``: ``kind`` and ``corners``; and the
     degradation parameters. Numbers are numpy arrays; :func:`truth_to_json` makes it JSON-ready."""
     if not (isinstance(width, numbers.Integral) and isinstance(height, numbers.Integral)) or isinstance(width, bool):
         raise TypeError(f"width and height must be integers, got {width!r}, {height!r}")
@@ -617,6 +620,7 @@ def render_scene(
                 truth_tags.append(dict(
                     id=None if s["id"] is None else int(s["id"]), corners=corners, homography=H, R=s["R"], t=s["t"],
                     side=s["side"], margin=s["margin"], side_px=math.sqrt(_quad_area(corners)),
+                    inside=bool(corners.min() >= 0 and corners[:, 0].max() <= width - 1 and corners[:, 1].max() <= height - 1),
                     tilt_deg=_tilt_deg(s["R"], s["t"], s["side"]), gain=gain,
                 ))
     if gaussian_blur > 0:
@@ -665,8 +669,8 @@ class Preset:
     make: Callable
 
 
-def _sheet(rng, K, w, h, side_px, tilt, tag_id=None, pattern=None, kind=None, margin=None):
-    R, t = random_tag_pose(K, w, h, side_px, tilt, rng)
+def _sheet(rng, K, w, h, side_px, tilt, tag_id=None, pattern=None, kind=None, margin=None, inside=True):
+    R, t = random_tag_pose(K, w, h, side_px, tilt, rng, inside=inside)
     d = dict(R=R, t=t, side=1.0, margin=float(rng.uniform(0.12, 0.5) if margin is None else margin),
              black=float(rng.uniform(5, 50)), white=float(rng.uniform(190, 250)))
     if pattern is not None:
@@ -749,6 +753,11 @@ def _p_multi(rng, w, h):
     return _base(rng, w, h, tags, lighting=(float(rng.uniform(0.7, 1.0)), 1.0))
 
 
+def _p_cut(rng, w, h):
+    K = default_K(w, h)
+    return _base(rng, w, h, [_sheet(rng, K, w, h, (60, 400), 60, inside=False)])
+
+
 def _decoy_sheet(rng, K, w, h, side_px, tilt):
     kinds = list(DECOY_KINDS)
     try:
@@ -781,6 +790,8 @@ PRESETS = {
                (1280, 720), _p_lighting),
         Preset("multi", "3 tags with distinct IDs, 40-300 px, tilt <= 60 deg, non-overlapping sheets",
                (1920, 1080), _p_multi),
+        Preset("cut", "1 tag, 60-400 px, tilt <= 60 deg, cut by the image border (centre inside, a corner outside)",
+               (1280, 720), _p_cut),
         Preset("decoys", "no course tag: 2-5 decoys (blank frames, invalid cells, checkers, text, "
                "AprilTag/ArUco) on photos full of markers and textures", (1280, 720), _p_decoys),
     ]
