@@ -142,6 +142,8 @@ class ARPipeline:
         self._since_full = 0
         self._last_time: float | None = None
         self.stats = {"frames": 0, "detected": 0, "bridged": 0, "crop_hits": 0, "full_searches": 0}
+        # Seconds spent per stage, accumulated over the run (for benchmarks).
+        self.timings = {"detect": 0.0, "align": 0.0, "pose": 0.0, "overlay": 0.0, "cube": 0.0, "copy": 0.0}
 
     @staticmethod
     def _camera_matrix(camera) -> np.ndarray:
@@ -170,7 +172,10 @@ class ARPipeline:
 
     def _detect_full(self, frame):
         self.stats["full_searches"] += 1
-        return list(self.detector.detect(frame))
+        t0 = _time.perf_counter()
+        out = list(self.detector.detect(frame))
+        self.timings["detect"] += _time.perf_counter() - t0
+        return out
 
     def _detect_crop(self, frame, quad: np.ndarray):
         """Detects on the crop around `quad` (grown by 60% of its size); corners in frame coordinates."""
@@ -188,7 +193,10 @@ class ARPipeline:
         crop = frame[y0:y1, x0:x1]  # a view: no copy
         out = []
         T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
-        for d in self.detector.detect(crop):
+        t0 = _time.perf_counter()
+        dets = self.detector.detect(crop)
+        self.timings["detect"] += _time.perf_counter() - t0
+        for d in dets:
             c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
             # A tag touching the crop border may be cut by it: not trusted (the full frame decides).
             if (c[:, 0].min() < x0 + 2 and x0 > 0) or (c[:, 1].min() < y0 + 2 and y0 > 0) \
@@ -203,10 +211,13 @@ class ARPipeline:
     def _pose(self, corners: np.ndarray, tag_id: int | None):
         from .geometry import estimate_pose
 
+        t0 = _time.perf_counter()
         try:
             pose = estimate_pose(corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
         except ValueError:
             return None
+        finally:
+            self.timings["pose"] += _time.perf_counter() - t0
         alt = getattr(pose, "alternative", None)
         if tag_id is None or alt is None:
             return pose
@@ -225,11 +236,15 @@ class ARPipeline:
         for r in records:
             tid = r["id"]
             tpl = self.templates.get(tid, self.template)
+            t0 = _time.perf_counter()
             if tpl is not None:
                 render.overlay(out, r["_homography"], tpl, inplace=True)
+            t1 = _time.perf_counter()
+            self.timings["overlay"] += t1 - t0
             pose = r["_pose"]
             if pose is not None and self.cube:
                 render.draw_cube(out, pose, self.K, self.tag_size, inplace=True, **self.cube_style)
+            self.timings["cube"] += _time.perf_counter() - t1
             if pose is not None and self.axes:
                 render.draw_axes(out, pose, self.K, self.tag_size, inplace=True)
             outline = self.outline if self.outline is not None else (tpl is None and not self.cube and not self.axes)
@@ -238,10 +253,11 @@ class ARPipeline:
 
     # -- the frame step -------------------------------------------------------------------------------
 
-    def process(self, frame: np.ndarray, time: float | None = None, draw: bool = True):
+    def process(self, frame: np.ndarray, time: float | None = None, draw: bool = True, inplace: bool = False):
         """Processes one BGR (or gray) uint8 frame taken at ``time`` seconds (default: the monotonic clock,
-        for live sources). Returns ``(out, records)``: ``out`` is a drawn copy of the frame, or the frame
-        itself when no tag is seen (passed through unchanged)."""
+        for live sources). Returns ``(out, records)``: ``out`` is a drawn copy of the frame (``inplace``:
+        the BGR frame itself, drawn on — saves a copy when the caller owns the frame), or the frame itself
+        when no tag is seen (passed through unchanged)."""
         if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim not in (2, 3):
             raise ValueError("frame must be a uint8 numpy array, HxW or HxWx3")
         t = float(_time.monotonic() if time is None else time)
@@ -265,7 +281,12 @@ class ARPipeline:
         self._frame_no += 1
         if not records or not draw:
             return frame, records
-        out = frame.copy() if frame.ndim == 3 else np.repeat(frame[:, :, None], 3, axis=2)
+        t0 = _time.perf_counter()
+        if inplace and frame.ndim == 3 and frame.shape[2] == 3 and frame.flags.writeable:
+            out = frame
+        else:
+            out = frame.copy() if frame.ndim == 3 else np.repeat(frame[:, :, None], 3, axis=2)
+        self.timings["copy"] += _time.perf_counter() - t0
         self._draw(out, records)
         return out, records
 
@@ -317,10 +338,12 @@ class ARPipeline:
                 # Align the tag's appearance at its last detection (a clean, drift-free template) to this
                 # frame, starting from the constant-velocity prediction.
                 crop, kc = key
+                t0 = _time.perf_counter()
                 try:
                     a = align_tag(crop, kc, frame, self.tracker.predict(tid, t))
                 except ValueError:
                     a = None
+                self.timings["align"] += _time.perf_counter() - t0
                 if a is not None and a.score >= self.min_score and a.coverage >= 0.6:
                     c = self.tracker.bridged(tid, t, a.corners)
             if c is None:
@@ -475,35 +498,51 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
            smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int = 20, progress: bool | None = None,
-           on_warning=None, max_frames: int | None = None) -> dict:
+           on_warning=None, max_frames: int | None = None, threads: bool = True) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
-    (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, outputs).
+    (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, outputs, timings, stats).
+    ``threads``: decode ahead and encode in background threads (overlapping them with the processing).
 
     ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`).
     Raises ValueError / OSError (with the path) on unreadable input.
     """
     from .progress import Progress
-    from .video import TruncatedVideoWarning, open_sink, open_source, read_image
+    from .video import ThreadedSink, TruncatedVideoWarning, open_sink, open_source, prefetch, read_image
 
     tpl = read_image(template) if isinstance(template, (str, os.PathLike)) else template
     src = open_source(input_path, fps=fps)
     pipe = ARPipeline(camera=camera, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
                       track=track, smooth=smooth)
     sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf)
+    if threads:
+        sink = ThreadedSink(sink)
     poses = PosesWriter(poses_path) if poses_path else None
     history: list[dict] = [] if plot_path else None
     bar = Progress(src.frame_count, desc="tagsight ar", enabled=progress)
     n = with_pose = 0
     t0 = _time.perf_counter()
     truncated = False
+    timings = {"decode": 0.0, "encode": 0.0, "poses_file": 0.0}
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedVideoWarning)
-            for fr in src:
-                out, recs = pipe.process(fr.image, fr.time)
+            frames = prefetch(src) if threads else iter(src)
+            while True:
+                ta = _time.perf_counter()
+                fr = next(frames, None)
+                tb = _time.perf_counter()
+                timings["decode"] += tb - ta
+                if fr is None:
+                    break
+                # The decoder hands over a fresh array per frame: draw on it directly.
+                out, recs = pipe.process(fr.image, fr.time, inplace=True)
+                tc = _time.perf_counter()
                 sink.write(out)
+                td = _time.perf_counter()
+                timings["encode"] += td - tc
                 if poses is not None:
                     poses.write(fr.index, fr.time, recs)
+                    timings["poses_file"] += _time.perf_counter() - td
                 if history is not None:
                     history.append({"frame": fr.index, "time": fr.time,
                                     "detections": [{k: v for k, v in r.items() if not k.startswith("_")}
@@ -513,6 +552,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 bar.update()
                 if max_frames is not None and n >= max_frames:
                     break
+            if threads:
+                frames.close()  # stops the decoding thread
         for w in caught:
             if issubclass(w.category, TruncatedVideoWarning):
                 truncated = True
@@ -522,9 +563,11 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 warnings.warn(str(w.message), w.category, stacklevel=2)
     finally:
         bar.close()
+        te = _time.perf_counter()
         try:
             sink.close()
         finally:
+            timings["encode"] += _time.perf_counter() - te
             src.close()
             if poses is not None:
                 poses.close()
@@ -547,6 +590,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         "truncated": truncated,
         "camera_guessed": pipe.camera_guessed,
         "outputs": outputs,
+        "timings": {**timings, **pipe.timings},
+        "stats": dict(pipe.stats),
     }
 
 

@@ -34,6 +34,8 @@ __all__ = [
     "VIDEO_EXTENSIONS",
     "IMAGE_EXTENSIONS",
     "TruncatedVideoWarning",
+    "prefetch",
+    "ThreadedSink",
 ]
 
 VIDEO_EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv"}
@@ -422,3 +424,104 @@ def open_sink(path, fps: float = 30.0, *, preset: str = "ultrafast", crf: int = 
         os.makedirs(p, exist_ok=True)
         return _ImageSink(p, single=False)
     raise ValueError(f"{p}: unknown output type {ext!r} (use .mp4, an image extension or a folder)")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Background decoding and encoding (overlap I/O with processing)
+# ---------------------------------------------------------------------------------------------------
+
+_END = object()
+
+
+def prefetch(source, depth: int = 6) -> Iterator[Frame]:
+    """Iterates ``source`` with decoding ahead in a background thread (at most ``depth`` frames queued).
+    Exceptions of the source are re-raised here; warnings reach the caller's warning filters. Stopping
+    early (break, exception) stops the thread."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def run():
+        try:
+            for fr in source:
+                while not stop.is_set():
+                    try:
+                        q.put(fr, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(_END)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            q.put(("__error__", e))
+
+    th = threading.Thread(target=run, name="tagsight-decode", daemon=True)
+    th.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                break
+            if isinstance(item, tuple) and len(item) == 2 and item[0] == "__error__":
+                raise item[1]
+            yield item
+    finally:
+        stop.set()
+        while th.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                th.join(timeout=0.05)
+
+
+class ThreadedSink(FrameSink):
+    """Wraps a sink so that ``write`` only queues the frame and a background thread encodes it (at most
+    ``depth`` frames queued). An encoding error is raised at the next ``write`` or at ``close``; ``close``
+    always finalises the file."""
+
+    def __init__(self, sink: FrameSink, depth: int = 6):
+        import queue
+        import threading
+
+        super().__init__(sink.path)
+        self.sink = sink
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._err: BaseException | None = None
+        self._th = threading.Thread(target=self._run, name="tagsight-encode", daemon=True)
+        self._th.start()
+        self._closed = False
+
+    def _run(self):
+        while True:
+            img = self._q.get()
+            if img is _END:
+                return
+            if self._err is not None:
+                continue
+            try:
+                self.sink.write(img)
+            except BaseException as e:  # noqa: BLE001 - handed to the producer
+                self._err = e
+
+    def write(self, image: np.ndarray) -> None:
+        if self._err is not None:
+            raise self._err
+        if self._closed:
+            raise ValueError(f"{self.path}: sink is closed")
+        self._q.put(image)
+        self.frames_written += 1
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._q.put(_END)
+        self._th.join()
+        try:
+            self.sink.close()
+        finally:
+            if self._err is not None:
+                raise self._err
