@@ -1017,7 +1017,10 @@ def handheld_sequence(n_frames: int = 120, width: int = 1280, height: int = 720,
     for i, (R, t) in enumerate(poses):
         img = np.full((height, width, 3), 90, np.uint8)
         Hf = tag_homography(K, R, t, 1.0) @ S
-        _render.render_pattern(img, Hf, floor, supersample=2, inplace=True)
+        try:  # bilinear floor (fast) when the whole floor square is in front of the camera
+            _render.overlay(img, Hf, floor, inplace=True)
+        except ValueError:  # DegenerateError: part of it is behind; the supersampled path clips per sample
+            _render.render_pattern(img, Hf, floor, supersample=2, inplace=True)
         a, b = proj(*poses[max(i - 1, 0)]), proj(*poses[min(i + 1, len(poses) - 1)])
         v = (b - a) / (2 if 0 < i < len(poses) - 1 else 1)
         length = float(min(np.linalg.norm(v) * exposure, 40.0))
