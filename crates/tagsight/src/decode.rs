@@ -24,11 +24,15 @@ pub struct DecodeParams {
     pub min_margin: f64,
     /// Minimum gap between the brightest border cell and the darkest ring cell, same units.
     pub min_gap: f64,
+    /// Model decoding: the largest cell residual allowed, relative to the fitted cell contrast.
+    pub max_residual: f64,
+    /// Model decoding: the largest allowed ratio of RMS residuals, best hypothesis to runner-up.
+    pub max_ratio: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6 }
     }
 }
 
@@ -197,47 +201,9 @@ pub fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) 
     median(&mut ring) - median(&mut border[..nb]) > 0.5 * min_contrast
 }
 
-/// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
-pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
-    decode_verbose(img, corners, params).ok()
-}
-
-/// [`decode`], saying why a quad was rejected.
-pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
-    let h = square_to_quad(corners).ok_or("degenerate quad")?;
-    let bloom = estimate_bloom(img, &h);
-    let cells = read_cells(img, &h, bloom).ok_or("cells outside the image")?;
-    let g = GRID as f64;
-    let centre = |r: usize, c: usize| ((c as f64 + 0.5) / g - 0.5, (r as f64 + 0.5) / g - 0.5);
-    let mut border = Vec::with_capacity(28);
-    for r in 0..GRID {
-        for c in 0..GRID {
-            if tag::is_border(r, c) {
-                let (u, v) = centre(r, c);
-                border.push((u, v, cells[r][c]));
-            }
-        }
-    }
-    // The ring is symmetric under rotation, so it needs no orientation.
-    let ring: Vec<(f64, f64, f64)> = RING_CELLS.iter().map(|&(r, c)| {
-        let (u, v) = centre(r, c);
-        (u, v, cells[r][c])
-    }).collect();
-    let black = fit_plane(&border);
-    let white = fit_plane(&ring);
-    // Normalised cell values: 0 at the local black level, 1 at the local white level.
-    let mut z = [[0.0; GRID]; GRID];
-    for (r, row) in z.iter_mut().enumerate() {
-        for (c, zc) in row.iter_mut().enumerate() {
-            let (u, v) = centre(r, c);
-            let b = black[0] + black[1] * u + black[2] * v;
-            let w = white[0] + white[1] * u + white[2] * v;
-            if w - b < params.min_contrast {
-                return Err("too little contrast");
-            }
-            *zc = (cells[r][c] - b) / (w - b);
-        }
-    }
+/// The plain reading: a threshold in the gap between the known-black border cells and the
+/// known-white ring cells, every orientation and ID cell at least `min_margin` from it.
+fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u32, usize, f64), &'static str> {
     // The threshold sits in the gap between the known-black (border) and known-white (ring) cells.
     // Blur and bloom lift the border cells next to white ones, so the gap's midpoint, not the
     // black/white midpoint, is the threshold; the gap must be wide.
@@ -287,12 +253,155 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
         *bit = m > 0.0;
     }
     let id = bits.iter().enumerate().map(|(b, &on)| (on as u32) << b).sum();
+    Ok((id, k, (2.0 * min_abs).min(1.0)))
+}
+
+/// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
+/// grid, and each is fitted to the normalised cell values with a linear cross-talk model
+/// `z = a + b·P + c·NV + d·NH + e·ND`, where P is the hypothesis' own cell (1 = white), NV, NH and ND
+/// the means of its vertical, horizontal and diagonal neighbours (the white paper outside the tag counts as white). Blur mixes each
+/// cell with its neighbours — the model predicts exactly how much from the known cells — so a black
+/// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
+/// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
+/// below `max_residual`·b) and is clearly better than the runner-up.
+fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
+    use nalgebra::{SMatrix, SVector};
+    type M5 = SMatrix<f64, 5, 5>;
+    type V5 = SVector<f64, 5>;
+    let mut best: Option<(f64, u32, usize, f64, f64)> = None; // (sse, id, k, b, max_abs_residual)
+    let mut second = f64::INFINITY;
+    for id in 0..tag::NUM_IDS {
+        let up = tag::pattern(id).expect("id in range");
+        for k in 0..4 {
+            let p = tag::rotate_cw(&up, k);
+            let at = |r: i32, c: i32| -> f64 {
+                if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                    1.0
+                } else {
+                    p[r as usize][c as usize] as u8 as f64
+                }
+            };
+            let mut ata = M5::zeros();
+            let mut atb = V5::zeros();
+            let mut feats = [[0.0f64; 5]; GRID * GRID];
+            for r in 0..GRID as i32 {
+                for c in 0..GRID as i32 {
+                    // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
+                    let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
+                    let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
+                    let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
+                    let f = V5::new(1.0, at(r, c), nv, nh, nd);
+                    feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
+                    ata += f * f.transpose();
+                    atb += f * z[r as usize][c as usize];
+                }
+            }
+            let Some(inv) = ata.try_inverse() else { continue };
+            let th = inv * atb;
+            let mut sse = 0.0;
+            let mut worst: f64 = 0.0;
+            for (i, f) in feats.iter().enumerate() {
+                let pred = th[0] * f[0] + th[1] * f[1] + th[2] * f[2] + th[3] * f[3] + th[4] * f[4];
+                let e = z[i / GRID][i % GRID] - pred;
+                sse += e * e;
+                worst = worst.max(e.abs());
+            }
+            match best {
+                Some((bs, ..)) if sse >= bs => second = second.min(sse),
+                _ => {
+                    if let Some((bs, ..)) = best {
+                        second = second.min(bs);
+                    }
+                    best = Some((sse, id, k, th[1], worst));
+                }
+            }
+        }
+    }
+    let Some((sse, id, k, b, worst)) = best else { return (None, Err("no hypothesis fits")) };
+    let verdict = if b < 0.15 {
+        Err("cells do not follow any tag pattern")
+    } else if worst > max_residual * b {
+        Err("a cell contradicts the best-fitting tag")
+    } else {
+        let ratio = (sse / second.max(1e-12)).sqrt();
+        if ratio > min_ratio {
+            Err("two tags fit the cells about equally well")
+        } else {
+            Ok((id, k, 1.0 - ratio))
+        }
+    };
+    (Some((id, k)), verdict)
+}
+
+/// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
+pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
+    decode_verbose(img, corners, params).ok()
+}
+
+/// [`decode`], saying why a quad was rejected.
+pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+    let h = square_to_quad(corners).ok_or("degenerate quad")?;
+    let bloom = estimate_bloom(img, &h);
+    let cells = read_cells(img, &h, bloom).ok_or("cells outside the image")?;
+    let g = GRID as f64;
+    let centre = |r: usize, c: usize| ((c as f64 + 0.5) / g - 0.5, (r as f64 + 0.5) / g - 0.5);
+    let mut border = Vec::with_capacity(28);
+    for r in 0..GRID {
+        for c in 0..GRID {
+            if tag::is_border(r, c) {
+                let (u, v) = centre(r, c);
+                border.push((u, v, cells[r][c]));
+            }
+        }
+    }
+    // The ring is symmetric under rotation, so it needs no orientation.
+    let ring: Vec<(f64, f64, f64)> = RING_CELLS.iter().map(|&(r, c)| {
+        let (u, v) = centre(r, c);
+        (u, v, cells[r][c])
+    }).collect();
+    let black = fit_plane(&border);
+    let white = fit_plane(&ring);
+    // Normalised cell values: 0 at the local black level, 1 at the local white level.
+    let mut z = [[0.0; GRID]; GRID];
+    for (r, row) in z.iter_mut().enumerate() {
+        for (c, zc) in row.iter_mut().enumerate() {
+            let (u, v) = centre(r, c);
+            let b = black[0] + black[1] * u + black[2] * v;
+            let w = white[0] + white[1] * u + white[2] * v;
+            if w - b < params.min_contrast {
+                return Err("too little contrast");
+            }
+            *zc = (cells[r][c] - b) / (w - b);
+        }
+    }
+    // Two readings: the plain threshold one and the blur-aware model. A tag is accepted when one of
+    // them reads it cleanly and the other's best guess is the same tag; any disagreement rejects it.
+    // (Blur lifts black cells among white ones past a fixed threshold — the model sees through it;
+    // bloom and saturation in real footage are not linear — the threshold reading copes.)
+    let (guess, model) = model_decode(&z, params.max_residual, params.max_ratio);
+    let plain = threshold_decode(&z, params);
+    let (id, k, margin) = match (plain, model) {
+        (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
+            if (sid, sk) != (mid, mk) {
+                return Err("threshold and model readings disagree");
+            }
+            (sid, sk, sm.max(mm))
+        }
+        (Ok((sid, sk, sm)), Err(why)) => {
+            if guess != Some((sid, sk)) {
+                return Err(why);
+            }
+            (sid, sk, sm)
+        }
+        (Err(_), Ok((mid, mk, mm))) => (mid, mk, mm),
+        (Err(why), Err(_)) => return Err(why),
+    };
     // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
     let mut out = [[0.0; 2]; 4];
     for (j, o) in out.iter_mut().enumerate() {
         *o = corners[(j + k) % 4];
     }
-    Ok(Decoded { id, corners: out, margin: (2.0 * min_abs).min(1.0), rotation: k })
+    Ok(Decoded { id, corners: out, margin, rotation: k })
 }
 
 #[cfg(test)]

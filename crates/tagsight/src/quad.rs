@@ -188,7 +188,10 @@ pub fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Opt
         q.swap(1, 3);
         qa = -qa;
     }
-    if hull_area <= 0.0 || qa / hull_area < params.min_fill {
+    // Pixelation and blur round the corners of small blobs by a roughly constant area, so small
+    // quads fill less of their hull: the bar drops with size (never below 0.6).
+    let min_fill = (params.min_fill - 2.5 / hull_area.max(1.0).sqrt()).max(0.6);
+    if hull_area <= 0.0 || qa / hull_area < min_fill {
         return None;
     }
     let mut perim = 0.0;
