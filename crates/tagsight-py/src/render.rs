@@ -9,6 +9,9 @@ use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use tagsight::render::{self, AxesStyle, Canvas, CubeStyle, PatternStyle};
 
+/// A BGR colour as Python passes it.
+type Bgr = (u8, u8, u8);
+
 /// A writable image borrowed from numpy for the duration of one call.
 struct MutImage<'py> {
     _arr: PyReadwriteArrayDyn<'py, u8>,
@@ -151,19 +154,19 @@ fn draw_cube(
 
 /// Draws the tag's x (red), y (green), z (blue) axes from P.
 #[pyfunction]
-#[pyo3(signature = (image, p, length=1.0, width=3.0, colors=((0, 0, 255), (0, 255, 0), (255, 0, 0))))]
+#[pyo3(signature = (image, p, length=1.0, width=3.0, colors=[(0, 0, 255), (0, 255, 0), (255, 0, 0)]))]
 fn draw_axes(
     py: Python<'_>,
     image: &Bound<'_, PyAny>,
     p: PyReadonlyArray2<'_, f64>,
     length: f64,
     width: f64,
-    colors: ((u8, u8, u8), (u8, u8, u8), (u8, u8, u8)),
+    colors: [Bgr; 3],
 ) -> PyResult<()> {
     let pm = mat34(&p)?;
     let img = mut_image(image)?;
-    let c = |t: (u8, u8, u8)| [t.0, t.1, t.2];
-    let style = AxesStyle { length, width, colors: [c(colors.0), c(colors.1), c(colors.2)] };
+    let c = |t: Bgr| [t.0, t.1, t.2];
+    let style = AxesStyle { length, width, colors: [c(colors[0]), c(colors[1]), c(colors[2])] };
     let mut cv = img.canvas().map_err(crate::convert::to_py)?;
     detached(py, move || render::draw_axes(&mut cv, &pm, &style))
 }

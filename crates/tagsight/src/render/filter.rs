@@ -64,7 +64,7 @@ fn convolve_sparse(c: &mut Canvas, taps: &[(isize, isize, f32)]) {
 /// Gaussian blur with standard deviation `sigma` pixels (0 = no-op), separable, kernel radius
 /// ceil(3σ), borders replicated. Alpha (a 4th channel) is blurred too.
 pub fn gaussian_blur(c: &mut Canvas, sigma: f64) -> Result<()> {
-    if !(sigma >= 0.0 && sigma <= 200.0) {
+    if !(0.0..=200.0).contains(&sigma) {
         return invalid(format!("blur sigma must be in [0, 200] pixels, got {sigma}"));
     }
     if sigma == 0.0 || c.width == 0 || c.height == 0 {
@@ -86,7 +86,7 @@ pub fn gaussian_blur(c: &mut Canvas, sigma: f64) -> Result<()> {
 /// centred on it, at `angle_deg` (0 = along +x, 90 = along +y), bilinear between pixels, borders
 /// replicated. `length` < 1 px is a no-op.
 pub fn motion_blur(c: &mut Canvas, length: f64, angle_deg: f64) -> Result<()> {
-    if !(length >= 0.0 && length <= 500.0) {
+    if !(0.0..=500.0).contains(&length) {
         return invalid(format!("motion blur length must be in [0, 500] pixels, got {length}"));
     }
     if !angle_deg.is_finite() {
@@ -130,7 +130,7 @@ fn splitmix64(state: &mut u64) -> u64 {
 /// `seed`. Each value is an Irwin–Hall sum of four uniforms, rescaled: a close approximation of a
 /// Gaussian (exact mean and variance, tails cut at ±3.46 σ), at a fraction of the cost.
 pub fn add_noise(c: &mut Canvas, sigma: f64, seed: u64) -> Result<()> {
-    if !(sigma >= 0.0 && sigma <= 128.0) {
+    if !(0.0..=128.0).contains(&sigma) {
         return invalid(format!("noise sigma must be in [0, 128], got {sigma}"));
     }
     if sigma == 0.0 {

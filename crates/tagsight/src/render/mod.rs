@@ -19,6 +19,10 @@
 //! Geometry behind the camera is clipped at a near plane and geometry far outside the image is clipped
 //! to a guard band, so no input hangs, overflows or panics.
 
+// `!(a > b)` is used on purpose throughout: unlike `a <= b` it is true when either side is NaN, so
+// non-finite geometry falls into the "nothing to draw" branch.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod draw;
 mod filter;
 mod raster;
@@ -117,13 +121,13 @@ impl Ink {
     #[inline(always)]
     pub fn blend(&self, px: &mut [u8], a: f32) {
         if a >= 1.0 {
-            for c in 0..self.n {
-                px[c] = (self.v[c] + 0.5) as u8;
+            for (p, v) in px.iter_mut().zip(&self.v[..self.n]) {
+                *p = (v + 0.5) as u8;
             }
         } else {
-            for c in 0..self.n {
-                let d = px[c] as f32;
-                px[c] = (d + (self.v[c] - d) * a + 0.5) as u8;
+            for (p, v) in px.iter_mut().zip(&self.v[..self.n]) {
+                let d = *p as f32;
+                *p = (d + (v - d) * a + 0.5) as u8;
             }
         }
     }
