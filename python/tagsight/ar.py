@@ -178,12 +178,12 @@ class ARPipeline:
         return out
 
     def _detect_crop(self, frame, quad: np.ndarray):
-        """Detects on the crop around `quad` (grown by 60% of its size); corners in frame coordinates."""
+        """Detects on the crop around `quad` (grown by 40% of its size each way); corners in frame coordinates."""
         from .detect import Detection
 
         h, w = frame.shape[:2]
         size = max(np.ptp(quad[:, 0]), np.ptp(quad[:, 1]))
-        pad = 0.6 * size + 16
+        pad = 0.4 * size + 16
         x0 = int(max(0, math.floor(quad[:, 0].min() - pad)))
         y0 = int(max(0, math.floor(quad[:, 1].min() - pad)))
         x1 = int(min(w, math.ceil(quad[:, 0].max() + pad) + 1))
