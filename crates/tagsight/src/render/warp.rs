@@ -291,6 +291,7 @@ struct Tpl<'a> {
 /// deviation from the exact projective map inside a span is (SPAN²/8)·|s''| — below 0.01 texel for
 /// tags viewed up to ~70° off-axis — and saves a division and most float work per pixel.
 const SPAN: usize = 8;
+const SPAN_SHIFT: u32 = 3;
 
 /// One output row of [`overlay`]: template with `TC` channels onto a canvas with `CH` channels.
 #[inline(always)]
@@ -310,7 +311,13 @@ fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: us
     while x < b {
         let n = SPAN.min(b - x);
         let (ex, ey) = map.fixed((x + n) as f64, yf);
-        let (dsx, dsy) = ((ex - sx) / n as i64, (ey - sy) / n as i64);
+        // Per-pixel steps; a full span divides by a shift (an i64 division costs ~40 cycles).
+        let (dsx, dsy) = if n == SPAN {
+            ((ex - sx) >> SPAN_SHIFT, (ey - sy) >> SPAN_SHIFT)
+        } else {
+            let r = 1.0 / n as f64;
+            (((ex - sx) as f64 * r) as i64, ((ey - sy) as f64 * r) as i64)
+        };
         for k in 0..n {
             let xi = x + k;
             let mut alpha = a256;
@@ -329,11 +336,31 @@ fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: us
                 let i00 = y0 * ts + x0 * TC;
                 let t0 = &td[i00..i00 + dx1 + TC];
                 let t1 = &td[i00 + dy1..i00 + dy1 + dx1 + TC];
-                let tap = |c: usize| -> u32 {
-                    let top = t0[c] as u32 * (256 - fx) + t0[dx1 + c] as u32 * fx;
-                    let bot = t1[c] as u32 * (256 - fx) + t1[dx1 + c] as u32 * fx;
-                    (top * (256 - fy) + bot * fy + 32768) >> 16
-                };
+                // Bilinear in 8-bit fixed point. 3 or 4 channels go through SWAR: one u64 holds the
+                // channels in 16-bit lanes, so each lerp is two multiplies for all channels (a lane
+                // never exceeds 255 * 256 + 128 < 2^16, so no carries cross lanes).
+                let mut texel = [0u32; 4];
+                if TC >= 3 {
+                    const ROUND: u64 = 0x0080_0080_0080_0080;
+                    const MASK: u64 = 0x00ff_00ff_00ff_00ff;
+                    let load = |t: &[u8], o: usize| -> u64 {
+                        let mut v = t[o] as u64 | (t[o + 1] as u64) << 16 | (t[o + 2] as u64) << 32;
+                        if TC == 4 {
+                            v |= (t[o + 3] as u64) << 48;
+                        }
+                        v
+                    };
+                    let (fx, fy) = (fx as u64, fy as u64);
+                    let top = ((load(t0, 0) * (256 - fx) + load(t0, dx1) * fx + ROUND) >> 8) & MASK;
+                    let bot = ((load(t1, 0) * (256 - fx) + load(t1, dx1) * fx + ROUND) >> 8) & MASK;
+                    let v = ((top * (256 - fy) + bot * fy + ROUND) >> 8) & MASK;
+                    texel = [(v & 0xff) as u32, ((v >> 16) & 0xff) as u32, ((v >> 32) & 0xff) as u32, (v >> 48) as u32];
+                } else {
+                    let top = t0[0] as u32 * (256 - fx) + t0[dx1] as u32 * fx;
+                    let bot = t1[0] as u32 * (256 - fx) + t1[dx1] as u32 * fx;
+                    texel[0] = (top * (256 - fy) + bot * fy + 32768) >> 16;
+                }
+                let tap = |c: usize| -> u32 { texel[c] };
                 if TC == 4 {
                     alpha = (alpha * tap(3) + 127) / 255;
                 }
