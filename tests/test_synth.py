@@ -338,3 +338,28 @@ def test_template_image_has_an_up():
     assert tpl.std() > 30
     with pytest.raises(ValueError):
         synth.make_template_image(3)
+
+
+def test_same_scenes_with_peer_markers():
+    a = list(synth.make_dataset("standard", 2, seed=9, size=(480, 360)))
+    b = list(synth.make_dataset("standard", 2, seed=9, size=(480, 360), marker="tag36h11"))
+    for (ia, ta), (ib, tb) in zip(a, b):
+        assert tb["marker"] == "tag36h11"
+        ca, cb = np.asarray(ta["tags"][0]["corners"]), np.asarray(tb["tags"][0]["corners"])
+        assert np.array_equal(ca, cb) and ta["tags"][0]["id"] == tb["tags"][0]["id"]
+        # Identical outside the tag's black square (same background, paper, noise), different inside.
+        outside = ~_mask(cb, ia.shape, 4.0)  # beyond the blur kernel
+        assert np.array_equal(ia[outside], ib[outside])
+        assert not np.array_equal(ia, ib)
+    with pytest.raises(ValueError, match="unknown marker"):
+        list(synth.make_dataset("standard", 1, marker="qr"))
+
+
+def _mask(corners, shape, grow):
+    m = np.zeros(shape[:2], np.uint8)
+    c = np.asarray(corners, float)
+    centre = c.mean(axis=0)
+    d = c - centre
+    c2 = centre + d * (1 + grow / np.linalg.norm(d, axis=1, keepdims=True))
+    cv2.fillConvexPoly(m, np.round(c2 * 16).astype(np.int32), 1, shift=4)
+    return m.astype(bool)

@@ -53,6 +53,7 @@ __all__ = [
     "tag36h11_pattern",
     "aruco_pattern",
     "PRESETS",
+    "MARKERS",
     "make_dataset",
     "write_dataset",
     "camera_path",
@@ -249,6 +250,7 @@ def _is_course_tag(cells: np.ndarray) -> bool:
     return (c > 127).tobytes() in _all_tag_rotations()
 
 
+@functools.lru_cache(maxsize=1024)
 def _cv2_marker(dict_name: str, marker_id: int) -> np.ndarray:
     try:
         import cv2  # dev dependency only
@@ -259,7 +261,9 @@ def _cv2_marker(dict_name: str, marker_id: int) -> np.ndarray:
     if not 0 <= marker_id < d.bytesList.shape[0]:
         raise ValueError(f"{dict_name} has ids 0..{d.bytesList.shape[0] - 1}, not {marker_id}")
     img = cv2.aruco.generateImageMarker(d, int(marker_id), n, borderBits=1)
-    return np.where(img > 127, 255, 0).astype(np.uint8)
+    out = np.where(img > 127, 255, 0).astype(np.uint8)
+    out.flags.writeable = False  # cached: shared between callers
+    return out
 
 
 def tag36h11_pattern(marker_id: int = 0) -> np.ndarray:
@@ -515,6 +519,8 @@ def _tag_spec(tag, i) -> dict:
         if k not in tag:
             raise ValueError(f"tags[{i}] has no {k!r}")
     cells = np.asarray(tag["pattern"]) if "pattern" in tag else tag_pattern(tag["id"])
+    if "id" in tag and "pattern" in tag and (not isinstance(tag["id"], numbers.Integral) or isinstance(tag["id"], bool)):
+        raise ValueError(f"tags[{i}]['id'] must be an integer, got {tag['id']!r}")
     if cells.dtype == bool:
         cells = cells.astype(np.uint8) * 255
     if cells.ndim != 2 or cells.size == 0:
@@ -552,7 +558,8 @@ def render_scene(
 ):
     """Renders one frame. Returns ``(image, truth)``: a (height, width, 3) BGR uint8 image and a dict.
 
-    ``tags``: list of dicts with ``id`` (0..15) or ``pattern`` (NxN cells, 0..255 or bool), ``R``
+    ``tags``: list of dicts with ``id`` (0..15) or ``pattern`` (NxN cells, 0..255 or bool; with both,
+    the pattern is drawn and the id only recorded), ``R``
     (3x3), ``t`` (3,), optional ``side`` (1.0), ``margin`` (white paper around the black square, in
     tag sides; 0.25), ``black``/``white`` (ink and paper levels; 20/235), ``gain`` ((g0, gu, gv):
     lighting over the sheet in tag coordinates). ``decoys``: more patterns drawn the same way (dicts
@@ -810,10 +817,19 @@ def _check_n(n) -> int:
     return int(n)
 
 
-def make_dataset(preset: str, n: int, seed: int = 0, size=None) -> Iterator:
+MARKERS = ("course", "tag36h11", "aruco")
+
+
+def make_dataset(preset: str, n: int, seed: int = 0, size=None, marker: str = "course") -> Iterator:
     """Yields ``n`` frames ``(image, truth)`` of the named preset; frame ``i`` depends only on
-    ``(seed, i)`` and the preset (so any frame can be regenerated alone). ``size``: (width, height) to override the
-    preset's image size. ``truth`` also holds ``preset``, ``seed``, ``index``."""
+    ``(seed, i)`` and the preset (so any frame can be regenerated alone). ``size``: (width, height) to
+    override the preset's image size. ``truth`` also holds ``preset``, ``seed``, ``index``, ``marker``.
+
+    ``marker="tag36h11"`` or ``"aruco"`` renders exactly the same frames (poses, backgrounds, paper,
+    lighting, degradations) with AprilTag 36h11 / ArUco 6x6 marker number ``id`` in place of each course
+    tag — the same scenes for benchmarking peer detectors side by side (needs cv2)."""
+    if marker not in MARKERS:
+        raise ValueError(f"unknown marker {marker!r}; expected one of {', '.join(MARKERS)}")
     p = _check_preset(preset)
     n = _check_n(n)
     if not isinstance(seed, numbers.Integral) or seed < 0:
@@ -822,8 +838,11 @@ def make_dataset(preset: str, n: int, seed: int = 0, size=None) -> Iterator:
     for i in range(n):
         rng = np.random.default_rng([int(seed), i, zlib.crc32(preset.encode())])
         kw = p.make(rng, w, h)
+        if marker != "course":
+            make = tag36h11_pattern if marker == "tag36h11" else aruco_pattern
+            kw["tags"] = [dict(d, pattern=make(d["id"])) for d in kw["tags"]]
         img, truth = render_scene(seed=rng, **kw)
-        truth.update(preset=preset, seed=int(seed), index=i)
+        truth.update(preset=preset, seed=int(seed), index=i, marker=marker)
         yield img, truth
 
 
