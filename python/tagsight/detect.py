@@ -100,7 +100,7 @@ class Detector:
         min_tag_size: float = 12.0,
         refine_edges: bool = True,
         threads: int = 0,
-        tile_size: int = 4,
+        tile_size: int = 3,
         min_contrast: int = 24,
         refine_radius: float = 2.5,
         decode_min_margin: float = 0.12,
@@ -172,3 +172,87 @@ def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> 
     if _default is None:
         _default = Detector()
     return _default.detect(image, camera=camera, tag_size=tag_size, dist=dist)
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
+    where = source if frame is None else f"{source} frame {frame}"
+    if not dets:
+        print(f"{where}: no tags", file=out)
+        return
+    print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}", file=out)
+    for d in dets:
+        corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
+        line = f"  id {d.id:2d}  margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
+        if d.pose is not None:
+            t = ", ".join(f"{v:.3f}" for v in d.pose.t)
+            line += f"  t ({t})  reproj {d.pose.reprojection_error:.3f} px"
+        print(line, file=out)
+
+
+def _cli_detect(args) -> int:
+    import os
+
+    from .cli import CliError, error
+    from .video import IMAGE_EXTENSIONS, open_source
+
+    K = dist = None
+    if args.camera is not None:
+        from .geometry import parse_camera
+
+        try:
+            K, dist = parse_camera(args.camera)
+        except ValueError as e:
+            raise CliError(f"--camera: {e}") from None
+    if not (args.tag_size > 0):
+        raise CliError(f"--tag-size must be positive, not {args.tag_size}")
+    try:
+        detector = Detector(decimate=args.decimate)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    out = sys.stdout
+    failures = 0
+    for path in args.inputs:
+        try:
+            if os.path.isdir(path):
+                raise ValueError(f"{path}: is a folder; pass the image files (e.g. {path}/*.png)")
+            source = open_source(path)
+            is_video = source.kind == "video" and os.path.splitext(path)[1].lower() not in IMAGE_EXTENSIONS
+            for frame in source:
+                dets = detector.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
+                if args.json:
+                    rec = {"image": path}
+                    if is_video:
+                        rec["frame"] = frame.index
+                    rec["detections"] = [d.to_dict() for d in dets]
+                    out.write(json.dumps(rec) + "\n")
+                else:
+                    _print_table(path, frame.index if is_video else None, dets, out)
+                out.flush()
+            source.close()
+        except (OSError, ValueError) as e:
+            msg = str(e)
+            error(msg if path in msg else f"{path}: {msg}")
+            failures += 1
+    return 1 if failures else 0
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser(
+        "detect",
+        help="detect course AR tags in images or videos",
+        description="Detect course AR tags in image files or video files. Prints a table, or with --json one "
+        "JSON object per image or video frame.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or video files")
+    p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
+                   help='camera intrinsics: "fx,fy,cx,cy" or a JSON file {"K": 3x3, "dist": [k1,k2,p1,p2,k3]}; '
+                   "adds each tag's pose")
+    p.add_argument("--tag-size", type=float, default=1.0, metavar="S",
+                   help="side of the tag's black square, in the units of the pose's t (default 1)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
+    p.add_argument("--decimate", type=int, default=2, metavar="N",
+                   help="search at 1/N resolution (default 2; 1 finds the tiniest tags, slower)")
+    p.set_defaults(func=_cli_detect)

@@ -16,7 +16,7 @@ pub struct PyDetector {
 #[pymethods]
 impl PyDetector {
     #[new]
-    #[pyo3(signature = (decimate=2, min_tag_size=12.0, refine_edges=true, threads=0, tile_size=4, min_contrast=24, refine_radius=2.5, decode_min_margin=0.12, decode_min_contrast=20.0))]
+    #[pyo3(signature = (decimate=2, min_tag_size=12.0, refine_edges=true, threads=0, tile_size=3, min_contrast=24, refine_radius=2.5, decode_min_margin=0.12, decode_min_contrast=20.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         decimate: usize,

@@ -23,7 +23,7 @@ pub struct ThresholdParams {
 
 impl Default for ThresholdParams {
     fn default() -> Self {
-        Self { tile_size: 4, min_contrast: 24 }
+        Self { tile_size: 3, min_contrast: 24 }
     }
 }
 
