@@ -363,3 +363,22 @@ def _mask(corners, shape, grow):
     c2 = centre + d * (1 + grow / np.linalg.norm(d, axis=1, keepdims=True))
     cv2.fillConvexPoly(m, np.round(c2 * 16).astype(np.int32), 1, shift=4)
     return m.astype(bool)
+
+
+def test_apriltag_finds_rendered_tag36h11_corners_at_the_truth():
+    # An external oracle for the corner convention: AprilTag 3 (pupil-apriltags, no decimation) on
+    # clean renders of tag36h11 lands on the truth corners (after its +0.5 px origin shift).
+    pa = pytest.importorskip("pupil_apriltags")
+    det = pa.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=True)
+    rng = np.random.default_rng(12)
+    errs = []
+    for k in range(6):
+        R, t = synth.random_tag_pose(K, W, H, (80, 250), 45, rng)
+        img, truth = synth.render_scene(W, H, K, [dict(pattern=synth.tag36h11_pattern(k), id=k, R=R, t=t, margin=0.3)],
+                                        background="noise", seed=k)
+        found = [d for d in det.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)) if d.tag_id == k]
+        assert len(found) == 1
+        c = np.asarray(truth["tags"][0]["corners"])
+        d = found[0].corners - 0.5
+        errs.append(min(np.abs(np.roll(dd, s, axis=0) - c).max() for dd in (d, d[::-1]) for s in range(4)))
+    assert np.median(errs) < 0.1 and max(errs) < 0.25, errs
