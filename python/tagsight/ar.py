@@ -498,10 +498,12 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
            smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int = 20, progress: bool | None = None,
-           on_warning=None, max_frames: int | None = None, threads: bool = True) -> dict:
+           on_warning=None, max_frames: int | None = None, threads: bool = True,
+           cube_alpha: float = 1.0) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, outputs, timings, stats).
     ``threads``: decode ahead and encode in background threads (overlapping them with the processing).
+    ``cube_alpha``: opacity of the cube (below 1 the template shows through).
 
     ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`).
     Raises ValueError / OSError (with the path) on unreadable input.
@@ -512,7 +514,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     tpl = read_image(template) if isinstance(template, (str, os.PathLike)) else template
     src = open_source(input_path, fps=fps)
     pipe = ARPipeline(camera=camera, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                      track=track, smooth=smooth)
+                      track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
     sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf)
     if threads:
         sink = ThreadedSink(sink)
@@ -601,6 +603,8 @@ def _cmd_ar(args) -> int:
 
     if not (math.isfinite(args.tag_size) and args.tag_size > 0):
         raise CliError(f"--tag-size must be a positive number, got {args.tag_size}")
+    if not (0.0 <= args.cube_alpha <= 1.0):
+        raise CliError(f"--cube-alpha must be in [0, 1], got {args.cube_alpha}")
     K, dist = _parse_camera(args.camera)
     template = None
     if args.template:
@@ -622,7 +626,8 @@ def _cmd_ar(args) -> int:
         summary = run_ar(args.input, args.output, template=template, cube=args.cube, axes=args.axes, camera=K,
                          dist=dist, tag_size=args.tag_size, poses_path=args.poses, plot_path=args.plot,
                          track=not args.no_track, smooth=not args.no_smooth, fps=args.fps, preset=args.preset, crf=args.crf,
-                         progress=None if not args.quiet else False, on_warning=warn)
+                         progress=None if not args.quiet else False, on_warning=warn,
+                         cube_alpha=args.cube_alpha)
     except (ValueError, OSError) as e:
         raise CliError(str(e).splitlines()[0] if str(e) else e.__class__.__name__) from None
     if not args.quiet:
@@ -646,6 +651,8 @@ def register_cli(subparsers) -> None:
                    help="output: .mp4 (H.264), an image (single-frame input), or a folder / name_%%06d.png")
     p.add_argument("--template", metavar="IMG", help="image warped onto each tag (top edge along TL->TR)")
     p.add_argument("--cube", action="store_true", help="draw a cube (side = tag side) standing on each tag")
+    p.add_argument("--cube-alpha", type=float, default=1.0, metavar="A",
+                   help="cube opacity 0..1 (below 1 the template shows through); default 1")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
     p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
                    help="intrinsics: four numbers or a JSON file {\"K\": 3x3, \"dist\": [k1,k2,p1,p2,k3]}; "

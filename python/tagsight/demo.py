@@ -3,7 +3,7 @@
 1. Renders a few seconds of 1280x720 hand-held video with :mod:`tagsight.synth` (a camera moving over
    tag 15 printed on paper on a textured floor, with motion blur, blur and noise; exact ground truth
    kept) and a template image (:func:`tagsight.synth.make_template_image`).
-2. Runs ``tagsight ar`` on it (template + cube, the synthetic camera's K, tracking on).
+2. Runs ``tagsight ar`` on it (template + a 60%-opaque cube, the synthetic camera's K, tracking on).
 3. Writes ``out/demo.mp4``, ``out/demo_poses.jsonl``, ``out/demo_trajectory.png`` (plus the input
    ``out/demo_input.mp4``, ``out/demo_template.png``, ``out/demo_truth.jsonl``, ``out/demo_frame.png``),
    compares the poses with the ground truth and prints where everything is.
@@ -78,7 +78,7 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     plot_out = out / "demo_trajectory.png"
     summary = run_ar(inp, video_out, template=read_image(tpl_path), cube=True, camera=K, tag_size=1.0,
                      poses_path=poses_out, plot_path=plot_out, track=True,
-                     progress=None if verbose else False)
+                     progress=None if verbose else False, cube_alpha=0.6)
 
     # Compare with the ground truth.
     frames = read_poses(poses_out)
@@ -95,10 +95,10 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
                 trans_err.append(float(np.linalg.norm(np.asarray(d["pose"]["t"]) - np.asarray(gt["t"]))))
         with_pose += any(d.get("pose") for d in fr["detections"])
 
-    # One frame for the README: the middle one, drawn, downscaled.
+    # One frame for the README (three quarters in: an oblique view), drawn, downscaled.
     from .video import open_source
 
-    mid = n // 2
+    mid = (3 * n) // 4
     still = None
     for fr in open_source(video_out):
         if fr.index == mid:
@@ -109,13 +109,14 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     if still is not None:
         from PIL import Image
 
-        small = np.asarray(Image.fromarray(still[:, :, ::-1]).resize((640, 360), Image.LANCZOS))[:, :, ::-1]
-        write_image(frame_png, small)
+        # 640x360, 256 colours: small enough to commit.
+        small = Image.fromarray(still[:, :, ::-1]).resize((640, 360), Image.LANCZOS).quantize(256)
+        small.save(frame_png, optimize=True)
         wrote.append(frame_png)
         if docs_frame is None:
             docs_frame = pathlib.Path("docs").is_dir()
         if docs_frame:
-            write_image(pathlib.Path("docs") / "demo_frame.png", small)
+            small.save(pathlib.Path("docs") / "demo_frame.png", optimize=True)
             wrote.append(pathlib.Path("docs") / "demo_frame.png")
 
     res = {
