@@ -139,6 +139,29 @@ def test_overlay_alpha_gray_bgra_and_inplace():
     assert np.all(big[:, ::2][inside] == 99) and big[:, 1::2].max() == 0
 
 
+def test_minified_template_does_not_alias_and_Template_pyramid_agrees():
+    # A 1-texel checkerboard (512 px) on a ~60 px tag: plain bilinear sampling would give a moiré of
+    # near-0/255 values; area-averaging gives ~the mean everywhere inside.
+    tpl = ((np.indices((512, 512)).sum(axis=0) % 2) * 255).astype(np.uint8)
+    R, t = TILTED[0], np.array([-0.5, -0.5, 12.0])
+    H = H_of(R, t)
+    c = tagsight_corners(H)
+    inside = quad_mask(c, (480, 640), grow=-2.0)
+    out = tagsight.overlay(np.zeros((480, 640), np.uint8), H, tpl)
+    assert np.abs(out[inside].astype(int) - 128).max() <= 6
+    T = tagsight.Template(tpl)
+    assert len(T.levels) > 4 and T.levels[1].shape == (256, 256)
+    out2 = tagsight.overlay(np.zeros((480, 640), np.uint8), H, T)
+    assert np.abs(out2[inside].astype(int) - 128).max() <= 6
+    # At full size (tag larger than the template) the pyramid uses level 0: identical to the array.
+    H_big = H_of(R, np.array([-0.5, -0.5, 1.6]))
+    assert T.level_for(H_big) is T.levels[0]
+    img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    T2 = tagsight.Template(img)
+    assert np.array_equal(tagsight.overlay(np.zeros((480, 640, 3), np.uint8), H_big, T2),
+                          tagsight.overlay(np.zeros((480, 640, 3), np.uint8), H_big, img))
+
+
 def test_overlay_rejects_bad_input():
     f = np.zeros((50, 60, 3), np.uint8)
     tpl = np.zeros((4, 4, 3), np.uint8)

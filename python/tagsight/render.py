@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["overlay", "draw_cube", "draw_axes", "draw_outline"]
+__all__ = ["overlay", "draw_cube", "draw_axes", "draw_outline", "Template"]
 
 _DEFAULT_FACE = (60, 180, 255)  # BGR: warm orange
 _DEFAULT_EDGE = (40, 40, 40)
@@ -186,17 +186,64 @@ def _call(fn, *args, **kw):
 # ------------------------------------------------------------------------------------------- public API
 
 
+class Template:
+    """A template image prepared for repeated overlays (e.g. every frame of a video).
+
+    Holds a pyramid of area-averaged levels, each half the size of the previous, so that
+    :func:`overlay` samples the level with 1-2 texels per output pixel: no aliasing (shimmer) when the
+    tag is small, and no per-frame resizing. ``image``: uint8 (h, w), (h, w, 3) BGR, (h, w, 4) BGRA, or an
+    image file path. (A plain array works with :func:`overlay` too; it is then area-averaged per call
+    when it is more than twice the tag's size.)
+    """
+
+    def __init__(self, image):
+        img = _template(image)
+        if img.ndim == 3 and img.shape[2] == 1:
+            img = img[:, :, 0]
+        levels = [np.ascontiguousarray(img)]
+        while min(levels[-1].shape[:2]) >= 16:
+            h, w = levels[-1].shape[:2]
+            levels.append(_core.resize_area(levels[-1], (w + 1) // 2, (h + 1) // 2))
+        self.levels = levels
+
+    @property
+    def image(self) -> np.ndarray:
+        return self.levels[0]
+
+    @property
+    def shape(self) -> tuple:
+        return self.levels[0].shape
+
+    def level_for(self, H) -> np.ndarray:
+        """The level to sample for the tag square's image under H (the finest one with < 2 texels/pixel)."""
+        q = np.asarray(H, dtype=np.float64) @ np.array([[0, 1, 1, 0], [0, 0, 1, 1], [1, 1, 1, 1.0]])
+        if not np.all(q[2] > 0) and not np.all(q[2] < 0):
+            return self.levels[0]
+        x, y = q[0] / q[2], q[1] / q[2]
+        area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+        h, w = self.levels[0].shape[:2]
+        ratio = np.sqrt(w * h / max(area, 1.0))
+        k = int(np.clip(np.floor(np.log2(max(ratio, 1.0))), 0, len(self.levels) - 1))
+        return self.levels[k]
+
+    def __repr__(self) -> str:
+        return f"Template(shape={self.shape}, levels={len(self.levels)})"
+
+
+
 def overlay(frame, detection_or_H, template, alpha: float = 1.0, *, inplace: bool = False) -> np.ndarray:
     """Warps ``template`` onto the tag: upright (its top edge along the tag's TL→TR edge), filling the
     tag square, bilinear, with antialiased edges.
 
     ``detection_or_H``: a detection (anything with ``.homography``) or a 3x3 homography mapping the tag
     square [0,1]² to the image. ``template``: uint8 (h, w), (h, w, 3) BGR or (h, w, 4) BGRA (its alpha
-    is honoured), any size, or an image file path. ``alpha`` in [0, 1] blends the whole template.
+    is honoured), any size, an image file path, or a :class:`Template` (a prepared pyramid: best for
+    video). A template more than twice the tag's size is area-averaged first, so small tags don't alias.
+    ``alpha`` in [0, 1] blends the whole template.
     Raises ``DegenerateError`` for a singular H or one that maps part of the square to infinity.
     """
     H = _homography(detection_or_H)
-    tpl = _template(template)
+    tpl = template.level_for(H) if isinstance(template, Template) else _template(template)
     alpha = _unit(alpha, "alpha")
     target = _Target(frame, inplace)
     if tpl.ndim == 3 and tpl.shape[2] == 1:

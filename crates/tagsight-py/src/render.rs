@@ -223,6 +223,22 @@ fn add_noise(py: Python<'_>, image: &Bound<'_, PyAny>, sigma: f64, seed: u64) ->
     detached(py, move || render::add_noise(&mut cv, sigma, seed))
 }
 
+/// Area-average resize (shrinking without aliasing) to (out_h, out_w); returns a new array.
+#[pyfunction]
+fn resize_area<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, out_w: usize, out_h: usize) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+    let arg = image_arg(image)?;
+    let view = arg.view();
+    let nd = image.cast::<PyArrayDyn<u8>>().map(|a| a.ndim()).unwrap_or(2);
+    let out = detached(py, || render::resize_area(&view, out_w, out_h))?;
+    let c = out.channels;
+    let flat = numpy::PyArray1::from_vec(py, out.data);
+    if nd == 2 {
+        Ok(flat.reshape(vec![out_h, out_w])?)
+    } else {
+        Ok(flat.reshape(vec![out_h, out_w, c])?)
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_pattern, m)?)?;
     m.add_function(wrap_pyfunction!(overlay, m)?)?;
@@ -233,5 +249,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(gaussian_blur, m)?)?;
     m.add_function(wrap_pyfunction!(motion_blur, m)?)?;
     m.add_function(wrap_pyfunction!(add_noise, m)?)?;
+    m.add_function(wrap_pyfunction!(resize_area, m)?)?;
     Ok(())
 }

@@ -3,6 +3,7 @@
 
 use super::Canvas;
 use crate::error::{invalid, Result};
+use crate::image::{ImageBuf, ImageView};
 use rayon::prelude::*;
 
 /// Copies the canvas into a contiguous f32 buffer (rows of width * channels).
@@ -115,6 +116,61 @@ pub fn motion_blur(c: &mut Canvas, length: f64, angle_deg: f64) -> Result<()> {
     Ok(())
 }
 
+/// Area-average weights of a 1-D resize from `n` to `m` samples: output `j` averages the source
+/// interval [j n/m, (j+1) n/m], each source sample weighted by its overlap.
+fn area_weights(n: usize, m: usize) -> Vec<Vec<(usize, f32)>> {
+    let s = n as f64 / m as f64;
+    (0..m)
+        .map(|j| {
+            let (a, b) = (j as f64 * s, (j + 1) as f64 * s);
+            let mut taps = Vec::new();
+            let mut i = a.floor() as usize;
+            while (i as f64) < b && i < n {
+                let w = ((i + 1) as f64).min(b) - (i as f64).max(a);
+                if w > 1e-9 {
+                    taps.push((i, (w / s) as f32));
+                }
+                i += 1;
+            }
+            taps
+        })
+        .collect()
+}
+
+/// Resizes by area averaging (like OpenCV's INTER_AREA when shrinking) to `out_w x out_h`.
+pub fn resize_area(src: &ImageView, out_w: usize, out_h: usize) -> Result<ImageBuf> {
+    if out_w == 0 || out_h == 0 || src.width == 0 || src.height == 0 {
+        return invalid(format!("cannot resize {}x{} to {out_w}x{out_h}", src.width, src.height));
+    }
+    let ch = src.channels;
+    let wx = area_weights(src.width, out_w);
+    let wy = area_weights(src.height, out_h);
+    // Horizontal pass into f32 rows, then vertical into the output.
+    let mut tmp = vec![0f32; out_w * ch * src.height];
+    tmp.par_chunks_mut(out_w * ch).enumerate().for_each(|(y, dst)| {
+        let row = src.row(y);
+        for (j, taps) in wx.iter().enumerate() {
+            for c in 0..ch {
+                dst[j * ch + c] = taps.iter().map(|&(i, w)| w * row[i * ch + c] as f32).sum();
+            }
+        }
+    });
+    let mut out = ImageBuf::new(out_w, out_h, ch);
+    let rl = out_w * ch;
+    out.data.par_chunks_mut(rl).enumerate().for_each(|(y, dst)| {
+        let mut acc = vec![0f32; rl];
+        for &(i, w) in &wy[y] {
+            for (a, s) in acc.iter_mut().zip(&tmp[i * rl..(i + 1) * rl]) {
+                *a += w * s;
+            }
+        }
+        for (d, a) in dst.iter_mut().zip(&acc) {
+            *d = (a + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    });
+    Ok(out)
+}
+
 /// SplitMix64: a tiny, fast, well-mixed generator; one stream per row keeps the noise parallel and
 /// reproducible.
 #[inline]
@@ -196,6 +252,21 @@ mod tests {
         assert_eq!(a, b);
         let mut c = Canvas::contiguous(&mut b, w, h, 1).unwrap();
         assert!(add_noise(&mut c, -1.0, 0).is_err());
+    }
+
+    #[test]
+    fn area_resize_averages_blocks() {
+        // 4x2 → 2x1: each output is the mean of a 2x2 block; 3 → 2 uses fractional overlaps.
+        let d = [0u8, 100, 200, 40, 20, 60, 0, 80];
+        let v = ImageView::gray(&d, 4, 2).unwrap();
+        let r = resize_area(&v, 2, 1).unwrap();
+        assert_eq!(r.data, vec![45, 80]);
+        let d = [0u8, 90, 180];
+        let v = ImageView::gray(&d, 3, 1).unwrap();
+        let r = resize_area(&v, 2, 1).unwrap();
+        // [0, 1.5] → (0 + 0.5*90)/1.5 = 30; [1.5, 3] → (0.5*90 + 180)/1.5 = 150.
+        assert_eq!(r.data, vec![30, 150]);
+        assert!(resize_area(&v, 0, 1).is_err());
     }
 
     #[test]

@@ -198,7 +198,8 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
 /// square [0,1]² → image): upright (the template's top edge along the tag's TL→TR edge), filling the
 /// square, by inverse mapping with bilinear interpolation; the quad's boundary pixels are blended by
 /// their coverage (signed distance to the quad's edges), the whole by `alpha` (and the template's own
-/// alpha channel when it has 4 channels). Only the quad's bounding box is touched.
+/// alpha channel when it has 4 channels). Only the quad's bounding box is touched. A template with more
+/// than 2 texels per pixel is first area-averaged to about one texel per pixel (no aliasing).
 ///
 /// Errors: a singular or non-finite `h`, a tag square that crosses the camera plane (its image is not a
 /// bounded quad), alpha outside [0, 1], an empty template or one with 2 channels.
@@ -228,7 +229,31 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     let Some(hp) = HalfPlanes::new(&quad, &[]) else { return Ok(()) };
     let (w, ch) = (canvas.width, canvas.channels);
     let (y0, y1) = hp.rows(canvas.height);
-    let (xa, xb) = span(hp.bbox[0], hp.bbox[2], w);
+    let (xa, xb) = span(hp.bbox[0] - 1.0, hp.bbox[2] + 1.0, w);
+    if y0 >= y1 || xa >= xb {
+        return Ok(()); // entirely outside the image
+    }
+    // Minification: bilinear sampling of a template much larger than the quad aliases (shimmers in
+    // video). Above 2 texels per pixel, area-average the template down to about one texel per pixel
+    // first. (The Python `Template` keeps a ready pyramid so this rarely runs per frame.)
+    let quad_area = {
+        let mut a = 0.0;
+        for i in 0..4 {
+            let (p, q) = (quad[i], quad[(i + 1) % 4]);
+            a += p[0] * q[1] - p[1] * q[0];
+        }
+        (a * 0.5).abs()
+    };
+    let ratio = ((tw * th) as f64 / quad_area.max(1.0)).sqrt();
+    let shrunk;
+    let template = if ratio >= 2.0 && tw > 1 && th > 1 {
+        let (nw, nh) = (((tw as f64 / ratio).ceil() as usize).max(1), ((th as f64 / ratio).ceil() as usize).max(1));
+        shrunk = super::filter::resize_area(template, nw, nh)?;
+        shrunk.view()
+    } else {
+        *template
+    };
+    let (tw, th) = (template.width, template.height);
     // Inverse map pre-scaled to template pixel coordinates: sx = U/W, sy = V/W with the template's
     // pixel centres at integers (u = 0 is the left edge of texel 0, i.e. sx = -0.5).
     let (twf, thf) = (tw as f64, th as f64);
@@ -240,6 +265,7 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     // Exactly the bytes the template view covers.
     let need = (th - 1) * template.stride + tw * tc;
     let tpl = Tpl { data: &template.data[..need], w: tw, h: th, stride: template.stride };
+    let tc = template.channels;
     let a256 = (alpha * 256.0).round() as u32;
     let rows = xb.saturating_sub(xa);
     macro_rules! run {
@@ -544,6 +570,23 @@ mod tests {
             .collect();
         let area: f64 = (0..4).map(|i| q[i][0] * q[(i + 1) % 4][1] - q[i][1] * q[(i + 1) % 4][0]).sum::<f64>().abs() / 2.0;
         assert!((covered - area).abs() < 2.0, "{covered} vs {area}");
+    }
+
+    #[test]
+    fn minified_template_is_area_averaged() {
+        // A 1-texel checkerboard of 256x256 onto a 32 px square: without prefiltering the result would
+        // be a moiré of 0s and 255s; with it every interior pixel is close to the mean, 127.5.
+        let tpl: Vec<u8> = (0..256 * 256).map(|i| if (i % 256 + i / 256) % 2 == 0 { 0 } else { 255 }).collect();
+        let tv = ImageView::gray(&tpl, 256, 256).unwrap();
+        let (w, h) = (48, 48);
+        let mut d = vec![0u8; w * h];
+        let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
+        overlay(&mut c, &Matrix3::new(32.0, 3.0, 7.3, -2.0, 31.0, 8.1, 0.0, 0.0, 1.0), &tv, 1.0).unwrap();
+        for y in 14..30 {
+            for x in 14..30 {
+                assert!((d[y * w + x] as i32 - 128).abs() <= 3, "({x},{y}) = {}", d[y * w + x]);
+            }
+        }
     }
 
     #[test]
