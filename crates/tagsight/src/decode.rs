@@ -162,7 +162,7 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
     if depths.len() < 4 {
         return 0.0;
     }
-    depths.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    depths.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap());
     let med = depths[depths.len() / 2];
     ((nominal - med) / 1.5).clamp(-0.03, 0.1)
 }
@@ -198,7 +198,7 @@ pub fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) 
         a.sort_by(|x, y| x.partial_cmp(y).unwrap());
         a[a.len() / 2]
     };
-    median(&mut ring) - median(&mut border[..nb]) > 0.5 * min_contrast
+    median(&mut ring) - median(&mut border[..nb]) > 0.8 * min_contrast
 }
 
 /// The plain reading: a threshold in the gap between the known-black border cells and the

@@ -9,7 +9,7 @@
 //! the window is re-centred on that line and the measurement repeated; the corners are the
 //! intersections of adjacent lines.
 
-use crate::image::{sample_bilinear, ImageView};
+use crate::image::ImageView;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct RefineParams {
@@ -62,11 +62,31 @@ fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f6
     const MAX: usize = 160;
     let k = ((radius / step).ceil() as i32).min((MAX as i32 - 1) / 2);
     let mut vals = [0.0f64; MAX];
-    let mut nv = 0usize;
-    for i in -k..=k {
-        let s = i as f64 * step;
-        vals[nv] = sample_bilinear(img, p[0] + s * n[0], p[1] + s * n[1])?;
-        nv += 1;
+    let nv = (2 * k + 1) as usize;
+    // Both ends inside (then every sample between is): one check, then unchecked-fast bilinear.
+    let s0 = -(k as f64) * step;
+    let (x0, y0) = (p[0] + s0 * n[0], p[1] + s0 * n[1]);
+    let (x1, y1) = (p[0] - s0 * n[0], p[1] - s0 * n[1]);
+    let (wl, hl) = (img.width as f64 - 1.0, img.height as f64 - 1.0);
+    if !(x0 >= 0.0 && y0 >= 0.0 && x1 >= 0.0 && y1 >= 0.0 && x0 < wl && x1 < wl && y0 < hl && y1 < hl) {
+        return None;
+    }
+    let (dx, dy) = (step * n[0], step * n[1]);
+    let stride = img.stride;
+    let ch = img.channels;
+    let data = img.data;
+    for (i, v) in vals.iter_mut().enumerate().take(nv) {
+        let x = x0 + i as f64 * dx;
+        let y = y0 + i as f64 * dy;
+        let xi = x as usize; // x, y >= 0: truncation is floor
+        let yi = y as usize;
+        let (fx, fy) = (x - xi as f64, y - yi as f64);
+        let o = yi * stride + xi * ch;
+        let a = data[o] as f64;
+        let b = data[o + ch] as f64;
+        let c = data[o + stride] as f64;
+        let d = data[o + stride + ch] as f64;
+        *v = (a + (b - a) * fx) * (1.0 - fy) + (c + (d - c) * fx) * fy;
     }
     if nv < 3 {
         return None;
@@ -196,14 +216,14 @@ fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, 
     // One round of outlier rejection: drop points farther than 3x the median residual (min 0.3 px).
     let mut res: Vec<f64> = pts.iter().map(|(p, _)| (l.n[0] * p[0] + l.n[1] * p[1] - l.c).abs()).collect();
     let mut sorted = res.clone();
-    sorted.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    sorted.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
     let med = sorted[sorted.len() / 2];
     let cut = (3.0 * med).max(0.3);
     let kept: Vec<(P2, f64)> = pts.iter().zip(res.iter_mut()).filter(|(_, r)| **r <= cut).map(|(p, _)| *p).collect();
     if kept.len() >= 3 && kept.len() < pts.len() {
         l = fit_line(&kept, n)?;
     }
-    halves.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    halves.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
     Some((l, halves[halves.len() / 2]))
 }
 

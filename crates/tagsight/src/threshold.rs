@@ -138,22 +138,19 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
         .zip(hi.iter())
         .map(|(&a, &b)| if b - a < params.min_contrast { 0 } else { ((a as u16 + b as u16 + 1) / 2) as u8 })
         .collect();
+    // Per-pixel thresholds of the current tile row, so the inner loop is a plain compare.
+    let mut thr_row = vec![0u8; w];
     for y in 0..h {
-        let row = img.row(y);
         let ty = y / ts;
+        if y % ts == 0 {
+            for (x, t) in thr_row.iter_mut().enumerate() {
+                *t = thr[ty * tw + x / ts];
+            }
+        }
+        let row = img.row(y);
         let dst = &mut out.data[y * w..(y + 1) * w];
-        for tx in 0..tw {
-            let t = thr[ty * tw + tx];
-            if t == 0 {
-                continue;
-            }
-            let x0 = tx * ts;
-            let x1 = (x0 + ts).min(w);
-            for x in x0..x1 {
-                if row[x] < t {
-                    dst[x] = BLACK;
-                }
-            }
+        for ((d, &v), &t) in dst.iter_mut().zip(row.iter()).zip(thr_row.iter()) {
+            *d = if v < t { BLACK } else { WHITE };
         }
     }
     out
