@@ -2,8 +2,10 @@
 
 * overlay: a 512x512 template onto a tilted tag of about 100 / 300 / 600 px (sqrt of the quad's area).
   OpenCV: cv2.warpPerspective of the template to the full frame + a warped mask + cv2.copyTo composite
-  (bilinear, no edge antialiasing). tagsight: tagsight.overlay(..., inplace=True) (bilinear, antialiased
-  edges, only the quad's bounding box).
+  (bilinear, no edge antialiasing, aliases when the tag is small). tagsight: tagsight.overlay(...,
+  inplace=True) with a tagsight.Template (bilinear on the pyramid level with 1-2 texels per pixel,
+  antialiased edges, only the quad's bounding box); also with the plain array (area-averaged per call
+  when the template is more than twice the tag's size).
 * cube: tagsight.draw_cube (back-face culling, flat shading, antialiased faces and edges) against
   cv2.projectPoints + back-face culling in numpy + cv2.fillConvexPoly per visible face +
   cv2.polylines(LINE_AA) for the edges.
@@ -87,15 +89,18 @@ def main():
     S = np.array([[1 / 512, 0, 0.5 / 512], [0, 1 / 512, 0.5 / 512], [0, 0, 1]])
     frame = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
     rows = []
+    T = tagsight.Template(tpl)
     for side in (100, 300, 600):
         R, t = pose_for(side)
         Hm = synth.tag_homography(K, R, t)
         real = np.sqrt(synth._quad_area(synth.tag_corners(Hm)))
-        f1, f2 = frame.copy(), frame.copy()
-        ours = timeit(lambda: tagsight.overlay(f1, Hm, tpl, inplace=True))
-        ours_copy = timeit(lambda: tagsight.overlay(frame, Hm, tpl), reps=30)
+        f1, f2, f3 = frame.copy(), frame.copy(), frame.copy()
+        ours = timeit(lambda: tagsight.overlay(f1, Hm, T, inplace=True))
+        ours_arr = timeit(lambda: tagsight.overlay(f3, Hm, tpl, inplace=True))
+        ours_copy = timeit(lambda: tagsight.overlay(frame, Hm, T), reps=30)
         ref = timeit(lambda: cv2_overlay(f2, Hm @ S, tpl, ones), reps=30)
-        rows.append(("overlay", f"{real:.0f} px", ours, ref, f"copy of the frame included: {ours_copy:.3f} ms"))
+        rows.append(("overlay", f"{real:.0f} px", ours, ref,
+                     f"plain array template: {ours_arr:.3f} ms; returning a copy: {ours_copy:.3f} ms"))
     for side in (100, 300, 600):
         R, t = pose_for(side)
         P = K @ np.column_stack([R, t])

@@ -138,6 +138,9 @@ pub(crate) fn fill_half_planes(canvas: &mut Canvas, hp: &HalfPlanes, ink: Ink, a
     let (w, ch) = (canvas.width, canvas.channels);
     let cols = span(hp.bbox[0], hp.bbox[2], w);
     let solid: [u8; 4] = [(ink.v[0] + 0.5) as u8, (ink.v[1] + 0.5) as u8, (ink.v[2] + 0.5) as u8, 0];
+    // One row of the solid colour, so fully covered runs are a memcpy (not for BGRA: alpha is kept).
+    let run_len = w * ch;
+    let pattern: Vec<u8> = if ch == ink.n { solid[..ch].iter().copied().cycle().take(run_len).collect() } else { Vec::new() };
     canvas.for_rows(y0, y1, cols.1 - cols.0, |y, row| {
         let yf = y as f64;
         let (a, b) = hp.row_range(yf, w);
@@ -156,7 +159,9 @@ pub(crate) fn fill_half_planes(canvas: &mut Canvas, hp: &HalfPlanes, ink: Ink, a
         for x in a..ia {
             edge(x, row);
         }
-        if alpha >= 1.0 {
+        if alpha >= 1.0 && !pattern.is_empty() && (ib - ia) * ch <= pattern.len() {
+            row[ia * ch..ib * ch].copy_from_slice(&pattern[..(ib - ia) * ch]);
+        } else if alpha >= 1.0 {
             for px in row[ia * ch..ib * ch].chunks_exact_mut(ch) {
                 px[..ink.n].copy_from_slice(&solid[..ink.n]);
             }
