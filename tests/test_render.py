@@ -363,3 +363,43 @@ def test_motion_blur_matches_a_line_kernel():
     assert np.abs(ours.astype(float) - ref).max() <= 1.0
     with pytest.raises(ValueError):
         render.motion_blur(img, -1)
+
+
+# ------------------------------------------------------------------------------------------ fuzzing
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_num = st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.sampled_from([0.0, 1e-300, -1e-300, 1e300, -1e300]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(m=st.lists(_num, min_size=12, max_size=12), h=st.integers(1, 40), w=st.integers(1, 40), ch=st.sampled_from([1, 3, 4]))
+def test_fuzz_drawing_never_panics(m, h, w, ch):
+    frame = np.zeros((h, w, ch) if ch > 1 else (h, w), np.uint8)
+    H = np.array(m[:9]).reshape(3, 3)
+    P = np.array(m).reshape(3, 4)
+    for call in (
+        lambda: tagsight.overlay(frame, H, np.full((3, 5, 3), 200, np.uint8)),
+        lambda: tagsight.draw_cube(frame, P),
+        lambda: tagsight.draw_axes(frame, P),
+        lambda: tagsight.draw_outline(frame, np.array(m[:8]).reshape(4, 2)),
+        lambda: render.render_pattern(frame, H, np.eye(8, dtype=bool)),
+    ):
+        try:
+            out = call()
+        except tagsight.DegenerateError:
+            continue
+        except ValueError as e:  # only for non-finite input, which these values are not
+            raise AssertionError(f"unexpected ValueError: {e}")
+        assert out.shape == frame.shape and out.dtype == np.uint8
+
+
+def test_empty_and_tiny_frames():
+    H = np.array([[30.0, 0, 5], [0, 30, 5], [0, 0, 1]])
+    P = K @ np.column_stack([np.eye(3), [0, 0, 5.0]])
+    for shape in ((0, 0), (0, 5, 3), (1, 1), (1, 1, 3), (2, 1, 4), (3, 3, 1)):
+        f = np.zeros(shape, np.uint8)
+        assert tagsight.overlay(f, H, np.zeros((2, 2), np.uint8)).shape == shape
+        assert tagsight.draw_cube(f, P).shape == shape
+        assert tagsight.draw_axes(f, P).shape == shape
+        assert tagsight.draw_outline(f, [[0, 0], [1, 1], [0, 1]]).shape == shape

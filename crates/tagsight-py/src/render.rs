@@ -49,6 +49,10 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
     if !matches!(c, 1 | 3 | 4) {
         return Err(PyValueError::new_err(format!("can draw on images with 1, 3 or 4 channels, got {c}")));
     }
+    if h == 0 || w == 0 {
+        // Nothing to draw on (numpy gives empty arrays arbitrary strides).
+        return Ok(MutImage { _arr: rw, ptr: std::ptr::NonNull::<u8>::dangling().as_ptr() as usize, len: 0, width: w, height: h, stride: w * c, channels: c });
+    }
     let pix_ok = if shape.len() == 2 { strides[1] == 1 || w <= 1 } else { (strides[2] == 1 || c == 1) && (strides[1] == c as isize || w <= 1) };
     let stride = if h <= 1 { w * c } else { strides[0].max(0) as usize };
     if !pix_ok || (h > 1 && strides[0] < (w * c) as isize) {
