@@ -343,29 +343,91 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
     let bloom = estimate_bloom(img, &h);
     let cells = read_cells(img, &h, bloom).ok_or("cells outside the image")?;
+    // The white reference: first the paper just outside the tag (a ring of 36 cells one cell out,
+    // untouched by the tag's own pattern, so it stays white when blur greys the 1-cell-wide white ring
+    // of a tiny tag), then, where there is no clean paper there (a thin margin, the image border),
+    // the tag's own white ring.
+    let paper = read_paper(img, &h, bloom);
+    let mut first_err = None;
+    for white_ref in [WhiteRef::Paper, WhiteRef::Ring] {
+        let samples = match white_ref {
+            WhiteRef::Paper => match &paper {
+                Some(p) => p.clone(),
+                None => continue,
+            },
+            WhiteRef::Ring => RING_CELLS.iter().map(|&(r, c)| {
+                let (u, v) = cell_centre(r as f64, c as f64);
+                (u, v, cells[r][c])
+            }).collect(),
+        };
+        match read_with(&cells, &samples, corners, params) {
+            Ok(d) => return Ok(d),
+            Err(e) => {
+                first_err.get_or_insert(e);
+            }
+        }
+    }
+    Err(first_err.unwrap_or("no white reference"))
+}
+
+#[derive(Clone, Copy)]
+enum WhiteRef {
+    Paper,
+    Ring,
+}
+
+/// Centre of cell (r, c) in tag coordinates relative to the tag's centre (for the level planes).
+fn cell_centre(r: f64, c: f64) -> (f64, f64) {
     let g = GRID as f64;
-    let centre = |r: usize, c: usize| ((c as f64 + 0.5) / g - 0.5, (r as f64 + 0.5) / g - 0.5);
-    let mut border = Vec::with_capacity(28);
+    ((c + 0.5) / g - 0.5, (r + 0.5) / g - 0.5)
+}
+
+/// The 36 cells of paper one cell outside the tag (same sampling as [`read_cells`]); `None` when any
+/// is outside the image.
+fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<(f64, f64, f64)>> {
+    let g = GRID as f64;
+    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
+    let mut out = Vec::with_capacity(36);
+    for r in -1..=GRID as i32 {
+        for c in -1..=GRID as i32 {
+            if r != -1 && c != -1 && r != GRID as i32 && c != GRID as i32 {
+                continue;
+            }
+            let mut acc = 0.0;
+            for j in 0..3 {
+                for i in 0..3 {
+                    let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
+                    let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
+                    let p = apply(h, u, v)?;
+                    acc += sample_bilinear(img, p[0], p[1])?;
+                }
+            }
+            let (u, v) = cell_centre(r as f64, c as f64);
+            out.push((u, v, acc / 9.0));
+        }
+    }
+    Some(out)
+}
+
+/// Normalises the cells between the border's black plane and the given white samples' plane, then
+/// reads them both ways.
+fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+    let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
             if tag::is_border(r, c) {
-                let (u, v) = centre(r, c);
+                let (u, v) = cell_centre(r as f64, c as f64);
                 border.push((u, v, cells[r][c]));
             }
         }
     }
-    // The ring is symmetric under rotation, so it needs no orientation.
-    let ring: Vec<(f64, f64, f64)> = RING_CELLS.iter().map(|&(r, c)| {
-        let (u, v) = centre(r, c);
-        (u, v, cells[r][c])
-    }).collect();
     let black = fit_plane(&border);
-    let white = fit_plane(&ring);
+    let white = fit_plane(white_samples);
     // Normalised cell values: 0 at the local black level, 1 at the local white level.
     let mut z = [[0.0; GRID]; GRID];
     for (r, row) in z.iter_mut().enumerate() {
         for (c, zc) in row.iter_mut().enumerate() {
-            let (u, v) = centre(r, c);
+            let (u, v) = cell_centre(r as f64, c as f64);
             let b = black[0] + black[1] * u + black[2] * v;
             let w = white[0] + white[1] * u + white[2] * v;
             if w - b < params.min_contrast {
