@@ -171,6 +171,34 @@ pub fn resize_area(src: &ImageView, out_w: usize, out_h: usize) -> Result<ImageB
     Ok(out)
 }
 
+/// Shrinks by an integer factor `f` that divides both sides: each output texel is the mean of an
+/// f x f block (integer sums, rounded).
+pub(crate) fn shrink_box(src: &ImageView, f: usize) -> ImageBuf {
+    let ch = src.channels;
+    let (ow, oh) = (src.width / f, src.height / f);
+    let mut out = ImageBuf::new(ow, oh, ch);
+    let rl = ow * ch;
+    let (n, half) = ((f * f) as u32, (f * f / 2) as u32);
+    out.data.par_chunks_mut(rl.max(1)).enumerate().for_each(|(y, dst)| {
+        let mut acc = vec![0u32; rl];
+        for r in 0..f {
+            let row = src.row(y * f + r);
+            for (j, a) in acc.chunks_exact_mut(ch).enumerate() {
+                let block = &row[j * f * ch..(j + 1) * f * ch];
+                for px in block.chunks_exact(ch) {
+                    for (s, &v) in a.iter_mut().zip(px) {
+                        *s += v as u32;
+                    }
+                }
+            }
+        }
+        for (d, a) in dst.iter_mut().zip(&acc) {
+            *d = ((a + half) / n) as u8;
+        }
+    });
+    out
+}
+
 /// SplitMix64: a tiny, fast, well-mixed generator; one stream per row keeps the noise parallel and
 /// reproducible.
 #[inline]
@@ -252,6 +280,18 @@ mod tests {
         assert_eq!(a, b);
         let mut c = Canvas::contiguous(&mut b, w, h, 1).unwrap();
         assert!(add_noise(&mut c, -1.0, 0).is_err());
+    }
+
+    #[test]
+    fn box_shrink_equals_area_resize_for_dividing_factors() {
+        let d: Vec<u8> = (0..16 * 8 * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let v = ImageView::new(&d, 16, 8, 48, 3).unwrap();
+        let a = shrink_box(&v, 4);
+        let b = resize_area(&v, 4, 2).unwrap();
+        assert_eq!((a.width, a.height), (4, 2));
+        for (x, y) in a.data.iter().zip(&b.data) {
+            assert!((*x as i32 - *y as i32).abs() <= 1);
+        }
     }
 
     #[test]

@@ -247,8 +247,15 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     let ratio = ((tw * th) as f64 / quad_area.max(1.0)).sqrt();
     let shrunk;
     let template = if ratio >= 2.0 && tw > 1 && th > 1 {
-        let (nw, nh) = (((tw as f64 / ratio).ceil() as usize).max(1), ((th as f64 / ratio).ceil() as usize).max(1));
-        shrunk = super::filter::resize_area(template, nw, nh)?;
+        // A power-of-two box filter when it divides the template (the common 2^n-sized case: one pass
+        // of integer sums), else a general area resize to ~1 texel per pixel.
+        let f = 1usize << (ratio.log2().floor() as u32).min(12);
+        shrunk = if tw % f == 0 && th % f == 0 {
+            super::filter::shrink_box(template, f)
+        } else {
+            let (nw, nh) = (((tw as f64 / ratio).ceil() as usize).max(1), ((th as f64 / ratio).ceil() as usize).max(1));
+            super::filter::resize_area(template, nw, nh)?
+        };
         shrunk.view()
     } else {
         *template
