@@ -159,15 +159,23 @@ def whole_cli(path, cam_json, template_png, max_frames):
 # ------------------------------------------------------------------------------------------ quality
 
 
-def _sg_residual(tracks):
+WIN = 7
+
+
+def _windows(tracks):
+    """Start indices of the 7-frame windows in which the tag is present in every frame."""
+    return [k for k in range(len(tracks) - WIN + 1) if all(s is not None for s in tracks[k:k + WIN])]
+
+
+def _sg_residual(tracks, windows):
     """Corner jitter: RMS residual of each corner coordinate from a local quadratic fit over 7 consecutive
-    frames (Savitzky–Golay), over runs where the tag is present in all 7."""
-    win = 7
+    frames (Savitzky–Golay), over the given windows."""
+    win = WIN
     x = np.arange(win) - win // 2
     A = np.vander(x, 3)
     P = A @ np.linalg.pinv(A)  # projection onto quadratics
     res = []
-    for k in range(len(tracks) - win + 1):
+    for k in windows:
         seg = tracks[k:k + win]
         if any(s is None for s in seg):
             continue
@@ -199,6 +207,8 @@ def tracking_quality(path, K, max_frames):
                 o["err"].append(r["pose"]["reprojection_error"])
             o["bridged"] += r is not None and r["state"] == "bridged"
         n += 1
+    # Jitter is compared on the same frames for every mode: where the detector alone saw the tag.
+    common = _windows(out["no tracking"]["corners"])
     rows = {}
     for m, o in out.items():
         Rs = o["R"]
@@ -209,7 +219,7 @@ def tracking_quality(path, K, max_frames):
             "bridged": o["bridged"],
             "flips": sum(s > 20 for s in steps),
             "max_step": max(steps) if steps else float("nan"),
-            "jitter": _sg_residual(o["corners"]),
+            "jitter": _sg_residual(o["corners"], common),
             "err": float(np.median(o["err"])) if o["err"] else float("nan"),
         }
     return rows
@@ -308,7 +318,8 @@ def main() -> int:
         emit(f"| {m} | {r['with_pose']} ({100.0 * r['with_pose'] / r['frames']:.1f}%) | {r['bridged']} | "
              f"{r['flips']} | {r['max_step']:.1f}° | {r['jitter']:.3f} | {r['err']:.3f} |")
     emit("\nCorner jitter: RMS residual of each corner coordinate from a local quadratic fit over 7 consecutive "
-         "frames (real hand-held motion that is not locally quadratic counts too, equally for every mode).\n")
+         "frames, on the same windows for every mode (those where the detector alone sees the tag in all 7); "
+         "real hand-held motion that is not locally quadratic counts too, equally for every mode.\n")
 
     nf = 45 if args.quick else 90
     s = synthetic_lag(nf)

@@ -37,6 +37,10 @@ def default_camera(width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
+def _rot_angle(A, B) -> float:
+    return math.acos(float(np.clip((np.trace(np.asarray(A).T @ np.asarray(B)) - 1) / 2, -1, 1)))
+
+
 def _square_homography(c) -> np.ndarray:
     """The homography mapping the unit square (TL=(0,0), TR=(1,0), BR=(1,1), BL=(0,1)) to corners c."""
     c = np.asarray(c, dtype=np.float64)
@@ -138,10 +142,12 @@ class ARPipeline:
         sm = dict(smoothing or {})
         self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
         self._keys: dict[int, tuple] = {}
+        self._last_pose: dict[int, Any] = {}
         self._frame_no = 0
         self._since_full = 0
         self._last_time: float | None = None
-        self.stats = {"frames": 0, "detected": 0, "bridged": 0, "crop_hits": 0, "full_searches": 0}
+        self.stats = {"frames": 0, "detected": 0, "bridged": 0, "crop_hits": 0, "full_searches": 0,
+                      "reoriented": 0, "pose_from_previous": 0}
         # Seconds spent per stage, accumulated over the run (for benchmarks).
         self.timings = {"detect": 0.0, "align": 0.0, "pose": 0.0, "overlay": 0.0, "cube": 0.0, "copy": 0.0}
 
@@ -165,6 +171,7 @@ class ARPipeline:
         """Forgets all tracks (e.g. after a cut in the video)."""
         self.tracker.reset()
         self._keys = {}
+        self._last_pose = {}
         self._since_full = 0
         self._last_time = None
 
@@ -219,14 +226,37 @@ class ARPipeline:
         finally:
             self.timings["pose"] += _time.perf_counter() - t0
         alt = getattr(pose, "alternative", None)
-        if tag_id is None or alt is None:
+        if tag_id is None:
             return pose
-        e0 = getattr(pose, "reprojection_error", None)
-        e1 = getattr(alt, "reprojection_error", None)
-        e0 = float("inf") if e0 is None else float(e0)
-        e1 = float("inf") if e1 is None else float(e1)
-        i = self.tracker.choose_pose(tag_id, [pose.R, alt.R], [e0, e1])
-        return pose if i == 0 else alt
+        cands = [pose] if alt is None else [pose, alt]
+        errs = [float("inf") if p.reprojection_error is None else float(p.reprojection_error) for p in cands]
+        prev = self._last_pose.get(tag_id) if self.tracker.rotation(tag_id) is not None else None
+        if prev is not None and self.dist is None:
+            # Both solutions far from the track's branch: the solver's refinement can collapse onto one
+            # minimum (small, blurred tags). Refine from the previous pose too, so the branch the track is
+            # on stays available.
+            if min(_rot_angle(prev.R, p.R) for p in cands) > math.radians(25):
+                extra = self._refine_from(corners, prev)
+                if extra is not None:
+                    cands.append(extra)
+                    errs.append(float(extra.reprojection_error))
+                    self.stats["pose_from_previous"] += 1
+        i = self.tracker.choose_pose(tag_id, [p.R for p in cands], errs)
+        chosen = cands[i]
+        self._last_pose[tag_id] = chosen
+        return chosen
+
+    def _refine_from(self, corners, prev):
+        from . import _core
+        from .geometry import Pose
+
+        obj = [[0.0, 0.0], [self.tag_size, 0.0], [self.tag_size, self.tag_size], [0.0, self.tag_size]]
+        try:
+            R, t, err = _core.refine_pose_from(self.K.tolist(), obj, np.asarray(corners, dtype=float).tolist(),
+                                               np.asarray(prev.R).tolist(), [float(v) for v in prev.t])
+            return Pose(np.asarray(R), np.asarray(t), K=self.K, reprojection_error=err)
+        except ValueError:
+            return None
 
     # -- drawing --------------------------------------------------------------------------------------
 
@@ -322,10 +352,12 @@ class ARPipeline:
         records = []
         for tid, d in sorted(found.items()):
             c = self.tracker.detected(tid, t, d.corners)
-            self._keys[tid] = self._key_crop(frame, np.asarray(d.corners, dtype=np.float64))
+            raw = self.tracker.raw(tid)  # the detection, in the track's corner order
+            if np.abs(raw - np.asarray(d.corners, dtype=np.float64)).max() > 1e-9:
+                self.stats["reoriented"] += 1
+            self._keys[tid] = self._key_crop(frame, raw)
             H = _square_homography(c)
             pose = self._pose(c, tid)
-            raw = np.asarray(d.corners, dtype=np.float64)
             tracked = bool(np.abs(c - raw).max() > 1e-9)
             records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin))
             self.stats["detected"] += 1
@@ -357,6 +389,9 @@ class ARPipeline:
         for tid in list(self._keys):
             if tid not in self.tracker:
                 del self._keys[tid]
+        for tid in list(self._last_pose):
+            if tid not in self.tracker:
+                del self._last_pose[tid]
         # Tags sharing an ID with a tracked one: reported as they are (untracked).
         for d in extra:
             c = np.asarray(d.corners, dtype=np.float64)

@@ -228,6 +228,26 @@ impl PyTracker {
     }
 }
 
+/// refine_pose_from(K, object_points (N,2), image_points (N,2), R0, t0, iters=30) -> (R, t, rms_px).
+#[pyfunction]
+#[pyo3(signature = (k, object_points, image_points, r0, t0, iters=30))]
+fn refine_pose_from(
+    k: Vec<Vec<f64>>,
+    object_points: Vec<[f64; 2]>,
+    image_points: Vec<[f64; 2]>,
+    r0: Vec<Vec<f64>>,
+    t0: [f64; 3],
+    iters: usize,
+) -> PyResult<([[f64; 3]; 3], [f64; 3], f64)> {
+    guard(|| {
+        let km = mat3_arg(&k).map_err(|_| PyValueError::new_err("K must be 3x3"))?;
+        let r = mat3_arg(&r0)?;
+        let t = nalgebra::Vector3::new(t0[0], t0[1], t0[2]);
+        let (r, t, e) = core::refine_pose_from(&km, &object_points, &image_points, &r, &t, iters).map_err(to_py)?;
+        Ok((mat3_out(&r), [t.x, t.y, t.z], e))
+    })
+}
+
 fn plane_of<'a>(v: &tagsight::ImageView<'a>, what: &str) -> PyResult<tagsight::track::yuv::Plane<'a>> {
     if v.channels != 1 {
         return Err(PyValueError::new_err(format!("{what} plane must be a 2-D uint8 array")));
@@ -264,6 +284,7 @@ fn bgr_to_yuv420<'py>(py: Python<'py>, bgr: &Bound<'py, PyAny>) -> PyResult<Boun
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(yuv420_to_bgr, m)?)?;
+    m.add_function(wrap_pyfunction!(refine_pose_from, m)?)?;
     m.add_function(wrap_pyfunction!(bgr_to_yuv420, m)?)?;
     m.add_class::<PyOneEuro>()?;
     m.add_class::<PyTracker>()?;

@@ -758,6 +758,8 @@ pub struct TagTrack {
     pub age: usize,
     /// Running evidence (EMA of log error ratios) that the unchosen pose branch is the right one.
     pub evidence: f64,
+    /// Detections whose corner labels were turned back to the track's orientation.
+    pub reoriented: usize,
     filter: OneEuro,
 }
 
@@ -790,6 +792,7 @@ impl TagTrack {
             rotation: None,
             age: 1,
             evidence: 0.0,
+            reoriented: 0,
             filter,
         })
     }
@@ -901,6 +904,118 @@ pub fn choose_pose(previous: Option<&Matrix3<f64>>, candidates: &[(Matrix3<f64>,
     Ok(pick)
 }
 
+/// Levenberg–Marquardt refinement of a pose of a planar target from a given start (e.g. the previous
+/// frame's pose): object points (x, y, 0), image points in pixels (undistorted), pinhole K (skew
+/// allowed). Returns (R, t, RMS reprojection error in px). Used when the pose solver's two solutions have
+/// both left the track's branch (its refinement can collapse onto one minimum on small, blurred tags):
+/// the minimum nearest the previous pose is then found from that pose.
+pub fn refine_pose_from(
+    k: &Matrix3<f64>,
+    obj: &[[f64; 2]],
+    img: &[[f64; 2]],
+    r0: &Matrix3<f64>,
+    t0: &nalgebra::Vector3<f64>,
+    iters: usize,
+) -> Result<(Matrix3<f64>, nalgebra::Vector3<f64>, f64)> {
+    use nalgebra::{Rotation3, Vector3};
+    let n = obj.len();
+    if n < 3 || img.len() != n {
+        return invalid(format!("refine_pose_from needs >= 3 matching points, got {} and {}", n, img.len()));
+    }
+    if obj.iter().chain(img).any(|p| !p[0].is_finite() || !p[1].is_finite())
+        || r0.iter().chain(t0.iter()).chain(k.iter()).any(|v| !v.is_finite())
+    {
+        return invalid("refine_pose_from: inputs must be finite");
+    }
+    let residuals = |r: &Matrix3<f64>, t: &Vector3<f64>| -> Option<Vec<f64>> {
+        let mut out = Vec::with_capacity(2 * n);
+        for (o, p) in obj.iter().zip(img) {
+            let xc = r * Vector3::new(o[0], o[1], 0.0) + t;
+            if !(xc.z > 1e-9) {
+                return None;
+            }
+            let q = k * xc;
+            out.push(q.x / q.z - p[0]);
+            out.push(q.y / q.z - p[1]);
+        }
+        Some(out)
+    };
+    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
+    let (mut r, mut t) = (*r0, *t0);
+    let Some(mut res) = residuals(&r, &t) else {
+        return invalid("refine_pose_from: the start pose puts the target behind the camera");
+    };
+    let mut c = cost(&res);
+    let mut lambda = 1e-3;
+    let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &[f64; 6]| {
+        let dr = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])).into_inner();
+        (dr * r, t + Vector3::new(d[3], d[4], d[5]))
+    };
+    for _ in 0..iters.max(1) {
+        // Numeric Jacobian (6 parameters, 2n residuals).
+        let mut jac = vec![[0.0f64; 6]; 2 * n];
+        let scale_t = t.norm().max(1e-6);
+        for j in 0..6 {
+            let h = if j < 3 { 1e-6 } else { 1e-6 * scale_t };
+            let mut d = [0.0; 6];
+            d[j] = h;
+            let (r2, t2) = apply(&r, &t, &d);
+            let Some(res2) = residuals(&r2, &t2) else { continue };
+            for i in 0..2 * n {
+                jac[i][j] = (res2[i] - res[i]) / h;
+            }
+        }
+        let mut jtj = SMatrix::<f64, 6, 6>::zeros();
+        let mut jtr = SVector::<f64, 6>::zeros();
+        for i in 0..2 * n {
+            let row = SVector::<f64, 6>::from(jac[i]);
+            jtj += row * row.transpose();
+            jtr += row * res[i];
+        }
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut a = jtj;
+            for d in 0..6 {
+                a[(d, d)] *= 1.0 + lambda;
+                a[(d, d)] += 1e-12;
+            }
+            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-jtr))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let d: [f64; 6] = std::array::from_fn(|i| step[i]);
+            let (r2, t2) = apply(&r, &t, &d);
+            if let Some(res2) = residuals(&r2, &t2) {
+                let c2 = cost(&res2);
+                if c2 < c {
+                    let done = c - c2 < 1e-12 * c.max(1e-12);
+                    r = r2;
+                    t = t2;
+                    res = res2;
+                    c = c2;
+                    lambda = (lambda * 0.3).max(1e-9);
+                    improved = !done;
+                    break;
+                }
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    // Re-orthonormalise against drift.
+    let svd = r.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let mut r = u * vt;
+    if r.determinant() < 0.0 {
+        let mut u2 = u;
+        u2.column_mut(2).neg_mut();
+        r = u2 * vt;
+    }
+    Ok((r, t, (c / n as f64).sqrt()))
+}
+
 /// All tracks of a video: one per tag ID.
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -927,7 +1042,9 @@ impl Tracker {
         self.tracks.values().filter(|t| t.state != TrackState::Lost).map(|t| t.id).collect()
     }
 
-    /// A detection of tag `id` at time `t`: returns the smoothed corners.
+    /// A detection of tag `id` at time `t`: returns the smoothed corners. A detection of a live track
+    /// whose corners sit where predicted but labelled turned by 90°/180° (an orientation misread) is
+    /// re-labelled in the track's order; [`TagTrack::raw`] then holds the re-labelled corners.
     pub fn detected(&mut self, id: u32, t: f64, corners: &Quad) -> Result<Quad> {
         let params = self.params;
         if !quad_ok(corners) {
@@ -937,13 +1054,33 @@ impl Tracker {
             Some(tr) if tr.state != TrackState::Lost => {
                 let pred = tr.predict(t);
                 let size = quad_size(&tr.raw).max(1.0);
-                let off = (0..4)
-                    .map(|i| ((pred[i][0] - corners[i][0]).powi(2) + (pred[i][1] - corners[i][1]).powi(2)).sqrt())
-                    .fold(0.0, f64::max);
+                let off_by = |q: &Quad| {
+                    (0..4)
+                        .map(|i| ((pred[i][0] - q[i][0]).powi(2) + (pred[i][1] - q[i][1]).powi(2)).sqrt())
+                        .fold(0.0, f64::max)
+                };
+                // The same quad with its corners in the track's order: a blurred orientation cell can make
+                // the decoder read the tag turned by 90°; where the track is sure (the quad sits where it
+                // is predicted, only its labels turned), the track's orientation wins.
+                let mut c = *corners;
+                let mut off = off_by(&c);
+                if off > params.jump * size {
+                    for k in 1..4 {
+                        let q: Quad = std::array::from_fn(|i| corners[(i + k) % 4]);
+                        let o = off_by(&q);
+                        if o < off && o < 0.5 * params.jump * size {
+                            c = q;
+                            off = o;
+                        }
+                    }
+                    if c != *corners {
+                        tr.reoriented += 1;
+                    }
+                }
                 if off > params.jump * size || t < tr.time {
-                    tr.restart(t, corners)?;
+                    tr.restart(t, &c)?;
                 } else {
-                    tr.measure(t, corners, &params)?;
+                    tr.measure(t, &c, &params)?;
                 }
                 tr.state = TrackState::Detected;
                 tr.bridged = 0;
@@ -1236,6 +1373,28 @@ mod tests {
         assert!(switch > 2 && picks[switch..].iter().all(|&k| k == 1), "{picks:?}");
     }
 
+    #[test]
+    fn refine_pose_from_finds_the_nearby_minimum() {
+        use nalgebra::{Rotation3, Vector3};
+        let k = Matrix3::new(800.0, 0.0, 320.0, 0.0, 800.0, 240.0, 0.0, 0.0, 1.0);
+        let obj = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        let r_true = Rotation3::from_scaled_axis(Vector3::new(0.4, -0.2, 0.1)).into_inner();
+        let t_true = Vector3::new(-0.3, -0.4, 6.0);
+        let img: Vec<[f64; 2]> = obj
+            .iter()
+            .map(|o| {
+                let q = k * (r_true * Vector3::new(o[0], o[1], 0.0) + t_true);
+                [q.x / q.z, q.y / q.z]
+            })
+            .collect();
+        let r0 = Rotation3::from_scaled_axis(Vector3::new(0.3, -0.1, 0.15)).into_inner();
+        let (r, t, err) = refine_pose_from(&k, &obj, &img, &r0, &(t_true + Vector3::new(0.1, 0.0, 0.3)), 50).unwrap();
+        assert!(err < 1e-6, "err {err}");
+        assert!(rotation_angle(&r, &r_true) < 1e-6 && (t - t_true).norm() < 1e-6);
+        assert!(refine_pose_from(&k, &obj, &img[..2], &r0, &t_true, 10).is_err());
+        assert!(refine_pose_from(&k, &obj, &img, &r0, &(-t_true), 10).is_err());
+    }
+
     fn p_default() -> TrackParams {
         TrackParams::default()
     }
@@ -1266,5 +1425,13 @@ mod tests {
         let out = tr.detected(3, 1.033, &far).unwrap();
         assert_eq!(out, far);
         assert!(tr.bridged(99, 1.0, &q).is_err());
+        // An orientation misread (labels turned by one corner) on a live track is turned back.
+        let mut tr = Tracker::new(TrackParams { smooth: false, ..Default::default() }).unwrap();
+        tr.detected(5, 0.0, &q).unwrap();
+        let turned = [q[1], q[2], q[3], q[0]];
+        let out = tr.detected(5, 0.033, &turned).unwrap();
+        assert_eq!(out, q);
+        assert_eq!(tr.track(5).unwrap().reoriented, 1);
+        assert_eq!(tr.track(5).unwrap().raw, q);
     }
 }
