@@ -226,6 +226,9 @@ def test_decoy_patterns_are_never_course_tags():
         assert m.shape == (8, 8) and not m[0].any() and not m[-1].any()
     with pytest.raises(ValueError, match="unknown decoy"):
         synth.decoy_pattern("zebra", rng)
+    img, truth = synth.render_scene(W, H, K, [], decoys=["blank_frame", "checker"], background=128, seed=1)
+    assert [d["kind"] for d in truth["decoys"]] == ["blank_frame", "checker"] and not truth["tags"]
+    assert (img != 128).any()
 
 
 def test_backgrounds():

@@ -562,8 +562,10 @@ def render_scene(
     the pattern is drawn and the id only recorded), ``R``
     (3x3), ``t`` (3,), optional ``side`` (1.0), ``margin`` (white paper around the black square, in
     tag sides; 0.25), ``black``/``white`` (ink and paper levels; 20/235), ``gain`` ((g0, gu, gv):
-    lighting over the sheet in tag coordinates). ``decoys``: more patterns drawn the same way (dicts
-    like tags, with ``pattern`` and an optional ``kind``) that are not course tags.
+    lighting over the sheet in tag coordinates). ``decoys``: more patterns drawn the same way, that are
+    not course tags: dicts like tags (with ``pattern`` and an optional ``kind``), or kind names (see
+    :func:`decoy_pattern`) placed at random poses. Sheets are drawn in order (decoys first), later
+    ones over earlier ones; the caller keeps them apart if it needs to.
     ``background``: None (a random texture or photo), a kind name (see :func:`make_background`), a gray
     level, or an image (resized/cropped to fit). ``motion_blur``: (length_px, angle_deg) or None.
     ``lighting``: (gain_lo, gain_hi) — each sheet gets a linear gain gradient from lo to hi in a random
@@ -604,8 +606,12 @@ def render_scene(
     if isinstance(tags, dict):
         raise TypeError("tags must be a list of dicts (wrap a single tag in a list)")
     specs = [_tag_spec(t, i) for i, t in enumerate(tags)]
-    dspecs = [_tag_spec(d, i) for i, d in enumerate(decoys)]
     rng = np.random.default_rng(seed)
+    if isinstance(decoys, (str, dict)):
+        decoys = [decoys]
+    decoys = [_sheet(rng, K, width, height, (min(30, width // 4), min(300, width // 2, height // 2)), 60,
+                     pattern=decoy_pattern(d, rng), kind=d) if isinstance(d, str) else d for d in decoys]
+    dspecs = [_tag_spec(d, i) for i, d in enumerate(decoys)]
     img = _prepare_background(background, width, height, rng)
 
     truth_tags, truth_decoys = [], []
