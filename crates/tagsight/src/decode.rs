@@ -28,11 +28,14 @@ pub struct DecodeParams {
     pub max_residual: f64,
     /// Model decoding: the largest allowed ratio of RMS residuals, best hypothesis to runner-up.
     pub max_ratio: f64,
+    /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
+    /// (strong bloom and saturation are outside the model).
+    pub sure_margin: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4 }
     }
 }
 
@@ -450,7 +453,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             (sid, sk, sm.max(mm))
         }
         (Ok((sid, sk, sm)), Err(why)) => {
-            if guess != Some((sid, sk)) {
+            if guess != Some((sid, sk)) && sm < params.sure_margin {
                 return Err(why);
             }
             (sid, sk, sm)
