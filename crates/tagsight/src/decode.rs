@@ -538,6 +538,46 @@ mod tests {
         }
     }
 
+    /// Separable box blur of radius 1, `passes` times (approximates a Gaussian of sigma ~0.8·sqrt(passes)).
+    fn box_blur(img: &mut [u8], w: usize, h: usize, passes: usize) {
+        for _ in 0..passes {
+            let src: Vec<f64> = img.iter().map(|&v| v as f64).collect();
+            let mut tmp = src.clone();
+            for y in 0..h {
+                for x in 1..w - 1 {
+                    tmp[y * w + x] = (src[y * w + x - 1] + src[y * w + x] + src[y * w + x + 1]) / 3.0;
+                }
+            }
+            for y in 1..h - 1 {
+                for x in 0..w {
+                    img[y * w + x] = ((tmp[(y - 1) * w + x] + tmp[y * w + x] + tmp[(y + 1) * w + x]) / 3.0).round() as u8;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_blurred_tags_decode_right_or_not_at_all() {
+        // 18 px tags blurred to sigma ~1.1 px: a black ID cell among white ones is lifted past any fixed
+        // threshold, so only the cross-talk model reads these; it must never read a wrong ID.
+        let base = [[20.2, 19.6], [38.1, 20.4], [37.4, 38.3], [19.5, 37.7]];
+        let h = square_to_quad(&base).unwrap();
+        let mut right = 0;
+        for id in 0..16 {
+            let mut img = render_tag(58, 58, id, &h);
+            box_blur(&mut img, 58, 58, 2);
+            let view = ImageView::gray(&img, 58, 58).unwrap();
+            match decode(&view, &base, &DecodeParams::default()) {
+                Some(d) => {
+                    assert_eq!(d.id, id, "wrong id");
+                    right += 1;
+                }
+                None => {}
+            }
+        }
+        assert!(right >= 10, "only {right} of 16 read"); // 11 measured
+    }
+
     #[test]
     fn rejects_blank_frame_and_flat_patch() {
         // A black frame with a white inside: all four orientation cells white.
