@@ -326,6 +326,23 @@ struct Tpl<'a> {
 const SPAN: usize = 8;
 const SPAN_SHIFT: u32 = 3;
 
+/// Spreads the 3 low bytes of `w` into 16-bit lanes (B, G, R).
+#[inline(always)]
+fn spread3(w: u64) -> u64 {
+    (w & 0xff) | ((w & 0xff00) << 8) | ((w & 0xff_0000) << 16)
+}
+
+/// Bilinear blend of two BGR texel pairs (`w0`: top-left then top-right texel in its low 6 bytes, `w1`:
+/// the bottom pair) with 8-bit weights; channels come back in 16-bit lanes.
+#[inline(always)]
+fn bilinear3(w0: u64, w1: u64, fx: u64, fy: u64) -> u64 {
+    const ROUND: u64 = 0x0080_0080_0080;
+    const MASK: u64 = 0x00ff_00ff_00ff;
+    let top = ((spread3(w0) * (256 - fx) + spread3(w0 >> 24) * fx + ROUND) >> 8) & MASK;
+    let bot = ((spread3(w1) * (256 - fx) + spread3(w1 >> 24) * fx + ROUND) >> 8) & MASK;
+    ((top * (256 - fy) + bot * fy + ROUND) >> 8) & MASK
+}
+
 /// One output row of [`overlay`]: template with `TC` channels onto a canvas with `CH` channels.
 #[inline(always)]
 fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: usize, hp: &HalfPlanes, map: &InvMap, tpl: &Tpl, a256: u32) {
@@ -351,6 +368,36 @@ fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: us
             let r = 1.0 / n as f64;
             (((ex - sx) as f64 * r) as i64, ((ey - sy) as f64 * r) as i64)
         };
+        // Fast path for the common case — an opaque BGR template on a BGR(A) frame, a span of fully
+        // covered pixels whose samples all have both bilinear neighbours inside the template: no
+        // clamps, no edge cases, each pair of horizontal taps read as one unaligned u64.
+        if TC == 3 && CH >= 3 && a256 >= 256 && x >= ia && x + n <= ib {
+            let (lx, ly) = (sx + dsx * (n as i64 - 1), sy + dsy * (n as i64 - 1));
+            let inside = |v: i64, m: i64| v >= 0 && v < m;
+            if inside(sx, maxx) && inside(lx, maxx) && inside(sy, maxy) && inside(ly, maxy) {
+                let far = (((sy.max(ly) >> 16) as usize) + 1) * ts + ((sx.max(lx) >> 16) as usize) * 3 + 8;
+                if far <= td.len() {
+                    for k in 0..n {
+                        let cx = sx + dsx * k as i64;
+                        let cy = sy + dsy * k as i64;
+                        let i00 = (cy >> 16) as usize * ts + (cx >> 16) as usize * 3;
+                        let fx = ((cx >> 8) & 0xff) as u64;
+                        let fy = ((cy >> 8) & 0xff) as u64;
+                        let w0 = u64::from_le_bytes(td[i00..i00 + 8].try_into().unwrap());
+                        let w1 = u64::from_le_bytes(td[i00 + ts..i00 + ts + 8].try_into().unwrap());
+                        let v = bilinear3(w0, w1, fx, fy);
+                        let px = &mut row[(x + k) * CH..(x + k) * CH + 3];
+                        px[0] = v as u8;
+                        px[1] = (v >> 16) as u8;
+                        px[2] = (v >> 32) as u8;
+                    }
+                    x += n;
+                    sx = ex;
+                    sy = ey;
+                    continue;
+                }
+            }
+        }
         for k in 0..n {
             let xi = x + k;
             let mut alpha = a256;
@@ -594,6 +641,23 @@ mod tests {
                 assert!((d[y * w + x] as i32 - 128).abs() <= 3, "({x},{y}) = {}", d[y * w + x]);
             }
         }
+    }
+
+    #[test]
+    fn fast_and_general_paths_agree() {
+        // A BGR template through the fast span path vs the same through the general path (a BGRA
+        // template with opaque alpha takes the general one): identical pixels.
+        let (tw, th) = (37, 23);
+        let bgr: Vec<u8> = (0..tw * th * 3).map(|i| (i * 53 % 256) as u8).collect();
+        let bgra: Vec<u8> = bgr.chunks(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
+        let hm = Matrix3::new(52.0, 7.0, 9.3, -4.0, 47.0, 8.1, 0.001, -0.002, 1.0);
+        let (w, h) = (80, 70);
+        let mut a = vec![0u8; w * h * 3];
+        let mut b = vec![0u8; w * h * 3];
+        overlay(&mut Canvas::contiguous(&mut a, w, h, 3).unwrap(), &hm, &ImageView::new(&bgr, tw, th, tw * 3, 3).unwrap(), 1.0).unwrap();
+        overlay(&mut Canvas::contiguous(&mut b, w, h, 3).unwrap(), &hm, &ImageView::new(&bgra, tw, th, tw * 4, 4).unwrap(), 1.0).unwrap();
+        assert_eq!(a, b);
+        assert!(a.iter().filter(|&&v| v > 0).count() > 1000);
     }
 
     #[test]
