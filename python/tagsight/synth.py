@@ -1098,11 +1098,14 @@ def make_template_image(size: int = 512) -> np.ndarray:
 
 
 def register_cli(subparsers) -> None:
+    import argparse
+
     p = subparsers.add_parser(
         "synth", help="render synthetic tag images or video with exact ground truth",
-        description="Render a synthetic data set with exact ground truth (corners, ID, R, t) as JSON. "
-        f"Presets: {', '.join(PRESETS)}, and 'handheld' (a hand-held camera over one tag). "
-        + " ".join(f"{k}: {v.description}." for k, v in PRESETS.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Render a synthetic data set with exact ground truth (corners, ID, R, t) as JSON.\n\npresets:\n"
+        + "\n".join(f"  {k:<9} {v.description} ({v.size[0]}x{v.size[1]})" for k, v in PRESETS.items())
+        + "\n  handheld  a hand-held camera moving over tag 15 on a textured floor (1280x720; use --video)",
     )
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--preset", default="standard", help="preset name (default: standard)")
