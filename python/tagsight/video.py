@@ -194,7 +194,7 @@ class _VideoSource(FrameSource):
                     t = f.time - t0
                 else:
                     t = i / self.fps
-                img = _frame_to_bgr(f)
+                img = f.to_ndarray(format="bgr24")
                 self.frames_read = i + 1
                 yield Frame(i, float(t), img)
                 i += 1
@@ -224,30 +224,6 @@ def _av_message(e: Exception) -> str:
     s = getattr(e, "strerror", None) or str(e)
     s = str(s).strip().splitlines()[0] if str(s).strip() else e.__class__.__name__
     return s
-
-
-# BT.601 limited range (or unspecified, which decoders and swscale take as BT.601): the Rust fast path.
-_FAST_COLORSPACES = (2, 5, 6)  # unspecified, BT470BG, SMPTE170M
-_FAST_RANGES = (0, 1)  # unspecified, MPEG (limited)
-
-
-def _frame_to_bgr(f) -> np.ndarray:
-    """A decoded PyAV frame as HxWx3 BGR: yuv420p BT.601 frames are converted in the Rust core (several
-    times faster than swscale), everything else by swscale."""
-    from . import _core
-
-    try:
-        fast = (f.format.name == "yuv420p" and getattr(f, "colorspace", 2) in _FAST_COLORSPACES
-                and getattr(f, "color_range", 0) in _FAST_RANGES)
-    except (AttributeError, ValueError):
-        fast = False
-    if fast:
-        planes = []
-        for p in f.planes:
-            a = np.frombuffer(p, np.uint8)
-            planes.append(a[: p.height * p.line_size].reshape(p.height, p.line_size)[:, : p.width])
-        return _core.yuv420_to_bgr(*planes)
-    return f.to_ndarray(format="bgr24")
 
 
 class _ImageListSource(FrameSource):
@@ -384,13 +360,8 @@ class _VideoSink(FrameSink):
         a = _check_frame(image, self._size)
         if self._container is None:
             self._open(a.shape[1], a.shape[0])
-        if self._pix_fmt == "yuv420p":
-            from . import _core
-
-            # BGR → I420 (BT.601 limited) in the Rust core, several times faster than swscale.
-            vf = av.VideoFrame.from_ndarray(_core.bgr_to_yuv420(a), format="yuv420p")
-        else:
-            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(a), format="bgr24").reformat(format=self._pix_fmt)
+        # Zero-copy view of the frame, converted by swscale (BT.601, what the metadata below says).
+        vf = av.VideoFrame.from_numpy_buffer(np.ascontiguousarray(a), format="bgr24").reformat(format=self._pix_fmt)
         vf.pts = self.frames_written
         vf.time_base = self._tb
         for pkt in self._stream.encode(vf):

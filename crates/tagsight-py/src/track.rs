@@ -3,7 +3,6 @@
 
 use crate::convert::{detached, guard, image_arg, to_py};
 use nalgebra::Matrix3;
-use numpy::{PyArray1, PyArrayDyn, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use tagsight::track::{self as core, AlignParams, OneEuroParams, Quad, TrackParams};
@@ -248,44 +247,8 @@ fn refine_pose_from(
     })
 }
 
-fn plane_of<'a>(v: &tagsight::ImageView<'a>, what: &str) -> PyResult<tagsight::track::yuv::Plane<'a>> {
-    if v.channels != 1 {
-        return Err(PyValueError::new_err(format!("{what} plane must be a 2-D uint8 array")));
-    }
-    tagsight::track::yuv::Plane::new(v.data, v.width, v.height, v.stride).map_err(to_py)
-}
-
-/// yuv420_to_bgr(y, u, v) -> (H, W, 3) uint8 BGR. Planes: 2-D uint8 arrays (row strides allowed),
-/// BT.601 limited range.
-#[pyfunction]
-fn yuv420_to_bgr<'py>(
-    py: Python<'py>,
-    y: &Bound<'py, PyAny>,
-    u: &Bound<'py, PyAny>,
-    v: &Bound<'py, PyAny>,
-) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
-    let (ya, ua, va) = (image_arg(y)?, image_arg(u)?, image_arg(v)?);
-    let (yv, uv, vv) = (ya.view(), ua.view(), va.view());
-    let (yp, up, vp) = (plane_of(&yv, "y")?, plane_of(&uv, "u")?, plane_of(&vv, "v")?);
-    let (w, h) = (yp.width, yp.height);
-    let out = detached(py, move || tagsight::track::yuv::i420_to_bgr(&yp, &up, &vp))?;
-    Ok(PyArray1::from_vec(py, out).reshape(vec![h, w, 3])?)
-}
-
-/// bgr_to_yuv420(bgr) -> (H*3/2, W) uint8 I420 (Y, then U, then V), BT.601 limited range; even sizes.
-#[pyfunction]
-fn bgr_to_yuv420<'py>(py: Python<'py>, bgr: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
-    let a = image_arg(bgr)?;
-    let v = a.view();
-    let (w, h) = (v.width, v.height);
-    let out = detached(py, move || tagsight::track::yuv::bgr_to_i420(&v))?;
-    Ok(PyArray1::from_vec(py, out).reshape(vec![h * 3 / 2, w])?)
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(yuv420_to_bgr, m)?)?;
     m.add_function(wrap_pyfunction!(refine_pose_from, m)?)?;
-    m.add_function(wrap_pyfunction!(bgr_to_yuv420, m)?)?;
     m.add_class::<PyOneEuro>()?;
     m.add_class::<PyTracker>()?;
     m.add_function(wrap_pyfunction!(align, m)?)?;

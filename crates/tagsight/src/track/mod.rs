@@ -16,10 +16,6 @@
 //!   constant-velocity prediction of the corners (used to search near the previous position and to
 //!   initialise the aligner), corner smoothing, and [`TagTrack::choose_pose`]: among the pose solutions
 //!   whose reprojection errors are plausible, the one whose rotation is closest to the previous frame's.
-//! * [`yuv`] — BGR ↔ I420 (YUV 4:2:0) conversion of whole video frames for the AR pipeline's decoder
-//!   and encoder (parallel; the AR command spends more time converting pixels than tracking them).
-
-pub mod yuv;
 
 use crate::error::{invalid, Result};
 use crate::image::ImageView;
