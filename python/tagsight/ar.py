@@ -532,7 +532,7 @@ def _parse_camera(spec: str):
 def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: bool = False, camera=None,
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
            smooth: bool = True,
-           fps: float | None = None, preset: str = "ultrafast", crf: int = 20, progress: bool | None = None,
+           fps: float | None = None, preset: str = "ultrafast", crf: int = 23, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
            cube_alpha: float = 1.0) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
@@ -703,6 +703,6 @@ def register_cli(subparsers) -> None:
     p.add_argument("--fps", type=float, default=None, help="frame rate for image/folder inputs (default 30)")
     p.add_argument("--preset", default="ultrafast",
                    help="libx264 preset (ultrafast, superfast, veryfast, ..., default ultrafast)")
-    p.add_argument("--crf", type=int, default=20, help="libx264 quality, 0-51, lower is better (default 20)")
+    p.add_argument("--crf", type=int, default=23, help="libx264 quality, 0-51, lower is better (default 23)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=_cmd_ar)

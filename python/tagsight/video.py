@@ -298,7 +298,7 @@ def _check_frame(image: np.ndarray, size=None) -> np.ndarray:
 
 
 class _VideoSink(FrameSink):
-    def __init__(self, path, fps: float, preset: str = "ultrafast", crf: int = 20, codec: str = "libx264",
+    def __init__(self, path, fps: float, preset: str = "ultrafast", crf: int = 23, codec: str = "libx264",
                  threads: int = 0, fragmented: bool = True):
         super().__init__(path)
         if not (fps > 0 and np.isfinite(fps)):
@@ -405,7 +405,7 @@ class _ImageSink(FrameSink):
         self.frames_written += 1
 
 
-def open_sink(path, fps: float = 30.0, *, preset: str = "ultrafast", crf: int = 20,
+def open_sink(path, fps: float = 30.0, *, preset: str = "ultrafast", crf: int = 23,
               fragmented: bool = True) -> FrameSink:
     """Opens an output for frames: a video (by extension: .mp4, .mkv, .mov, .avi, ...; H.264), an image
     file (one frame), or a folder / ``name_%06d.png`` pattern (one PNG per frame).
