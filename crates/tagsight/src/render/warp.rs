@@ -271,7 +271,11 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     };
     // Exactly the bytes the template view covers.
     let need = (th - 1) * template.stride + tw * tc;
-    let tpl = Tpl { data: &template.data[..need], w: tw, h: th, stride: template.stride };
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2") && need + template.stride < (1 << 31) && tw < (1 << 15) && th < (1 << 15);
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    let tpl = Tpl { data: &template.data[..need], w: tw, h: th, stride: template.stride, avx2 };
     let tc = template.channels;
     let a256 = (alpha * 256.0).round() as u32;
     let rows = xb.saturating_sub(xa);
@@ -318,6 +322,72 @@ struct Tpl<'a> {
     w: usize,
     h: usize,
     stride: usize,
+    /// The AVX2 span kernel may run: the CPU has AVX2 and every byte offset and 16.16 coordinate of
+    /// this template fits in an i32.
+    avx2: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    //! AVX2 kernel for 8 fully covered pixels of an opaque BGR template on a BGR frame: the same
+    //! arithmetic as the scalar `bilinear3` (8-bit weights, identical rounding), so results are
+    //! bit-identical.
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn span8_bgr(td: &[u8], ts: usize, sx: i64, sy: i64, dsx: i64, dsy: i64, out: &mut [u8]) {
+        debug_assert!(out.len() >= 24);
+        let k = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let cx = _mm256_add_epi32(_mm256_set1_epi32(sx as i32), _mm256_mullo_epi32(_mm256_set1_epi32(dsx as i32), k));
+        let cy = _mm256_add_epi32(_mm256_set1_epi32(sy as i32), _mm256_mullo_epi32(_mm256_set1_epi32(dsy as i32), k));
+        let x0 = _mm256_srai_epi32(cx, 16);
+        let y0 = _mm256_srai_epi32(cy, 16);
+        let m255 = _mm256_set1_epi32(255);
+        let fx = _mm256_and_si256(_mm256_srli_epi32(cx, 8), m255);
+        let fy = _mm256_and_si256(_mm256_srli_epi32(cy, 8), m255);
+        let idx = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(ts as i32)), _mm256_mullo_epi32(x0, _mm256_set1_epi32(3)));
+        let idx_b = _mm256_add_epi32(idx, _mm256_set1_epi32(ts as i32));
+        let base = td.as_ptr() as *const i64;
+        // Each 64-bit gather brings a horizontal texel pair: bytes 0-2 the left texel, 3-5 the right.
+        let gather = |v: __m128i| _mm256_i32gather_epi64::<1>(base, v);
+        let (i_lo, i_hi) = (_mm256_castsi256_si128(idx), _mm256_extracti128_si256::<1>(idx));
+        let (b_lo, b_hi) = (_mm256_castsi256_si128(idx_b), _mm256_extracti128_si256::<1>(idx_b));
+        let z = -128i8; // 0x80: shuffle in a zero byte
+        let left = _mm256_setr_epi8(0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z, 0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z);
+        let right = _mm256_setr_epi8(3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z, 3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z);
+        // Weights of 4 pixels, each repeated in its four 16-bit lanes.
+        let spread = |w: __m128i| {
+            let v = _mm256_cvtepu32_epi64(w);
+            let v = _mm256_or_si256(v, _mm256_slli_epi64::<16>(v));
+            _mm256_or_si256(v, _mm256_slli_epi64::<32>(v))
+        };
+        let c256 = _mm256_set1_epi16(256);
+        let c128 = _mm256_set1_epi16(128);
+        let lerp = |a: __m256i, b: __m256i, wb: __m256i| {
+            let wa = _mm256_sub_epi16(c256, wb);
+            _mm256_srli_epi16::<8>(_mm256_add_epi16(_mm256_add_epi16(_mm256_mullo_epi16(a, wa), _mm256_mullo_epi16(b, wb)), c128))
+        };
+        let compact = _mm_setr_epi8(0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, z, z, z, z);
+        for half in 0..2 {
+            let (it, ib, wx, wy) = if half == 0 {
+                (i_lo, b_lo, _mm256_castsi256_si128(fx), _mm256_castsi256_si128(fy))
+            } else {
+                (i_hi, b_hi, _mm256_extracti128_si256::<1>(fx), _mm256_extracti128_si256::<1>(fy))
+            };
+            let (t, b) = (gather(it), gather(ib));
+            let wxs = spread(wx);
+            let top = lerp(_mm256_shuffle_epi8(t, left), _mm256_shuffle_epi8(t, right), wxs);
+            let bot = lerp(_mm256_shuffle_epi8(b, left), _mm256_shuffle_epi8(b, right), wxs);
+            let v = lerp(top, bot, spread(wy)); // 4 pixels: [B G R 0] in 16-bit lanes
+            let packed = _mm256_packus_epi16(v, v); // per 128-bit lane: 2 pixels as BGR0 bytes, twice
+            let four = _mm256_castsi256_si128(_mm256_permute4x64_epi64::<0b1000>(packed)); // p0 p1 p2 p3
+            let bgr = _mm_shuffle_epi8(four, compact); // 12 bytes BGR x 4
+            let dst = out.as_mut_ptr().add(half * 12);
+            _mm_storel_epi64(dst as *mut __m128i, bgr);
+            let hi = _mm_cvtsi128_si32(_mm_srli_si128::<8>(bgr)) as u32;
+            std::ptr::copy_nonoverlapping(hi.to_le_bytes().as_ptr(), dst.add(8), 4);
+        }
+    }
 }
 
 /// Pixels per span over which the inverse map is interpolated linearly between exact end points. The
@@ -377,6 +447,18 @@ fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: us
             if inside(sx, maxx) && inside(lx, maxx) && inside(sy, maxy) && inside(ly, maxy) {
                 let far = (((sy.max(ly) >> 16) as usize) + 1) * ts + ((sx.max(lx) >> 16) as usize) * 3 + 8;
                 if far <= td.len() {
+                    #[cfg(target_arch = "x86_64")]
+                    if CH == 3 && n == SPAN && tpl.avx2 {
+                        let out = &mut row[x * 3..x * 3 + 24];
+                        // SAFETY: AVX2 is present (checked at run time into `tpl.avx2`); every gathered
+                        // 8-byte read ends at most at `far <= td.len()`; indices fit in i32 (checked
+                        // when `tpl.avx2` was set).
+                        unsafe { simd::span8_bgr(td, ts, sx, sy, dsx, dsy, out) };
+                        x += n;
+                        sx = ex;
+                        sy = ey;
+                        continue;
+                    }
                     for k in 0..n {
                         let cx = sx + dsx * k as i64;
                         let cy = sy + dsy * k as i64;
