@@ -249,6 +249,11 @@ pub fn draw_polyline(canvas: &mut Canvas, pts: &[[f64; 2]], closed: bool, color:
     Ok(())
 }
 
+/// Outlines a quad (e.g. a detection's corners TL, TR, BR, BL), closed, antialiased.
+pub fn draw_quad(canvas: &mut Canvas, corners: &[[f64; 2]; 4], color: [u8; 3], width: f64, alpha: f64) -> Result<()> {
+    draw_polyline(canvas, corners, true, color, width, alpha)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -28,7 +28,7 @@ mod filter;
 mod raster;
 mod warp;
 
-pub use draw::{draw_axes, draw_cube, draw_polyline, AxesStyle, CubeStyle};
+pub use draw::{draw_axes, draw_cube, draw_polyline, draw_quad, AxesStyle, CubeStyle};
 pub use filter::{add_noise, gaussian_blur, motion_blur, resize_area};
 pub use raster::{fill_convex_polygon, draw_segment};
 pub use warp::{overlay, render_pattern, PatternStyle};
