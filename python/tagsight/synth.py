@@ -1084,7 +1084,7 @@ def make_template_image(size: int = 512) -> np.ndarray:
             return ImageFont.load_default()
 
     w = s / 512.0
-    arrow = [(256, 70), (400, 250), (310, 250), (310, 420), (202, 420), (202, 250), (112, 250)]
+    arrow = [(256, 92), (396, 256), (310, 256), (310, 420), (202, 420), (202, 256), (116, 256)]
     dr.polygon([(x * w, y * w) for x, y in arrow], fill=(255, 255, 255), outline=(20, 20, 60), width=max(1, int(6 * w)))
     dr.rectangle([0, 0, s - 1, s - 1], outline=(255, 255, 255), width=max(2, int(10 * w)))
     for text, y, px in (("TOP", 14, 54), ("tagsight", 440, 50)):
