@@ -179,21 +179,21 @@ pub(crate) fn shrink_box(src: &ImageView, f: usize) -> ImageBuf {
     let mut out = ImageBuf::new(ow, oh, ch);
     let rl = ow * ch;
     let (n, half) = ((f * f) as u32, (f * f / 2) as u32);
+    let full = ow * f * ch;
     out.data.par_chunks_mut(rl.max(1)).enumerate().for_each(|(y, dst)| {
-        let mut acc = vec![0u32; rl];
+        // Sum the f source rows (contiguous, vectorised), then the f texels of each block.
+        let mut col = vec![0u32; full];
         for r in 0..f {
-            let row = src.row(y * f + r);
-            for (j, a) in acc.chunks_exact_mut(ch).enumerate() {
-                let block = &row[j * f * ch..(j + 1) * f * ch];
-                for px in block.chunks_exact(ch) {
-                    for (s, &v) in a.iter_mut().zip(px) {
-                        *s += v as u32;
-                    }
-                }
+            for (a, &v) in col.iter_mut().zip(&src.row(y * f + r)[..full]) {
+                *a += v as u32;
             }
         }
-        for (d, a) in dst.iter_mut().zip(&acc) {
-            *d = ((a + half) / n) as u8;
+        for (j, d) in dst.chunks_exact_mut(ch).enumerate() {
+            let block = &col[j * f * ch..(j + 1) * f * ch];
+            for (c, o) in d.iter_mut().enumerate() {
+                let s: u32 = block.iter().skip(c).step_by(ch).sum();
+                *o = ((s + half) / n) as u8;
+            }
         }
     });
     out
