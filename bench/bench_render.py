@@ -11,8 +11,9 @@
   cv2.polylines(LINE_AA) for the edges.
 * synth: frames per second of tagsight.synth's presets (render + degradations), for reference.
 
-Prints a markdown table and writes it to bench/out/bench_render.md. Median of repeated runs; both
-libraries with their default threads (OpenCV's pool, rayon's pool) on this machine.
+Prints a markdown table and writes it to bench/out/bench_render.md. Best of 40 interleaved runs (the
+machine is shared: the minimum is the robust estimate); both libraries with their default threads
+(OpenCV's pool, rayon's pool).
 """
 
 from __future__ import annotations
@@ -37,15 +38,20 @@ K = synth.default_K(W, H)
 OUT = pathlib.Path(__file__).resolve().parent / "out"
 
 
-def timeit(fn, reps=60, warm=5):
+def timeit(*fns, reps=40, warm=3):
+    """Best-of-``reps`` ms per call of each function, the functions interleaved round by round so a
+    load spike on this shared machine hits all of them alike (the minimum is the robust estimate of the
+    cost when other processes compete for the cores)."""
     for _ in range(warm):
-        fn()
-    ts = []
+        for fn in fns:
+            fn()
+    best = [float("inf")] * len(fns)
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return [b * 1e3 for b in best]
 
 
 def pose_for(side_px):
@@ -95,10 +101,12 @@ def main():
         Hm = synth.tag_homography(K, R, t)
         real = np.sqrt(synth._quad_area(synth.tag_corners(Hm)))
         f1, f2, f3 = frame.copy(), frame.copy(), frame.copy()
-        ours = timeit(lambda: tagsight.overlay(f1, Hm, T, inplace=True))
-        ours_arr = timeit(lambda: tagsight.overlay(f3, Hm, tpl, inplace=True))
-        ours_copy = timeit(lambda: tagsight.overlay(frame, Hm, T), reps=30)
-        ref = timeit(lambda: cv2_overlay(f2, Hm @ S, tpl, ones), reps=30)
+        ours, ours_arr, ours_copy, ref = timeit(
+            lambda: tagsight.overlay(f1, Hm, T, inplace=True),
+            lambda: tagsight.overlay(f3, Hm, tpl, inplace=True),
+            lambda: tagsight.overlay(frame, Hm, T),
+            lambda: cv2_overlay(f2, Hm @ S, tpl, ones),
+        )
         rows.append(("overlay", f"{real:.0f} px", ours, ref,
                      f"plain array template: {ours_arr:.3f} ms; returning a copy: {ours_copy:.3f} ms"))
     for side in (100, 300, 600):
@@ -106,13 +114,14 @@ def main():
         P = K @ np.column_stack([R, t])
         rvec = cv2.Rodrigues(R)[0]
         f1, f2 = frame.copy(), frame.copy()
-        ours = timeit(lambda: tagsight.draw_cube(f1, P, inplace=True))
-        ref = timeit(lambda: cv2_cube(f2, R, t, rvec))
+        ours, ref = timeit(lambda: tagsight.draw_cube(f1, P, inplace=True), lambda: cv2_cube(f2, R, t, rvec))
         rows.append(("draw_cube", f"{side} px tag", ours, ref, "cv2: projectPoints + fillConvexPoly + polylines(LINE_AA)"))
 
     lines = [
-        f"1920x1080 BGR frame, 512x512 template; median ms per call; tagsight with {os.cpu_count()} rayon threads, "
-        f"OpenCV {cv2.__version__} with {cv2.getNumThreads()} threads.",
+        f"1920x1080 BGR frame, 512x512 template; best-of-40 ms per call (interleaved); tagsight with {os.cpu_count()} rayon threads, "
+        f"OpenCV {cv2.__version__} with {cv2.getNumThreads()} threads. The tagsight column runs right after "
+        "OpenCV's full-frame writes each round (cold caches, the conservative figure); the plain-array run "
+        "follows it warm (same work when no prefilter is needed).",
         "",
         "| operation | size | tagsight ms | OpenCV ms | OpenCV / tagsight | note |",
         "|---|---|---:|---:|---:|---|",
