@@ -260,3 +260,21 @@ def test_cli_errors_are_one_line(tmp_path, clip):
     notposes.write_text("hello\n")
     assert "x.jsonl" in _one_line_error(_run("plot", notposes, "-o", tmp_path / "p.png"))
     assert "nothere" in _one_line_error(_run("plot", tmp_path / "nothere.jsonl", "-o", tmp_path / "p.png"))
+
+
+def test_progress_bar_draws_only_on_a_terminal():
+    import io
+
+    from tagsight.progress import Progress
+
+    s = io.StringIO()
+    with Progress(10, desc="x", stream=s, enabled=True) as bar:
+        for _ in range(10):
+            bar.update()
+    out = s.getvalue()
+    assert out.startswith("\r") and out.endswith("\n")
+    assert "10/10 frames" in out and "frames/s" in out and "ETA" in out
+    quiet = io.StringIO()  # not a tty: nothing at all
+    with Progress(10, stream=quiet) as bar:
+        bar.update(5)
+    assert quiet.getvalue() == "" and bar.n == 5
