@@ -81,8 +81,8 @@ def _mat(a, shape, name) -> np.ndarray:
         m = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError):
         raise TypeError(f"{name} must be an array of numbers with shape {shape}") from None
-    if m.shape != shape:
-        m = m.reshape(shape) if m.size == int(np.prod(shape)) and len(shape) == 1 else m
+    if len(shape) == 1 and m.size == shape[0]:
+        m = m.reshape(shape)  # a vector may come as (3, 1) or (1, 3)
     if m.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {m.shape}")
     if not np.all(np.isfinite(m)):
