@@ -278,3 +278,26 @@ def test_progress_bar_draws_only_on_a_terminal():
     with Progress(10, stream=quiet) as bar:
         bar.update(5)
     assert quiet.getvalue() == "" and bar.n == 5
+
+
+def test_several_tags_each_get_their_template():
+    K = synth.default_K(480, 320)
+    Ra = tagsight.rodrigues([0.3, 0.1, 0.0])
+    Rb = tagsight.rodrigues([-0.2, 0.3, 0.1])
+    tags = [dict(id=3, R=Ra, t=[-2.2, -0.5, 7.0], margin=0.3), dict(id=9, R=Rb, t=[1.0, -0.6, 7.5], margin=0.3)]
+    red = np.zeros((32, 32, 3), np.uint8)
+    red[:] = (0, 0, 255)
+    blue = np.zeros((32, 32, 3), np.uint8)
+    blue[:] = (255, 0, 0)
+    pipe = ARPipeline(camera=K, template={3: red, 9: blue}, cube=False)
+    for i in range(3):
+        frame, truth = synth.render_scene(480, 320, K, tags, seed=i, noise_sigma=1.0)
+        out, recs = pipe.process(frame, i / 30)
+        assert sorted(r["id"] for r in recs) == [3, 9]
+        for r in recs:
+            gt = next(t for t in truth["tags"] if t["id"] == r["id"])
+            assert np.abs(np.asarray(r["corners"]) - gt["corners"]).max() < 1.0
+            cx, cy = np.asarray(gt["corners"]).mean(0).round().astype(int)
+            want = red[0, 0] if r["id"] == 3 else blue[0, 0]
+            assert np.abs(out[cy, cx].astype(int) - want).max() < 40  # this tag's own template
+    assert pipe.stats["crop_hits"] >= 4  # both tracks found in their crops after the first frame
