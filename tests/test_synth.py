@@ -160,6 +160,7 @@ def test_random_tag_pose_meets_its_constraints():
 PROMISES = {
     "standard": dict(px=(40, 400), tilt=60, n=1, size=(1280, 720)),
     "hard": dict(px=(14, 40), tilt=40, n=1, size=(1280, 720)),
+    "hard_tilted": dict(px=(14, 40), tilt=60, n=1, size=(1280, 720)),
     "motion": dict(px=(40, 400), tilt=60, n=1, size=(1280, 720)),
     "lighting": dict(px=(40, 400), tilt=60, n=1, size=(1280, 720)),
     "multi": dict(px=(40, 300), tilt=60, n=3, size=(1920, 1080)),
@@ -187,7 +188,7 @@ def test_presets_deliver_what_they_promise(preset):
                 cx, cy = centre[:2] / centre[2]
                 assert 0 <= cx <= w - 1 and 0 <= cy <= h - 1
             assert 0 <= tag["id"] <= 15
-        if preset == "hard":
+        if preset.startswith("hard"):
             assert truth["gaussian_blur"] <= 1.5 and truth["noise_sigma"] <= 8 and 60 <= truth["jpeg_quality"] <= 95
         if preset == "motion":
             assert 0 <= truth["motion_blur"][0] <= 9

@@ -746,6 +746,15 @@ def _p_hard(rng, w, h):
     )
 
 
+def _p_hard_tilted(rng, w, h):
+    K = default_K(w, h)
+    return _base(
+        rng, w, h, [_sheet(rng, K, w, h, (14, 40), 60)], supersample=8, gaussian_blur=float(rng.uniform(0, 1.5)),
+        noise_sigma=float(rng.uniform(0, 8)), jpeg_quality=int(rng.integers(60, 96)),
+        lighting=(float(rng.uniform(0.7, 1.0)), 1.0),
+    )
+
+
 def _p_motion(rng, w, h):
     K = default_K(w, h)
     return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], gaussian_blur=float(rng.uniform(0, 0.4)),
@@ -797,6 +806,8 @@ PRESETS = {
                (1280, 720), _p_standard),
         Preset("hard", "1 tag, 14-40 px, tilt <= 40 deg, blur sigma <= 1.5, noise sigma <= 8, JPEG quality 60-95",
                (1280, 720), _p_hard),
+        Preset("hard_tilted", "as hard, with tilt up to 60 deg (the standard set's tilt on the hard set's sizes)",
+               (1280, 720), _p_hard_tilted),
         Preset("motion", "1 tag, 40-400 px, tilt <= 60 deg, linear motion blur up to 9 px in any direction",
                (1280, 720), _p_motion),
         Preset("lighting", "1 tag, 40-400 px, tilt <= 60 deg, gain from 0.45-0.6 to 1 across the sheet",
