@@ -49,7 +49,7 @@ impl PatternStyle {
 
 /// Renders a `cols x rows` grid of cell values (0..255, row-major, row 0 at the top of the upright
 /// pattern) through the homography `h` (pattern square [0,1]² → image), on white paper `style.margin`
-/// wide, antialiased by `k x k` supersampling (N-rooks pattern) with an exact cell lookup per sample (a pixel inside one
+/// wide, antialiased by `k x k` supersampling (a rank-1 lattice of k² samples) with an exact cell lookup per sample (a pixel inside one
 /// cell is filled directly: a convex pixel footprint with its four corners in one convex cell lies in
 /// it). Pixels are blended by coverage with what is already there; only the bounding box of the paper's
 /// image is touched. Any grid size works: the 8x8 course tag, a 10x10 tag36h11 bitmap, or a whole
@@ -92,14 +92,15 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
     }
     let k = style.supersample;
     let kk = (k * k) as f32;
-    // k² samples on an "N-rooks" pattern: a k x k grid of strata, each sample shifted inside its
-    // stratum so that all k² samples have distinct x and distinct y. An axis-aligned edge then sees
-    // k² sample positions (coverage quantised to 1/k², not 1/k), which keeps edge positions — and the
-    // ground-truth corners built on them — unbiased to ~1/(2k²) px.
-    let kk2 = (k * k) as f64;
-    let offs: Vec<(f64, f64)> = (0..k)
-        .flat_map(|i| (0..k).map(move |j| (i, j)))
-        .map(|(i, j)| (((i * k + j) as f64 + 0.5) / kk2 - 0.5, ((j * k + i) as f64 + 0.5) / kk2 - 0.5))
+    // k² samples on a rank-1 lattice (x_n = (n + ½)/N, y_n = ((a·n mod N) + ½)/N, N = k², a the integer
+    // nearest N/φ² coprime to N): all samples have distinct x and distinct y, so an axis-aligned edge is
+    // resolved to 1/k² px (a regular k x k grid: 1/k, a systematic offset of up to 1/(2k) along the
+    // whole edge), while edges at other angles see an error as small as the grid's (RMS within 10–25%,
+    // half that of an N-rooks shuffle of the grid).
+    let n_s = k * k;
+    let a = golden_generator(n_s);
+    let offs: Vec<(f64, f64)> = (0..n_s)
+        .map(|n| ((n as f64 + 0.5) / n_s as f64 - 0.5, (((n * a) % n_s) as f64 + 0.5) / n_s as f64 - 0.5))
         .collect();
     let lut: Vec<f32> = cells.iter().map(|&g| (style.black + (style.white - style.black) * g as f64 / 255.0) as f32).collect();
     let white = style.white as f32;
@@ -192,6 +193,21 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
         }
     });
     Ok(())
+}
+
+/// The lattice generator for `n` samples: the integer nearest n/φ² that is coprime to n.
+fn golden_generator(n: usize) -> usize {
+    fn gcd(a: usize, b: usize) -> usize {
+        if b == 0 { a } else { gcd(b, a % b) }
+    }
+    if n <= 2 {
+        return 1;
+    }
+    let a0 = (n as f64 * 0.381_966_011_250_105_1).round() as usize;
+    (0..n)
+        .flat_map(|d| [a0 + d, a0.saturating_sub(d)])
+        .find(|&a| a > 0 && a < n && gcd(a, n) == 1)
+        .unwrap_or(1)
 }
 
 /// Warps `template` (gray, BGR or BGRA, any size) onto the image of the tag square under `h` (tag
@@ -596,6 +612,18 @@ mod tests {
         let dark: f64 = d.iter().map(|&v| 255.0 - v as f64).sum::<f64>() / 255.0;
         let want = (64.0 - white_cells) * (side / 8.0).powi(2);
         assert!((dark - want).abs() / want < 0.005, "{dark} vs {want}");
+    }
+
+    #[test]
+    fn lattice_generators_are_coprime_and_golden() {
+        assert_eq!(golden_generator(16), 7);
+        assert_eq!(golden_generator(64), 25);
+        for n in 1..=256 {
+            let a = golden_generator(n);
+            let mut ys: Vec<usize> = (0..n).map(|i| (i * a) % n).collect();
+            ys.sort();
+            assert_eq!(ys, (0..n).collect::<Vec<_>>(), "n = {n}");
+        }
     }
 
     #[test]
