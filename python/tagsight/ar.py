@@ -110,7 +110,7 @@ class ARPipeline:
     def __init__(self, camera=None, dist=None, tag_size: float = 1.0, template=None, cube: bool = True,
                  axes: bool = False, outline: bool | None = None, track: bool = True, smooth: bool = True,
                  detector=None,
-                 max_bridge: int = 10, min_score: float = 0.85, full_every: int = 15,
+                 max_bridge: int = 10, min_score: float = 0.75, full_every: int = 15,
                  smoothing: dict | None = None, cube_style: dict | None = None):
         from .detect import Detector
 
