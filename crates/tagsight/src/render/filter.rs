@@ -75,11 +75,45 @@ pub fn gaussian_blur(c: &mut Canvas, sigma: f64) -> Result<()> {
     let mut k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32).collect();
     let s: f32 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= s);
-    let horiz: Vec<(isize, isize, f32)> = (-r..=r).zip(&k).map(|(i, &wt)| (i, 0, wt)).collect();
-    let vert: Vec<(isize, isize, f32)> = (-r..=r).zip(&k).map(|(i, &wt)| (0, i, wt)).collect();
-    // Two 8-bit passes: the intermediate rounding costs at most half a grey level.
-    convolve_sparse(c, &horiz);
-    convolve_sparse(c, &vert);
+    // Horizontal pass from the 8-bit rows into f32, vertical pass from f32 back to 8 bits: one rounding.
+    let (w, h, ch, stride) = (c.width, c.height, c.channels, c.stride);
+    let rl = w * ch;
+    let mut tmp = vec![0f32; rl * h];
+    {
+        let data = &*c.data;
+        tmp.par_chunks_mut(rl).enumerate().for_each(|(y, dst)| {
+            let src = &data[y * stride..y * stride + rl];
+            for (i, &wt) in (-r..=r).zip(&k) {
+                // Columns whose source x + i is inside the row take the contiguous slice, the rest clamp.
+                let lo = (-i).clamp(0, w as isize) as usize;
+                let hi = (w as isize - i).clamp(0, w as isize) as usize;
+                for x in (0..lo).chain(hi.max(lo)..w) {
+                    let sx = (x as isize + i).clamp(0, w as isize - 1) as usize;
+                    for q in 0..ch {
+                        dst[x * ch + q] += wt * src[sx * ch + q] as f32;
+                    }
+                }
+                if hi > lo {
+                    let off = (lo as isize + i) as usize * ch;
+                    for (d, &v) in dst[lo * ch..hi * ch].iter_mut().zip(&src[off..off + (hi - lo) * ch]) {
+                        *d += wt * v as f32;
+                    }
+                }
+            }
+        });
+    }
+    c.for_rows(0, h, rl * k.len(), |y, row| {
+        let mut acc = vec![0f32; rl];
+        for (i, &wt) in (-r..=r).zip(&k) {
+            let sy = (y as isize + i).clamp(0, h as isize - 1) as usize;
+            for (a, &v) in acc.iter_mut().zip(&tmp[sy * rl..(sy + 1) * rl]) {
+                *a += wt * v;
+            }
+        }
+        for (d, a) in row.iter_mut().zip(&acc) {
+            *d = (a + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    });
     Ok(())
 }
 
