@@ -135,3 +135,23 @@ def test_sink_rejects_bad_frames(tmp_path):
         with pytest.raises(ValueError, match="uint8"):
             s.write(np.zeros((120, 160, 3), np.float32))
     assert len(list(video.open_source(tmp_path / "v.mp4"))) == 1
+
+
+def test_unfinished_fragmented_mp4_is_playable(tmp_path):
+    """A run killed before the writer is closed: the fragments written so far still decode."""
+    import shutil
+
+    p = tmp_path / "live.mp4"
+    sink = video.open_sink(p, fps=30)
+    frames = _frames(150)
+    for f in frames:
+        sink.write(f)
+    snapshot = tmp_path / "snapshot.mp4"
+    shutil.copyfile(p, snapshot)  # what is on disk now, as if the process had died here
+    sink.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = list(video.open_source(snapshot))
+    assert len(got) >= 60  # at least the first 2-second fragment
+    assert np.abs(got[30].image.astype(int) - frames[30].astype(int)).mean() < 6
+    assert len(list(video.open_source(p))) == 150

@@ -324,6 +324,9 @@ class _VideoSink(FrameSink):
         opts = {}
         if pathlib.Path(self.path).suffix.lower() in (".mp4", ".m4v", ".mov"):
             opts["movflags"] = "frag_keyframe+empty_moov+default_base_moof" if self.fragmented else "+faststart"
+        if self.fragmented:
+            # Hand every fragment to the OS as soon as it is complete (not when the I/O buffer fills).
+            opts["flush_packets"] = "1"
         try:
             self._container = av.open(self.path, "w", options=opts)
         except (av.FFmpegError, OSError) as e:
