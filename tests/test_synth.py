@@ -180,6 +180,7 @@ def test_presets_deliver_what_they_promise(preset):
         for tag in truth["tags"]:
             c = np.asarray(tag["corners"])
             assert pr["px"][0] * 0.999 <= tag["side_px"] <= pr["px"][1] * 1.001
+            assert 0 < tag["min_edge_px"] <= 1.0001 * np.linalg.norm(c[1] - c[0])
             assert tag["tilt_deg"] <= pr["tilt"] + 1e-6
             inside = c.min() >= 0 and c[:, 0].max() <= w - 1 and c[:, 1].max() <= h - 1
             assert inside == tag["inside"] == (preset != "cut")

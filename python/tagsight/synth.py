@@ -574,7 +574,8 @@ def render_scene(
 
     ``truth``: ``width``, ``height``, ``K``; ``tags``: per tag ``id``, ``corners`` (4x2, TL, TR, BR, BL,
     exact), ``homography`` (unit square → image), ``R``, ``t``, ``side``, ``margin``, ``side_px``
-    (sqrt of the quad's area), ``inside`` (all four corners in the image), ``tilt_deg``, ``gain``; ``decoys``: ``kind`` and ``corners``; and the
+    (sqrt of the quad's area), ``min_edge_px`` (its shortest edge), ``inside`` (all four corners in the
+    image), ``tilt_deg``, ``gain``; ``decoys``: ``kind`` and ``corners``; and the
     degradation parameters. Numbers are numpy arrays; :func:`truth_to_json` makes it JSON-ready."""
     if not (isinstance(width, numbers.Integral) and isinstance(height, numbers.Integral)) or isinstance(width, bool):
         raise TypeError(f"width and height must be integers, got {width!r}, {height!r}")
@@ -633,6 +634,7 @@ def render_scene(
                 truth_tags.append(dict(
                     id=None if s["id"] is None else int(s["id"]), corners=corners, homography=H, R=s["R"], t=s["t"],
                     side=s["side"], margin=s["margin"], side_px=math.sqrt(_quad_area(corners)),
+                    min_edge_px=float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).min()),
                     inside=bool(corners.min() >= 0 and corners[:, 0].max() <= width - 1 and corners[:, 1].max() <= height - 1),
                     tilt_deg=_tilt_deg(s["R"], s["t"], s["side"]), gain=gain,
                 ))
