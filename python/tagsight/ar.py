@@ -560,6 +560,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     t0 = _time.perf_counter()
     truncated = False
     timings = {"decode": 0.0, "encode": 0.0, "poses_file": 0.0}
+    frames = None
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedVideoWarning)
@@ -589,8 +590,6 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 bar.update()
                 if max_frames is not None and n >= max_frames:
                     break
-            if threads:
-                frames.close()  # stops the decoding thread
         for w in caught:
             if issubclass(w.category, TruncatedVideoWarning):
                 truncated = True
@@ -599,6 +598,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
             else:
                 warnings.warn(str(w.message), w.category, stacklevel=2)
     finally:
+        if threads and frames is not None:
+            frames.close()  # stops the decoding thread before its container is closed
         bar.close()
         te = _time.perf_counter()
         try:
