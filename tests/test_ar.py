@@ -301,3 +301,24 @@ def test_several_tags_each_get_their_template():
             want = red[0, 0] if r["id"] == 3 else blue[0, 0]
             assert np.abs(out[cy, cx].astype(int) - want).max() < 40  # this tag's own template
     assert pipe.stats["crop_hits"] >= 4  # both tracks found in their crops after the first frame
+
+
+def test_interrupted_run_leaves_valid_output(tmp_path, clip, monkeypatch):
+    from tagsight import ar
+
+    inp, _ = clip
+    real = ar.ARPipeline.process
+    calls = {"n": 0}
+
+    def process(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ar.ARPipeline, "process", process)
+    out, poses = tmp_path / "o.mp4", tmp_path / "p.jsonl"
+    with pytest.raises(KeyboardInterrupt):
+        ar.run_ar(inp, out, cube=True, camera=synth.default_K(W, H), poses_path=poses, progress=False)
+    assert len(list(video.open_source(out))) == 5
+    assert [json.loads(x)["frame"] for x in poses.read_text().splitlines()] == [0, 1, 2, 3, 4]
