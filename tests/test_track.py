@@ -16,7 +16,8 @@ def test_one_euro_reduces_jitter_with_little_lag():
     dt = 1 / 30
     raw, out = [], []
     for i in range(300):
-        x = np.array([[100.0, 50.0]] * 4) + rng.normal(0, 0.5, (4, 2))
+        # Noise at the detector's scale (a few hundredths of a pixel; the defaults are tuned for it).
+        x = np.array([[100.0, 50.0]] * 4) + rng.normal(0, 0.05, (4, 2))
         y = f(i * dt, x)
         assert y.shape == (4, 2)
         if i > 30:

@@ -32,7 +32,7 @@ class OneEuroFilter:
     mean point speed, so a quad moves as a whole.
     """
 
-    def __init__(self, min_cutoff: float = 1.5, beta: float = 0.5, d_cutoff: float = 1.0,
+    def __init__(self, min_cutoff: float = 3.0, beta: float = 2.0, d_cutoff: float = 2.0,
                  link_points: bool = True):
         self.min_cutoff = float(min_cutoff)
         self.beta = float(beta)
@@ -120,7 +120,7 @@ class Tracker:
     ``jump``: a detection farther than this many tag sides from the prediction restarts the track.
     """
 
-    def __init__(self, min_cutoff: float = 1.5, beta: float = 0.5, d_cutoff: float = 1.0, smooth: bool = True,
+    def __init__(self, min_cutoff: float = 3.0, beta: float = 2.0, d_cutoff: float = 2.0, smooth: bool = True,
                  max_bridge: int = 10, ambiguity_ratio: float = 3.0, ambiguity_px: float = 1.0, jump: float = 0.5):
         if int(max_bridge) < 0:
             raise ValueError(f"max_bridge must be >= 0, got {max_bridge}")

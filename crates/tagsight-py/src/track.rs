@@ -131,7 +131,7 @@ impl PyTracker {
 #[pymethods]
 impl PyTracker {
     #[new]
-    #[pyo3(signature = (min_cutoff=1.5, beta=0.5, d_cutoff=1.0, smooth=true, max_bridge=10, ambiguity_ratio=3.0, ambiguity_px=1.0, jump=0.5))]
+    #[pyo3(signature = (min_cutoff=3.0, beta=2.0, d_cutoff=2.0, smooth=true, max_bridge=10, ambiguity_ratio=3.0, ambiguity_px=1.0, jump=0.5))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         min_cutoff: f64,
