@@ -11,6 +11,8 @@ import platform
 import subprocess
 import sys
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
 HERE = pathlib.Path(__file__).resolve().parent
 
 
@@ -41,6 +43,10 @@ def main() -> int:
         if r.returncode != 0:
             print(f"{script.name} failed with exit code {r.returncode}", file=sys.stderr)
             status = 1
+    if not only and status == 0:
+        from update_readme import main as update_readme
+
+        status = update_readme(machine())
     return status
 
 
