@@ -98,24 +98,30 @@ fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
     }
 }
 
-/// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
-/// stretched by `bloom` (tag units, see [`estimate_bloom`]).
-pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
-    let mut cells = [[0.0; GRID]; GRID];
+/// Mean of 3x3 bilinear samples over the central 40% of cell (r, c) (r, c may lie outside 0..8: the
+/// paper around the tag), on the grid stretched by `bloom` (tag units, see [`estimate_bloom`]).
+fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i32, c: i32) -> Option<f64> {
     let g = GRID as f64;
     let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
+    let mut acc = 0.0;
+    for j in 0..3 {
+        for i in 0..3 {
+            let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
+            let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
+            let p = apply(h, u, v)?;
+            acc += sample_bilinear(img, p[0], p[1])?;
+        }
+    }
+    Some(acc / 9.0)
+}
+
+/// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
+/// stretched by `bloom`.
+pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
+    let mut cells = [[0.0; GRID]; GRID];
     for (r, row) in cells.iter_mut().enumerate() {
         for (c, cell) in row.iter_mut().enumerate() {
-            let mut acc = 0.0;
-            for j in 0..3 {
-                for i in 0..3 {
-                    let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
-                    let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
-                    let p = apply(h, u, v)?;
-                    acc += sample_bilinear(img, p[0], p[1])?;
-                }
-            }
-            *cell = acc / 9.0;
+            *cell = cell_mean(img, h, bloom, r as i32, c as i32)?;
         }
     }
     Some(cells)
@@ -388,25 +394,14 @@ fn cell_centre(r: f64, c: f64) -> (f64, f64) {
 /// The 36 cells of paper one cell outside the tag (same sampling as [`read_cells`]); `None` when any
 /// is outside the image.
 fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<(f64, f64, f64)>> {
-    let g = GRID as f64;
-    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
+    let n = GRID as i32;
     let mut out = Vec::with_capacity(36);
-    for r in -1..=GRID as i32 {
-        for c in -1..=GRID as i32 {
-            if r != -1 && c != -1 && r != GRID as i32 && c != GRID as i32 {
-                continue;
+    for r in -1..=n {
+        for c in -1..=n {
+            if r == -1 || c == -1 || r == n || c == n {
+                let (u, v) = cell_centre(r as f64, c as f64);
+                out.push((u, v, cell_mean(img, h, bloom, r, c)?));
             }
-            let mut acc = 0.0;
-            for j in 0..3 {
-                for i in 0..3 {
-                    let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
-                    let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
-                    let p = apply(h, u, v)?;
-                    acc += sample_bilinear(img, p[0], p[1])?;
-                }
-            }
-            let (u, v) = cell_centre(r as f64, c as f64);
-            out.push((u, v, acc / 9.0));
         }
     }
     Some(out)
