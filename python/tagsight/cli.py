@@ -77,6 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         error("interrupted")
         return 130
     except BrokenPipeError:
+        # The reader went away (e.g. `| head`): stop quietly, and keep Python's exit-time flush quiet too.
+        import os
+
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
         return 0
     except (ValueError, TypeError, OSError) as e:
         error(str(e))

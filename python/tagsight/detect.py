@@ -232,6 +232,8 @@ def _cli_detect(args) -> int:
                     _print_table(path, frame.index if is_video else None, dets, out)
                 out.flush()
             source.close()
+        except BrokenPipeError:
+            raise
         except (OSError, ValueError) as e:
             msg = str(e)
             error(msg if path in msg else f"{path}: {msg}")
