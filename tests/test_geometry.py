@@ -487,6 +487,93 @@ def test_estimate_pose_refine_lowers_error_many_points():
     assert rot_err_deg(refined.R, R) < 1.0
 
 
+def ippe_square_pair_refined(img, K):
+    """Both cv2 IPPE_SQUARE solutions (solvePnPGeneric), each refined by cv2.solvePnPRefineLM, in the
+    handout's frame: [(R, t, rms_px)] — the oracle for the two local minima of the reprojection error."""
+    obj_c = np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, -0.5, 0], [-0.5, -0.5, 0]])
+    obj = np.c_[SQUARE, np.zeros(4)]
+    n, rvs, tvs, _ = cv2.solvePnPGeneric(obj_c, img, K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    assert n == 2
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-14)
+    out = []
+    for rv, tv in zip(rvs, tvs):
+        Rc = cv2.Rodrigues(rv)[0]
+        R = Rc @ np.diag([1.0, -1.0, -1.0])
+        t = tv.reshape(3, 1) + (Rc @ [-0.5, 0.5, 0.0]).reshape(3, 1)
+        rv2, tv2 = cv2.solvePnPRefineLM(obj, img, K, None, cv2.Rodrigues(R)[0], t, crit)
+        proj = cv2.projectPoints(obj, rv2, tv2, K, None)[0].reshape(-1, 2)
+        out.append((cv2.Rodrigues(rv2)[0], tv2.ravel(), float(np.sqrt(((proj - img) ** 2).sum(1).mean()))))
+    return out
+
+
+# Tag0.mp4 frame 495 (the course video, its published K with skew): a small, tilted, far tag.
+TAG0_495 = np.array([[1044.17, 670.78], [1099.65, 703.62], [1079.05, 744.77], [1023.32, 712.03]])
+
+
+def test_pose_ambiguity_regression_tag0_frame_495():
+    """Regression: both solutions used to be the same pose (rvec (0.658, 0.308, 0.450), RMS 0.527 /
+    0.528 px: the homography pose lies between the branches and its refinement fell into the same basin
+    as one IPPE branch), while refining from the previous frame's pose (rvec (-0.834, -0.201, 0.506))
+    reaches another minimum with 0.517 px."""
+    p = ts.estimate_pose(TAG0_495, K_REAL, side=1.0)
+    alt = p.alternative
+    assert p.reprojection_error <= 0.517 + 1e-3
+    assert rot_err_deg(p.R, alt.R) > 10  # the two branches, not one pose twice
+    assert p.reprojection_error < alt.reprojection_error < 0.53
+    prev = ts.rodrigues([-0.834, -0.201, 0.506])
+    assert rot_err_deg(p.R, prev) < 1.0 and rot_err_deg(alt.R, ts.rodrigues([0.658, 0.308, 0.450])) < 1.0
+    # Each is a local minimum: LM started from it (or from the previous frame's rotation) stays there.
+    obj = ts.tag_object_points(1.0)[:, :2].tolist()
+    for start_R, start_t, sol in [(p.R, p.t, p), (alt.R, alt.t, alt), (prev, alt.t, p)]:
+        R, t, e = ts._core.refine_pose_from(K_REAL.tolist(), obj, TAG0_495.tolist(), start_R.tolist(), list(start_t))
+        assert e >= sol.reprojection_error - 1e-9
+        assert rot_err_deg(np.asarray(R), sol.R) < 0.01
+    # The same with OpenCV (K without skew): its IPPE pair refined = our two solutions.
+    q = ts.estimate_pose(TAG0_495, K_NOSKEW, side=1.0)
+    cv = sorted(ippe_square_pair_refined(TAG0_495, K_NOSKEW), key=lambda s: s[2])
+    for ours, (Rc, tc, ec) in zip([q, q.alternative], cv):
+        assert rot_err_deg(ours.R, Rc) < 1e-3 and abs(ours.reprojection_error - ec) < 1e-7
+
+
+def test_unrefined_solutions_are_the_ippe_pair():
+    """refine=False returns IPPE's two solutions (best first): the same as cv2's IPPE_SQUARE pair."""
+    rng = np.random.default_rng(21)
+    for _ in range(30):
+        R, t = random_pose(rng, max_tilt_deg=70, dist_range=(5.0, 40.0))
+        img = ts.project(ts.tag_object_points(1.0), K_NOSKEW, R, t) + rng.normal(scale=0.5, size=(4, 2))
+        p = ts.estimate_pose(img, K_NOSKEW, refine=False)
+        cv = [ippe_square(img, K_NOSKEW)]  # cv2's first; its second from solvePnPGeneric:
+        obj_c = np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, -0.5, 0], [-0.5, -0.5, 0]])
+        _, rvs, _, _ = cv2.solvePnPGeneric(obj_c, img, K_NOSKEW, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        cv_R = [cv2.Rodrigues(rv)[0] @ np.diag([1.0, -1.0, -1.0]) for rv in rvs]
+        assert np.abs(cv[0][0] - cv_R[0]).max() < 1e-12
+        for ours in (p, p.alternative):
+            assert min(np.abs(ours.R - Rc).max() for Rc in cv_R) < 1e-8
+        assert p.reprojection_error <= p.alternative.reprojection_error
+
+
+def test_best_never_worse_than_refined_ippe_pair_on_ambiguous_tags():
+    """Small, tilted, far noisy tags, where the planar ambiguity is real: `best` is never worse than
+    either cv2 IPPE_SQUARE solution refined by cv2.solvePnPRefineLM, and where those are two distinct
+    minima, our best and alternative are those two (cv2's LM stops a little early: ours are at least as
+    low, within 0.1°)."""
+    rng = np.random.default_rng(22)
+    both = 0
+    for _ in range(400):
+        R, t = random_pose(rng, max_tilt_deg=75, dist_range=(10.0, 60.0))
+        img = ts.project(ts.tag_object_points(1.0), K_NOSKEW, R, t) + rng.normal(scale=rng.uniform(0.2, 1.5), size=(4, 2))
+        p = ts.estimate_pose(img, K_NOSKEW)
+        cv = ippe_square_pair_refined(img, K_NOSKEW)
+        assert p.reprojection_error <= min(e for _, _, e in cv) + 1e-9, (img, p.reprojection_error, cv)
+        if rot_err_deg(cv[0][0], cv[1][0]) > 1.0:
+            both += 1
+            for Rc, _, ec in cv:
+                match = min((p, p.alternative), key=lambda s: rot_err_deg(s.R, Rc))
+                assert rot_err_deg(match.R, Rc) < 0.1 and match.reprojection_error <= ec + 1e-9
+            assert rot_err_deg(p.R, p.alternative.R) > 1.0
+    assert both > 200  # the sample really is ambiguous
+
+
 @pytest.mark.parametrize(
     "kwargs,message",
     [

@@ -297,45 +297,94 @@ pub fn estimate_pose(
         ),
         other => other,
     })?;
-    let h_pose = pose_from_homography(&hn, &Matrix3::identity())?;
-
     let mut centroid = [0.0, 0.0];
     for o in object_points {
         centroid[0] += o[0] / n as f64;
         centroid[1] += o[1] / n as f64;
     }
-    // The IPPE solution farther from the homography pose is the second solution of the ambiguity.
-    let alt_state: Option<PoseState> = ippe_rotations(&hn, centroid).and_then(|rs| {
-        let far = if rotation_angle(&rs[0], &h_pose.r) >= rotation_angle(&rs[1], &h_pose.r) { rs[0] } else { rs[1] };
-        translation_for(&far, &xn, object_points).map(|t| (far, t))
-    });
-
-    let finish = |s: PoseState, refine: bool| -> Option<Pose> {
-        let s = if refine { refine_pose(&camera, s, image_points, object_points, params.max_iterations) } else { s };
+    // The two branches of the ambiguity, both from IPPE (exact on noise-free data). The homography
+    // pose is only a fallback: on small, tilted, far tags it lies between the two branches, and both
+    // refinements started from it and from one IPPE branch can end in the same minimum (the other,
+    // possibly lower, minimum is then missed).
+    let mut starts: Vec<PoseState> = ippe_rotations(&hn, centroid)
+        .map(|rs| rs.iter().filter_map(|r| translation_for(r, &xn, object_points).map(|t| (*r, t))).collect())
+        .unwrap_or_default();
+    if starts.len() < 2 {
+        let h_pose = pose_from_homography(&hn, &Matrix3::identity())?;
+        let h = (h_pose.r, h_pose.t);
+        starts = std::iter::once(h).chain(mirror_pose(&h, centroid)).collect();
+    }
+    let eval = |s: &PoseState| -> Option<Pose> {
         let c = reproj_cost(&camera, &s.0, &s.1, image_points, object_points)?;
         Some(Pose { r: s.0, t: s.1, reprojection_error: Some((c / n as f64).sqrt()) })
     };
-    let first = finish((h_pose.r, h_pose.t), params.refine);
-    let second = alt_state.and_then(|s| finish(s, params.refine));
-    match (first, second) {
-        (Some(a), Some(b)) => {
-            let (best, mut alt) = if b.reprojection_error < a.reprojection_error { (b, a) } else { (a, b) };
-            // Where the reprojection error has a single minimum (near, strongly perspective views) both
-            // refinements end in it; the alternative is then the unrefined mirror solution, whose
-            // larger error says how unlikely it is.
-            if params.refine && rotation_angle(&best.r, &alt.r) < 1e-3 {
-                if let Some(unrefined) = alt_state.and_then(|s| finish(s, false)) {
-                    if rotation_angle(&best.r, &unrefined.r) >= 1e-3 {
-                        alt = unrefined;
-                    }
-                }
-            }
-            Ok(PoseEstimate { best, alternative: Some(alt) })
-        }
-        (Some(a), None) => Ok(PoseEstimate { best: a, alternative: None }),
-        (None, Some(b)) => Ok(PoseEstimate { best: b, alternative: None }),
-        (None, None) => degenerate("no pose puts all points in front of the camera"),
+    let err = |p: &Pose| p.reprojection_error.unwrap_or(f64::INFINITY);
+    let lowest = |ps: &[Pose]| -> Option<usize> {
+        (0..ps.len()).min_by(|&a, &b| err(&ps[a]).total_cmp(&err(&ps[b])))
+    };
+    let mut unrefined: Vec<Pose> = starts.iter().filter_map(eval).collect();
+    if !params.refine {
+        let Some(i) = lowest(&unrefined) else {
+            return degenerate("no pose puts all points in front of the camera");
+        };
+        let best = unrefined.swap_remove(i);
+        return Ok(PoseEstimate { best, alternative: unrefined.into_iter().next() });
     }
+    let refine = |s: &PoseState| refine_pose(&camera, *s, image_points, object_points, params.max_iterations);
+    let mut minima: Vec<Pose> = starts.iter().filter_map(|s| eval(&refine(s))).collect();
+    let distinct = |a: &Pose, b: &Pose| rotation_angle(&a.r, &b.r) >= SAME_MINIMUM_RAD;
+    // Both refinements in one basin: start once more from the mirror of the refined best pose (the tag
+    // normal reflected about the line of sight to its centre), which lies in the other basin if any.
+    if let Some(i) = lowest(&minima) {
+        let b = minima[i];
+        if !minima.iter().any(|m| distinct(m, &b)) {
+            if let Some(m) = mirror_pose(&(b.r, b.t), centroid) {
+                unrefined.extend(eval(&m));
+                minima.extend(eval(&refine(&m)));
+            }
+        }
+    }
+    let Some(i) = lowest(&minima) else {
+        return degenerate("no pose puts all points in front of the camera");
+    };
+    let best = minima.swap_remove(i);
+    // The alternative: the other local minimum when there is one; otherwise (a single minimum: near,
+    // strongly perspective views) the best-fitting unrefined mirror solution, whose larger error says
+    // how unlikely it is, so that a tracker always gets a distinct second candidate.
+    let others: Vec<Pose> = minima.into_iter().filter(|m| distinct(m, &best)).collect();
+    let alternative = match lowest(&others) {
+        Some(j) => Some(others[j]),
+        None => {
+            let far: Vec<Pose> = unrefined.iter().copied().filter(|m| distinct(m, &best)).collect();
+            match lowest(&far) {
+                Some(j) => Some(far[j]),
+                None => unrefined
+                    .iter()
+                    .copied()
+                    .max_by(|a, b| rotation_angle(&a.r, &best.r).total_cmp(&rotation_angle(&b.r, &best.r))),
+            }
+        }
+    };
+    Ok(PoseEstimate { best, alternative })
+}
+
+/// Refined solutions closer than this (radians, 0.5°) are the same local minimum.
+const SAME_MINIMUM_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// The other branch of the planar ambiguity for a pose: the tag normal reflected about the line of
+/// sight l to the object centroid c, R' = (I − 2llᵀ) R diag(1, 1, −1) (= IPPE's second rotation for
+/// IPPE's first), with the centroid kept in place. `None` if the centroid is at the camera centre.
+fn mirror_pose(s: &PoseState, centroid: [f64; 2]) -> Option<PoseState> {
+    let c = Vector3::new(centroid[0], centroid[1], 0.0);
+    let cc = s.0 * c + s.1;
+    let d = cc.norm();
+    if !(d > 0.0) || !d.is_finite() {
+        return None;
+    }
+    let l = cc / d;
+    let r = (Matrix3::identity() - 2.0 * l * l.transpose()) * s.0 * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+    let r = nearest_rotation(&r)?; // exact up to rounding; keeps R orthonormal
+    Some((r, cc - r * c))
 }
 
 #[cfg(test)]
@@ -477,6 +526,53 @@ mod tests {
         // Both put the tag in front, with the same centre distance.
         assert!(alt.t[2] > 0.0);
         assert!(rvec_from_matrix(&est.best.r).iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn regression_tag0_frame_495_both_branches() {
+        // Tag0.mp4 frame 495 (real K with skew): both solutions used to be one pose (RMS 0.527 / 0.528 px)
+        // while the previous frame's branch has a lower minimum, 0.517 px.
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let img = [[1044.17, 670.78], [1099.65, 703.62], [1079.05, 744.77], [1023.32, 712.03]];
+        let obj = tag_object_points(1.0);
+        let est = estimate_pose(&img, &obj, &cam, &PoseParams::default()).unwrap();
+        let alt = est.alternative.unwrap();
+        let (eb, ea) = (est.best.reprojection_error.unwrap(), alt.reprojection_error.unwrap());
+        assert!(eb <= 0.517 + 1e-3 && eb < ea && ea < 0.53, "{eb} {ea}");
+        assert!(rotation_angle(&est.best.r, &alt.r).to_degrees() > 10.0);
+        let prev = rodrigues(&Vector3::new(-0.834, -0.201, 0.506));
+        assert!(rotation_angle(&est.best.r, &prev).to_degrees() < 1.0);
+        // Both are local minima: refining either (or the previous frame's rotation) again stays put.
+        for (start, sol) in [((est.best.r, est.best.t), est.best), ((alt.r, alt.t), alt), ((prev, alt.t), est.best)] {
+            let s = refine_pose(&cam, start, &img, &obj, 200);
+            let c = reproj_cost(&cam, &s.0, &s.1, &img, &obj).unwrap();
+            let e = sol.reprojection_error.unwrap();
+            assert!((c / 4.0).sqrt() >= e - 1e-12);
+            assert!(rotation_angle(&s.0, &sol.r) < 1e-5);
+        }
+    }
+
+    #[test]
+    fn mirror_pose_is_the_ippe_second_rotation() {
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let obj = tag_object_points(1.0);
+        for (rv, t) in [(Vector3::new(0.5, -0.3, 0.2), Vector3::new(-0.3, 0.1, 4.0)), (Vector3::new(0.9, 0.4, -1.0), Vector3::new(1.0, -2.0, 25.0))] {
+            let r = rodrigues(&rv);
+            let img = project_all(&cam, &r, &t, &obj);
+            let xn: Vec<[f64; 2]> = img.iter().map(|&p| cam.undistort_normalized(p)).collect();
+            let hn = homography_4pt(&obj, &[xn[0], xn[1], xn[2], xn[3]]).unwrap();
+            let rs = ippe_rotations(&hn, [0.5, 0.5]).unwrap();
+            let (i, j) = if rotation_angle(&rs[0], &r) < rotation_angle(&rs[1], &r) { (0, 1) } else { (1, 0) };
+            assert!(rotation_angle(&rs[i], &r) < 1e-9);
+            let (rm, tm) = mirror_pose(&(r, t), [0.5, 0.5]).unwrap();
+            assert!(rotation_angle(&rm, &rs[j]) < 1e-7, "{}", rotation_angle(&rm, &rs[j]));
+            assert!((rm.determinant() - 1.0).abs() < 1e-12);
+            // Same centre, normal reflected about the line of sight, and an involution.
+            let c = Vector3::new(0.5, 0.5, 0.0);
+            assert!((rm * c + tm - (r * c + t)).norm() < 1e-12);
+            let back = mirror_pose(&(rm, tm), [0.5, 0.5]).unwrap();
+            assert!(rotation_angle(&back.0, &r) < 1e-7 && (back.1 - t).norm() < 1e-9);
+        }
     }
 
     #[test]
