@@ -5,9 +5,10 @@
 //!   the nearest rotation (SVD).
 //! * [`pose_from_homography_handout`]: the handout literally (det(B) sign rule, r3 = r1×r2, no
 //!   orthogonalisation), kept for comparison.
-//! * [`estimate_pose`]: undistort → homography → pose → the second solution of the planar ambiguity
-//!   (IPPE, Collins & Bartoli 2014) → Levenberg–Marquardt of both on the pixel reprojection error
-//!   through the distortion model → best = lower error; the other is returned as `alternative`.
+//! * [`estimate_pose`]: undistort → homography → the two solutions of the planar ambiguity (IPPE,
+//!   Collins & Bartoli 2014) → Levenberg–Marquardt of both on the pixel reprojection error through
+//!   the distortion model (if both end in one minimum, once more from the mirror of that minimum) →
+//!   best = the lower-error minimum; the other is returned as `alternative`.
 //!
 //! World frame (the handout's): origin at the tag's top-left corner, x towards its top-right corner,
 //! y towards its bottom-left corner, z into the tag (away from the camera). Camera frame: x right,
@@ -47,8 +48,9 @@ impl Default for PoseParams {
 
 /// Both solutions of the planar pose ambiguity: `best` has the lower reprojection error. The
 /// `alternative` is the other local minimum of the reprojection error when there is one (refined like
-/// `best`); where the error has a single minimum it is the unrefined IPPE mirror solution, with its
-/// (larger) error. `None` only if the mirror solution puts points behind the camera.
+/// `best`, more than 0.5° of rotation away from it); where the error has a single minimum it is the
+/// best-fitting unrefined mirror solution, with its (larger) error. Without refinement: the two IPPE
+/// solutions. `None` only if the mirror solution puts points behind the camera.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseEstimate {
     pub best: Pose,
@@ -257,8 +259,10 @@ pub fn rotation_angle(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
 }
 
 /// The pose of a planar target (object points (x, y) on z = 0, N >= 4) from its image points (pixels,
-/// as observed, i.e. distorted). Both solutions of the planar ambiguity are computed and (with
-/// `refine`) refined on the pixel reprojection error; `best` is the one with the lower RMS error.
+/// as observed, i.e. distorted). Both solutions of the planar ambiguity are computed (IPPE) and (with
+/// `refine`) refined on the pixel reprojection error; when both refinements end in the same minimum,
+/// the mirror of that minimum (tag normal reflected about the line of sight) is refined too, so a
+/// second minimum is not missed. `best` is the minimum with the lower RMS error.
 pub fn estimate_pose(
     image_points: &[[f64; 2]],
     object_points: &[[f64; 2]],
