@@ -273,60 +273,87 @@ fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u
 /// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
 /// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
 /// below `max_residual`·b) and is clearly better than the runner-up.
-fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
+/// One hypothesis of the model reading: a tag (id, rotation k), its 64x5 design matrix and the inverse
+/// of its normal matrix — both independent of the image, so they are built once for all 64 hypotheses.
+struct Hypothesis {
+    id: u32,
+    k: usize,
+    feats: [[f64; 5]; GRID * GRID],
+    inv: nalgebra::SMatrix<f64, 5, 5>,
+}
+
+fn hypotheses() -> &'static [Hypothesis] {
     use nalgebra::{SMatrix, SVector};
-    type M5 = SMatrix<f64, 5, 5>;
-    type V5 = SVector<f64, 5>;
-    let mut best: Option<(f64, u32, usize, f64, f64)> = None; // (sse, id, k, b, max_abs_residual)
-    let mut second = f64::INFINITY;
-    for id in 0..tag::NUM_IDS {
-        let up = tag::pattern(id).expect("id in range");
-        for k in 0..4 {
-            let p = tag::rotate_cw(&up, k);
-            let at = |r: i32, c: i32| -> f64 {
-                if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
-                    1.0
-                } else {
-                    p[r as usize][c as usize] as u8 as f64
-                }
-            };
-            let mut ata = M5::zeros();
-            let mut atb = V5::zeros();
-            let mut feats = [[0.0f64; 5]; GRID * GRID];
-            for r in 0..GRID as i32 {
-                for c in 0..GRID as i32 {
-                    // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
-                    let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
-                    let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
-                    let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
-                    let f = V5::new(1.0, at(r, c), nv, nh, nd);
-                    feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
-                    ata += f * f.transpose();
-                    atb += f * z[r as usize][c as usize];
-                }
-            }
-            let Some(inv) = ata.try_inverse() else { continue };
-            let th = inv * atb;
-            let mut sse = 0.0;
-            let mut worst: f64 = 0.0;
-            for (i, f) in feats.iter().enumerate() {
-                let pred = th[0] * f[0] + th[1] * f[1] + th[2] * f[2] + th[3] * f[3] + th[4] * f[4];
-                let e = z[i / GRID][i % GRID] - pred;
-                sse += e * e;
-                worst = worst.max(e.abs());
-            }
-            match best {
-                Some((bs, ..)) if sse >= bs => second = second.min(sse),
-                _ => {
-                    if let Some((bs, ..)) = best {
-                        second = second.min(bs);
+    static H: std::sync::OnceLock<Vec<Hypothesis>> = std::sync::OnceLock::new();
+    H.get_or_init(|| {
+        let mut out = Vec::with_capacity(64);
+        for id in 0..tag::NUM_IDS {
+            let up = tag::pattern(id).expect("id in range");
+            for k in 0..4 {
+                let p = tag::rotate_cw(&up, k);
+                let at = |r: i32, c: i32| -> f64 {
+                    if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                        1.0
+                    } else {
+                        p[r as usize][c as usize] as u8 as f64
                     }
-                    best = Some((sse, id, k, th[1], worst));
+                };
+                let mut feats = [[0.0f64; 5]; GRID * GRID];
+                let mut ata = SMatrix::<f64, 5, 5>::zeros();
+                for r in 0..GRID as i32 {
+                    for c in 0..GRID as i32 {
+                        // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
+                        let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
+                        let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
+                        let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
+                        let f = SVector::<f64, 5>::new(1.0, at(r, c), nv, nh, nd);
+                        feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
+                        ata += f * f.transpose();
+                    }
+                }
+                if let Some(inv) = ata.try_inverse() {
+                    out.push(Hypothesis { id, k, feats, inv });
                 }
             }
         }
+        out
+    })
+}
+
+fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
+    use nalgebra::SVector;
+    let zz: f64 = z.iter().flatten().map(|v| v * v).sum();
+    let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
+    let mut second = f64::INFINITY;
+    for (hi, hyp) in hypotheses().iter().enumerate() {
+        let mut atb = SVector::<f64, 5>::zeros();
+        for (i, f) in hyp.feats.iter().enumerate() {
+            let zi = z[i / GRID][i % GRID];
+            for j in 0..5 {
+                atb[j] += f[j] * zi;
+            }
+        }
+        let th = hyp.inv * atb;
+        // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
+        let sse = (zz - atb.dot(&th)).max(0.0);
+        match best {
+            Some((bs, ..)) if sse >= bs => second = second.min(sse),
+            _ => {
+                if let Some((bs, ..)) = best {
+                    second = second.min(bs);
+                }
+                best = Some((sse, hi, th));
+            }
+        }
     }
-    let Some((sse, id, k, b, worst)) = best else { return (None, Err("no hypothesis fits")) };
+    let Some((sse, hi, th)) = best else { return (None, Err("no hypothesis fits")) };
+    let hyp = &hypotheses()[hi];
+    let (id, k, b) = (hyp.id, hyp.k, th[1]);
+    let mut worst: f64 = 0.0;
+    for (i, f) in hyp.feats.iter().enumerate() {
+        let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
+        worst = worst.max((z[i / GRID][i % GRID] - pred).abs());
+    }
     let verdict = if b < 0.15 {
         Err("cells do not follow any tag pattern")
     } else if worst > max_residual * b {
@@ -350,13 +377,29 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
 /// [`decode`], saying why a quad was rejected.
 pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
-    let bloom = estimate_bloom(img, &h);
-    let cells = read_cells(img, &h, bloom).ok_or("cells outside the image")?;
+    let est = estimate_bloom(img, &h);
+    // The bloom estimate is itself a measurement on a blurred border: when the cells do not read on
+    // its grid, they get a second chance on the plain grid.
+    let mut first_err = None;
+    let significant = est[0].abs().max(est[1].abs()) > 0.015;
+    for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
+        match decode_on_grid(img, &h, bloom, corners, params) {
+            Ok(d) => return Ok(d),
+            Err(e) => {
+                first_err.get_or_insert(e);
+            }
+        }
+    }
+    Err(first_err.unwrap_or("cells outside the image"))
+}
+
+fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+    let cells = read_cells(img, h, bloom).ok_or("cells outside the image")?;
     // The white reference: first the paper just outside the tag (a ring of 36 cells one cell out,
     // untouched by the tag's own pattern, so it stays white when blur greys the 1-cell-wide white ring
     // of a tiny tag), then, where there is no clean paper there (a thin margin, the image border),
     // the tag's own white ring.
-    let paper = read_paper(img, &h, bloom);
+    let paper = read_paper(img, h, bloom);
     let mut first_err = None;
     for white_ref in [WhiteRef::Paper, WhiteRef::Ring] {
         let samples = match white_ref {
