@@ -23,10 +23,10 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import cv2  # noqa: E402
-import pupil_apriltags  # noqa: E402
 
 import tagsight  # noqa: E402
 from eval_detect import evaluate, summary  # noqa: E402
+from peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
 N = {"standard": 100, "hard": 100, "hard_tilted": 100, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "decoys": 60}
@@ -87,7 +87,7 @@ def main() -> None:
               "|---|---|---|---|---|---|"]
     aruco = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11),
                                     cv2.aruco.DetectorParameters())
-    april = pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=True)
+    april = apriltag_detector(families="tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=True)
     ours = tagsight.Detector(threads=1)
     for preset in ("standard", "hard"):
         course = [(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), t) for im, t in synth.make_dataset(preset, SPEED_N, seed=200)]

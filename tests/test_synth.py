@@ -373,8 +373,10 @@ def _mask(corners, shape, grow):
 def test_apriltag_finds_rendered_tag36h11_corners_at_the_truth():
     # An external oracle for the corner convention: AprilTag 3 (pupil-apriltags, no decimation) on
     # clean renders of tag36h11 lands on the truth corners (after its +0.5 px origin shift).
-    pa = pytest.importorskip("pupil_apriltags")
-    det = pa.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=True)
+    pytest.importorskip("pupil_apriltags")
+    from peers import apriltag_detector  # bench/peers.py: a destructor that does not corrupt the heap
+
+    det = apriltag_detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=True)
     rng = np.random.default_rng(12)
     errs = []
     for k in range(6):
