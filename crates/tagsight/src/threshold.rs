@@ -1,8 +1,8 @@
 //! Stage 1 — adaptive threshold (and decimation).
 //!
 //! As in AprilTag 3: the (decimated) image is cut into square tiles; each tile's minimum and maximum
-//! are spread to the 3x3 neighbouring tiles, and a pixel is black when it is darker than the midpoint
-//! of its neighbourhood's min and max. Where the neighbourhood's contrast is below `min_contrast` the
+//! are spread to the 3x3 neighbouring tiles, and a pixel is black when it is darker than a level
+//! between its neighbourhood's min and max (44% of the way up). Where the neighbourhood's contrast is below `min_contrast` the
 //! pixel is left white ("unknown"): flat regions, dark or bright, never form black components. The
 //! tag's black border against white paper is always high contrast, so its outer edge is kept whatever
 //! the lighting.
@@ -13,17 +13,23 @@ use crate::image::{ImageBuf, ImageView};
 pub const BLACK: u8 = 0;
 pub const WHITE: u8 = 255;
 
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct ThresholdParams {
     /// Tile side in (decimated) pixels.
     pub tile_size: usize,
     /// Minimum max-min contrast of a neighbourhood for its pixels to be classified at all.
     pub min_contrast: u8,
+    /// Where between the neighbourhood's min and max the threshold sits, in 1/256 (128 = midpoint).
+    /// Slightly below the midpoint (112 = 44%): paper in shadow next to a bright background stays white,
+    /// so the tag's border does not merge with it (it did at 50% on the lighting set); the border itself
+    /// is far darker. Only the search uses this image: it moves no measured edge.
+    pub level_256: u32,
 }
 
 impl Default for ThresholdParams {
     fn default() -> Self {
-        Self { tile_size: 3, min_contrast: 24 }
+        Self { tile_size: 3, min_contrast: 24, level_256: 112 }
     }
 }
 
@@ -136,7 +142,7 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
     let thr: Vec<u8> = lo
         .iter()
         .zip(hi.iter())
-        .map(|(&a, &b)| if b - a < params.min_contrast { 0 } else { ((a as u16 + b as u16 + 1) / 2) as u8 })
+        .map(|(&a, &b)| if b - a < params.min_contrast { 0 } else { (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8 })
         .collect();
     // Per-pixel thresholds of the current tile row, so the inner loop is a plain compare.
     let mut thr_row = vec![0u8; w];
