@@ -603,21 +603,7 @@ mod tests {
         [apply(h, s[0]), apply(h, s[1]), apply(h, s[2]), apply(h, s[3])]
     }
 
-    /// Tiny deterministic RNG (xorshift + Box–Muller) for the tests.
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let u = self.uniform().max(1e-300);
-            let v = self.uniform();
-            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-        }
-    }
+    use crate::testutil::Rng;
 
     #[test]
     fn four_point_exact() {

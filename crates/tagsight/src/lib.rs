@@ -40,5 +40,8 @@ pub mod detect;
 pub mod render;
 pub mod track;
 
+#[cfg(test)]
+mod testutil;
+
 pub use error::{Error, Result};
 pub use image::{ImageBuf, ImageView};

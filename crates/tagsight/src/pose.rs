@@ -401,20 +401,7 @@ mod tests {
         Matrix3::new(1406.08415449821, 2.20679787308599, 1014.13643417416, 0.0, 1417.99930662800, 566.347754321696, 0.0, 0.0, 1.0)
     }
 
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let u = self.uniform().max(1e-300);
-            let v = self.uniform();
-            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-        }
-    }
+    use crate::testutil::Rng;
 
     fn true_pose() -> (Matrix3<f64>, Vector3<f64>) {
         (rodrigues(&Vector3::new(0.5, -0.3, 0.2)), Vector3::new(-0.3, 0.1, 4.0))

@@ -1272,18 +1272,7 @@ mod tests {
         assert!(err < 0.1, "{err}");
     }
 
-    /// Deterministic Gaussian noise (Box–Muller on an LCG).
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let (u, v) = (self.uniform(), self.uniform());
-            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-        }
-    }
+    use crate::testutil::Rng;
 
     #[test]
     fn one_euro_reduces_jitter_and_lags_little() {
