@@ -690,11 +690,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--cube-alpha", type=float, default=1.0, metavar="A",
                    help="cube opacity 0..1 (below 1 the template shows through); default 1")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
-    p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
-                   help="intrinsics: four numbers or a JSON file {\"K\": 3x3, \"dist\": [k1,k2,p1,p2,k3]}; "
-                        "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
-    p.add_argument("--tag-size", type=float, default=1.0, metavar="S",
-                   help="side of the tag's black square (the unit of t in the poses); default 1")
+    from .cli import add_camera_options
+
+    add_camera_options(p, "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
     p.add_argument("--poses", metavar="FILE", help="write per-frame poses: JSON lines, or CSV if FILE ends in .csv")
     p.add_argument("--plot", metavar="FILE.png", help="plot the camera trajectory and detection status")
     p.add_argument("--no-track", action="store_true",

@@ -35,6 +35,16 @@ def warn(message: str) -> None:
     print(f"tagsight: warning: {message}", file=sys.stderr)
 
 
+def add_camera_options(p: argparse.ArgumentParser, without: str) -> None:
+    """The --camera and --tag-size options shared by the subcommands; `without` says what happens when
+    --camera is not given."""
+    p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
+                   help='intrinsics: "fx,fy,cx,cy" or a camera file (JSON {"K": 3x3, "dist": [k1,k2,p1,p2,k3]}, '
+                        f"dist optional, or OpenCV calibration YAML); {without}")
+    p.add_argument("--tag-size", type=float, default=1.0, metavar="S",
+                   help="side of the tag's black square, the unit of t in the poses (default 1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tagsight",

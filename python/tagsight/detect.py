@@ -249,11 +249,9 @@ def register_cli(sub) -> None:
         "JSON object per image or video frame.",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or video files")
-    p.add_argument("--camera", metavar="fx,fy,cx,cy|FILE.json",
-                   help='camera intrinsics: "fx,fy,cx,cy" or a JSON file {"K": 3x3, "dist": [k1,k2,p1,p2,k3]}; '
-                   "adds each tag's pose")
-    p.add_argument("--tag-size", type=float, default=1.0, metavar="S",
-                   help="side of the tag's black square, in the units of the pose's t (default 1)")
+    from .cli import add_camera_options
+
+    add_camera_options(p, "with it, each tag's pose is reported")
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
     p.add_argument("--decimate", type=int, default=2, metavar="N",
                    help="search at 1/N resolution (default 2; 1 finds the tiniest tags, slower)")
