@@ -102,7 +102,20 @@ def _warn(message: str) -> None:
     warnings.warn(message, TruncatedVideoWarning, stacklevel=3)
 
 
-class FrameSource:
+class _Closeable:
+    """close() (nothing by default) and the context-manager protocol around it."""
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class FrameSource(_Closeable):
     """An iterable of :class:`Frame`. Attributes: ``path``, ``kind`` ("video", "image", "folder"),
     ``width``, ``height``, ``fps``, ``frame_count`` (``None`` when the container does not say)."""
 
@@ -119,15 +132,6 @@ class FrameSource:
 
     def __iter__(self) -> Iterator[Frame]:  # pragma: no cover - overridden
         raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def __repr__(self):
         return (f"<{type(self).__name__} {self.kind} {self.path!r} {self.width}x{self.height} "
@@ -268,7 +272,7 @@ def open_source(path, fps: float | None = None, threads: bool = True) -> FrameSo
     return _VideoSource(p, threads=threads)
 
 
-class FrameSink:
+class FrameSink(_Closeable):
     """Where output frames go. ``write(image)``, ``close()``; a context manager. ``frames_written``."""
 
     def __init__(self, path):
@@ -277,15 +281,6 @@ class FrameSink:
 
     def write(self, image: np.ndarray) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _check_frame(image: np.ndarray, size=None) -> np.ndarray:
