@@ -125,17 +125,7 @@ def test_raw_dlt_badly_conditioned_in_pixels():
     assert np.median(raw_err) > 100 * np.median(norm_err)
     assert np.median(raw_err) < 1e-3  # still a usable homography, just imprecise
 
-    def dlt_matrix(s, d):
-        rows = []
-        for (x, y), (u, v) in zip(s, d):
-            rows.append([x, y, 1, 0, 0, 0, -u * x, -u * y, -u])
-            rows.append([0, 0, 0, x, y, 1, -v * x, -v * y, -v])
-        return np.array(rows)
-
-    def hartley(p):
-        c = p.mean(0)
-        s = np.sqrt(2) / np.linalg.norm(p - c, axis=1).mean()
-        return (p - c) * s
+    from bench_geometry import dlt_matrix, hartley  # the handout's A (eq. 7) and Hartley's normalisation
 
     src = rng.uniform(0, 1920, size=(20, 2))
     dst = apply_h(H, src)
