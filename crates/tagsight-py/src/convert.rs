@@ -71,6 +71,21 @@ impl<'py> ImageArg<'py> {
     }
 }
 
+/// (height, width, channels, pixels contiguous within rows) of a 2-D (H, W) or 3-D (H, W, C) array.
+pub fn layout(shape: &[usize], strides: &[isize]) -> PyResult<(usize, usize, usize, bool)> {
+    let (h, w, c) = match shape.len() {
+        2 => (shape[0], shape[1], 1),
+        3 => (shape[0], shape[1], shape[2]),
+        n => return Err(PyValueError::new_err(format!("image must have 2 or 3 dimensions, got {n}"))),
+    };
+    let pix_ok = if shape.len() == 2 {
+        strides[1] == 1 || w <= 1
+    } else {
+        (strides[2] == 1 || c == 1) && (strides[1] == c as isize || w <= 1)
+    };
+    Ok((h, w, c, pix_ok))
+}
+
 /// Accepts a 2-D (H, W) or 3-D (H, W, C) uint8 array, C in 1..=4.
 pub fn image_arg<'py>(arr: &Bound<'py, PyAny>) -> PyResult<ImageArg<'py>> {
     let a: &Bound<'py, PyArrayDyn<u8>> = arr.cast().map_err(|_| {
@@ -79,19 +94,10 @@ pub fn image_arg<'py>(arr: &Bound<'py, PyAny>) -> PyResult<ImageArg<'py>> {
     let ro = a.readonly();
     let shape = ro.shape().to_vec();
     let strides = ro.strides().to_vec();
-    let (h, w, c) = match shape.len() {
-        2 => (shape[0], shape[1], 1),
-        3 => (shape[0], shape[1], shape[2]),
-        n => return Err(PyValueError::new_err(format!("image must have 2 or 3 dimensions, got {n}"))),
-    };
+    let (h, w, c, pix_ok) = layout(&shape, &strides)?;
     if !(1..=4).contains(&c) {
         return Err(PyValueError::new_err(format!("image must have 1 to 4 channels, got {c}")));
     }
-    let pix_ok = if shape.len() == 2 {
-        strides[1] == 1 || w <= 1
-    } else {
-        (strides[2] == 1 || c == 1) && (strides[1] == c as isize || w <= 1)
-    };
     if pix_ok && strides[0] >= (w * c) as isize && h > 0 && w > 0 {
         let stride = strides[0] as usize;
         return Ok(ImageArg::Borrowed(ro, w, h, stride, c));

@@ -41,11 +41,7 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
         .map_err(|e| PyValueError::new_err(format!("image must be a writable array not shared with another argument ({e})")))?;
     let shape = rw.shape().to_vec();
     let strides = rw.strides().to_vec();
-    let (h, w, c) = match shape.len() {
-        2 => (shape[0], shape[1], 1),
-        3 => (shape[0], shape[1], shape[2]),
-        n => return Err(PyValueError::new_err(format!("image must have 2 or 3 dimensions, got {n}"))),
-    };
+    let (h, w, c, pix_ok) = crate::convert::layout(&shape, &strides)?;
     if !matches!(c, 1 | 3 | 4) {
         return Err(PyValueError::new_err(format!("can draw on images with 1, 3 or 4 channels, got {c}")));
     }
@@ -53,7 +49,6 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
         // Nothing to draw on (numpy gives empty arrays arbitrary strides).
         return Ok(MutImage { _arr: rw, ptr: std::ptr::NonNull::<u8>::dangling().as_ptr() as usize, len: 0, width: w, height: h, stride: w * c, channels: c });
     }
-    let pix_ok = if shape.len() == 2 { strides[1] == 1 || w <= 1 } else { (strides[2] == 1 || c == 1) && (strides[1] == c as isize || w <= 1) };
     let stride = if h <= 1 { w * c } else { strides[0].max(0) as usize };
     if !pix_ok || (h > 1 && strides[0] < (w * c) as isize) {
         return Err(PyValueError::new_err("image rows must be contiguous (use numpy.ascontiguousarray)"));
