@@ -98,18 +98,11 @@ impl Detector {
 
     /// Detects all tags in an 8-bit image (1 to 4 channels; BGR(A) is converted to gray).
     pub fn detect(&self, img: &ImageView) -> Vec<Detection> {
-        let gray_buf: ImageBuf;
-        let gray = if img.channels == 1 {
-            *img
-        } else {
-            gray_buf = img.to_gray();
-            gray_buf.view()
-        };
-        match &self.pool {
-            Some(p) if self.params.threads > 1 => p.install(|| self.run(&gray, true)),
-            Some(_) => self.run(&gray, false),
-            None => self.run(&gray, rayon::current_num_threads() > 1),
-        }
+        img.with_gray(|gray| match &self.pool {
+            Some(p) if self.params.threads > 1 => p.install(|| self.run(gray, true)),
+            Some(_) => self.run(gray, false),
+            None => self.run(gray, rayon::current_num_threads() > 1),
+        })
     }
 
     fn run(&self, gray: &ImageView, parallel: bool) -> Vec<Detection> {
@@ -204,19 +197,14 @@ impl Detector {
     /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
     /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome.
     pub fn debug(&self, img: &ImageView) -> (ImageBuf, Vec<([[f64; 2]; 4], std::result::Result<Detection, &'static str>)>) {
-        let gray_buf: ImageBuf;
-        let gray = if img.channels == 1 {
-            *img
-        } else {
-            gray_buf = img.to_gray();
-            gray_buf.view()
-        };
-        if gray.width < 8 || gray.height < 8 {
-            return (ImageBuf::new(0, 0, 1), Vec::new());
-        }
-        let (bin, quads) = self.search(&gray, false);
-        let out = quads.iter().map(|q| (*q, self.measure(&gray, q))).collect();
-        (bin, out)
+        img.with_gray(|gray| {
+            if gray.width < 8 || gray.height < 8 {
+                return (ImageBuf::new(0, 0, 1), Vec::new());
+            }
+            let (bin, quads) = self.search(gray, false);
+            let out = quads.iter().map(|q| (*q, self.measure(gray, q))).collect();
+            (bin, out)
+        })
     }
 }
 

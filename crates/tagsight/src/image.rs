@@ -49,6 +49,16 @@ impl<'a> ImageView<'a> {
         self.data[y * self.stride + x * self.channels]
     }
 
+    /// Runs `f` on a gray view of this image: itself when it has one channel, else a converted copy.
+    pub fn with_gray<R>(&self, f: impl FnOnce(&ImageView) -> R) -> R {
+        if self.channels == 1 {
+            f(self)
+        } else {
+            let g = self.to_gray();
+            f(&g.view())
+        }
+    }
+
     /// Converts to an owned single-channel image. BGR(A) uses the ITU-R BT.601 weights OpenCV uses
     /// (0.114 B + 0.587 G + 0.299 R), in fixed point.
     pub fn to_gray(&self) -> ImageBuf {
