@@ -739,22 +739,22 @@ def _p_standard(rng, w, h):
     return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.8, 1.0)), 1.0))
 
 
-def _p_hard(rng, w, h):
-    K = default_K(w, h)
-    return _base(
-        rng, w, h, [_sheet(rng, K, w, h, (14, 40), 40)], supersample=8, gaussian_blur=float(rng.uniform(0, 1.5)),
-        noise_sigma=float(rng.uniform(0, 8)), jpeg_quality=int(rng.integers(60, 96)),
-        lighting=(float(rng.uniform(0.7, 1.0)), 1.0),
-    )
+def _hard(max_tilt_deg):
+    """The hard set (14-40 px tags, blur, noise, JPEG) with tilt up to `max_tilt_deg`."""
+
+    def make(rng, w, h):
+        K = default_K(w, h)
+        return _base(
+            rng, w, h, [_sheet(rng, K, w, h, (14, 40), max_tilt_deg)], supersample=8,
+            gaussian_blur=float(rng.uniform(0, 1.5)), noise_sigma=float(rng.uniform(0, 8)),
+            jpeg_quality=int(rng.integers(60, 96)), lighting=(float(rng.uniform(0.7, 1.0)), 1.0),
+        )
+
+    return make
 
 
-def _p_hard_tilted(rng, w, h):
-    K = default_K(w, h)
-    return _base(
-        rng, w, h, [_sheet(rng, K, w, h, (14, 40), 60)], supersample=8, gaussian_blur=float(rng.uniform(0, 1.5)),
-        noise_sigma=float(rng.uniform(0, 8)), jpeg_quality=int(rng.integers(60, 96)),
-        lighting=(float(rng.uniform(0.7, 1.0)), 1.0),
-    )
+_p_hard = _hard(40)
+_p_hard_tilted = _hard(60)
 
 
 def _p_motion(rng, w, h):
