@@ -139,6 +139,39 @@ def test_synthetic_presets_meet_targets():
     assert s["corner_rms_median"] <= 0.1, s
 
 
+def test_over_exposed_blurred_tags_are_never_misread():
+    """Blur then clipped whites erase lone black ID cells; such tags must be rejected, not read as the
+    ID with those bits white (the detector did that before the bloom and corner-lift checks)."""
+    s = summary(evaluate("overexposed", 150, seed=15, with_pose=False))
+    assert s["false_positives"] == 0 and s["wrong_id"] == 0 and s["wrong_orientation"] == 0, s
+    assert s["recall"] >= 0.3, s  # the milder frames still read (0.48 on 400 frames)
+
+
+def _over_exposed(tag_id, seed=3):
+    K = synth.default_K(640, 480)
+    R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
+    t = np.array([-0.5, -0.5, 6.0])
+    return synth.render_scene(640, 480, K, [dict(id=tag_id, R=R, t=t)], background=120,
+                              motion_blur=(14, 10), exposure=2.2, seed=seed)
+
+
+def test_expect_id_reads_degraded_tags_only_when_compatible():
+    img, truth = _over_exposed(15)
+    det = tagsight.Detector()
+    assert det.detect(img) == []  # ID 15 is indistinguishable from IDs with a hidden black cell
+    (d,) = det.detect(img, expect_id=15)
+    assert d.id == 15
+    assert np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5
+    (d,) = det.detect(img, expect_id=7)  # compatible: 7's black cell could be hidden
+    assert d.id == 7
+    # ID 0 (all ID cells black) contradicts any expected ID with a white bit: never reported as one.
+    img0, _ = _over_exposed(0)
+    assert all(d.id == 0 for e in (15, 1, 8) for d in det.detect(img0, expect_id=e))
+    for bad in (16, -1, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="expect_id"):
+            det.detect(img, expect_id=bad)
+
+
 def test_decoys_give_nothing():
     s = summary(evaluate("decoys", 30, seed=14, with_pose=False))
     assert s["false_positives"] == 0

@@ -184,8 +184,10 @@ class ARPipeline:
         self.timings["detect"] += _time.perf_counter() - t0
         return out
 
-    def _detect_crop(self, frame, quad: np.ndarray):
-        """Detects on the crop around `quad` (grown by 40% of its size each way); corners in frame coordinates."""
+    def _detect_crop(self, frame, quad: np.ndarray, tag_id: int | None = None):
+        """Detects on the crop around `quad` (grown by 40% of its size each way); corners in frame
+        coordinates. `tag_id`: the track's ID, the decoder's prior for readings too degraded to tell
+        it from IDs with hidden black cells."""
         from .detect import Detection
 
         h, w = frame.shape[:2]
@@ -201,7 +203,7 @@ class ARPipeline:
         out = []
         T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
         t0 = _time.perf_counter()
-        dets = self.detector.detect(crop)
+        dets = self.detector.detect(crop, expect_id=tag_id)
         self.timings["detect"] += _time.perf_counter() - t0
         for d in dets:
             c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
@@ -330,7 +332,7 @@ class ARPipeline:
                 if tid in found:
                     continue
                 pred = self.tracker.predict(tid, t)
-                for d in self._detect_crop(frame, pred):
+                for d in self._detect_crop(frame, pred, tid):
                     if d.id == tid or d.id not in found:
                         self._keep(found, d, pred if d.id == tid else None)
                 if tid in found:

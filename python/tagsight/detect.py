@@ -130,7 +130,8 @@ class Detector:
     def __repr__(self) -> str:
         return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in self.params.items()) + ")"
 
-    def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
+    def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None,
+               expect_id: Optional[int] = None) -> list[Detection]:
         """Finds every course AR tag in `image`.
 
         Args:
@@ -140,11 +141,20 @@ class Detector:
                 carries its pose.
             tag_size: side of the tag's black square, in the units you want t in.
             dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) for the pose, optional.
+            expect_id: an ID known to be in the image, e.g. from tracking (the AR pipeline passes it
+                when it searches near a track's prediction). Over-exposure plus blur can make a black
+                ID cell vanish, so such quads are normally rejected rather than risk a wrong ID; with
+                `expect_id` they are accepted as that ID when their reading does not contradict it.
+                Clean quads are read as usual, whatever their ID.
         Returns:
             detections sorted by id (then by x).
         """
         image = _as_image(image)
-        raw = self._core.detect(image)
+        if expect_id is not None:
+            if isinstance(expect_id, bool) or not isinstance(expect_id, (int, np.integer)) or not 0 <= expect_id < 16:
+                raise ValueError(f"expect_id must be a tag ID 0..15 or None, not {expect_id!r}")
+            expect_id = int(expect_id)
+        raw = self._core.detect(image, expect_id)
         K = None
         if camera is not None:
             from .geometry import camera_matrix

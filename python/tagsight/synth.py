@@ -554,7 +554,7 @@ def _jpeg(img_bgr: np.ndarray, quality: int) -> np.ndarray:
 def render_scene(
     width: int, height: int, K, tags, background=None, *, supersample: int = 4, gaussian_blur: float = 0,
     motion_blur=None, noise_sigma: float = 0, jpeg_quality: Optional[int] = None, lighting=None, decoys=(),
-    seed=None,
+    seed=None, exposure: float = 1.0,
 ):
     """Renders one frame. Returns ``(image, truth)``: a (height, width, 3) BGR uint8 image and a dict.
 
@@ -569,8 +569,10 @@ def render_scene(
     ``background``: None (a random texture or photo), a kind name (see :func:`make_background`), a gray
     level, or an image (resized/cropped to fit). ``motion_blur``: (length_px, angle_deg) or None.
     ``lighting``: (gain_lo, gain_hi) — each sheet gets a linear gain gradient from lo to hi in a random
-    direction (unless the tag dict gives its own ``gain``). Degradations apply in the order blur,
-    motion blur, noise, JPEG.
+    direction (unless the tag dict gives its own ``gain``). ``exposure``: a gain applied after the
+    blurs and clipped at 255, as an over-exposed sensor does (>1 makes the white paper saturate, and
+    blurred white then grows into black). Degradations apply in the order blur, motion blur,
+    exposure, noise, JPEG.
 
     ``truth``: ``width``, ``height``, ``K``; ``tags``: per tag ``id``, ``corners`` (4x2, TL, TR, BR, BL,
     exact), ``homography`` (unit square → image), ``R``, ``t``, ``side``, ``margin``, ``side_px``
@@ -586,6 +588,8 @@ def render_scene(
         raise ValueError(f"supersample must be an integer 1..16, got {supersample!r}")
     if not isinstance(gaussian_blur, numbers.Real) or not 0 <= gaussian_blur <= 50:
         raise ValueError(f"gaussian_blur must be a sigma in [0, 50] pixels, got {gaussian_blur!r}")
+    if isinstance(exposure, bool) or not isinstance(exposure, numbers.Real) or not 0.1 <= exposure <= 16:
+        raise ValueError(f"exposure must be a gain in [0.1, 16], got {exposure!r}")
     if not isinstance(noise_sigma, numbers.Real) or not 0 <= noise_sigma <= 128:
         raise ValueError(f"noise_sigma must be in [0, 128], got {noise_sigma!r}")
     if jpeg_quality is not None and (not isinstance(jpeg_quality, numbers.Integral) or not 1 <= jpeg_quality <= 100):
@@ -642,6 +646,8 @@ def render_scene(
         _render.gaussian_blur(img, float(gaussian_blur), inplace=True)
     if motion_blur is not None and mb_len >= 1:
         _render.motion_blur(img, mb_len, mb_ang, inplace=True)
+    if exposure != 1.0:
+        img[...] = np.clip(img.astype(np.float32) * np.float32(exposure), 0, 255).astype(np.uint8)
     if noise_sigma > 0:
         _render.add_noise(img, float(noise_sigma), int(rng.integers(0, 2**63)), inplace=True)
     if jpeg_quality is not None:
@@ -650,7 +656,7 @@ def render_scene(
         width=int(width), height=int(height), K=K, tags=truth_tags, decoys=truth_decoys,
         gaussian_blur=float(gaussian_blur), motion_blur=None if motion_blur is None else (mb_len, mb_ang),
         noise_sigma=float(noise_sigma), jpeg_quality=None if jpeg_quality is None else int(jpeg_quality),
-        lighting=lighting, supersample=int(supersample),
+        lighting=lighting, supersample=int(supersample), exposure=float(exposure),
     )
     return img, truth
 
@@ -763,6 +769,15 @@ def _p_motion(rng, w, h):
                  motion_blur=(float(rng.uniform(0, 9)), float(rng.uniform(0, 180))))
 
 
+def _p_overexposed(rng, w, h):
+    # Any ID, so the black ID cells that blur and clipping can erase are exercised.
+    K = default_K(w, h)
+    sheet = _sheet(rng, K, w, h, (30, 200), 60)
+    return _base(rng, w, h, [sheet], gaussian_blur=float(rng.uniform(0, 1.0)),
+                 motion_blur=(float(rng.uniform(0, 30)), float(rng.uniform(0, 180))),
+                 exposure=float(rng.uniform(1.2, 3.0)))
+
+
 def _p_lighting(rng, w, h):
     K = default_K(w, h)
     return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.45, 0.6)), 1.0))
@@ -814,6 +829,9 @@ PRESETS = {
                (1280, 720), _p_motion),
         Preset("lighting", "1 tag, 40-400 px, tilt <= 60 deg, gain from 0.45-0.6 to 1 across the sheet",
                (1280, 720), _p_lighting),
+        Preset("overexposed", "1 tag, 30-200 px, tilt <= 60 deg, motion blur up to 30 px, then exposure "
+               "1.2-3x clipped at white (a stress set: zero wrong IDs is the target, not recall)",
+               (1280, 720), _p_overexposed),
         Preset("multi", "3 tags with distinct IDs, 40-300 px, tilt <= 60 deg, non-overlapping sheets",
                (1920, 1080), _p_multi),
         Preset("cut", "1 tag, 60-400 px, tilt <= 60 deg, cut by the image border (centre inside, a corner outside)",

@@ -40,11 +40,13 @@ impl PyDetector {
         })
     }
 
-    /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin).
-    fn detect<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Vec<RawDetection<'py>>> {
+    /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin). `expect`: an ID
+    /// known to be in the image (see the Rust `Detector::detect_expecting`).
+    #[pyo3(signature = (image, expect=None))]
+    fn detect<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, expect: Option<u32>) -> PyResult<Vec<RawDetection<'py>>> {
         let arg = image_arg(image)?;
         let view = arg.view();
-        let dets = detached(py, || Ok(self.inner.detect(&view)))?;
+        let dets = detached(py, || Ok(self.inner.detect_expecting(&view, expect)))?;
         Ok(dets
             .into_iter()
             .map(|d| {
@@ -135,20 +137,35 @@ fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bou
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("4x2")))
 }
 
-/// Debug/introspection: the mean value of each of the 8x8 cells of the quad (gray image).
+/// Debug/introspection: the mean value of each of the 8x8 cells of the quad (gray image), on the grid
+/// stretched by `bloom` ([du, dv] tag units; estimated from the image when not given).
 #[pyfunction]
-fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+#[pyo3(signature = (image, corners, bloom=None))]
+fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, bloom: Option<[f64; 2]>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
     let q = quad_arg(corners)?;
     let arg = image_arg(image)?;
     let view = arg.view();
     if view.channels != 1 {
         return Err(pyo3::exceptions::PyValueError::new_err("read_cells takes a gray image"));
     }
-    let r = detached(py, || Ok(tagsight::decode::square_to_quad(&q).and_then(|h| tagsight::decode::read_cells(&view, &h, tagsight::decode::estimate_bloom(&view, &h)))))?;
+    let r = detached(py, || Ok(tagsight::decode::square_to_quad(&q).and_then(|h| tagsight::decode::read_cells(&view, &h, bloom.unwrap_or_else(|| tagsight::decode::estimate_bloom(&view, &h))))))?;
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("8x8")))
 }
 
+/// Debug/introspection: the decoder's bloom estimate [du, dv] for the quad (gray image).
+#[pyfunction]
+fn estimate_bloom(py: Python<'_>, image: &Bound<'_, PyAny>, corners: &Bound<'_, PyAny>) -> PyResult<Option<[f64; 2]>> {
+    let q = quad_arg(corners)?;
+    let arg = image_arg(image)?;
+    let view = arg.view();
+    if view.channels != 1 {
+        return Err(pyo3::exceptions::PyValueError::new_err("estimate_bloom takes a gray image"));
+    }
+    detached(py, || Ok(tagsight::decode::square_to_quad(&q).map(|h| tagsight::decode::estimate_bloom(&view, &h))))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(estimate_bloom, m)?)?;
     m.add_function(wrap_pyfunction!(refine_corners, m)?)?;
     m.add_function(wrap_pyfunction!(read_cells, m)?)?;
     m.add_class::<PyDetector>()?;

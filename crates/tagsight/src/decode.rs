@@ -31,11 +31,20 @@ pub struct DecodeParams {
     /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
     /// (strong bloom and saturation are outside the model).
     pub sure_margin: f64,
+    /// Largest bloom (see [`estimate_bloom`], measured-square units) at which cells are read at all.
+    /// Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04) a lone
+    /// black ID cell between white ones can vanish altogether and read white, so the ID would be a
+    /// guess (e.g. ID 14 read as 15). Such quads are rejected rather than misread.
+    pub max_bloom: f64,
+    /// The largest normalised value (0 black .. 1 white) a black orientation corner may read. Blur
+    /// lifts a lone black ID cell about twice as much (four white neighbours against two), and with
+    /// clipped whites past the point where it reads white; 0.25 keeps such a cell below the midpoint.
+    pub max_corner_lift: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25 }
     }
 }
 
@@ -134,7 +143,7 @@ pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<
 /// when white grows by δ on both sides of the border, the measured square shrinks by δ and the
 /// border's measured thickness is 2/8 − 1.5·δ in units of the measured square. Motion blur spreads
 /// white along one direction only, so δ is estimated separately across the left/right sides (δu) and
-/// the top/bottom sides (δv). Returns [δu, δv] (measured square units, each clamped to [-0.03, 0.1];
+/// the top/bottom sides (δv). Returns [δu, δv] (measured square units, each clamped to [-0.03, 0.15];
 /// 0 where the inner edges cannot be measured).
 pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> [f64; 2] {
     [estimate_bloom_axis(img, h, [1, 3]), estimate_bloom_axis(img, h, [0, 2])]
@@ -161,10 +170,15 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
                 continue;
             }
             let n = [dx / (0.01 * px_per_unit), dy / (0.01 * px_per_unit)];
-            let radius = 0.9 * px_per_unit / g;
+            // The search spans depths 0.15 to 2.7 cells: strong bloom thins the border to under a
+            // cell; the ring's far edge (3 cells deep) stays outside.
+            let (lo, hi) = (0.15 / g, 2.7 / g);
+            let centre = 0.5 * (lo + hi);
+            let q0 = [p0[0] + (centre - nominal) * px_per_unit * n[0], p0[1] + (centre - nominal) * px_per_unit * n[1]];
+            let radius = 0.5 * (hi - lo) * px_per_unit;
             let step = (radius / 12.0).clamp(0.1, 0.5);
-            if let Some((off, _)) = crate::refine::edge_offset(img, p0, n, radius, step) {
-                depths.push(nominal + off / px_per_unit);
+            if let Some((off, _)) = crate::refine::edge_offset(img, q0, n, radius, step) {
+                depths.push(centre + off / px_per_unit);
             }
         }
     }
@@ -173,7 +187,7 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
     }
     depths.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap());
     let med = depths[depths.len() / 2];
-    ((nominal - med) / 1.5).clamp(-0.03, 0.1)
+    ((nominal - med) / 1.5).clamp(-0.03, 0.15)
 }
 
 /// A cheap test before the refine stage: with one sample per cell centre on the coarse corners,
@@ -369,6 +383,9 @@ fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (
     (Some((id, k)), verdict)
 }
 
+/// Bloom (measured-square units) below this is measurement noise: the grid and corners are left alone.
+const BLOOM_SIGNIFICANT: f64 = 0.015;
+
 /// Stage entry point: decodes the quad with corners clockwise on screen (any starting corner).
 pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Option<Decoded> {
     decode_verbose(img, corners, params).ok()
@@ -376,14 +393,30 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
 
 /// [`decode`], saying why a quad was rejected.
 pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+    decode_expecting(img, corners, params, None)
+}
+
+/// [`decode_verbose`] with prior knowledge: tag `expect` is known to be here (a tracker's prediction).
+/// A quad too degraded to tell its ID from IDs with hidden black cells (strong bloom, clipped whites
+/// plus blur; see [`DecodeParams::max_bloom`]) is then read anyway and accepted as `expect` when the
+/// reading is compatible with it: the same orientation, and every ID cell that reads black black in
+/// `expect` too (white grows over black, never the reverse). Clean quads decode as without a prior.
+pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>) -> Result<Decoded, &'static str> {
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
     let est = estimate_bloom(img, &h);
+    let mut degraded = false;
+    if est[0].max(est[1]) > params.max_bloom {
+        if expect.is_none() {
+            return Err("white has bloomed too far into black to read the cells");
+        }
+        degraded = true;
+    }
     // The bloom estimate is itself a measurement on a blurred border: when the cells do not read on
     // its grid, they get a second chance on the plain grid.
     let mut first_err = None;
-    let significant = est[0].abs().max(est[1].abs()) > 0.015;
+    let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
     for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        match decode_on_grid(img, &h, bloom, corners, params) {
+        match decode_on_grid(img, &h, bloom, corners, params, expect, degraded) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -393,8 +426,21 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
     Err(first_err.unwrap_or("cells outside the image"))
 }
 
-fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, degraded: bool) -> Result<Decoded, &'static str> {
     let cells = read_cells(img, h, bloom).ok_or("cells outside the image")?;
+    // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
+    // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
+    // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
+    let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= 250.0).count() >= 3;
+    let b = bloom.map(|d| if clipped && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
+    let stretched;
+    let corners = if b == [0.0, 0.0] {
+        corners
+    } else {
+        let at = |u: f64, v: f64| apply(h, u, v).ok_or("degenerate quad");
+        stretched = [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?];
+        &stretched
+    };
     // The white reference: first the paper just outside the tag (a ring of 36 cells one cell out,
     // untouched by the tag's own pattern, so it stays white when blur greys the 1-cell-wide white ring
     // of a tiny tag), then, where there is no clean paper there (a thin margin, the image border),
@@ -412,7 +458,7 @@ fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &
                 (u, v, cells[r][c])
             }).collect(),
         };
-        match read_with(&cells, &samples, corners, params) {
+        match read_with(&cells, &samples, corners, params, expect, degraded) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -452,7 +498,7 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
 
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
-fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, mut degraded: bool) -> Result<Decoded, &'static str> {
     let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
@@ -498,6 +544,29 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
         }
         (Err(_), Ok((mid, mk, mm))) => (mid, mk, mm),
         (Err(why), Err(_)) => return Err(why),
+    };
+    // Blur lifts a black cell among white ones (clipped whites lift it all the way to white), and a
+    // lone black ID cell (four white neighbours) is lifted about twice as much as a black orientation
+    // corner (two white ring neighbours, two border ones). So the black corners must stay dark enough
+    // that a lone black ID cell would still have read black; otherwise a white ID reading is a guess.
+    let white_corner = (2 + k) % 4; // image index of the upright BR corner
+    for (i, &(r, c)) in ORIENT_CELLS.iter().enumerate() {
+        if i != white_corner && z[r][c] > params.max_corner_lift {
+            if expect.is_none() {
+                return Err("blur could hide a black ID cell (the black corners read too light)");
+            }
+            degraded = true;
+        }
+    }
+    let id = match (degraded, expect) {
+        (true, Some(x)) => {
+            // Bits that read black are black (bit b of an ID is white = 1): x may only add black bits.
+            if x >= tag::NUM_IDS || (x | id) != id {
+                return Err("the degraded reading contradicts the expected tag");
+            }
+            x
+        }
+        _ => id,
     };
     // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
     let mut out = [[0.0; 2]; 4];
@@ -614,6 +683,52 @@ mod tests {
             }
         }
         assert!(right >= 10, "only {right} of 16 read"); // 11 measured
+    }
+
+    /// Blur along x, then exposure `gain` clipped at 255 (an over-exposed sensor).
+    fn blur_then_clip(img: &mut [u8], w: usize, h: usize, len: usize, gain: f64) {
+        let src = img.to_vec();
+        for y in 0..h {
+            for x in 0..w {
+                let (lo, hi) = (x.saturating_sub(len / 2), (x + len / 2).min(w - 1));
+                let m = (lo..=hi).map(|i| src[y * w + i] as f64).sum::<f64>() / (hi - lo + 1) as f64;
+                img[y * w + x] = (m * gain).min(255.0) as u8;
+            }
+        }
+    }
+
+    #[test]
+    fn over_exposed_blur_never_reads_a_hidden_black_cell_as_white() {
+        // 56 px tag (7 px cells), blurred 15 px along x then clipped at 2x exposure: a lone black ID
+        // cell between white ones reads white, so without a prior every ID with one is rejected
+        // (not read as the ID with that bit set); with the right ID expected, it is accepted.
+        let base = [[20.0, 20.0], [76.0, 20.0], [76.0, 76.0], [20.0, 76.0]];
+        let h = square_to_quad(&base).unwrap();
+        let params = DecodeParams::default();
+        let mut rejected_then_expected = 0;
+        for id in 0..16 {
+            let mut img = render_tag(96, 96, id, &h);
+            blur_then_clip(&mut img, 96, 96, 15, 2.0);
+            let view = ImageView::gray(&img, 96, 96).unwrap();
+            match decode_verbose(&view, &base, &params) {
+                Ok(d) => assert_eq!(d.id, id, "id {id} read as {}", d.id),
+                Err(_) => {
+                    if let Ok(d) = decode_expecting(&view, &base, &params, Some(id)) {
+                        assert_eq!(d.id, id);
+                        rejected_then_expected += 1;
+                    }
+                }
+            }
+            // A prior never overrides black cells that are seen: ID 0 (all black) is not any other ID.
+            if id == 0 {
+                for other in 1..16 {
+                    if let Ok(d) = decode_expecting(&view, &base, &params, Some(other)) {
+                        assert_eq!(d.id, 0, "ID 0 accepted as {other}");
+                    }
+                }
+            }
+        }
+        assert!(rejected_then_expected >= 1, "the prior never helped");
     }
 
     #[test]

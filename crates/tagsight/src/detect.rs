@@ -98,22 +98,30 @@ impl Detector {
 
     /// Detects all tags in an 8-bit image (1 to 4 channels; BGR(A) is converted to gray).
     pub fn detect(&self, img: &ImageView) -> Vec<Detection> {
+        self.detect_expecting(img, None)
+    }
+
+    /// [`detect`](Self::detect) with prior knowledge that tag `expect` is in the image (a tracker's
+    /// crop around its prediction): quads too degraded to tell that ID from IDs with hidden black
+    /// cells are accepted as `expect` when their reading is compatible (see
+    /// [`decode::decode_expecting`]). Clean quads decode as usual, whatever their ID.
+    pub fn detect_expecting(&self, img: &ImageView, expect: Option<u32>) -> Vec<Detection> {
         img.with_gray(|gray| match &self.pool {
-            Some(p) if self.params.threads > 1 => p.install(|| self.run(gray, true)),
-            Some(_) => self.run(gray, false),
-            None => self.run(gray, rayon::current_num_threads() > 1),
+            Some(p) if self.params.threads > 1 => p.install(|| self.run(gray, true, expect)),
+            Some(_) => self.run(gray, false, expect),
+            None => self.run(gray, rayon::current_num_threads() > 1, expect),
         })
     }
 
-    fn run(&self, gray: &ImageView, parallel: bool) -> Vec<Detection> {
+    fn run(&self, gray: &ImageView, parallel: bool, expect: Option<u32>) -> Vec<Detection> {
         if gray.width < 8 || gray.height < 8 {
             return Vec::new();
         }
         let (_, quads) = self.search(gray, parallel);
         let mut dets: Vec<Detection> = if parallel {
-            quads.par_iter().filter_map(|q| self.measure(gray, q).ok()).collect()
+            quads.par_iter().filter_map(|q| self.measure(gray, q, expect).ok()).collect()
         } else {
-            quads.iter().filter_map(|q| self.measure(gray, q).ok()).collect()
+            quads.iter().filter_map(|q| self.measure(gray, q, expect).ok()).collect()
         };
         dedupe(&mut dets);
         dets.sort_by(|a, b| a.id.cmp(&b.id).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap()));
@@ -165,7 +173,7 @@ impl Detector {
     }
 
     /// Full-resolution stages for one candidate: refine, decode. The error says which stage rejected it.
-    fn measure(&self, gray: &ImageView, c: &[[f64; 2]; 4]) -> std::result::Result<Detection, &'static str> {
+    fn measure(&self, gray: &ImageView, c: &[[f64; 2]; 4], expect: Option<u32>) -> std::result::Result<Detection, &'static str> {
         let p = &self.params;
         let fs = p.decimate as f64;
         let c = *c;
@@ -188,7 +196,7 @@ impl Detector {
             } else {
                 c
             };
-            let d = decode::decode_verbose(gray, &refined, &p.decode)?;
+            let d = decode::decode_expecting(gray, &refined, &p.decode, expect)?;
             let homography = decode::square_to_quad(&d.corners).ok_or("degenerate quad")?;
             Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin })
         }
@@ -202,7 +210,7 @@ impl Detector {
                 return (ImageBuf::new(0, 0, 1), Vec::new());
             }
             let (bin, quads) = self.search(gray, false);
-            let out = quads.iter().map(|q| (*q, self.measure(gray, q))).collect();
+            let out = quads.iter().map(|q| (*q, self.measure(gray, q, None))).collect();
             (bin, out)
         })
     }
