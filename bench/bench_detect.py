@@ -29,7 +29,7 @@ from eval_detect import evaluate, summary  # noqa: E402
 from peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
-N = {"standard": 100, "hard": 100, "hard_tilted": 100, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "decoys": 60}
+N = {"standard": 100, "hard": 100, "hard_tilted": 100, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100, "decoys": 60}
 SPEED_N = 40
 
 
