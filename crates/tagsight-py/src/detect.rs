@@ -1,7 +1,7 @@
 //! Bindings of the detector: `Detector(...)` with `detect(image) -> list[(id, corners, H, margin)]`.
 //! The Python wrapper (python/tagsight/detect.py) turns the tuples into `Detection` objects.
 
-use crate::convert::{detached, image_arg};
+use crate::convert::{detached, image_arg, ImageArg};
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 use tagsight::detect::{Detector, DetectorParams};
@@ -122,16 +122,23 @@ fn quad_arg(corners: &Bound<'_, PyAny>) -> PyResult<[[f64; 2]; 4]> {
     Ok([[v[0][0], v[0][1]], [v[1][0], v[1][1]], [v[2][0], v[2][1]], [v[3][0], v[3][1]]])
 }
 
+/// The (gray image, 4 corners) arguments of the introspection functions below; `what` names the
+/// function in the error for a colour image.
+fn gray_and_quad<'py>(image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, what: &str) -> PyResult<([[f64; 2]; 4], ImageArg<'py>)> {
+    let q = quad_arg(corners)?;
+    let arg = image_arg(image)?;
+    if arg.view().channels != 1 {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!("{what} takes a gray image")));
+    }
+    Ok((q, arg))
+}
+
 /// Debug/introspection: the stage-5 refinement of 4 corners (clockwise on screen) on a gray image.
 #[pyfunction]
 #[pyo3(signature = (image, corners, radius=2.5))]
 fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, radius: f64) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
-    let q = quad_arg(corners)?;
-    let arg = image_arg(image)?;
+    let (q, arg) = gray_and_quad(image, corners, "refine_corners")?;
     let view = arg.view();
-    if view.channels != 1 {
-        return Err(pyo3::exceptions::PyValueError::new_err("refine_corners takes a gray image"));
-    }
     let params = tagsight::refine::RefineParams { search_radius: radius, ..Default::default() };
     let r = detached(py, || Ok(tagsight::refine::refine(&view, &q, &params)))?;
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("4x2")))
@@ -142,12 +149,8 @@ fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bou
 #[pyfunction]
 #[pyo3(signature = (image, corners, bloom=None))]
 fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, bloom: Option<[f64; 2]>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
-    let q = quad_arg(corners)?;
-    let arg = image_arg(image)?;
+    let (q, arg) = gray_and_quad(image, corners, "read_cells")?;
     let view = arg.view();
-    if view.channels != 1 {
-        return Err(pyo3::exceptions::PyValueError::new_err("read_cells takes a gray image"));
-    }
     let r = detached(py, || Ok(tagsight::decode::square_to_quad(&q).and_then(|h| tagsight::decode::read_cells(&view, &h, bloom.unwrap_or_else(|| tagsight::decode::estimate_bloom(&view, &h))))))?;
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("8x8")))
 }
@@ -155,12 +158,8 @@ fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'
 /// Debug/introspection: the decoder's bloom estimate [du, dv] for the quad (gray image).
 #[pyfunction]
 fn estimate_bloom(py: Python<'_>, image: &Bound<'_, PyAny>, corners: &Bound<'_, PyAny>) -> PyResult<Option<[f64; 2]>> {
-    let q = quad_arg(corners)?;
-    let arg = image_arg(image)?;
+    let (q, arg) = gray_and_quad(image, corners, "estimate_bloom")?;
     let view = arg.view();
-    if view.channels != 1 {
-        return Err(pyo3::exceptions::PyValueError::new_err("estimate_bloom takes a gray image"));
-    }
     detached(py, || Ok(tagsight::decode::square_to_quad(&q).map(|h| tagsight::decode::estimate_bloom(&view, &h))))
 }
 

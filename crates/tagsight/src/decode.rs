@@ -561,7 +561,10 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     let id = match (degraded, expect) {
         (true, Some(x)) => {
             // Bits that read black are black (bit b of an ID is white = 1): x may only add black bits.
-            if x >= tag::NUM_IDS || (x | id) != id {
+            if x >= tag::NUM_IDS {
+                return Err("the expected ID is not a tag ID (0..15)");
+            }
+            if (x | id) != id {
                 return Err("the degraded reading contradicts the expected tag");
             }
             x
