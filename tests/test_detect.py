@@ -147,18 +147,52 @@ def test_over_exposed_blurred_tags_are_never_misread():
     assert s["recall"] >= 0.3, s  # the milder frames still read (0.48 on 400 frames)
 
 
-def _over_exposed(tag_id, seed=3):
+def _over_exposed(tag_id, seed=3, blur=18, exposure=2.5):
     K = synth.default_K(640, 480)
     R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
     t = np.array([-0.5, -0.5, 6.0])
     return synth.render_scene(640, 480, K, [dict(id=tag_id, R=R, t=t)], background=120,
-                              motion_blur=(14, 10), exposure=2.2, seed=seed)
+                              motion_blur=(blur, 10), exposure=exposure, seed=seed)
+
+
+def test_over_exposed_tags_read_when_black_cells_would_show():
+    # A 96 px tag, 14 px motion blur, 2.2x exposure: the white ID cells read brighter than the
+    # hidden-cell bound measured on the border, so each ID is read without a prior, and right.
+    for tag_id in (15, 14, 7, 0):
+        img, _ = _over_exposed(tag_id, blur=14, exposure=2.2)
+        assert [d.id for d in tagsight.detect(img)] == [tag_id]
+
+
+def _lone_black_cell_renders(n, seed=5):
+    """Small tags whose ID has one black cell, Gaussian blur 1.3-2 px, then 1.3-1.7x exposure: the
+    black cell reads about 0.75 of white, past the threshold by a wide margin."""
+    rng = np.random.default_rng(seed)
+    K = synth.default_K(640, 480)
+    for i in range(n):
+        sheet = synth._sheet(rng, K, 640, 480, (22, 34), 50)
+        sheet["id"] = (7, 11, 13, 14)[i % 4]
+        yield synth.render_scene(640, 480, K, [sheet], gaussian_blur=float(rng.uniform(1.3, 2.0)),
+                                 exposure=float(rng.uniform(1.3, 1.7)), seed=rng)
+
+
+def test_a_lifted_black_cell_never_outvotes_the_model():
+    # The threshold reading used to overrule the cross-talk model's different guess whenever its
+    # margin was large; here that read 7 as 15 (4 of 200 of these, 0 since the hidden-cell bound).
+    right = 0
+    for img, truth in _lone_black_cell_renders(120):
+        for d in tagsight.detect(img):
+            assert d.id == truth["tags"][0]["id"]
+            right += 1
+    assert right >= 20  # 36 of 120 read
 
 
 def test_expect_id_reads_degraded_tags_only_when_compatible():
     img, truth = _over_exposed(15)
     det = tagsight.Detector()
     assert det.detect(img) == []  # ID 15 is indistinguishable from IDs with a hidden black cell
+    img14, _ = _over_exposed(14)
+    assert det.detect(img14) == []  # ... as the renders of those IDs show:
+    assert [d.id for d in det.detect(img14, expect_id=15)] == [15]
     (d,) = det.detect(img, expect_id=15)
     assert d.id == 15
     assert np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5

@@ -40,11 +40,15 @@ pub struct DecodeParams {
     /// lifts a lone black ID cell about twice as much (four white neighbours against two), and with
     /// clipped whites past the point where it reads white; 0.25 keeps such a cell below the midpoint.
     pub max_corner_lift: f64,
+    /// A quad past `max_bloom` or `max_corner_lift` is still read when every ID cell that reads white
+    /// is brighter, by this much (normalised units), than any black cell could read there (the bound
+    /// measured on the border, see [`hidden_cell_bound`]).
+    pub min_hidden_gap: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25, min_hidden_gap: 0.15 }
     }
 }
 
@@ -404,19 +408,14 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
 pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>) -> Result<Decoded, &'static str> {
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
     let est = estimate_bloom(img, &h);
-    let mut degraded = false;
-    if est[0].max(est[1]) > params.max_bloom {
-        if expect.is_none() {
-            return Err("white has bloomed too far into black to read the cells");
-        }
-        degraded = true;
-    }
+    // Past `max_bloom` the reading is suspect: it stands only if the hidden-cell bound clears it.
+    let bloomed = est[0].max(est[1]) > params.max_bloom;
     // The bloom estimate is itself a measurement on a blurred border: when the cells do not read on
     // its grid, they get a second chance on the plain grid.
     let mut first_err = None;
     let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
     for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        match decode_on_grid(img, &h, bloom, corners, params, expect, degraded) {
+        match decode_on_grid(img, &h, bloom, corners, params, expect, bloomed) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -426,7 +425,7 @@ pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &Decod
     Err(first_err.unwrap_or("cells outside the image"))
 }
 
-fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, degraded: bool) -> Result<Decoded, &'static str> {
+fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, bloomed: bool) -> Result<Decoded, &'static str> {
     let cells = read_cells(img, h, bloom).ok_or("cells outside the image")?;
     // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
     // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
@@ -458,7 +457,7 @@ fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &
                 (u, v, cells[r][c])
             }).collect(),
         };
-        match read_with(&cells, &samples, corners, params, expect, degraded) {
+        match read_with(&cells, &samples, corners, params, expect, bloomed) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -496,9 +495,30 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
     Some(out)
 }
 
+/// The brightest a black ID cell could read (normalised cells `z`), whatever the blur: an upper bound
+/// measured on the border. Model: the image is the tag blurred by any point-spread function (motion,
+/// defocus, both), then passed through any monotone response that clips (over-exposure), possibly
+/// blurred again (codec). A black cell surrounded by white loses, at a sample point, the fraction of
+/// the PSF that lands outside the cell; by the union bound that is at most the sum of the fractions
+/// beyond its left, right, top and bottom edges. Each of those is what the border reads at the mirrored
+/// depth inside its inner edge (the border cells next to the middle ring cells, which have the white
+/// ring on one side and, two cells away, the paper). The response clips and is monotone, so
+/// the bound survives it: a black ID cell reads at most `L + R + T + B`, those four being the
+/// readings of the border cells beside the ring on each side (the larger of each pair). A cell on
+/// the wrong side of the grid by a fraction of a cell reads brighter than the bound says; hence the
+/// gap [`DecodeParams::min_hidden_gap`]. Cells with black neighbours read darker than a lone one.
+///
+/// `y` must be normalised from a level at or below the true black: a black level lifted by β
+/// (normalised) would lower the bound by about 3β, so [`read_with`] passes cells normalised from the
+/// darkest border cell, not from the fitted black plane.
+pub fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
+    let side = |a: (usize, usize), b: (usize, usize)| y[a.0][a.1].max(y[b.0][b.1]).max(0.0);
+    side((3, 1), (4, 1)) + side((3, 6), (4, 6)) + side((1, 3), (1, 4)) + side((6, 3), (6, 4))
+}
+
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
-fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, mut degraded: bool) -> Result<Decoded, &'static str> {
+fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, bloomed: bool) -> Result<Decoded, &'static str> {
     let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
@@ -510,17 +530,21 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     }
     let black = fit_plane(&border);
     let white = fit_plane(white_samples);
-    // Normalised cell values: 0 at the local black level, 1 at the local white level.
+    let floor = border.iter().map(|b| b.2).fold(f64::INFINITY, f64::min);
+    // Normalised cell values: 0 at the local black level, 1 at the local white level; and `y`, the
+    // same from the darkest border cell (for the hidden-cell bound).
     let mut z = [[0.0; GRID]; GRID];
-    for (r, row) in z.iter_mut().enumerate() {
-        for (c, zc) in row.iter_mut().enumerate() {
+    let mut y = [[0.0; GRID]; GRID];
+    for r in 0..GRID {
+        for c in 0..GRID {
             let (u, v) = cell_centre(r as f64, c as f64);
             let b = black[0] + black[1] * u + black[2] * v;
             let w = white[0] + white[1] * u + white[2] * v;
             if w - b < params.min_contrast {
                 return Err("too little contrast");
             }
-            *zc = (cells[r][c] - b) / (w - b);
+            z[r][c] = (cells[r][c] - b) / (w - b);
+            y[r][c] = (cells[r][c] - floor) / (w - floor).max(1e-9);
         }
     }
     // Two readings: the plain threshold one and the blur-aware model. A tag is accepted when one of
@@ -528,6 +552,15 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // (Blur lifts black cells among white ones past a fixed threshold — the model sees through it;
     // bloom and saturation in real footage are not linear — the threshold reading copes.)
     let (guess, model) = model_decode(&z, params.max_residual, params.max_ratio);
+    // Every ID cell that reads white (tag `id` seen at rotation `k`) is brighter than any black cell
+    // could read here, by `min_hidden_gap`.
+    let bound = hidden_cell_bound(&y);
+    let clears_hidden = |id: u32, k: usize| {
+        (0..4).all(|b| {
+            let (ri, ci) = ID_CELLS[(b + k) % 4];
+            (id >> b) & 1 == 0 || y[ri][ci] >= bound + params.min_hidden_gap
+        })
+    };
     let plain = threshold_decode(&z, params);
     let (id, k, margin) = match (plain, model) {
         (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
@@ -537,7 +570,10 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             (sid, sk, sm.max(mm))
         }
         (Ok((sid, sk, sm)), Err(why)) => {
-            if guess != Some((sid, sk)) && sm < params.sure_margin {
+            // A clean threshold reading outvotes the model's different guess only if none of its white
+            // ID cells could be a black one lifted by blur (a lone black cell can read 0.75 and clear
+            // the threshold by a wide margin while the model, rightly, prefers the black reading).
+            if guess != Some((sid, sk)) && (sm < params.sure_margin || !clears_hidden(sid, sk)) {
                 return Err(why);
             }
             (sid, sk, sm)
@@ -549,11 +585,19 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // lone black ID cell (four white neighbours) is lifted about twice as much as a black orientation
     // corner (two white ring neighbours, two border ones). So the black corners must stay dark enough
     // that a lone black ID cell would still have read black; otherwise a white ID reading is a guess.
+    // The same goes for strong bloom. Either suspicion is lifted when the white ID cells are measurably
+    // brighter than the hidden-cell bound: no black cell could have read that bright.
     let white_corner = (2 + k) % 4; // image index of the upright BR corner
-    for (i, &(r, c)) in ORIENT_CELLS.iter().enumerate() {
-        if i != white_corner && z[r][c] > params.max_corner_lift {
+    let lifted = ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
+    let mut degraded = false;
+    if bloomed || lifted {
+        if !clears_hidden(id, k) {
             if expect.is_none() {
-                return Err("blur could hide a black ID cell (the black corners read too light)");
+                return Err(if bloomed {
+                    "white has bloomed too far into black to read the cells"
+                } else {
+                    "blur could hide a black ID cell (the black corners read too light)"
+                });
             }
             degraded = true;
         }
@@ -732,6 +776,60 @@ mod tests {
             }
         }
         assert!(rejected_then_expected >= 1, "the prior never helped");
+    }
+
+    /// Line blur over 2n+1 pixels along (dx, dy), then exposure `gain` clipped at 255.
+    fn line_blur_then_clip(img: &mut [u8], w: usize, h: usize, n: i64, (dx, dy): (i64, i64), gain: f64) {
+        let src = img.to_vec();
+        for y in 0..h as i64 {
+            for x in 0..w as i64 {
+                let (mut acc, mut cnt) = (0.0, 0.0);
+                for t in -n..=n {
+                    let (sx, sy) = (x + t * dx, y + t * dy);
+                    if (0..w as i64).contains(&sx) && (0..h as i64).contains(&sy) {
+                        acc += src[(sy as usize) * w + sx as usize] as f64;
+                        cnt += 1.0;
+                    }
+                }
+                img[(y as usize) * w + x as usize] = (acc / cnt * gain).min(255.0) as u8;
+            }
+        }
+    }
+
+    #[test]
+    fn hidden_cell_bound_bounds_a_lone_black_cell() {
+        // The theory behind the bound, checked on renders: a lone black ID cell (IDs 7, 11, 13, 14),
+        // blurred along x, y or a diagonal, or isotropically, then over-exposed and clipped, never reads
+        // brighter than the bound measured on the border (cells normalised from the darkest border
+        // cell, as read_with does). And the bound is not vacuous: with mild blur it is far below white.
+        let base = [[20.0, 20.0], [76.0, 20.0], [76.0, 76.0], [20.0, 76.0]];
+        let h = square_to_quad(&base).unwrap();
+        let mut worst_slack = f64::INFINITY;
+        for id in [7u32, 11, 13, 14] {
+            let up = tag::pattern(id).unwrap();
+            let (br, bc) = (0..GRID * GRID).map(|i| (i / GRID, i % GRID)).find(|&(r, c)| (3..5).contains(&r) && (3..5).contains(&c) && !up[r][c]).unwrap();
+            for (n, dir) in [(1, (1, 0)), (4, (1, 0)), (7, (0, 1)), (5, (1, 1)), (9, (1, -1)), (12, (1, 0))] {
+                for gain in [1.0, 1.4, 2.0, 3.0] {
+                    for iso in [0, 2] {
+                        let mut img = render_tag(96, 96, id, &h);
+                        box_blur(&mut img, 96, 96, iso);
+                        line_blur_then_clip(&mut img, 96, 96, n, dir, gain);
+                        let view = ImageView::gray(&img, 96, 96).unwrap();
+                        let cells = read_cells(&view, &h, [0.0, 0.0]).unwrap();
+                        let floor = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| cells[i / GRID][i % GRID]).fold(f64::INFINITY, f64::min);
+                        let white = (220.0 * gain).min(255.0);
+                        let y = cells.map(|row| row.map(|v| (v - floor) / (white - floor)));
+                        let bound = hidden_cell_bound(&y);
+                        assert!(y[br][bc] <= bound + 0.02, "id {id} blur {n}x{dir:?} iso {iso} gain {gain}: black cell {} > bound {bound}", y[br][bc]);
+                        worst_slack = worst_slack.min(bound - y[br][bc]);
+                        if n == 1 && iso == 0 {
+                            assert!(bound < 0.3, "mild blur, bound {bound}");
+                        }
+                    }
+                }
+            }
+        }
+        assert!(worst_slack < 0.15, "the bound is never tight (slack {worst_slack}): the test is too easy");
     }
 
     #[test]
