@@ -135,16 +135,21 @@ def main() -> None:
         with av.open(str(path)) as c:
             for f in c.decode(video=0):
                 frames.append(f.to_ndarray(format="gray"))
-        ids, found, t0 = set(), 0, time.perf_counter()
-        for g in frames:
-            dets = ours.detect(g)
-            found += bool(dets)
-            ids.update(d.id for d in dets)
-        ms = (time.perf_counter() - t0) / len(frames) * 1000
         lines += ["", "### Real video: Tag0.mp4 (1920x1080, 554 frames, hand-held, motion blur), detection only, one thread", "",
-                  "| frames | frames with the tag found | IDs seen | ms / frame |", "|---|---|---|---|",
-                  f"| {len(frames)} | {found} ({found / len(frames):.1%}) | {sorted(ids)} | {ms:.2f} |"]
-        print(lines[-1], flush=True)
+                  "| search | frames with the tag found | of those, ID from the track | IDs seen | ms / frame |",
+                  "|---|---|---|---|---|"]
+        # Each frame alone (Detector.detect), and in order with the track's ID prior (VideoDetector,
+        # what `tagsight detect` does on a video).
+        for label, det in (("each frame alone", ours), ("in order, track's ID prior", tagsight.VideoDetector(ours))):
+            ids, found, prior, t0 = set(), 0, 0, time.perf_counter()
+            for g in frames:
+                dets = det.detect(g)
+                found += bool(dets)
+                prior += any(d.id_from_track for d in dets)
+                ids.update(d.id for d in dets)
+            ms = (time.perf_counter() - t0) / len(frames) * 1000
+            lines.append(f"| {label} | {found} ({found / len(frames):.1%}) | {prior} | {sorted(ids)} | {ms:.2f} |")
+            print(lines[-1], flush=True)
         # Memory: resident size before and after 3000 more detections on the same frames.
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         for k in range(3000):

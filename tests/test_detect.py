@@ -248,6 +248,82 @@ def test_real_course_video_consistency():
     assert np.median(jumps) < 12 and max(jumps) < 40, (np.median(jumps), max(jumps))
 
 
+def _degrading_sequence(ids):
+    """Frames of one tag drifting 3 px a frame to the right; frame i shows ID ids[i]. Frames 0-3 and
+    10-11 are clean; 4-9 are over-exposed (2.5x) with 18 px motion blur, where a lone black ID cell
+    vanishes and no reading alone can tell ID 15 from 14, 13, 11 or 7."""
+    K = synth.default_K(640, 480)
+    R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
+    for i, tag_id in enumerate(ids):
+        t = np.array([-0.5 + 0.03 * i, -0.5, 6.0])
+        bad = 4 <= i <= 9
+        yield synth.render_scene(640, 480, K, [dict(id=tag_id, R=R, t=t)], background=120,
+                                 motion_blur=(18, 10) if bad else None, exposure=2.5 if bad else 1.0, seed=i)
+
+
+@pytest.mark.parametrize("tag_id", [15, 14])
+def test_video_detector_reads_degraded_frames_by_the_track(tag_id):
+    frames = list(_degrading_sequence([tag_id] * 12))
+    alone = [[d.id for d in tagsight.detect(img)] for img, _ in frames]
+    assert alone == [[tag_id]] * 4 + [[]] * 6 + [[tag_id]] * 2
+    vd = tagsight.VideoDetector()
+    for i, (img, truth) in enumerate(frames):
+        (d,) = vd.detect(img)
+        assert d.id == tag_id and d.id_from_track == (4 <= i <= 9), (i, d)
+        assert np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5, i
+    assert d.to_dict().get("id_from_track") is None
+    vd.reset()  # a new video: no track, so the degraded frames are not read
+    assert vd.detect(frames[5][0]) == []
+
+
+def test_detect_near_searches_a_window_in_image_coordinates():
+    img, truth = _over_exposed(14, blur=0, exposure=1.0)
+    tc = truth["tags"][0]["corners"]
+    det = tagsight.Detector()
+    (d,) = det.detect_near(img, tc + 5.0)  # a prediction 5 px off still covers the tag
+    (full,) = det.detect(img)
+    assert d.id == 14 and np.abs(d.corners - full.corners).max() < 0.01  # (a decimation grid shifted)
+    assert np.allclose(d.homography @ [1, 1, 1], np.r_[d.corners[2], 1] * (d.homography @ [1, 1, 1])[2])
+    assert det.detect_near(img, tc + 300.0) == []  # the window misses the tag
+    assert det.detect_near(img, tc + 5000.0) == []  # ... or the image
+    for bad in (tc[:3], np.full((4, 2), np.nan), "corners"):
+        with pytest.raises(ValueError, match="quad"):
+            det.detect_near(img, bad)
+
+
+def test_video_detector_never_carries_an_id_over_black_cells_it_sees():
+    # The tracked ID 15 is replaced by ID 0 (all ID cells black): the prior is contradicted and the
+    # degraded frames report nothing or 0, never 15.
+    vd = tagsight.VideoDetector()
+    for i, (img, _) in enumerate(_degrading_sequence([15] * 4 + [0] * 8)):
+        ids = [d.id for d in vd.detect(img)]
+        assert ids == [15] if i < 4 else ids in ([], [0]), (i, ids)
+    with pytest.raises(ValueError, match="memory"):
+        tagsight.VideoDetector(memory=0)
+    with pytest.raises(TypeError, match="Detector"):
+        tagsight.VideoDetector(detector="fast")
+
+
+def test_cli_detect_tracks_tags_through_a_real_video():
+    """Tag0.mp4 through `tagsight detect`: the track's prior finds the tag in many frames the detector
+    alone must reject (over-exposed, shaking); never another ID."""
+    path = DATA / "course_artag" / "Tag0.mp4"
+    runs = {}
+    for flags in ((), ("--independent-frames",)):
+        r = _cli("detect", str(path), "--json", *flags)
+        assert r.returncode == 0, r.stderr
+        recs = [json.loads(x) for x in r.stdout.splitlines()]
+        assert len(recs) == 554
+        assert all(d["id"] == 15 for x in recs for d in x["detections"])
+        runs[flags] = recs
+    tracked, alone = runs[()], runs[("--independent-frames",)]
+    n_tracked = sum(bool(x["detections"]) for x in tracked)
+    n_alone = sum(bool(x["detections"]) for x in alone)
+    assert n_alone >= 0.6 * 554 and n_tracked >= n_alone + 60, (n_alone, n_tracked)  # 379 and 470
+    flagged = sum(d.get("id_from_track", False) for x in tracked for d in x["detections"])
+    assert flagged >= 60 and not any("id_from_track" in d for x in alone for d in x["detections"])
+
+
 # ------------------------------------------------------------------------------------- robustness
 
 

@@ -188,32 +188,11 @@ class ARPipeline:
         """Detects on the crop around `quad` (grown by 40% of its size each way); corners in frame
         coordinates. `tag_id`: the track's ID, the decoder's prior for readings too degraded to tell
         it from IDs with hidden black cells."""
-        from .detect import Detection
-
-        h, w = frame.shape[:2]
-        size = max(np.ptp(quad[:, 0]), np.ptp(quad[:, 1]))
-        pad = 0.4 * size + 16
-        x0 = int(max(0, math.floor(quad[:, 0].min() - pad)))
-        y0 = int(max(0, math.floor(quad[:, 1].min() - pad)))
-        x1 = int(min(w, math.ceil(quad[:, 0].max() + pad) + 1))
-        y1 = int(min(h, math.ceil(quad[:, 1].max() + pad) + 1))
-        if x1 - x0 < 16 or y1 - y0 < 16:
-            return []
-        crop = frame[y0:y1, x0:x1]  # a view: no copy
-        out = []
-        T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
         t0 = _time.perf_counter()
-        dets = self.detector.detect(crop, expect_id=tag_id)
-        self.timings["detect"] += _time.perf_counter() - t0
-        for d in dets:
-            c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
-            # A tag touching the crop border may be cut by it: not trusted (the full frame decides).
-            if (c[:, 0].min() < x0 + 2 and x0 > 0) or (c[:, 1].min() < y0 + 2 and y0 > 0) \
-                    or (c[:, 0].max() > x1 - 3 and x1 < w) or (c[:, 1].max() > y1 - 3 and y1 < h):
-                continue
-            H = T @ np.asarray(d.homography, dtype=np.float64)
-            out.append(Detection(d.id, c, H / H[2, 2], d.margin, None))
-        return out
+        try:
+            return self.detector.detect_near(frame, quad, expect_id=tag_id)
+        finally:
+            self.timings["detect"] += _time.perf_counter() - t0
 
     # -- pose -----------------------------------------------------------------------------------------
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 from typing import Any, Optional
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["Detection", "Detector", "detect"]
+__all__ = ["Detection", "Detector", "VideoDetector", "detect"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -34,6 +35,9 @@ class Detection:
         pose: the camera pose (`tagsight.Pose`, R and t in units of ``tag_size``, handout world frame:
             origin at the TL corner, x to TR, y to BL, z into the tag) when a camera was given, else None.
             ``pose.alternative`` is the second solution of the planar ambiguity.
+        id_from_track: True when the quad was found and read in this image, but its reading was too
+            degraded to rule out other IDs on its own and its ID comes from the tag seen there in the
+            previous frames (`VideoDetector`; `Detector.detect` with ``expect_id``).
     """
 
     id: int
@@ -41,6 +45,7 @@ class Detection:
     homography: np.ndarray
     margin: float
     pose: Optional[Any] = None
+    id_from_track: bool = False
 
     @property
     def center(self) -> np.ndarray:
@@ -56,6 +61,8 @@ class Detection:
         }
         if self.pose is not None:
             d["pose"] = self.pose.to_dict()
+        if self.id_from_track:
+            d["id_from_track"] = True
         return d
 
     def __repr__(self) -> str:
@@ -163,14 +170,121 @@ class Detector:
             if not (np.isfinite(tag_size) and tag_size > 0):
                 raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
         out = []
-        for tag_id, corners, H, margin in raw:
+        for tag_id, corners, H, margin, from_prior in raw:
             pose = None
             if K is not None:
                 from .geometry import estimate_pose
 
                 pose = estimate_pose(corners, K, side=tag_size, dist=dist)
-            out.append(Detection(int(tag_id), corners, H, float(margin), pose))
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_prior)))
         return out
+
+    def detect_near(self, image: np.ndarray, quad, expect_id: Optional[int] = None, grow: float = 0.4) -> list[Detection]:
+        """Detects in the part of `image` around `quad` (a (4, 2) array of pixel corners, e.g. a tag's
+        predicted position) grown by `grow` times its size each way, plus 16 px; corners and
+        homographies are in `image` coordinates. `expect_id` as in `detect`. A tag touching the edge of
+        that window (not the image's) may be cut by it, and is not reported. No pose: the caller has
+        the camera. Cheaper than a full search when the window is small."""
+        image = _as_image(image)
+        try:
+            q = np.asarray(quad, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"quad must be a (4, 2) array of corners, not {type(quad).__name__}") from None
+        if q.shape != (4, 2) or not np.isfinite(q).all():
+            raise ValueError(f"quad must be a finite (4, 2) array of corners, not shape {q.shape}")
+        h, w = image.shape[:2]
+        size = max(np.ptp(q[:, 0]), np.ptp(q[:, 1]))
+        pad = grow * size + 16
+        x0 = int(max(0, math.floor(q[:, 0].min() - pad)))
+        y0 = int(max(0, math.floor(q[:, 1].min() - pad)))
+        x1 = int(min(w, math.ceil(q[:, 0].max() + pad) + 1))
+        y1 = int(min(h, math.ceil(q[:, 1].max() + pad) + 1))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return []
+        T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+        out = []
+        for d in self.detect(image[y0:y1, x0:x1], expect_id=expect_id):  # the crop is a view
+            c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
+            if (c[:, 0].min() < x0 + 2 and x0 > 0) or (c[:, 1].min() < y0 + 2 and y0 > 0) \
+                    or (c[:, 0].max() > x1 - 3 and x1 < w) or (c[:, 1].max() > y1 - 3 and y1 < h):
+                continue
+            H = T @ np.asarray(d.homography, dtype=np.float64)
+            out.append(Detection(d.id, c, H / H[2, 2], d.margin, None, d.id_from_track))
+        return out
+
+
+class VideoDetector:
+    """Detection in the frames of one video, given in order.
+
+    Each frame is searched whole, exactly as by `Detector.detect`. A tag seen in one of the last
+    `memory` frames but not found again is then searched for near where it should be (its last position
+    moved by its last velocity), with its ID as the decoder's prior (``expect_id``). That finds tags
+    whose reading is too degraded to rule out other IDs on its own (over-exposure plus blur can erase a
+    black ID cell; see docs/detect.md): the quad is found and read in this frame, and its reading must
+    not contradict the ID (every ID cell read black is black in that ID). Such detections carry
+    ``id_from_track=True``. Nothing is interpolated: every detection is a quad found in its frame.
+
+    Call `reset()` between videos, or after a cut.
+    """
+
+    def __init__(self, detector: Optional[Detector] = None, memory: int = 10):
+        if isinstance(memory, bool) or not isinstance(memory, (int, np.integer)) or memory < 1:
+            raise ValueError(f"memory must be a positive number of frames, not {memory!r}")
+        self.detector = detector if detector is not None else Detector()
+        if not isinstance(self.detector, Detector):
+            raise TypeError(f"detector must be a tagsight.Detector, not {type(self.detector).__name__}")
+        self.memory = int(memory)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets the tags seen so far."""
+        # One entry per tag seen: [id, corners, velocity (px/frame, (2,)), frames since seen].
+        self._seen: list[list] = []
+
+    def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
+        """The next frame's detections, sorted by id (then by x); arguments as for `Detector.detect`."""
+        dets = self.detector.detect(image, camera=camera, tag_size=tag_size, dist=dist)
+        found: list[Detection] = list(dets)
+        pending = []
+        for entry in self._seen:
+            tid, corners, vel, age = entry
+            pred = corners + vel * (age + 1)
+            size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
+            near = [d for d in found if d.id == tid and np.linalg.norm(d.center - pred.mean(axis=0)) < size]
+            if near:
+                pending.append((entry, near[0]))
+                continue
+            hits = [d for d in self.detector.detect_near(image, pred, expect_id=tid) if d.id == tid]
+            if hits:
+                d = min(hits, key=lambda d: np.linalg.norm(d.center - pred.mean(axis=0)))
+                if camera is not None:
+                    d = self._with_pose(d, camera, tag_size, dist)
+                found.append(d)
+                pending.append((entry, d))
+        # Update the memory: matched entries move; new tags enter; unseen ones age out.
+        matched = set()
+        for entry, d in pending:
+            c = np.asarray(d.corners, dtype=np.float64)
+            steps = entry[3] + 1
+            entry[2] = (c - entry[1]).mean(axis=0) / steps
+            entry[1], entry[3] = c, 0
+            matched.add(id(d))
+        for entry in self._seen:
+            if all(entry is not e for e, _ in pending):
+                entry[3] += 1
+        self._seen = [e for e in self._seen if e[3] < self.memory]
+        for d in found:
+            if id(d) not in matched:
+                self._seen.append([d.id, np.asarray(d.corners, dtype=np.float64), np.zeros(2), 0])
+        found.sort(key=lambda d: (d.id, float(d.center[0])))
+        return found
+
+    @staticmethod
+    def _with_pose(d: Detection, camera, tag_size, dist) -> Detection:
+        from .geometry import camera_matrix, estimate_pose
+
+        pose = estimate_pose(d.corners, camera_matrix(camera), side=tag_size, dist=dist)
+        return dataclasses.replace(d, pose=pose)
 
 
 _default: Optional[Detector] = None
@@ -192,10 +306,11 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
     if not dets:
         print(f"{where}: no tags", file=out)
         return
-    print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}", file=out)
+    note = "  (* ID from the track: the reading alone could not rule out other IDs)" if any(d.id_from_track for d in dets) else ""
+    print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}{note}", file=out)
     for d in dets:
         corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
-        line = f"  id {d.id:2d}  margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
+        line = f"  id {d.id:2d}{'*' if d.id_from_track else ' '} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
         if d.pose is not None:
             t = ", ".join(f"{v:.3f}" for v in d.pose.t)
             line += f"  t ({t})  reproj {d.pose.reprojection_error:.3f} px"
@@ -230,8 +345,11 @@ def _cli_detect(args) -> int:
                 raise ValueError(f"{path}: is a folder; pass the image files (e.g. {path}/*.png)")
             source = open_source(path)
             is_video = source.kind == "video" and os.path.splitext(path)[1].lower() not in IMAGE_EXTENSIONS
+            # A video's frames are searched in order, each tag also near where it was (VideoDetector);
+            # --independent-frames searches each frame on its own.
+            per_frame = VideoDetector(detector) if is_video and not args.independent_frames else detector
             for frame in source:
-                dets = detector.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
+                dets = per_frame.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
                 if args.json:
                     rec = {"image": path}
                     if is_video:
@@ -265,4 +383,8 @@ def register_cli(sub) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
     p.add_argument("--decimate", type=int, default=2, metavar="N",
                    help="search at 1/N resolution (default 2; 1 finds the tiniest tags, slower)")
+    p.add_argument("--independent-frames", action="store_true",
+                   help="search each video frame on its own; by default a tag seen in the last frames is also "
+                   "searched for near where it was, with its ID as the decoder's prior (\"id_from_track\" in "
+                   "--json), which finds it in over-exposed, blurred frames")
     p.set_defaults(func=_cli_detect)

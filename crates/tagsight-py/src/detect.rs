@@ -6,7 +6,7 @@ use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 use tagsight::detect::{Detector, DetectorParams};
 
-type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64);
+type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
@@ -40,7 +40,7 @@ impl PyDetector {
         })
     }
 
-    /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin). `expect`: an ID
+    /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin, id_from_prior). `expect`: an ID
     /// known to be in the image (see the Rust `Detector::detect_expecting`).
     #[pyo3(signature = (image, expect=None))]
     fn detect<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, expect: Option<u32>) -> PyResult<Vec<RawDetection<'py>>> {
@@ -54,7 +54,7 @@ impl PyDetector {
                     .expect("4x2");
                 let h: Vec<Vec<f64>> = (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
                 let h = PyArray2::from_vec2(py, &h).expect("3x3");
-                (d.id, corners, h, d.margin)
+                (d.id, corners, h, d.margin, d.id_from_prior)
             })
             .collect())
     }

@@ -62,6 +62,9 @@ pub struct Decoded {
     pub margin: f64,
     /// Number of quarter turns (clockwise) that were undone.
     pub rotation: usize,
+    /// The reading alone could not rule out IDs with hidden black cells; the ID is the expected one
+    /// ([`decode_expecting`]).
+    pub id_from_prior: bool,
 }
 
 /// Homography mapping the unit square (0,0),(1,0),(1,1),(0,1) onto the quad `q` (closed form,
@@ -602,6 +605,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             degraded = true;
         }
     }
+    let id_from_prior = degraded && expect.is_some();
     let id = match (degraded, expect) {
         (true, Some(x)) => {
             // Bits that read black are black (bit b of an ID is white = 1): x may only add black bits.
@@ -620,7 +624,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     for (j, o) in out.iter_mut().enumerate() {
         *o = corners[(j + k) % 4];
     }
-    Ok(Decoded { id, corners: out, margin, rotation: k })
+    Ok(Decoded { id, corners: out, margin, rotation: k, id_from_prior })
 }
 
 #[cfg(test)]

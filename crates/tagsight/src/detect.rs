@@ -59,6 +59,9 @@ pub struct Detection {
     /// Decoding margin in 0..1: the weakest cell's distance from the black/white midpoint, relative to
     /// the tag's own contrast (1 = every cell fully black or white).
     pub margin: f64,
+    /// The ID comes from the caller's prior ([`Detector::detect_expecting`]): the quad was found and read
+    /// here, but its reading alone could not rule out IDs with hidden black cells.
+    pub id_from_prior: bool,
 }
 
 pub struct Detector {
@@ -198,7 +201,7 @@ impl Detector {
             };
             let d = decode::decode_expecting(gray, &refined, &p.decode, expect)?;
             let homography = decode::square_to_quad(&d.corners).ok_or("degenerate quad")?;
-            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin })
+            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_prior: d.id_from_prior })
         }
     }
 
