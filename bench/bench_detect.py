@@ -29,7 +29,7 @@ from eval_detect import evaluate, summary  # noqa: E402
 from peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
-N = {"standard": 100, "hard": 100, "hard_tilted": 100, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100, "decoys": 60}
+N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100, "decoys": 60}
 SPEED_N = 40
 
 
@@ -80,6 +80,29 @@ def main() -> None:
         re = "-" if s["tags"] == 0 else f"{s['rot_err_median']:.3f}"
         lines.append(f"| {preset} | {s['frames']} | {s['tags']} | {rec} | {s['false_positives']} | {s['wrong_id']} | "
                      f"{s['wrong_orientation']} | {cr} | {p90} | {re} |")
+        print(lines[-1], flush=True)
+
+    # How much rotation error corner error alone causes: the true corners of the sets' tags plus Gaussian
+    # noise of a given RMS, through the same pose solver (the limit any detector of that corner accuracy
+    # meets on those poses; the hard set's 14-40 px tags make the rotation very sensitive).
+    from eval_detect import rotation_error_deg
+
+    rng = np.random.default_rng(0)
+    noise = (0.01, 0.02, 0.04, 0.064, 0.1)
+    lines += ["", "### Rotation error from corner error alone (true corners + Gaussian noise, true K, same pose solver)", "",
+              "| set | poses | " + " | ".join(f"corner RMS {r} px" for r in noise) + " |",
+              "|---|---|" + "---|" * len(noise)]
+    for preset in ("standard", "hard"):
+        truths = [t for _, t in synth.make_dataset(preset, 100, seed=100)]
+        cells = []
+        for r in noise:
+            errs = []
+            for t in truths:
+                tag = t["tags"][0]
+                c = np.asarray(tag["corners"]) + rng.normal(0, r / np.sqrt(2), (4, 2))
+                errs.append(rotation_error_deg(tagsight.estimate_pose(c, t["K"], side=float(tag.get("side", 1.0))).R, tag["R"]))
+            cells.append(f"{np.median(errs):.3f}°")
+        lines.append(f"| {preset} | {len(truths)} | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
 
     lines += ["", "### Speed and accuracy side by side (1280x720 gray frames, one thread, same scenes)", "",

@@ -291,6 +291,27 @@ def test_detect_near_searches_a_window_in_image_coordinates():
             det.detect_near(img, bad)
 
 
+def test_video_detector_keeps_several_tags_apart():
+    # Three tags, two of them with the same ID, through the same degraded stretch: each is found at its
+    # own place in every frame, none twice.
+    K = synth.default_K(960, 480)
+    R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
+    vd = tagsight.VideoDetector()
+    for i in range(12):
+        bad = 4 <= i <= 9
+        tags = [dict(id=tid, R=R, t=np.array([x + 0.03 * i, -0.5, 9.0])) for tid, x in ((15, -3.6), (15, -0.5), (14, 2.6))]
+        img, truth = synth.render_scene(960, 480, K, tags, background=120, motion_blur=(18, 10) if bad else None,
+                                        exposure=2.5 if bad else 1.0, seed=i)
+        dets = vd.detect(img)
+        assert len(dets) == 3 and all(d.id_from_track == bad for d in dets), (i, dets)
+        matched = set()
+        for d in dets:
+            j = min(range(3), key=lambda j: np.abs(d.corners - truth["tags"][j]["corners"]).max())
+            assert truth["tags"][j]["id"] == d.id and np.abs(d.corners - truth["tags"][j]["corners"]).max() < 1.5
+            matched.add(j)
+        assert matched == {0, 1, 2}
+
+
 def test_video_detector_never_carries_an_id_over_black_cells_it_sees():
     # The tracked ID 15 is replaced by ID 0 (all ID cells black): the prior is contradicted and the
     # degraded frames report nothing or 0, never 15.

@@ -245,36 +245,40 @@ class VideoDetector:
         """The next frame's detections, sorted by id (then by x); arguments as for `Detector.detect`."""
         dets = self.detector.detect(image, camera=camera, tag_size=tag_size, dist=dist)
         found: list[Detection] = list(dets)
-        pending = []
-        for entry in self._seen:
+        pending = []  # (memory entry, its detection in this frame)
+        claimed: set[int] = set()
+        # Most recently seen tags first; each takes the nearest unclaimed detection of its ID within
+        # one tag size of its prediction (two tags with one ID stay apart).
+        for entry in sorted(self._seen, key=lambda e: e[3]):
             tid, corners, vel, age = entry
             pred = corners + vel * (age + 1)
             size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
-            near = [d for d in found if d.id == tid and np.linalg.norm(d.center - pred.mean(axis=0)) < size]
+            centre = pred.mean(axis=0)
+            near = [d for d in found if d.id == tid and id(d) not in claimed and np.linalg.norm(d.center - centre) < size]
+            if not near:
+                # Not found by the full search: look near the prediction with the ID as the prior (a
+                # quad where another detection already is, is that one).
+                near = [d for d in self.detector.detect_near(image, pred, expect_id=tid)
+                        if d.id == tid and np.linalg.norm(d.center - centre) < size
+                        and not any(np.linalg.norm(d.center - f.center) < 0.5 * size for f in found)]
+                if near:
+                    d = min(near, key=lambda d: np.linalg.norm(d.center - centre))
+                    near = [d if camera is None else self._with_pose(d, camera, tag_size, dist)]
+                    found.append(near[0])
             if near:
-                pending.append((entry, near[0]))
-                continue
-            hits = [d for d in self.detector.detect_near(image, pred, expect_id=tid) if d.id == tid]
-            if hits:
-                d = min(hits, key=lambda d: np.linalg.norm(d.center - pred.mean(axis=0)))
-                if camera is not None:
-                    d = self._with_pose(d, camera, tag_size, dist)
-                found.append(d)
+                d = min(near, key=lambda d: np.linalg.norm(d.center - centre))
+                claimed.add(id(d))
                 pending.append((entry, d))
         # Update the memory: matched entries move; new tags enter; unseen ones age out.
-        matched = set()
         for entry, d in pending:
             c = np.asarray(d.corners, dtype=np.float64)
-            steps = entry[3] + 1
-            entry[2] = (c - entry[1]).mean(axis=0) / steps
-            entry[1], entry[3] = c, 0
-            matched.add(id(d))
+            entry[2] = (c - entry[1]).mean(axis=0) / (entry[3] + 1)
+            entry[1], entry[3] = c, -1
         for entry in self._seen:
-            if all(entry is not e for e, _ in pending):
-                entry[3] += 1
+            entry[3] += 1
         self._seen = [e for e in self._seen if e[3] < self.memory]
         for d in found:
-            if id(d) not in matched:
+            if id(d) not in claimed:
                 self._seen.append([d.id, np.asarray(d.corners, dtype=np.float64), np.zeros(2), 0])
         found.sort(key=lambda d: (d.id, float(d.center[0])))
         return found
