@@ -186,6 +186,35 @@ def test_a_lifted_black_cell_never_outvotes_the_model():
     assert right >= 20  # 36 of 120 read
 
 
+def _crush_blacks(img, t):
+    """A levels/contrast stretch: t..255 to 0..255, everything darker clipped to 0."""
+    return np.clip((img.astype(np.float64) - t) * 255.0 / (255.0 - t), 0, 255).astype(np.uint8)
+
+
+def test_crushed_blacks_never_give_a_wrong_id():
+    # Blur, over-exposure, then a tone curve that clips the blacks: the crush erases the lift that blur
+    # gives the border (what the checks and the hidden-cell bound measure) while a lone black ID cell
+    # can survive it as white. The detector read 33 of 600 such renders as another ID before it
+    # learned to spot clipped blacks (found in review).
+    rng = np.random.default_rng(1)
+    K = synth.default_K(320, 240)
+    read = 0
+    for i in range(120):
+        sheet = synth._sheet(rng, K, 320, 240, (22, 60), 40)
+        sheet["id"] = (7, 11, 13, 14, 15, 3, 5)[i % 7]
+        mb = (float(rng.uniform(4, 20)), float(rng.uniform(0, 180))) if i % 2 else None
+        img, _ = synth.render_scene(320, 240, K, [sheet], background=120, gaussian_blur=float(rng.uniform(0.8, 3.5)),
+                                    motion_blur=mb, exposure=float(rng.uniform(1.0, 2.5)), seed=rng)
+        for d in tagsight.detect(_crush_blacks(img, float(rng.uniform(40, 140)))):
+            assert d.id == sheet["id"], (i, d.id, sheet["id"])
+            read += 1
+    assert read >= 5  # the milder ones still read (12 of 120)
+    # A sharp tag with crushed blacks is still read: there is nothing blur could have hidden.
+    for tag_id in (7, 15):
+        img, _ = _over_exposed(tag_id, blur=0, exposure=1.0)
+        assert [d.id for d in tagsight.detect(_crush_blacks(img, 60))] == [tag_id]
+
+
 def test_expect_id_reads_degraded_tags_only_when_compatible():
     img, truth = _over_exposed(15)
     det = tagsight.Detector()
@@ -271,6 +300,7 @@ def test_video_detector_reads_degraded_frames_by_the_track(tag_id):
         (d,) = vd.detect(img)
         assert d.id == tag_id and d.id_from_track == (4 <= i <= 9), (i, d)
         assert np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5, i
+        d.corners[:] = 0  # the caller's arrays are theirs: the track keeps its own copy
     assert d.to_dict().get("id_from_track") is None
     vd.reset()  # a new video: no track, so the degraded frames are not read
     assert vd.detect(frames[5][0]) == []

@@ -68,7 +68,8 @@ class Detection:
     def __repr__(self) -> str:
         c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
         pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
-        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose})"
+        prior = ", id_from_track=True" if self.id_from_track else ""
+        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose}{prior})"
 
 
 def _as_image(image) -> np.ndarray:
@@ -271,7 +272,7 @@ class VideoDetector:
                 pending.append((entry, d))
         # Update the memory: matched entries move; new tags enter; unseen ones age out.
         for entry, d in pending:
-            c = np.asarray(d.corners, dtype=np.float64)
+            c = np.array(d.corners, dtype=np.float64)  # a copy: the caller may change its detections
             entry[2] = (c - entry[1]).mean(axis=0) / (entry[3] + 1)
             entry[1], entry[3] = c, -1
         for entry in self._seen:
@@ -279,7 +280,7 @@ class VideoDetector:
         self._seen = [e for e in self._seen if e[3] < self.memory]
         for d in found:
             if id(d) not in claimed:
-                self._seen.append([d.id, np.asarray(d.corners, dtype=np.float64), np.zeros(2), 0])
+                self._seen.append([d.id, np.array(d.corners, dtype=np.float64), np.zeros(2), 0])
         found.sort(key=lambda d: (d.id, float(d.center[0])))
         return found
 

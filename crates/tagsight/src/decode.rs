@@ -500,16 +500,19 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
 
 /// The brightest a black ID cell could read (normalised cells `z`), whatever the blur: an upper bound
 /// measured on the border. Model: the image is the tag blurred by any point-spread function (motion,
-/// defocus, both), then passed through any monotone response that clips (over-exposure), possibly
-/// blurred again (codec). A black cell surrounded by white loses, at a sample point, the fraction of
+/// defocus, both), then passed through a monotone response that is concave above black (gain and
+/// clipping, gamma; a toe that crushes the blacks is not, see `read_with`), possibly blurred again
+/// (codec). A black cell surrounded by white loses, at a sample point, the fraction of
 /// the PSF that lands outside the cell; by the union bound that is at most the sum of the fractions
 /// beyond its left, right, top and bottom edges. Each of those is what the border reads at the mirrored
 /// depth inside its inner edge (the border cells next to the middle ring cells, which have the white
-/// ring on one side and, two cells away, the paper). The response clips and is monotone, so
+/// ring on one side and, two cells away, the paper). A concave response keeps sums subadditive, so
 /// the bound survives it: a black ID cell reads at most `L + R + T + B`, those four being the
 /// readings of the border cells beside the ring on each side (the larger of each pair). A cell on
 /// the wrong side of the grid by a fraction of a cell reads brighter than the bound says; hence the
-/// gap [`DecodeParams::min_hidden_gap`]. Cells with black neighbours read darker than a lone one.
+/// gap [`DecodeParams::min_hidden_gap`]. So does blur wider than about a cell: the border cell's white
+/// side then also holds black orientation corners, and the bound falls short by up to 0.08 (isotropic
+/// σ = 1.25 cells). Cells with black neighbours read darker than a lone one.
 ///
 /// `y` must be normalised from a level at or below the true black: a black level lifted by β
 /// (normalised) would lower the bound by about 3β, so [`read_with`] passes cells normalised from the
@@ -601,6 +604,25 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
                 } else {
                     "blur could hide a black ID cell (the black corners read too light)"
                 });
+            }
+            degraded = true;
+        }
+    }
+    // Crushed blacks: when the darkest border cells sit at the image's floor, a tone curve (levels, a
+    // contrast stretch) has clipped the dark side. That erases the lift blur gives the border and the
+    // black corners, which the checks above and the hidden-cell bound read, while a lone black ID cell,
+    // lifted about twice as much, can come through as white (and a white ID cell between black ones
+    // can go black). So with clipped blacks any sign of blur (a border cell lifted, a ring cell
+    // darkened, a cell half-way) makes the reading a guess, and the bound cannot clear it.
+    let at_floor = border.iter().filter(|b| b.2 <= floor + 2.0).count();
+    if floor <= 2.0 && at_floor >= 4 {
+        let half_way = |v: f64| v > 0.08 && v < 0.85;
+        let border_lift = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| y[i / GRID][i % GRID]).fold(f64::NEG_INFINITY, f64::max);
+        let ring_dip = RING_CELLS.iter().map(|&(r, c)| y[r][c]).fold(f64::INFINITY, f64::min);
+        let inner_half_way = ORIENT_CELLS.iter().chain(ID_CELLS.iter()).any(|&(r, c)| half_way(y[r][c]));
+        if border_lift > 0.08 || ring_dip < 0.85 || inner_half_way {
+            if expect.is_none() {
+                return Err("the blacks are clipped and the tag is blurred: an ID cell could be hidden");
             }
             degraded = true;
         }
