@@ -342,6 +342,19 @@ def test_video_detector_keeps_several_tags_apart():
         assert matched == {0, 1, 2}
 
 
+def test_video_detector_follows_a_fast_tag():
+    # A tag jumping 1.2 of its sides a frame: the memory follows it (one entry, the right velocity)
+    # instead of keeping a stale twin per frame.
+    K = synth.default_K(640, 480)
+    vd = tagsight.VideoDetector()
+    for i in range(6):
+        img, _ = synth.render_scene(640, 480, K, [dict(id=9, R=np.eye(3), t=np.array([-3.0 + 1.2 * i, -0.5, 8.0]))],
+                                    background=120, seed=i)
+        assert [d.id for d in vd.detect(img)] == [9]
+        assert len(vd._seen) == 1
+    assert abs(vd._seen[0][2][0] - 86.4) < 1.0 and abs(vd._seen[0][2][1]) < 1.0  # f·1.2/8 px a frame
+
+
 def test_video_detector_never_carries_an_id_over_black_cells_it_sees():
     # The tracked ID 15 is replaced by ID 0 (all ID cells black): the prior is contradicted and the
     # degraded frames report nothing or 0, never 15.

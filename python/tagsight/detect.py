@@ -270,6 +270,17 @@ class VideoDetector:
                 d = min(near, key=lambda d: np.linalg.norm(d.center - centre))
                 claimed.add(id(d))
                 pending.append((entry, d))
+        # A tag that moved more than its size since it was seen shows up as an unclaimed detection: it
+        # takes over the one entry of its ID left unmatched (so it gets a velocity, and no stale twin).
+        unmatched = [e for e in self._seen if all(e is not m for m, _ in pending)]
+        for d in found:
+            if id(d) in claimed:
+                continue
+            same = [e for e in unmatched if e[0] == d.id]
+            if len(same) == 1:
+                pending.append((same[0], d))
+                claimed.add(id(d))
+                unmatched.remove(same[0])
         # Update the memory: matched entries move; new tags enter; unseen ones age out.
         for entry, d in pending:
             c = np.array(d.corners, dtype=np.float64)  # a copy: the caller may change its detections
