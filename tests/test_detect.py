@@ -215,6 +215,40 @@ def test_crushed_blacks_never_give_a_wrong_id():
         assert [d.id for d in tagsight.detect(_crush_blacks(img, 60))] == [tag_id]
 
 
+def _s_curve(img, k, m):
+    """A strong S-shaped (logistic) tone curve, end points kept."""
+    f = lambda v: 1 / (1 + np.exp(-k * (v - m)))
+    y = (f(img / 255.0) - f(0)) / (f(1) - f(0))
+    return (y * 255).round().clip(0, 255).astype(np.uint8)
+
+
+# ID-7 tags, Gaussian blur, over-exposure, then an S-curve: each read as 15 before the toe check
+# (full precision: stress renders 224, 238 and 448 of a 600-render S-curve set).
+_S_CURVE_CASES = [
+    (dict(R=[[-0.8912984510103822, 0.03236598645798531, 0.4522604494614747], [0.06492871907922873, -0.9780585540554784, 0.19795384885785244], [0.44874417284821005, 0.205800650532277, 0.8696405921846493]],
+          t=[2.9189505261796267, 1.0409943683058178, 7.09907345135068], margin=0.15826727956205786, black=38.57248955872013, white=203.68699501234886),
+     2.76644832151279, 1.6233611800071794, 9.513698960212054, 0.6178215185523916),
+    (dict(R=[[0.8894679197526367, -0.2021778723389755, 0.40984256448958756], [0.23906576250885003, 0.9701689541188115, -0.04024626268454197], [-0.38947962838507855, 0.1337770847361235, 0.9112679686417849]],
+          t=[5.610109379908229, -1.2494698052702828, 13.390744995232742], margin=0.31659194807703045, black=13.139060120146373, white=231.97579381268963),
+     1.2282344991107117, 1.6299014816789945, 6.555675783164611, 0.5886950152601492),
+    (dict(R=[[-0.7959866552825012, 0.6050232988221602, -0.018763061971010447], [-0.6041937420922634, -0.7922463906625293, 0.08541415865500634], [0.036812587911260894, 0.07932505508694127, 0.996168845631467]],
+          t=[-5.024699981707637, 4.33221190064844, 12.82700280741241], margin=0.3603613034402853, black=37.975775437922074, white=232.38444236375938),
+     1.3438350781361899, 1.4107573982759138, 9.563251415165535, 0.597889766141526),
+]
+
+
+@pytest.mark.parametrize("case", range(len(_S_CURVE_CASES)))
+def test_a_toe_in_the_tone_curve_stops_the_hidden_cell_bound(case):
+    # The S-curve's toe squeezes the small lifts of the border (what the bound adds up) more than the
+    # large lift of a lone black cell, which its shoulder then pushes to white. The black orientation
+    # corners give it away: they read above the sum of their two one-sided border lifts.
+    sheet, blur, exposure, k, m = _S_CURVE_CASES[case]
+    K = synth.default_K(320, 240)
+    tag = dict(sheet, id=7, R=np.array(sheet["R"]), t=np.array(sheet["t"]), side=1.0)
+    img, _ = synth.render_scene(320, 240, K, [tag], background=120, gaussian_blur=blur, exposure=exposure, seed=0)
+    assert all(d.id == 7 for d in tagsight.detect(_s_curve(img, k, m)))
+
+
 def test_expect_id_reads_degraded_tags_only_when_compatible():
     img, truth = _over_exposed(15)
     det = tagsight.Detector()

@@ -44,11 +44,15 @@ pub struct DecodeParams {
     /// is brighter, by this much (normalised units), than any black cell could read there (the bound
     /// measured on the border, see [`hidden_cell_bound`]).
     pub min_hidden_gap: f64,
+    /// How much more than the sum of its two one-sided border lifts a black orientation corner may read
+    /// before the tone response is taken to have a toe (convex at the dark end), under which the
+    /// hidden-cell bound is not trusted (see [`response_has_toe`]).
+    pub max_toe: f64,
 }
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25, min_hidden_gap: 0.15 }
+        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25, min_hidden_gap: 0.15, max_toe: 0.05 }
     }
 }
 
@@ -522,6 +526,23 @@ pub fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
     side((3, 1), (4, 1)) + side((3, 6), (4, 6)) + side((1, 3), (1, 4)) + side((6, 3), (6, 4))
 }
 
+/// Whether the tone response looks convex at the dark end (a toe), which the hidden-cell bound may not
+/// survive: everything white around a black orientation corner lies beyond one of its two inner edges,
+/// so under blur and a concave response its lift is at most the sum of the two one-sided lifts the
+/// border shows (the border cells beside the ring, as in [`hidden_cell_bound`]). A corner lifted more
+/// than that, by `tol`, means small lifts were squeezed (a toe) relative to larger ones.
+pub fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
+    let side = |a: (usize, usize), b: (usize, usize)| y[a.0][a.1].max(y[b.0][b.1]).max(0.0);
+    // One-sided lifts, named by where the white is: east of the left border, and so on.
+    let (east, west) = (side((3, 1), (4, 1)), side((3, 6), (4, 6)));
+    let (south, north) = (side((1, 3), (1, 4)), side((6, 3), (6, 4)));
+    // Orientation corners (image order TL, TR, BR, BL) and the two directions their white lies in.
+    let sums = [east + south, west + south, west + north, east + north];
+    let corners = [y[2][2], y[2][5], y[5][5], y[5][2]];
+    // The white orientation corner reads white, far above any sum; only black ones can show a toe.
+    corners.iter().zip(sums).any(|(&c, s)| c < 0.5 && c > s + tol)
+}
+
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
 fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, bloomed: bool) -> Result<Decoded, &'static str> {
@@ -537,6 +558,9 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     let black = fit_plane(&border);
     let white = fit_plane(white_samples);
     let floor = border.iter().map(|b| b.2).fold(f64::INFINITY, f64::min);
+    // The hidden-cell bound's white is the brightest cell when that is above the fitted white (blur
+    // greys the paper beside the border; a cell above "white" would make the gap look wider than it is).
+    let top = cells.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
     // Normalised cell values: 0 at the local black level, 1 at the local white level; and `y`, the
     // same from the darkest border cell (for the hidden-cell bound).
     let mut z = [[0.0; GRID]; GRID];
@@ -550,7 +574,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
                 return Err("too little contrast");
             }
             z[r][c] = (cells[r][c] - b) / (w - b);
-            y[r][c] = (cells[r][c] - floor) / (w - floor).max(1e-9);
+            y[r][c] = (cells[r][c] - floor) / (w.max(top) - floor).max(1e-9);
         }
     }
     // Two readings: the plain threshold one and the blur-aware model. A tag is accepted when one of
@@ -561,8 +585,9 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // Every ID cell that reads white (tag `id` seen at rotation `k`) is brighter than any black cell
     // could read here, by `min_hidden_gap`.
     let bound = hidden_cell_bound(&y);
+    let toe = response_has_toe(&y, params.max_toe);
     let clears_hidden = |id: u32, k: usize| {
-        (0..4).all(|b| {
+        !toe && (0..4).all(|b| {
             let (ri, ci) = ID_CELLS[(b + k) % 4];
             (id >> b) & 1 == 0 || y[ri][ci] >= bound + params.min_hidden_gap
         })
@@ -576,6 +601,11 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             (sid, sk, sm.max(mm))
         }
         (Ok((sid, sk, sm)), Err(why)) => {
+            // The model sees two tags fitting equally well and a toe makes the bound unreliable: the
+            // threshold reading would be a guess between them.
+            if toe && why == "two tags fit the cells about equally well" {
+                return Err(why);
+            }
             // A clean threshold reading outvotes the model's different guess only if none of its white
             // ID cells could be a black one lifted by blur (a lone black cell can read 0.75 and clear
             // the threshold by a wide margin while the model, rightly, prefers the black reading).
