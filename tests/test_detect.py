@@ -420,6 +420,15 @@ def test_cli_detect_tracks_tags_through_a_real_video():
     assert n_alone >= 0.6 * 554 and n_tracked >= n_alone + 60, (n_alone, n_tracked)  # 379 and 470
     flagged = sum(d.get("id_from_track", False) for x in tracked for d in x["detections"])
     assert flagged >= 60 and not any("id_from_track" in d for x in alone for d in x["detections"])
+    # --bridge: the AR pipeline's tracker also follows the tag through frames it cannot read.
+    r = _cli("detect", str(path), "--json", "--bridge")
+    assert r.returncode == 0, r.stderr
+    bridged = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(bridged) == 554 and all(d["id"] == 15 for x in bridged for d in x["detections"])
+    n_bridged = sum(bool(x["detections"]) for x in bridged)
+    aligned = [d for x in bridged for d in x["detections"] if d.get("bridged")]
+    assert n_bridged >= n_tracked + 40 and len(aligned) >= 40, (n_tracked, n_bridged, len(aligned))  # 538, 70
+    assert all(d["margin"] == 0 for d in aligned)
 
 
 # ------------------------------------------------------------------------------------- robustness

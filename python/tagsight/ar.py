@@ -340,7 +340,7 @@ class ARPipeline:
             H = _square_homography(c)
             pose = self._pose(c, tid)
             tracked = bool(np.abs(c - raw).max() > 1e-9)
-            records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin))
+            records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin, d.id_from_track))
             self.stats["detected"] += 1
         for tid in live:
             if tid in found:
@@ -408,8 +408,9 @@ class ARPipeline:
         if extra is not None:
             extra.append(d)
 
-    def _record(self, tid, corners, H, pose, tracked, state, margin) -> dict:
+    def _record(self, tid, corners, H, pose, tracked, state, margin, id_from_track=False) -> dict:
         return {
+            "id_from_track": bool(id_from_track),
             "id": int(tid),
             "corners": np.asarray(corners, dtype=float).round(4).tolist(),
             "pose": pose_record(pose),

@@ -35,6 +35,8 @@ class Detection:
         pose: the camera pose (`tagsight.Pose`, R and t in units of ``tag_size``, handout world frame:
             origin at the TL corner, x to TR, y to BL, z into the tag) when a camera was given, else None.
             ``pose.alternative`` is the second solution of the planar ambiguity.
+        bridged: True for a tag not detected in this frame but followed by the AR pipeline's tracker
+            (``tagsight detect --bridge``): corners from aligning its last detected appearance.
         id_from_track: True when the quad was found and read in this image, but its reading was too
             degraded to rule out other IDs on its own and its ID comes from the tag seen there in the
             previous frames (`VideoDetector`; `Detector.detect` with ``expect_id``).
@@ -46,6 +48,7 @@ class Detection:
     margin: float
     pose: Optional[Any] = None
     id_from_track: bool = False
+    bridged: bool = False
 
     @property
     def center(self) -> np.ndarray:
@@ -63,6 +66,8 @@ class Detection:
             d["pose"] = self.pose.to_dict()
         if self.id_from_track:
             d["id_from_track"] = True
+        if self.bridged:
+            d["bridged"] = True
         return d
 
     def __repr__(self) -> str:
@@ -323,10 +328,13 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
         print(f"{where}: no tags", file=out)
         return
     note = "  (* ID from the track: the reading alone could not rule out other IDs)" if any(d.id_from_track for d in dets) else ""
+    if any(d.bridged for d in dets):
+        note += "  (~ bridged: not detected here, followed from its last detection)"
     print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}{note}", file=out)
     for d in dets:
         corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
-        line = f"  id {d.id:2d}{'*' if d.id_from_track else ' '} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
+        mark = "~" if d.bridged else "*" if d.id_from_track else " "
+        line = f"  id {d.id:2d}{mark} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
         if d.pose is not None:
             t = ", ".join(f"{v:.3f}" for v in d.pose.t)
             line += f"  t ({t})  reproj {d.pose.reprojection_error:.3f} px"
@@ -364,8 +372,20 @@ def _cli_detect(args) -> int:
             # A video's frames are searched in order, each tag also near where it was (VideoDetector);
             # --independent-frames searches each frame on its own.
             per_frame = VideoDetector(detector) if is_video and not args.independent_frames else detector
+            pipe = None
+            if is_video and args.bridge:
+                from .ar import ARPipeline
+
+                # The AR pipeline's tracker without smoothing: detections as they are, plus frames bridged
+                # by aligning the tag's last detected appearance.
+                pipe = ARPipeline(camera=K, dist=dist, tag_size=args.tag_size, cube=False, outline=False,
+                                  smooth=False, detector=detector)
             for frame in source:
-                dets = per_frame.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
+                if pipe is not None:
+                    _, records = pipe.process(frame.image, time=frame.time, draw=False)
+                    dets = [_bridged_detection(r, K is not None) for r in records]
+                else:
+                    dets = per_frame.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
                 if args.json:
                     rec = {"image": path}
                     if is_video:
@@ -383,6 +403,15 @@ def _cli_detect(args) -> int:
             error(msg if path in msg else f"{path}: {msg}")
             failures += 1
     return 1 if failures else 0
+
+
+def _bridged_detection(record: dict, with_pose: bool) -> "Detection":
+    """An AR-pipeline record as a Detection; bridged frames (no detection, corners from aligning the
+    tag's last detected appearance) have ``bridged=True`` and margin 0."""
+    return Detection(record["id"], np.asarray(record["corners"], dtype=np.float64), record["_homography"],
+                     0.0 if record["margin"] is None else float(record["margin"]),
+                     record["_pose"] if with_pose else None, bool(record.get("id_from_track")),
+                     record["state"] == "bridged")
 
 
 def register_cli(sub) -> None:
@@ -403,4 +432,7 @@ def register_cli(sub) -> None:
                    help="search each video frame on its own; by default a tag seen in the last frames is also "
                    "searched for near where it was, with its ID as the decoder's prior (\"id_from_track\" in "
                    "--json), which finds it in over-exposed, blurred frames")
+    p.add_argument("--bridge", action="store_true",
+                   help="videos: also report a tracked tag in frames where it cannot be read, its corners found by "
+                   "aligning its last detected appearance (\"bridged\": true in --json; at most 10 frames in a row)")
     p.set_defaults(func=_cli_detect)
