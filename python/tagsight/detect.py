@@ -428,11 +428,12 @@ def register_cli(sub) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
     p.add_argument("--decimate", type=int, default=2, metavar="N",
                    help="search at 1/N resolution (default 2; 1 finds the tiniest tags, slower)")
-    p.add_argument("--independent-frames", action="store_true",
+    video = p.add_mutually_exclusive_group()
+    video.add_argument("--independent-frames", action="store_true",
                    help="search each video frame on its own; by default a tag seen in the last frames is also "
                    "searched for near where it was, with its ID as the decoder's prior (\"id_from_track\" in "
                    "--json), which finds it in over-exposed, blurred frames")
-    p.add_argument("--bridge", action="store_true",
+    video.add_argument("--bridge", action="store_true",
                    help="videos: also report a tracked tag in frames where it cannot be read, its corners found by "
                    "aligning its last detected appearance (\"bridged\": true in --json; at most 10 frames in a row)")
     p.set_defaults(func=_cli_detect)

@@ -561,10 +561,12 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // The hidden-cell bound's white is the brightest cell when that is above the fitted white (blur
     // greys the paper beside the border; a cell above "white" would make the gap look wider than it is).
     let top = cells.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
-    // Normalised cell values: 0 at the local black level, 1 at the local white level; and `y`, the
-    // same from the darkest border cell (for the hidden-cell bound).
+    // Normalised cell values: 0 at the local black level, 1 at the local white level; `y`, the same
+    // from the darkest border cell (the crushed-blacks check); `yb`, as `y` but with the brightest cell
+    // as white where that is above the fitted white (the hidden-cell bound and the toe test).
     let mut z = [[0.0; GRID]; GRID];
     let mut y = [[0.0; GRID]; GRID];
+    let mut yb = [[0.0; GRID]; GRID];
     for r in 0..GRID {
         for c in 0..GRID {
             let (u, v) = cell_centre(r as f64, c as f64);
@@ -574,7 +576,8 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
                 return Err("too little contrast");
             }
             z[r][c] = (cells[r][c] - b) / (w - b);
-            y[r][c] = (cells[r][c] - floor) / (w.max(top) - floor).max(1e-9);
+            y[r][c] = (cells[r][c] - floor) / (w - floor).max(1e-9);
+            yb[r][c] = (cells[r][c] - floor) / (w.max(top) - floor).max(1e-9);
         }
     }
     // Two readings: the plain threshold one and the blur-aware model. A tag is accepted when one of
@@ -584,15 +587,16 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     let (guess, model) = model_decode(&z, params.max_residual, params.max_ratio);
     // Every ID cell that reads white (tag `id` seen at rotation `k`) is brighter than any black cell
     // could read here, by `min_hidden_gap`.
-    let bound = hidden_cell_bound(&y);
-    let toe = response_has_toe(&y, params.max_toe);
+    let bound = hidden_cell_bound(&yb);
+    let toe = response_has_toe(&yb, params.max_toe);
     let clears_hidden = |id: u32, k: usize| {
         !toe && (0..4).all(|b| {
             let (ri, ci) = ID_CELLS[(b + k) % 4];
-            (id >> b) & 1 == 0 || y[ri][ci] >= bound + params.min_hidden_gap
+            (id >> b) & 1 == 0 || yb[ri][ci] >= bound + params.min_hidden_gap
         })
     };
     let plain = threshold_decode(&z, params);
+    let mut ambiguous = false; // a toe and the model torn between two tags: only a prior can decide
     let (id, k, margin) = match (plain, model) {
         (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
             if (sid, sk) != (mid, mk) {
@@ -604,7 +608,10 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             // The model sees two tags fitting equally well and a toe makes the bound unreliable: the
             // threshold reading would be a guess between them.
             if toe && why == "two tags fit the cells about equally well" {
-                return Err(why);
+                if expect.is_none() {
+                    return Err(why);
+                }
+                ambiguous = true;
             }
             // A clean threshold reading outvotes the model's different guess only if none of its white
             // ID cells could be a black one lifted by blur (a lone black cell can read 0.75 and clear
@@ -625,7 +632,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // brighter than the hidden-cell bound: no black cell could have read that bright.
     let white_corner = (2 + k) % 4; // image index of the upright BR corner
     let lifted = ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
-    let mut degraded = false;
+    let mut degraded = ambiguous;
     if bloomed || lifted {
         if !clears_hidden(id, k) {
             if expect.is_none() {
@@ -886,6 +893,39 @@ mod tests {
             }
         }
         assert!(worst_slack < 0.15, "the bound is never tight (slack {worst_slack}): the test is too easy");
+    }
+
+    #[test]
+    fn a_toe_shows_at_the_black_corners() {
+        // Blur then gain and clipping (concave): the black orientation corners stay within the sum of
+        // their two one-sided border lifts. The same blur through a steep S-curve (a toe) lifts them
+        // above it. Cells normalised from the darkest border cell, as read_with does.
+        let base = [[20.0, 20.0], [76.0, 20.0], [76.0, 76.0], [20.0, 76.0]];
+        let h = square_to_quad(&base).unwrap();
+        let normalised = |img: &[u8]| {
+            let view = ImageView::gray(img, 96, 96).unwrap();
+            let cells = read_cells(&view, &h, [0.0, 0.0]).unwrap();
+            let floor = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| cells[i / GRID][i % GRID]).fold(f64::INFINITY, f64::min);
+            let top = cells.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+            cells.map(|row| row.map(|v| (v - floor) / (top - floor)))
+        };
+        let mut toes = 0;
+        for id in [0u32, 7, 15] {
+            for (passes, gain) in [(1, 1.0), (3, 1.0), (3, 1.8), (6, 1.4), (12, 1.0), (12, 1.6), (20, 1.3), (30, 1.5)] {
+                let mut img = render_tag(96, 96, id, &h);
+                box_blur(&mut img, 96, 96, passes);
+                line_blur_then_clip(&mut img, 96, 96, 0, (1, 0), gain);
+                assert!(!response_has_toe(&normalised(&img), 0.05), "id {id}, {passes} passes, gain {gain}");
+                let s_curve = |v: u8| {
+                    let f = |x: f64| 1.0 / (1.0 + (-12.0 * (x - 0.6)).exp());
+                    (255.0 * (f(v as f64 / 255.0) - f(0.0)) / (f(1.0) - f(0.0))).round() as u8
+                };
+                let curved: Vec<u8> = img.iter().map(|&v| s_curve(v)).collect();
+                toes += response_has_toe(&normalised(&curved), 0.05) as usize;
+            }
+        }
+        // Light blur lifts nothing for the toe to squeeze; from about 0.4 cell on it shows (7 of 24).
+        assert!(toes >= 5, "the S-curve showed a toe in only {toes} of 24 renders");
     }
 
     #[test]
