@@ -73,8 +73,8 @@ class Detection:
     def __repr__(self) -> str:
         c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
         pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
-        prior = ", id_from_track=True" if self.id_from_track else ""
-        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose}{prior})"
+        flags = "".join(f", {name}=True" for name in ("id_from_track", "bridged") if getattr(self, name))
+        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose}{flags})"
 
 
 def _as_image(image) -> np.ndarray:
@@ -260,21 +260,24 @@ class VideoDetector:
             pred = corners + vel * (age + 1)
             size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
             centre = pred.mean(axis=0)
-            near = [d for d in found if d.id == tid and id(d) not in claimed and np.linalg.norm(d.center - centre) < size]
-            if not near:
+            dist_to = lambda d: np.linalg.norm(d.center - centre)  # noqa: E731
+            near = [d for d in found if d.id == tid and id(d) not in claimed and dist_to(d) < size]
+            if near:
+                d = min(near, key=dist_to)
+            else:
                 # Not found by the full search: look near the prediction with the ID as the prior (a
                 # quad where another detection already is, is that one).
-                near = [d for d in self.detector.detect_near(image, pred, expect_id=tid)
-                        if d.id == tid and np.linalg.norm(d.center - centre) < size
-                        and not any(np.linalg.norm(d.center - f.center) < 0.5 * size for f in found)]
-                if near:
-                    d = min(near, key=lambda d: np.linalg.norm(d.center - centre))
-                    near = [d if camera is None else self._with_pose(d, camera, tag_size, dist)]
-                    found.append(near[0])
-            if near:
-                d = min(near, key=lambda d: np.linalg.norm(d.center - centre))
-                claimed.add(id(d))
-                pending.append((entry, d))
+                hits = [h for h in self.detector.detect_near(image, pred, expect_id=tid)
+                        if h.id == tid and dist_to(h) < size
+                        and not any(np.linalg.norm(h.center - f.center) < 0.5 * size for f in found)]
+                if not hits:
+                    continue
+                d = min(hits, key=dist_to)
+                if camera is not None:
+                    d = self._with_pose(d, camera, tag_size, dist)
+                found.append(d)
+            claimed.add(id(d))
+            pending.append((entry, d))
         # A tag that moved more than its size since it was seen shows up as an unclaimed detection: it
         # takes over the one entry of its ID left unmatched (so it gets a velocity, and no stale twin).
         unmatched = [e for e in self._seen if all(e is not m for m, _ in pending)]

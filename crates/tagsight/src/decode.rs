@@ -31,10 +31,11 @@ pub struct DecodeParams {
     /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
     /// (strong bloom and saturation are outside the model).
     pub sure_margin: f64,
-    /// Largest bloom (see [`estimate_bloom`], measured-square units) at which cells are read at all.
-    /// Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04) a lone
-    /// black ID cell between white ones can vanish altogether and read white, so the ID would be a
-    /// guess (e.g. ID 14 read as 15). Such quads are rejected rather than misread.
+    /// Largest bloom (see [`estimate_bloom`], measured-square units) at which a reading is trusted as
+    /// it is. Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04)
+    /// a lone black ID cell between white ones can vanish altogether and read white, so the ID would
+    /// be a guess (e.g. ID 14 read as 15). Past it the reading stands only if the hidden-cell bound
+    /// clears it (`min_hidden_gap`); otherwise the quad is rejected rather than misread.
     pub max_bloom: f64,
     /// The largest normalised value (0 black .. 1 white) a black orientation corner may read. Blur
     /// lifts a lone black ID cell about twice as much (four white neighbours against two), and with
@@ -290,14 +291,6 @@ fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u
     Ok((id, k, (2.0 * min_abs).min(1.0)))
 }
 
-/// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
-/// grid, and each is fitted to the normalised cell values with a linear cross-talk model
-/// `z = a + b·P + c·NV + d·NH + e·ND`, where P is the hypothesis' own cell (1 = white), NV, NH and ND
-/// the means of its vertical, horizontal and diagonal neighbours (the white paper outside the tag counts as white). Blur mixes each
-/// cell with its neighbours — the model predicts exactly how much from the known cells — so a black
-/// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
-/// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
-/// below `max_residual`·b) and is clearly better than the runner-up.
 /// One hypothesis of the model reading: a tag (id, rotation k), its 64x5 design matrix and the inverse
 /// of its normal matrix — both independent of the image, so they are built once for all 64 hypotheses.
 struct Hypothesis {
@@ -345,6 +338,14 @@ fn hypotheses() -> &'static [Hypothesis] {
     })
 }
 
+/// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
+/// grid, and each is fitted to the normalised cell values with a linear cross-talk model
+/// `z = a + b·P + c·NV + d·NH + e·ND`, where P is the hypothesis' own cell (1 = white), NV, NH and ND
+/// the means of its vertical, horizontal and diagonal neighbours (the white paper outside the tag counts as white). Blur mixes each
+/// cell with its neighbours — the model predicts exactly how much from the known cells — so a black
+/// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
+/// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
+/// below `max_residual`·b) and is clearly better than the runner-up.
 fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
     use nalgebra::SVector;
     let zz: f64 = z.iter().flatten().map(|v| v * v).sum();
@@ -408,10 +409,11 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
 }
 
 /// [`decode_verbose`] with prior knowledge: tag `expect` is known to be here (a tracker's prediction).
-/// A quad too degraded to tell its ID from IDs with hidden black cells (strong bloom, clipped whites
-/// plus blur; see [`DecodeParams::max_bloom`]) is then read anyway and accepted as `expect` when the
-/// reading is compatible with it: the same orientation, and every ID cell that reads black black in
-/// `expect` too (white grows over black, never the reverse). Clean quads decode as without a prior.
+/// A quad too degraded to tell its ID from IDs with hidden black cells (strong bloom or lifted black
+/// corners the hidden-cell bound cannot clear, crushed blacks, a toe in the tone curve; see
+/// `read_with`) is then read anyway and accepted as `expect` when the reading is compatible with it:
+/// the same orientation, and every ID cell that reads black black in `expect` too. Clean quads decode
+/// as without a prior.
 pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>) -> Result<Decoded, &'static str> {
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
     let est = estimate_bloom(img, &h);
@@ -522,8 +524,14 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
 /// (normalised) would lower the bound by about 3β, so [`read_with`] passes cells normalised from the
 /// darkest border cell, not from the fitted black plane.
 pub fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
+    one_sided_lifts(y).iter().sum()
+}
+
+/// The lifts the border shows on each side, named by where the white is: [east, west, south, north]
+/// (the border cells left of, right of, above and below the middle ring cells; the larger of each pair).
+fn one_sided_lifts(y: &[[f64; GRID]; GRID]) -> [f64; 4] {
     let side = |a: (usize, usize), b: (usize, usize)| y[a.0][a.1].max(y[b.0][b.1]).max(0.0);
-    side((3, 1), (4, 1)) + side((3, 6), (4, 6)) + side((1, 3), (1, 4)) + side((6, 3), (6, 4))
+    [side((3, 1), (4, 1)), side((3, 6), (4, 6)), side((1, 3), (1, 4)), side((6, 3), (6, 4))]
 }
 
 /// Whether the tone response looks convex at the dark end (a toe), which the hidden-cell bound may not
@@ -532,15 +540,22 @@ pub fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
 /// border shows (the border cells beside the ring, as in [`hidden_cell_bound`]). A corner lifted more
 /// than that, by `tol`, means small lifts were squeezed (a toe) relative to larger ones.
 pub fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
-    let side = |a: (usize, usize), b: (usize, usize)| y[a.0][a.1].max(y[b.0][b.1]).max(0.0);
-    // One-sided lifts, named by where the white is: east of the left border, and so on.
-    let (east, west) = (side((3, 1), (4, 1)), side((3, 6), (4, 6)));
-    let (south, north) = (side((1, 3), (1, 4)), side((6, 3), (6, 4)));
+    let [east, west, south, north] = one_sided_lifts(y);
     // Orientation corners (image order TL, TR, BR, BL) and the two directions their white lies in.
     let sums = [east + south, west + south, west + north, east + north];
     let corners = [y[2][2], y[2][5], y[5][5], y[5][2]];
     // The white orientation corner reads white, far above any sum; only black ones can show a toe.
     corners.iter().zip(sums).any(|(&c, s)| c < 0.5 && c > s + tol)
+}
+
+/// A suspect reading (a black ID cell could be hidden): rejected without a prior, with one marked
+/// `degraded` so that the prior decides the ID.
+fn suspect(expect: Option<u32>, degraded: &mut bool, why: &'static str) -> Result<(), &'static str> {
+    if expect.is_none() {
+        return Err(why);
+    }
+    *degraded = true;
+    Ok(())
 }
 
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
@@ -596,7 +611,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
         })
     };
     let plain = threshold_decode(&z, params);
-    let mut ambiguous = false; // a toe and the model torn between two tags: only a prior can decide
+    let mut degraded = false; // suspect, with a prior to decide the ID
     let (id, k, margin) = match (plain, model) {
         (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
             if (sid, sk) != (mid, mk) {
@@ -608,10 +623,7 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
             // The model sees two tags fitting equally well and a toe makes the bound unreliable: the
             // threshold reading would be a guess between them.
             if toe && why == "two tags fit the cells about equally well" {
-                if expect.is_none() {
-                    return Err(why);
-                }
-                ambiguous = true;
+                suspect(expect, &mut degraded, why)?;
             }
             // A clean threshold reading outvotes the model's different guess only if none of its white
             // ID cells could be a black one lifted by blur (a lone black cell can read 0.75 and clear
@@ -632,18 +644,12 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // brighter than the hidden-cell bound: no black cell could have read that bright.
     let white_corner = (2 + k) % 4; // image index of the upright BR corner
     let lifted = ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
-    let mut degraded = ambiguous;
-    if bloomed || lifted {
-        if !clears_hidden(id, k) {
-            if expect.is_none() {
-                return Err(if bloomed {
-                    "white has bloomed too far into black to read the cells"
-                } else {
-                    "blur could hide a black ID cell (the black corners read too light)"
-                });
-            }
-            degraded = true;
-        }
+    if (bloomed || lifted) && !clears_hidden(id, k) {
+        suspect(expect, &mut degraded, if bloomed {
+            "white has bloomed too far into black to read the cells"
+        } else {
+            "blur could hide a black ID cell (the black corners read too light)"
+        })?;
     }
     // Crushed blacks: when the darkest border cells sit at the image's floor, a tone curve (levels, a
     // contrast stretch) has clipped the dark side. That erases the lift blur gives the border and the
@@ -658,13 +664,10 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
         let ring_dip = RING_CELLS.iter().map(|&(r, c)| y[r][c]).fold(f64::INFINITY, f64::min);
         let inner_half_way = ORIENT_CELLS.iter().chain(ID_CELLS.iter()).any(|&(r, c)| half_way(y[r][c]));
         if border_lift > 0.08 || ring_dip < 0.85 || inner_half_way {
-            if expect.is_none() {
-                return Err("the blacks are clipped and the tag is blurred: an ID cell could be hidden");
-            }
-            degraded = true;
+            suspect(expect, &mut degraded, "the blacks are clipped and the tag is blurred: an ID cell could be hidden")?;
         }
     }
-    let id_from_prior = degraded && expect.is_some();
+    let id_from_prior = degraded; // (only ever set with a prior)
     let id = match (degraded, expect) {
         (true, Some(x)) => {
             // Bits that read black are black (bit b of an ID is white = 1): x may only add black bits.
