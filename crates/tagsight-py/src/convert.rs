@@ -43,10 +43,11 @@ pub fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
 
 /// Runs `f` with the GIL released and panics caught.
 pub fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> Result<T, Error> + Send) -> PyResult<T> {
-    guard(|| py.detach(|| catch_unwind(AssertUnwindSafe(f))).map_err(|_| {
-        PyRuntimeError::new_err("tagsight internal error (please report): panic in native code")
-    })?
-    .map_err(to_py))
+    guard(|| {
+        py.detach(|| catch_unwind(AssertUnwindSafe(f)))
+            .map_err(|_| PyRuntimeError::new_err("tagsight internal error (please report): panic in native code"))?
+            .map_err(to_py)
+    })
 }
 
 /// An 8-bit image borrowed from numpy when its pixels are contiguous within rows (any row stride,

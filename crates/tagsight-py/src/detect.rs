@@ -43,16 +43,22 @@ impl PyDetector {
     /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin, id_from_prior). `expect`: an ID
     /// known to be in the image (see the Rust `Detector::detect_expecting`).
     #[pyo3(signature = (image, expect=None))]
-    fn detect<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, expect: Option<u32>) -> PyResult<Vec<RawDetection<'py>>> {
+    fn detect<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        expect: Option<u32>,
+    ) -> PyResult<Vec<RawDetection<'py>>> {
         let arg = image_arg(image)?;
         let view = arg.view();
         let dets = detached(py, || Ok(self.inner.detect_expecting(&view, expect)))?;
         Ok(dets
             .into_iter()
             .map(|d| {
-                let corners = PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>())
-                    .expect("4x2");
-                let h: Vec<Vec<f64>> = (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
+                let corners =
+                    PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>()).expect("4x2");
+                let h: Vec<Vec<f64>> =
+                    (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
                 let h = PyArray2::from_vec2(py, &h).expect("3x3");
                 (d.id, corners, h, d.margin, d.id_from_prior)
             })
@@ -61,7 +67,11 @@ impl PyDetector {
 
     /// Intermediate results: (binary image of the search stage, [(coarse corners (4,2), outcome)]) where
     /// outcome is the detected id or the reason the candidate was rejected.
-    fn debug<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>)> {
+    fn debug<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+    ) -> PyResult<(Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>)> {
         let arg = image_arg(image)?;
         let view = arg.view();
         let (bin, cands) = detached(py, || Ok(self.inner.debug(&view)))?;
@@ -124,7 +134,11 @@ fn quad_arg(corners: &Bound<'_, PyAny>) -> PyResult<[[f64; 2]; 4]> {
 
 /// The (gray image, 4 corners) arguments of the introspection functions below; `what` names the
 /// function in the error for a colour image.
-fn gray_and_quad<'py>(image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, what: &str) -> PyResult<([[f64; 2]; 4], ImageArg<'py>)> {
+fn gray_and_quad<'py>(
+    image: &Bound<'py, PyAny>,
+    corners: &Bound<'py, PyAny>,
+    what: &str,
+) -> PyResult<([[f64; 2]; 4], ImageArg<'py>)> {
     let q = quad_arg(corners)?;
     let arg = image_arg(image)?;
     if arg.view().channels != 1 {
@@ -136,7 +150,12 @@ fn gray_and_quad<'py>(image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, wh
 /// Debug/introspection: the stage-5 refinement of 4 corners (clockwise on screen) on a gray image.
 #[pyfunction]
 #[pyo3(signature = (image, corners, radius=2.5))]
-fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, radius: f64) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+fn refine_corners<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    corners: &Bound<'py, PyAny>,
+    radius: f64,
+) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
     let (q, arg) = gray_and_quad(image, corners, "refine_corners")?;
     let view = arg.view();
     let params = tagsight::refine::RefineParams { search_radius: radius, ..Default::default() };
@@ -148,10 +167,23 @@ fn refine_corners<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bou
 /// stretched by `bloom` ([du, dv] tag units; estimated from the image when not given).
 #[pyfunction]
 #[pyo3(signature = (image, corners, bloom=None))]
-fn read_cells<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, corners: &Bound<'py, PyAny>, bloom: Option<[f64; 2]>) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+fn read_cells<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    corners: &Bound<'py, PyAny>,
+    bloom: Option<[f64; 2]>,
+) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
     let (q, arg) = gray_and_quad(image, corners, "read_cells")?;
     let view = arg.view();
-    let r = detached(py, || Ok(tagsight::decode::square_to_quad(&q).and_then(|h| tagsight::decode::read_cells(&view, &h, bloom.unwrap_or_else(|| tagsight::decode::estimate_bloom(&view, &h))))))?;
+    let r = detached(py, || {
+        Ok(tagsight::decode::square_to_quad(&q).and_then(|h| {
+            tagsight::decode::read_cells(
+                &view,
+                &h,
+                bloom.unwrap_or_else(|| tagsight::decode::estimate_bloom(&view, &h)),
+            )
+        }))
+    })?;
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("8x8")))
 }
 

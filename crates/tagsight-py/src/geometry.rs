@@ -105,7 +105,10 @@ fn homography<'py>(
 /// Points of a (B, N, 2) float64 or float32 array as a flat Vec (a zero-copy borrow is not possible
 /// across the GIL release for float32, so both are copied; this is a memcpy-speed pass).
 fn batch_points(name: &str, a: &Bound<'_, PyAny>) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
-    fn from<T: Copy + Into<f64> + numpy::Element>(name: &str, ro: PyReadonlyArrayDyn<'_, T>) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
+    fn from<T: Copy + Into<f64> + numpy::Element>(
+        name: &str,
+        ro: PyReadonlyArrayDyn<'_, T>,
+    ) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
         let sh = ro.shape().to_vec();
         if sh.len() != 3 || sh[2] != 2 {
             return Err(bad(format!("{name} must have shape (B, N, 2), got {}", shape_str(&sh))));
@@ -149,9 +152,7 @@ fn homographies<'py>(
     let (s, bs, ns) = batch_points("src", src)?;
     let (d, bd, nd) = batch_points("dst", dst)?;
     if (bs, ns) != (bd, nd) {
-        return Err(bad(format!(
-            "src and dst shapes differ: ({bs}, {ns}, 2) vs ({bd}, {nd}, 2)"
-        )));
+        return Err(bad(format!("src and dst shapes differ: ({bs}, {ns}, 2) vs ({bd}, {nd}, 2)")));
     }
     if ns < 4 {
         return Err(bad(format!("a homography needs at least 4 point pairs, got {ns}")));
@@ -195,12 +196,8 @@ fn pose_from_homography<'py>(
     let hm = mat3("H", &h)?;
     let km = mat3("K", &k)?;
     let p = guard(|| {
-        if handout {
-            ps::pose_from_homography_handout(&hm, &km)
-        } else {
-            ps::pose_from_homography(&hm, &km)
-        }
-        .map_err(to_py)
+        if handout { ps::pose_from_homography_handout(&hm, &km) } else { ps::pose_from_homography(&hm, &km) }
+            .map_err(to_py)
     })?;
     Ok((out_mat3(py, &p.r), out_vec3(py, &p.t)))
 }

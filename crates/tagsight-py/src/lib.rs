@@ -6,8 +6,8 @@
 use pyo3::prelude::*;
 
 mod convert;
-mod geometry;
 mod detect;
+mod geometry;
 mod render;
 mod track;
 

@@ -34,11 +34,12 @@ impl MutImage<'_> {
 }
 
 fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
-    let a: &Bound<'py, PyArrayDyn<u8>> =
-        obj.cast().map_err(|_| PyTypeError::new_err("image must be a numpy uint8 array of shape (H, W) or (H, W, C)"))?;
-    let mut rw = a
-        .try_readwrite()
-        .map_err(|e| PyValueError::new_err(format!("image must be a writable array not shared with another argument ({e})")))?;
+    let a: &Bound<'py, PyArrayDyn<u8>> = obj
+        .cast()
+        .map_err(|_| PyTypeError::new_err("image must be a numpy uint8 array of shape (H, W) or (H, W, C)"))?;
+    let mut rw = a.try_readwrite().map_err(|e| {
+        PyValueError::new_err(format!("image must be a writable array not shared with another argument ({e})"))
+    })?;
     let shape = rw.shape().to_vec();
     let strides = rw.strides().to_vec();
     let (h, w, c, pix_ok) = crate::convert::layout(&shape, &strides)?;
@@ -47,7 +48,15 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
     }
     if h == 0 || w == 0 {
         // Nothing to draw on (numpy gives empty arrays arbitrary strides).
-        return Ok(MutImage { _arr: rw, ptr: std::ptr::NonNull::<u8>::dangling().as_ptr() as usize, len: 0, width: w, height: h, stride: w * c, channels: c });
+        return Ok(MutImage {
+            _arr: rw,
+            ptr: std::ptr::NonNull::<u8>::dangling().as_ptr() as usize,
+            len: 0,
+            width: w,
+            height: h,
+            stride: w * c,
+            channels: c,
+        });
     }
     let stride = if h <= 1 { w * c } else { strides[0].max(0) as usize };
     if !pix_ok || (h > 1 && strides[0] < (w * c) as isize) {
@@ -110,7 +119,13 @@ fn render_pattern(
 /// Warps a template (uint8 (h, w) or (h, w, 1|3|4)) onto the tag square's image under H.
 #[pyfunction]
 #[pyo3(signature = (image, h, template, alpha=1.0))]
-fn overlay(py: Python<'_>, image: &Bound<'_, PyAny>, h: PyReadonlyArray2<'_, f64>, template: &Bound<'_, PyAny>, alpha: f64) -> PyResult<()> {
+fn overlay(
+    py: Python<'_>,
+    image: &Bound<'_, PyAny>,
+    h: PyReadonlyArray2<'_, f64>,
+    template: &Bound<'_, PyAny>,
+    alpha: f64,
+) -> PyResult<()> {
     let hm = mat3(&h, "homography")?;
     let tpl = image_arg(template)?;
     let tv = tpl.view();
@@ -191,7 +206,13 @@ fn draw_polyline(
 /// Fills a convex polygon (N, 2), antialiased.
 #[pyfunction]
 #[pyo3(signature = (image, points, color=(0, 255, 0), alpha=1.0))]
-fn fill_convex_polygon(py: Python<'_>, image: &Bound<'_, PyAny>, points: PyReadonlyArray2<'_, f64>, color: (u8, u8, u8), alpha: f64) -> PyResult<()> {
+fn fill_convex_polygon(
+    py: Python<'_>,
+    image: &Bound<'_, PyAny>,
+    points: PyReadonlyArray2<'_, f64>,
+    color: (u8, u8, u8),
+    alpha: f64,
+) -> PyResult<()> {
     let pts = self::points(&points)?;
     let img = mut_image(image)?;
     let mut cv = img.canvas().map_err(crate::convert::to_py)?;
@@ -224,7 +245,12 @@ fn add_noise(py: Python<'_>, image: &Bound<'_, PyAny>, sigma: f64, seed: u64) ->
 
 /// Area-average resize (shrinking without aliasing) to (out_h, out_w); returns a new array.
 #[pyfunction]
-fn resize_area<'py>(py: Python<'py>, image: &Bound<'py, PyAny>, out_w: usize, out_h: usize) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+fn resize_area<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    out_w: usize,
+    out_h: usize,
+) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     let arg = image_arg(image)?;
     let view = arg.view();
     let nd = image.cast::<PyArrayDyn<u8>>().map(|a| a.ndim()).unwrap_or(2);

@@ -43,7 +43,8 @@ impl PyOneEuro {
     #[pyo3(signature = (min_cutoff, beta, d_cutoff, dim, group=1, link=false))]
     fn new(min_cutoff: f64, beta: f64, d_cutoff: f64, dim: usize, group: usize, link: bool) -> PyResult<Self> {
         guard(|| {
-            let inner = core::OneEuro::new(OneEuroParams { min_cutoff, beta, d_cutoff }, dim, group, link).map_err(to_py)?;
+            let inner =
+                core::OneEuro::new(OneEuroParams { min_cutoff, beta, d_cutoff }, dim, group, link).map_err(to_py)?;
             Ok(Self { inner })
         })
     }
@@ -219,7 +220,8 @@ impl PyTracker {
             if rotations.len() != errors.len() {
                 return Err(PyValueError::new_err("rotations and errors differ in length"));
             }
-            let cands = rotations.iter().zip(&errors).map(|(r, e)| Ok((mat3_arg(r)?, *e))).collect::<PyResult<Vec<_>>>()?;
+            let cands =
+                rotations.iter().zip(&errors).map(|(r, e)| Ok((mat3_arg(r)?, *e))).collect::<PyResult<Vec<_>>>()?;
             let params = self.inner.params;
             let tr = self.inner.track_mut(id).ok_or_else(|| PyValueError::new_err(format!("no track for tag {id}")))?;
             tr.choose_pose(&cands, &params).map_err(to_py)

@@ -369,7 +369,17 @@ mod tests {
     use super::*;
 
     fn k_skew() -> Matrix3<f64> {
-        Matrix3::new(1406.08415449821, 2.20679787308599, 1014.13643417416, 0.0, 1417.99930662800, 566.347754321696, 0.0, 0.0, 1.0)
+        Matrix3::new(
+            1406.08415449821,
+            2.20679787308599,
+            1014.13643417416,
+            0.0,
+            1417.99930662800,
+            566.347754321696,
+            0.0,
+            0.0,
+            1.0,
+        )
     }
 
     #[test]
@@ -398,7 +408,9 @@ mod tests {
         let axes = [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.3, -0.5, 0.8), Vector3::new(-1.0, 2.0, 0.5)];
         for a in axes.iter() {
             let n = a.normalize();
-            for &th in &[0.0, 1e-12, 1e-7, 1e-3, 0.5, 2.0, 3.0, std::f64::consts::PI - 1e-6, std::f64::consts::PI - 1e-10] {
+            for &th in
+                &[0.0, 1e-12, 1e-7, 1e-3, 0.5, 2.0, 3.0, std::f64::consts::PI - 1e-6, std::f64::consts::PI - 1e-10]
+            {
                 let rv = n * th;
                 let r = rodrigues(&rv);
                 assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-14);

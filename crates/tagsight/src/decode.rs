@@ -53,7 +53,18 @@ pub struct DecodeParams {
 
 impl Default for DecodeParams {
     fn default() -> Self {
-        Self { min_contrast: 20.0, min_margin: 0.12, min_gap: 0.25, max_residual: 0.45, max_ratio: 0.6, sure_margin: 0.4, max_bloom: 0.04, max_corner_lift: 0.25, min_hidden_gap: 0.15, max_toe: 0.05 }
+        Self {
+            min_contrast: 20.0,
+            min_margin: 0.12,
+            min_gap: 0.25,
+            max_residual: 0.45,
+            max_ratio: 0.6,
+            sure_margin: 0.4,
+            max_bloom: 0.04,
+            max_corner_lift: 0.25,
+            min_hidden_gap: 0.15,
+            max_toe: 0.05,
+        }
     }
 }
 
@@ -98,7 +109,8 @@ fn apply(h: &Matrix3<f64>, u: f64, v: f64) -> Option<[f64; 2]> {
 /// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean).
 fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
     let n = pts.len() as f64;
-    let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for &(u, v, z) in pts {
         su += u;
         sv += v;
@@ -346,7 +358,11 @@ fn hypotheses() -> &'static [Hypothesis] {
 /// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
 /// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
 /// below `max_residual`·b) and is clearly better than the runner-up.
-fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, min_ratio: f64) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
+fn model_decode(
+    z: &[[f64; GRID]; GRID],
+    max_residual: f64,
+    min_ratio: f64,
+) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
     use nalgebra::SVector;
     let zz: f64 = z.iter().flatten().map(|v| v * v).sum();
     let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
@@ -404,7 +420,11 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
 }
 
 /// [`decode`], saying why a quad was rejected.
-pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -> Result<Decoded, &'static str> {
+pub fn decode_verbose(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+) -> Result<Decoded, &'static str> {
     decode_expecting(img, corners, params, None)
 }
 
@@ -414,7 +434,12 @@ pub fn decode_verbose(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeP
 /// `read_with`) is then read anyway and accepted as `expect` when the reading is compatible with it:
 /// the same orientation, and every ID cell that reads black black in `expect` too. Clean quads decode
 /// as without a prior.
-pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>) -> Result<Decoded, &'static str> {
+pub fn decode_expecting(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+    expect: Option<u32>,
+) -> Result<Decoded, &'static str> {
     let h = square_to_quad(corners).ok_or("degenerate quad")?;
     let est = estimate_bloom(img, &h);
     // Past `max_bloom` the reading is suspect: it stands only if the hidden-cell bound clears it.
@@ -434,7 +459,15 @@ pub fn decode_expecting(img: &ImageView, corners: &[[f64; 2]; 4], params: &Decod
     Err(first_err.unwrap_or("cells outside the image"))
 }
 
-fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, bloomed: bool) -> Result<Decoded, &'static str> {
+fn decode_on_grid(
+    img: &ImageView,
+    h: &Matrix3<f64>,
+    bloom: [f64; 2],
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+    expect: Option<u32>,
+    bloomed: bool,
+) -> Result<Decoded, &'static str> {
     let cells = read_cells(img, h, bloom).ok_or("cells outside the image")?;
     // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
     // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
@@ -461,10 +494,13 @@ fn decode_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], corners: &
                 Some(p) => p.clone(),
                 None => continue,
             },
-            WhiteRef::Ring => RING_CELLS.iter().map(|&(r, c)| {
-                let (u, v) = cell_centre(r as f64, c as f64);
-                (u, v, cells[r][c])
-            }).collect(),
+            WhiteRef::Ring => RING_CELLS
+                .iter()
+                .map(|&(r, c)| {
+                    let (u, v) = cell_centre(r as f64, c as f64);
+                    (u, v, cells[r][c])
+                })
+                .collect(),
         };
         match read_with(&cells, &samples, corners, params, expect, bloomed) {
             Ok(d) => return Ok(d),
@@ -560,7 +596,14 @@ fn suspect(expect: Option<u32>, degraded: &mut bool, why: &'static str) -> Resul
 
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
-fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], corners: &[[f64; 2]; 4], params: &DecodeParams, expect: Option<u32>, bloomed: bool) -> Result<Decoded, &'static str> {
+fn read_with(
+    cells: &[[f64; GRID]; GRID],
+    white_samples: &[(f64, f64, f64)],
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+    expect: Option<u32>,
+    bloomed: bool,
+) -> Result<Decoded, &'static str> {
     let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
@@ -643,13 +686,18 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     // The same goes for strong bloom. Either suspicion is lifted when the white ID cells are measurably
     // brighter than the hidden-cell bound: no black cell could have read that bright.
     let white_corner = (2 + k) % 4; // image index of the upright BR corner
-    let lifted = ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
+    let lifted =
+        ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
     if (bloomed || lifted) && !clears_hidden(id, k) {
-        suspect(expect, &mut degraded, if bloomed {
-            "white has bloomed too far into black to read the cells"
-        } else {
-            "blur could hide a black ID cell (the black corners read too light)"
-        })?;
+        suspect(
+            expect,
+            &mut degraded,
+            if bloomed {
+                "white has bloomed too far into black to read the cells"
+            } else {
+                "blur could hide a black ID cell (the black corners read too light)"
+            },
+        )?;
     }
     // Crushed blacks: when the darkest border cells sit at the image's floor, a tone curve (levels, a
     // contrast stretch) has clipped the dark side. That erases the lift blur gives the border and the
@@ -660,11 +708,18 @@ fn read_with(cells: &[[f64; GRID]; GRID], white_samples: &[(f64, f64, f64)], cor
     let at_floor = border.iter().filter(|b| b.2 <= floor + 2.0).count();
     if floor <= 2.0 && at_floor >= 4 {
         let half_way = |v: f64| v > 0.08 && v < 0.85;
-        let border_lift = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| y[i / GRID][i % GRID]).fold(f64::NEG_INFINITY, f64::max);
+        let border_lift = (0..GRID * GRID)
+            .filter(|&i| tag::is_border(i / GRID, i % GRID))
+            .map(|i| y[i / GRID][i % GRID])
+            .fold(f64::NEG_INFINITY, f64::max);
         let ring_dip = RING_CELLS.iter().map(|&(r, c)| y[r][c]).fold(f64::INFINITY, f64::min);
         let inner_half_way = ORIENT_CELLS.iter().chain(ID_CELLS.iter()).any(|&(r, c)| half_way(y[r][c]));
         if border_lift > 0.08 || ring_dip < 0.85 || inner_half_way {
-            suspect(expect, &mut degraded, "the blacks are clipped and the tag is blurred: an ID cell could be hidden")?;
+            suspect(
+                expect,
+                &mut degraded,
+                "the blacks are clipped and the tag is blurred: an ID cell could be hidden",
+            )?;
         }
     }
     let id_from_prior = degraded; // (only ever set with a prior)
@@ -710,7 +765,11 @@ pub(crate) mod tests_support {
                         let p = hi * Vector3::new(sx, sy, 1.0);
                         let (u, v) = (p.x / p.z, p.y / p.z);
                         let val = if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) {
-                            if pat[(v * 8.0) as usize][(u * 8.0) as usize] { 220.0 } else { 30.0 }
+                            if pat[(v * 8.0) as usize][(u * 8.0) as usize] {
+                                220.0
+                            } else {
+                                30.0
+                            }
                         } else {
                             220.0
                         };
@@ -770,7 +829,8 @@ mod tests {
             }
             for y in 1..h - 1 {
                 for x in 0..w {
-                    img[y * w + x] = ((tmp[(y - 1) * w + x] + tmp[y * w + x] + tmp[(y + 1) * w + x]) / 3.0).round() as u8;
+                    img[y * w + x] =
+                        ((tmp[(y - 1) * w + x] + tmp[y * w + x] + tmp[(y + 1) * w + x]) / 3.0).round() as u8;
                 }
             }
         }
@@ -873,7 +933,10 @@ mod tests {
         let mut worst_slack = f64::INFINITY;
         for id in [7u32, 11, 13, 14] {
             let up = tag::pattern(id).unwrap();
-            let (br, bc) = (0..GRID * GRID).map(|i| (i / GRID, i % GRID)).find(|&(r, c)| (3..5).contains(&r) && (3..5).contains(&c) && !up[r][c]).unwrap();
+            let (br, bc) = (0..GRID * GRID)
+                .map(|i| (i / GRID, i % GRID))
+                .find(|&(r, c)| (3..5).contains(&r) && (3..5).contains(&c) && !up[r][c])
+                .unwrap();
             for (n, dir) in [(1, (1, 0)), (4, (1, 0)), (7, (0, 1)), (5, (1, 1)), (9, (1, -1)), (12, (1, 0))] {
                 for gain in [1.0, 1.4, 2.0, 3.0] {
                     for iso in [0, 2] {
@@ -882,11 +945,18 @@ mod tests {
                         line_blur_then_clip(&mut img, 96, 96, n, dir, gain);
                         let view = ImageView::gray(&img, 96, 96).unwrap();
                         let cells = read_cells(&view, &h, [0.0, 0.0]).unwrap();
-                        let floor = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| cells[i / GRID][i % GRID]).fold(f64::INFINITY, f64::min);
+                        let floor = (0..GRID * GRID)
+                            .filter(|&i| tag::is_border(i / GRID, i % GRID))
+                            .map(|i| cells[i / GRID][i % GRID])
+                            .fold(f64::INFINITY, f64::min);
                         let white = (220.0 * gain).min(255.0);
                         let y = cells.map(|row| row.map(|v| (v - floor) / (white - floor)));
                         let bound = hidden_cell_bound(&y);
-                        assert!(y[br][bc] <= bound + 0.02, "id {id} blur {n}x{dir:?} iso {iso} gain {gain}: black cell {} > bound {bound}", y[br][bc]);
+                        assert!(
+                            y[br][bc] <= bound + 0.02,
+                            "id {id} blur {n}x{dir:?} iso {iso} gain {gain}: black cell {} > bound {bound}",
+                            y[br][bc]
+                        );
                         worst_slack = worst_slack.min(bound - y[br][bc]);
                         if n == 1 && iso == 0 {
                             assert!(bound < 0.3, "mild blur, bound {bound}");
@@ -908,7 +978,10 @@ mod tests {
         let normalised = |img: &[u8]| {
             let view = ImageView::gray(img, 96, 96).unwrap();
             let cells = read_cells(&view, &h, [0.0, 0.0]).unwrap();
-            let floor = (0..GRID * GRID).filter(|&i| tag::is_border(i / GRID, i % GRID)).map(|i| cells[i / GRID][i % GRID]).fold(f64::INFINITY, f64::min);
+            let floor = (0..GRID * GRID)
+                .filter(|&i| tag::is_border(i / GRID, i % GRID))
+                .map(|i| cells[i / GRID][i % GRID])
+                .fold(f64::INFINITY, f64::min);
             let top = cells.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
             cells.map(|row| row.map(|v| (v - floor) / (top - floor)))
         };

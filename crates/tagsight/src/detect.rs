@@ -160,8 +160,8 @@ impl Detector {
                 // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
                 // lie half a decimated pixel inside the edge, so push the corners out from the centre.
                 let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
-            let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
-            let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+                let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+                let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
                 for p in c.iter_mut() {
                     let (dx, dy) = (p[0] - cx, p[1] - cy);
                     let d = (dx * dx + dy * dy).sqrt().max(1e-9);
@@ -176,7 +176,12 @@ impl Detector {
     }
 
     /// Full-resolution stages for one candidate: refine, decode. The error says which stage rejected it.
-    fn measure(&self, gray: &ImageView, c: &[[f64; 2]; 4], expect: Option<u32>) -> std::result::Result<Detection, &'static str> {
+    fn measure(
+        &self,
+        gray: &ImageView,
+        c: &[[f64; 2]; 4],
+        expect: Option<u32>,
+    ) -> std::result::Result<Detection, &'static str> {
         let p = &self.params;
         let fs = p.decimate as f64;
         let c = *c;
@@ -207,7 +212,10 @@ impl Detector {
 
     /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
     /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome.
-    pub fn debug(&self, img: &ImageView) -> (ImageBuf, Vec<([[f64; 2]; 4], std::result::Result<Detection, &'static str>)>) {
+    pub fn debug(
+        &self,
+        img: &ImageView,
+    ) -> (ImageBuf, Vec<([[f64; 2]; 4], std::result::Result<Detection, &'static str>)>) {
         img.with_gray(|gray| {
             if gray.width < 8 || gray.height < 8 {
                 return (ImageBuf::new(0, 0, 1), Vec::new());
@@ -233,7 +241,8 @@ fn dedupe(dets: &mut Vec<Detection>) {
         let c = centre(&d);
         let dup = keep.iter().any(|k| {
             let kc = centre(k);
-            let side = ((k.corners[0][0] - k.corners[2][0]).powi(2) + (k.corners[0][1] - k.corners[2][1]).powi(2)).sqrt();
+            let side =
+                ((k.corners[0][0] - k.corners[2][0]).powi(2) + (k.corners[0][1] - k.corners[2][1]).powi(2)).sqrt();
             ((c[0] - kc[0]).powi(2) + (c[1] - kc[1]).powi(2)).sqrt() < 0.5 * side
         });
         if !dup {

@@ -42,10 +42,7 @@ impl Default for HomographyParams {
 #[inline]
 pub fn apply(h: &Matrix3<f64>, p: [f64; 2]) -> [f64; 2] {
     let w = h[(2, 0)] * p[0] + h[(2, 1)] * p[1] + h[(2, 2)];
-    [
-        (h[(0, 0)] * p[0] + h[(0, 1)] * p[1] + h[(0, 2)]) / w,
-        (h[(1, 0)] * p[0] + h[(1, 1)] * p[1] + h[(1, 2)]) / w,
-    ]
+    [(h[(0, 0)] * p[0] + h[(0, 1)] * p[1] + h[(0, 2)]) / w, (h[(1, 0)] * p[0] + h[(1, 1)] * p[1] + h[(1, 2)]) / w]
 }
 
 /// Hartley normalisation of a point set: `T` with T p = s (p − c), mean distance √2 from the origin.
@@ -383,11 +380,7 @@ pub fn estimate_homography(src: &[[f64; 2]], dst: &[[f64; 2]], params: &Homograp
     let dn: Vec<[f64; 2]> = dst.iter().map(|&p| nd.apply(p)).collect();
     let hn = finish(dlt(&sn, &dn, true)?)?;
     check_nonsingular(&hn)?;
-    let hn = if params.refine {
-        refine_normalized(&sn, &dn, &hn, params.max_iterations)
-    } else {
-        hn
-    };
+    let hn = if params.refine { refine_normalized(&sn, &dn, &hn, params.max_iterations) } else { hn };
     finish(nd.inverse_matrix() * hn * ns.matrix())
 }
 
@@ -576,9 +569,7 @@ pub fn estimate_homographies(
         src.par_chunks_exact(4)
             .zip(dst.par_chunks_exact(4))
             .with_min_len(512)
-            .map(|(s, d)| {
-                homography_4pt(&[s[0], s[1], s[2], s[3]], &[d[0], d[1], d[2], d[3]])
-            })
+            .map(|(s, d)| homography_4pt(&[s[0], s[1], s[2], s[3]], &[d[0], d[1], d[2], d[3]]))
             .collect()
     } else {
         src.par_chunks_exact(n_per)
@@ -615,7 +606,8 @@ mod tests {
         // Same through the general entry point, and the raw DLT (handout) agrees on exact data.
         let e2 = estimate_homography(&square(), &d, &HomographyParams::default()).unwrap();
         assert!((e2 - h).abs().max() < 1e-9 * h.abs().max());
-        let raw = estimate_homography(&square(), &d, &HomographyParams { normalize: false, ..Default::default() }).unwrap();
+        let raw =
+            estimate_homography(&square(), &d, &HomographyParams { normalize: false, ..Default::default() }).unwrap();
         assert!((raw - h).abs().max() < 1e-6 * h.abs().max());
     }
 
@@ -628,7 +620,8 @@ mod tests {
         let e = estimate_homography(&src, &dst, &HomographyParams::default()).unwrap();
         assert!(transfer_error(&e, &src, &dst) < 1e-16);
         let noisy: Vec<[f64; 2]> = dst.iter().map(|p| [p[0] + rng.normal(), p[1] + rng.normal()]).collect();
-        let dlt_only = estimate_homography(&src, &noisy, &HomographyParams { refine: false, ..Default::default() }).unwrap();
+        let dlt_only =
+            estimate_homography(&src, &noisy, &HomographyParams { refine: false, ..Default::default() }).unwrap();
         let lm = estimate_homography(&src, &noisy, &HomographyParams::default()).unwrap();
         let (c0, c1) = (transfer_error(&dlt_only, &src, &noisy), transfer_error(&lm, &src, &noisy));
         assert!(c1 <= c0, "LM {c1} worse than DLT {c0}");
@@ -710,9 +703,15 @@ mod tests {
         let mut dst = Vec::new();
         for _ in 0..2000 {
             let h = Matrix3::new(
-                100.0 + rng.uniform() * 50.0, rng.uniform() * 10.0, 300.0,
-                rng.uniform() * 10.0, 100.0 + rng.uniform() * 50.0, 200.0,
-                rng.uniform() * 0.01, rng.uniform() * 0.01, 1.0,
+                100.0 + rng.uniform() * 50.0,
+                rng.uniform() * 10.0,
+                300.0,
+                rng.uniform() * 10.0,
+                100.0 + rng.uniform() * 50.0,
+                200.0,
+                rng.uniform() * 0.01,
+                rng.uniform() * 0.01,
+                1.0,
             );
             let d = map4(&h, &square());
             src.extend_from_slice(&square());
@@ -740,12 +739,17 @@ mod tests {
         let mut rng = Rng(7);
         let src: Vec<[f64; 2]> = (0..20).map(|_| [rng.uniform() * 1000.0, rng.uniform() * 1000.0]).collect();
         let hs = h * Matrix3::new(0.001, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, 1.0);
-        let dst: Vec<[f64; 2]> = src.iter().map(|&p| {
-            let q = apply(&hs, p);
-            [q[0] + 0.5 * rng.normal(), q[1] + 0.5 * rng.normal()]
-        }).collect();
+        let dst: Vec<[f64; 2]> = src
+            .iter()
+            .map(|&p| {
+                let q = apply(&hs, p);
+                [q[0] + 0.5 * rng.normal(), q[1] + 0.5 * rng.normal()]
+            })
+            .collect();
         let nr = HomographyParams { refine: false, ..Default::default() };
-        let raw = estimate_homography(&src, &dst, &HomographyParams { normalize: false, refine: false, max_iterations: 0 }).unwrap();
+        let raw =
+            estimate_homography(&src, &dst, &HomographyParams { normalize: false, refine: false, max_iterations: 0 })
+                .unwrap();
         let nrm = estimate_homography(&src, &dst, &nr).unwrap();
         assert!(transfer_error(&raw, &src, &dst) > transfer_error(&nrm, &src, &dst));
     }

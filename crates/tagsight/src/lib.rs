@@ -29,13 +29,13 @@ pub mod homography;
 
 pub mod tag;
 
-pub mod threshold;
-pub mod segment;
-pub mod quad;
 pub mod decode;
-pub mod refine;
-pub mod pose;
 pub mod detect;
+pub mod pose;
+pub mod quad;
+pub mod refine;
+pub mod segment;
+pub mod threshold;
 
 pub mod render;
 pub mod track;

@@ -271,11 +271,7 @@ pub fn estimate_pose(
 ) -> Result<PoseEstimate> {
     let n = image_points.len();
     if n != object_points.len() {
-        return degenerate(format!(
-            "image_points has {} points but object_points has {}",
-            n,
-            object_points.len()
-        ));
+        return degenerate(format!("image_points has {} points but object_points has {}", n, object_points.len()));
     }
     if n < 4 {
         return degenerate(format!("pose estimation needs at least 4 points, got {n}"));
@@ -296,8 +292,10 @@ pub fn estimate_pose(
     let hp = HomographyParams::default();
     let hn = estimate_homography(object_points, &xn, &hp).map_err(|e| match e {
         crate::Error::Degenerate(m) => crate::Error::Degenerate(
-            m.replace("src point", "object point").replace("dst point", "image point")
-                .replace("all src", "all object").replace("all dst", "all image"),
+            m.replace("src point", "object point")
+                .replace("dst point", "image point")
+                .replace("all src", "all object")
+                .replace("all dst", "all image"),
         ),
         other => other,
     })?;
@@ -323,9 +321,7 @@ pub fn estimate_pose(
         Some(Pose { r: s.0, t: s.1, reprojection_error: Some((c / n as f64).sqrt()) })
     };
     let err = |p: &Pose| p.reprojection_error.unwrap_or(f64::INFINITY);
-    let lowest = |ps: &[Pose]| -> Option<usize> {
-        (0..ps.len()).min_by(|&a, &b| err(&ps[a]).total_cmp(&err(&ps[b])))
-    };
+    let lowest = |ps: &[Pose]| -> Option<usize> { (0..ps.len()).min_by(|&a, &b| err(&ps[a]).total_cmp(&err(&ps[b]))) };
     let mut unrefined: Vec<Pose> = starts.iter().filter_map(eval).collect();
     if !params.refine {
         let Some(i) = lowest(&unrefined) else {
@@ -386,7 +382,8 @@ fn mirror_pose(s: &PoseState, centroid: [f64; 2]) -> Option<PoseState> {
         return None;
     }
     let l = cc / d;
-    let r = (Matrix3::identity() - 2.0 * l * l.transpose()) * s.0 * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+    let r =
+        (Matrix3::identity() - 2.0 * l * l.transpose()) * s.0 * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
     let r = nearest_rotation(&r)?; // exact up to rounding; keeps R orthonormal
     Some((r, cc - r * c))
 }
@@ -398,7 +395,17 @@ mod tests {
     use crate::homography::homography_4pt;
 
     fn k_skew() -> Matrix3<f64> {
-        Matrix3::new(1406.08415449821, 2.20679787308599, 1014.13643417416, 0.0, 1417.99930662800, 566.347754321696, 0.0, 0.0, 1.0)
+        Matrix3::new(
+            1406.08415449821,
+            2.20679787308599,
+            1014.13643417416,
+            0.0,
+            1417.99930662800,
+            566.347754321696,
+            0.0,
+            0.0,
+            1.0,
+        )
     }
 
     use crate::testutil::Rng;
@@ -491,8 +498,10 @@ mod tests {
         let cam = Camera::new(k_skew(), None).unwrap();
         let mut rng = Rng(3);
         let obj: Vec<[f64; 2]> = (0..40).map(|_| [rng.uniform(), rng.uniform()]).collect();
-        let img: Vec<[f64; 2]> =
-            project_all(&cam, &r, &t, &obj).iter().map(|p| [p[0] + 0.5 * rng.normal(), p[1] + 0.5 * rng.normal()]).collect();
+        let img: Vec<[f64; 2]> = project_all(&cam, &r, &t, &obj)
+            .iter()
+            .map(|p| [p[0] + 0.5 * rng.normal(), p[1] + 0.5 * rng.normal()])
+            .collect();
         let plain = estimate_pose(&img, &obj, &cam, &PoseParams { refine: false, ..Default::default() }).unwrap();
         let refined = estimate_pose(&img, &obj, &cam, &PoseParams::default()).unwrap();
         assert!(refined.best.reprojection_error.unwrap() <= plain.best.reprojection_error.unwrap());
@@ -547,7 +556,10 @@ mod tests {
     fn mirror_pose_is_the_ippe_second_rotation() {
         let cam = Camera::new(k_skew(), None).unwrap();
         let obj = tag_object_points(1.0);
-        for (rv, t) in [(Vector3::new(0.5, -0.3, 0.2), Vector3::new(-0.3, 0.1, 4.0)), (Vector3::new(0.9, 0.4, -1.0), Vector3::new(1.0, -2.0, 25.0))] {
+        for (rv, t) in [
+            (Vector3::new(0.5, -0.3, 0.2), Vector3::new(-0.3, 0.1, 4.0)),
+            (Vector3::new(0.9, 0.4, -1.0), Vector3::new(1.0, -2.0, 25.0)),
+        ] {
             let r = rodrigues(&rv);
             let img = project_all(&cam, &r, &t, &obj);
             let xn: Vec<[f64; 2]> = img.iter().map(|&p| cam.undistort_normalized(p)).collect();
@@ -572,10 +584,13 @@ mod tests {
         let obj = tag_object_points(1.0);
         let msg = |r: Result<PoseEstimate>| r.unwrap_err().to_string();
         let img = [[100.0, 100.0], [200.0, 100.0], [200.0, 200.0], [100.0, 200.0]];
-        assert!(msg(estimate_pose(&img[..3], &obj[..3], &cam, &PoseParams::default())).contains("at least 4 points, got 3"));
+        assert!(
+            msg(estimate_pose(&img[..3], &obj[..3], &cam, &PoseParams::default())).contains("at least 4 points, got 3")
+        );
         assert!(msg(estimate_pose(&img, &obj[..3], &cam, &PoseParams::default())).contains("but object_points has 3"));
         let col = [[100.0, 100.0], [200.0, 200.0], [300.0, 300.0], [100.0, 200.0]];
-        assert!(msg(estimate_pose(&col, &obj, &cam, &PoseParams::default())).contains("image points 0, 1 and 2 are collinear"));
+        assert!(msg(estimate_pose(&col, &obj, &cam, &PoseParams::default()))
+            .contains("image points 0, 1 and 2 are collinear"));
         let mut nan = img;
         nan[0][0] = f64::NAN;
         assert!(msg(estimate_pose(&nan, &obj, &cam, &PoseParams::default())).contains("image point 0 is not finite"));

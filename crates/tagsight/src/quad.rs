@@ -280,7 +280,11 @@ mod tests {
         let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
         assert!(polygon_area(&q.corners) > 0.0);
         for p in poly.iter() {
-            let d = q.corners.iter().map(|c| ((c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2)).sqrt()).fold(f64::MAX, f64::min);
+            let d = q
+                .corners
+                .iter()
+                .map(|c| ((c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2)).sqrt())
+                .fold(f64::MAX, f64::min);
             assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
         }
         // A disc is not a quad.

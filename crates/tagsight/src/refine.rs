@@ -179,7 +179,15 @@ fn fit_line(pts: &[(P2, f64)], n_hint: P2) -> Option<Line> {
 
 /// Measures one edge from corner `a` to corner `b` (the black side on the right of a→b when walking
 /// clockwise on screen, i.e. the outward normal is to the left in y-down coordinates).
-fn measure_edge(img: &ImageView, a: P2, b: P2, line: Option<Line>, radius: f64, step: f64, params: &RefineParams) -> Option<(Line, f64)> {
+fn measure_edge(
+    img: &ImageView,
+    a: P2,
+    b: P2,
+    line: Option<Line>,
+    radius: f64,
+    step: f64,
+    params: &RefineParams,
+) -> Option<(Line, f64)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
     if len < 2.0 {
@@ -311,7 +319,10 @@ mod tests {
     #[test]
     fn axis_aligned_edges_have_no_half_pixel_bias() {
         // Edges exactly at pixel boundaries (x.5) and at pixel centres (integers).
-        for poly in [[[10.5, 10.5], [40.5, 10.5], [40.5, 40.5], [10.5, 40.5]], [[10.0, 10.0], [40.0, 10.0], [40.0, 40.0], [10.0, 40.0]]] {
+        for poly in [
+            [[10.5, 10.5], [40.5, 10.5], [40.5, 40.5], [10.5, 40.5]],
+            [[10.0, 10.0], [40.0, 10.0], [40.0, 40.0], [10.0, 40.0]],
+        ] {
             let d = render_polygon(52, 52, &poly);
             let img = ImageView::gray(&d, 52, 52).unwrap();
             let coarse = [[11.2, 11.0], [39.6, 11.1], [39.5, 39.4], [11.0, 39.8]];

@@ -160,13 +160,7 @@ mod tests {
 
     #[test]
     fn components_are_8_connected_with_stats() {
-        let b = img(&[
-            "..........",
-            ".##....#..",
-            ".##...#...",
-            "...#......",
-            "..........",
-        ]);
+        let b = img(&["..........", ".##....#..", ".##...#...", "...#......", ".........."]);
         let p = SegmentParams { min_area: 1, min_extent: 1, drop_border: true };
         let mut c = segment(&b, &p);
         c.sort_by_key(|c| c.start);

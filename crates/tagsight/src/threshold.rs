@@ -13,7 +13,6 @@ use crate::image::{ImageBuf, ImageView};
 pub const BLACK: u8 = 0;
 pub const WHITE: u8 = 255;
 
-
 #[derive(Clone, Debug, PartialEq)]
 pub struct ThresholdParams {
     /// Tile side in (decimated) pixels.
@@ -142,7 +141,13 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
     let thr: Vec<u8> = lo
         .iter()
         .zip(hi.iter())
-        .map(|(&a, &b)| if b - a < params.min_contrast { 0 } else { (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8 })
+        .map(|(&a, &b)| {
+            if b - a < params.min_contrast {
+                0
+            } else {
+                (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8
+            }
+        })
         .collect();
     // Per-pixel thresholds of the current tile row, so the inner loop is a plain compare.
     let mut thr_row = vec![0u8; w];

@@ -175,9 +175,8 @@ pub fn draw_cube(canvas: &mut Canvas, p: &Matrix3x4<f64>, side: f64, style: &Cub
         for &(fi, shade, _) in &visible {
             let idx = FACES[fi].0;
             // Label 1 = edge shared with another visible face (widened), 0 = silhouette / near plane.
-            let poly: Vec<(Vector3<f64>, u8)> = (0..4)
-                .map(|k| (hom[idx[k]], (shared[&edge_key(idx[k], idx[(k + 1) % 4])] > 1) as u8))
-                .collect();
+            let poly: Vec<(Vector3<f64>, u8)> =
+                (0..4).map(|k| (hom[idx[k]], (shared[&edge_key(idx[k], idx[(k + 1) % 4])] > 1) as u8)).collect();
             let clipped = proj.clip_polygon(&poly, 0);
             if clipped.len() < 3 {
                 continue;
@@ -230,7 +229,14 @@ pub fn draw_axes(canvas: &mut Canvas, p: &Matrix3x4<f64>, style: &AxesStyle) -> 
 
 /// Draws the polyline through `pts` (closed back to the first point when `closed`), `width` pixels
 /// wide, antialiased. Non-finite points break the line there.
-pub fn draw_polyline(canvas: &mut Canvas, pts: &[[f64; 2]], closed: bool, color: [u8; 3], width: f64, alpha: f64) -> Result<()> {
+pub fn draw_polyline(
+    canvas: &mut Canvas,
+    pts: &[[f64; 2]],
+    closed: bool,
+    color: [u8; 3],
+    width: f64,
+    alpha: f64,
+) -> Result<()> {
     if !(width > 0.0 && width <= 1000.0) {
         return invalid(format!("line width must be in (0, 1000] pixels, got {width}"));
     }

@@ -139,7 +139,9 @@ pub fn motion_blur(c: &mut Canvas, length: f64, angle_deg: f64) -> Result<()> {
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = (x - x0, y - y0);
         let (ix, iy) = (x0 as isize, y0 as isize);
-        for (dx, dy, wt) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
+        for (dx, dy, wt) in
+            [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)]
+        {
             if wt > 1e-9 {
                 *taps.entry((ix + dx, iy + dy)).or_insert(0.0) += wt / n as f64;
             }

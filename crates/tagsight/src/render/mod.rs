@@ -30,7 +30,7 @@ mod warp;
 
 pub use draw::{draw_axes, draw_cube, draw_polyline, draw_quad, AxesStyle, CubeStyle};
 pub use filter::{add_noise, gaussian_blur, motion_blur, resize_area};
-pub use raster::{fill_convex_polygon, draw_segment};
+pub use raster::{draw_segment, fill_convex_polygon};
 pub use warp::{overlay, render_pattern, PatternStyle};
 
 use crate::error::{degenerate, invalid, Result};

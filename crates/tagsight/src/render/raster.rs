@@ -140,7 +140,8 @@ pub(crate) fn fill_half_planes(canvas: &mut Canvas, hp: &HalfPlanes, ink: Ink, a
     let solid: [u8; 4] = [(ink.v[0] + 0.5) as u8, (ink.v[1] + 0.5) as u8, (ink.v[2] + 0.5) as u8, 0];
     // One row of the solid colour, so fully covered runs are a memcpy (not for BGRA: alpha is kept).
     let run_len = w * ch;
-    let pattern: Vec<u8> = if ch == ink.n { solid[..ch].iter().copied().cycle().take(run_len).collect() } else { Vec::new() };
+    let pattern: Vec<u8> =
+        if ch == ink.n { solid[..ch].iter().copied().cycle().take(run_len).collect() } else { Vec::new() };
     canvas.for_rows(y0, y1, cols.1 - cols.0, |y, row| {
         let yf = y as f64;
         let (a, b) = hp.row_range(yf, w);
@@ -203,7 +204,14 @@ pub(crate) fn clip_segment(a: [f64; 2], b: [f64; 2], r: [f64; 4]) -> Option<([f6
 
 /// Draws the segment a→b, `width` pixels wide with round caps, antialiased, in `color` at `alpha`.
 /// Non-finite endpoints draw nothing; far-away endpoints are clipped to the image first.
-pub fn draw_segment(canvas: &mut Canvas, a: [f64; 2], b: [f64; 2], width: f64, color: [u8; 3], alpha: f64) -> Result<()> {
+pub fn draw_segment(
+    canvas: &mut Canvas,
+    a: [f64; 2],
+    b: [f64; 2],
+    width: f64,
+    color: [u8; 3],
+    alpha: f64,
+) -> Result<()> {
     if !(width > 0.0 && width.is_finite() && width <= 1000.0) {
         return invalid(format!("line width must be in (0, 1000] pixels, got {width}"));
     }
@@ -310,7 +318,8 @@ mod tests {
         let (w, h) = (8, 4);
         let mut d = vec![0u8; w * h];
         let mut c = Canvas::contiguous(&mut d, w, h, 1).unwrap();
-        fill_convex_polygon(&mut c, &[[1.5, -5.0], [5.25, -5.0], [5.25, 10.0], [1.5, 10.0]], [200, 200, 200], 1.0).unwrap();
+        fill_convex_polygon(&mut c, &[[1.5, -5.0], [5.25, -5.0], [5.25, 10.0], [1.5, 10.0]], [200, 200, 200], 1.0)
+            .unwrap();
         let row: Vec<u8> = d[w..2 * w].to_vec();
         assert_eq!(&row[..], &[0, 0, 200, 200, 200, 150, 0, 0]);
     }

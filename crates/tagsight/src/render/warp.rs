@@ -32,7 +32,10 @@ impl Default for PatternStyle {
 impl PatternStyle {
     fn validate(&self) -> Result<()> {
         if !(0.0..=255.0).contains(&self.black) || !(0.0..=255.0).contains(&self.white) {
-            return invalid(format!("black and white levels must be in [0, 255], got {} and {}", self.black, self.white));
+            return invalid(format!(
+                "black and white levels must be in [0, 255], got {} and {}",
+                self.black, self.white
+            ));
         }
         if !(self.margin >= 0.0 && self.margin <= 100.0) {
             return invalid(format!("paper margin must be in [0, 100] tag sides, got {}", self.margin));
@@ -54,7 +57,14 @@ impl PatternStyle {
 /// it). Pixels are blended by coverage with what is already there; only the bounding box of the paper's
 /// image is touched. Any grid size works: the 8x8 course tag, a 10x10 tag36h11 bitmap, or a whole
 /// image rendered with nearest-cell lookup.
-pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols: usize, rows: usize, style: &PatternStyle) -> Result<()> {
+pub fn render_pattern(
+    canvas: &mut Canvas,
+    h: &Matrix3<f64>,
+    cells: &[u8],
+    cols: usize,
+    rows: usize,
+    style: &PatternStyle,
+) -> Result<()> {
     style.validate()?;
     if cols == 0 || rows == 0 || cols > 1 << 16 || rows > 1 << 16 {
         return invalid(format!("pattern must have 1 to 65536 cells per side, got {cols}x{rows}"));
@@ -102,7 +112,8 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
     let offs: Vec<(f64, f64)> = (0..n_s)
         .map(|n| ((n as f64 + 0.5) / n_s as f64 - 0.5, (((n * a) % n_s) as f64 + 0.5) / n_s as f64 - 0.5))
         .collect();
-    let lut: Vec<f32> = cells.iter().map(|&g| (style.black + (style.white - style.black) * g as f64 / 255.0) as f32).collect();
+    let lut: Vec<f32> =
+        cells.iter().map(|&g| (style.black + (style.white - style.black) * g as f64 / 255.0) as f32).collect();
     let white = style.white as f32;
     let [g0, gu, gv] = style.gain;
     let uniform = gu == 0.0 && gv == 0.0;
@@ -125,7 +136,13 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
     let outside_bits = move |u: f64, v: f64| -> u8 {
         ((u < lo) as u8) | (((u > hi) as u8) << 1) | (((v < lo) as u8) << 2) | (((v > hi) as u8) << 3)
     };
-    let gain = move |u: f64, v: f64| -> f32 { if uniform { g0.max(0.0) as f32 } else { (g0 + gu * u + gv * v).max(0.0) as f32 } };
+    let gain = move |u: f64, v: f64| -> f32 {
+        if uniform {
+            g0.max(0.0) as f32
+        } else {
+            (g0 + gu * u + gv * v).max(0.0) as f32
+        }
+    };
 
     canvas.for_rows(ya, yb, xb - xa, |y, row| {
         let yf = y as f64;
@@ -198,16 +215,17 @@ pub fn render_pattern(canvas: &mut Canvas, h: &Matrix3<f64>, cells: &[u8], cols:
 /// The lattice generator for `n` samples: the integer nearest n/φ² that is coprime to n.
 fn golden_generator(n: usize) -> usize {
     fn gcd(a: usize, b: usize) -> usize {
-        if b == 0 { a } else { gcd(b, a % b) }
+        if b == 0 {
+            a
+        } else {
+            gcd(b, a % b)
+        }
     }
     if n <= 2 {
         return 1;
     }
     let a0 = (n as f64 * 0.381_966_011_250_105_1).round() as usize;
-    (0..n)
-        .flat_map(|d| [a0 + d, a0.saturating_sub(d)])
-        .find(|&a| a > 0 && a < n && gcd(a, n) == 1)
-        .unwrap_or(1)
+    (0..n).flat_map(|d| [a0 + d, a0.saturating_sub(d)]).find(|&a| a > 0 && a < n && gcd(a, n) == 1).unwrap_or(1)
 }
 
 /// Warps `template` (gray, BGR or BGRA, any size) onto the image of the tag square under `h` (tag
@@ -281,14 +299,25 @@ pub fn overlay(canvas: &mut Canvas, h: &Matrix3<f64>, template: &ImageView, alph
     // pixel centres at integers (u = 0 is the left edge of texel 0, i.e. sx = -0.5).
     let (twf, thf) = (tw as f64, th as f64);
     let map = InvMap {
-        u: [inv[(0, 0)] * twf - 0.5 * inv[(2, 0)], inv[(0, 1)] * twf - 0.5 * inv[(2, 1)], inv[(0, 2)] * twf - 0.5 * inv[(2, 2)]],
-        v: [inv[(1, 0)] * thf - 0.5 * inv[(2, 0)], inv[(1, 1)] * thf - 0.5 * inv[(2, 1)], inv[(1, 2)] * thf - 0.5 * inv[(2, 2)]],
+        u: [
+            inv[(0, 0)] * twf - 0.5 * inv[(2, 0)],
+            inv[(0, 1)] * twf - 0.5 * inv[(2, 1)],
+            inv[(0, 2)] * twf - 0.5 * inv[(2, 2)],
+        ],
+        v: [
+            inv[(1, 0)] * thf - 0.5 * inv[(2, 0)],
+            inv[(1, 1)] * thf - 0.5 * inv[(2, 1)],
+            inv[(1, 2)] * thf - 0.5 * inv[(2, 2)],
+        ],
         w: [inv[(2, 0)], inv[(2, 1)], inv[(2, 2)]],
     };
     // Exactly the bytes the template view covers.
     let need = (th - 1) * template.stride + tw * tc;
     #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2") && need + template.stride < (1 << 31) && tw < (1 << 15) && th < (1 << 15);
+    let avx2 = std::arch::is_x86_feature_detected!("avx2")
+        && need + template.stride < (1 << 31)
+        && tw < (1 << 15)
+        && th < (1 << 15);
     #[cfg(not(target_arch = "x86_64"))]
     let avx2 = false;
     let tpl = Tpl { data: &template.data[..need], w: tw, h: th, stride: template.stride, avx2 };
@@ -361,7 +390,10 @@ mod simd {
         let m255 = _mm256_set1_epi32(255);
         let fx = _mm256_and_si256(_mm256_srli_epi32(cx, 8), m255);
         let fy = _mm256_and_si256(_mm256_srli_epi32(cy, 8), m255);
-        let idx = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(ts as i32)), _mm256_mullo_epi32(x0, _mm256_set1_epi32(3)));
+        let idx = _mm256_add_epi32(
+            _mm256_mullo_epi32(y0, _mm256_set1_epi32(ts as i32)),
+            _mm256_mullo_epi32(x0, _mm256_set1_epi32(3)),
+        );
         let idx_b = _mm256_add_epi32(idx, _mm256_set1_epi32(ts as i32));
         let base = td.as_ptr() as *const i64;
         // Each 64-bit gather brings a horizontal texel pair: bytes 0-2 the left texel, 3-5 the right.
@@ -369,8 +401,12 @@ mod simd {
         let (i_lo, i_hi) = (_mm256_castsi256_si128(idx), _mm256_extracti128_si256::<1>(idx));
         let (b_lo, b_hi) = (_mm256_castsi256_si128(idx_b), _mm256_extracti128_si256::<1>(idx_b));
         let z = -128i8; // 0x80: shuffle in a zero byte
-        let left = _mm256_setr_epi8(0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z, 0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z);
-        let right = _mm256_setr_epi8(3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z, 3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z);
+        let left = _mm256_setr_epi8(
+            0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z, 0, z, 1, z, 2, z, z, z, 8, z, 9, z, 10, z, z, z,
+        );
+        let right = _mm256_setr_epi8(
+            3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z, 3, z, 4, z, 5, z, z, z, 11, z, 12, z, 13, z, z, z,
+        );
         // Weights of 4 pixels, each repeated in its four 16-bit lanes.
         let spread = |w: __m128i| {
             let v = _mm256_cvtepu32_epi64(w);
@@ -381,7 +417,10 @@ mod simd {
         let c128 = _mm256_set1_epi16(128);
         let lerp = |a: __m256i, b: __m256i, wb: __m256i| {
             let wa = _mm256_sub_epi16(c256, wb);
-            _mm256_srli_epi16::<8>(_mm256_add_epi16(_mm256_add_epi16(_mm256_mullo_epi16(a, wa), _mm256_mullo_epi16(b, wb)), c128))
+            _mm256_srli_epi16::<8>(_mm256_add_epi16(
+                _mm256_add_epi16(_mm256_mullo_epi16(a, wa), _mm256_mullo_epi16(b, wb)),
+                c128,
+            ))
         };
         let compact = _mm_setr_epi8(0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, z, z, z, z);
         for half in 0..2 {
@@ -431,7 +470,15 @@ fn bilinear3(w0: u64, w1: u64, fx: u64, fy: u64) -> u64 {
 
 /// One output row of [`overlay`]: template with `TC` channels onto a canvas with `CH` channels.
 #[inline(always)]
-fn overlay_row<const TC: usize, const CH: usize>(row: &mut [u8], y: usize, w: usize, hp: &HalfPlanes, map: &InvMap, tpl: &Tpl, a256: u32) {
+fn overlay_row<const TC: usize, const CH: usize>(
+    row: &mut [u8],
+    y: usize,
+    w: usize,
+    hp: &HalfPlanes,
+    map: &InvMap,
+    tpl: &Tpl,
+    a256: u32,
+) {
     let yf = y as f64;
     let (a, b) = hp.row_range(yf, w);
     if a >= b {
@@ -685,7 +732,15 @@ mod tests {
         let st = PatternStyle::default();
         assert!(render_pattern(&mut c, &Matrix3::zeros(), &cells, 8, 8, &st).is_err());
         assert!(render_pattern(&mut c, &scale_h(10.0, 0.0, 0.0), &cells, 8, 7, &st).is_err());
-        assert!(render_pattern(&mut c, &scale_h(10.0, 0.0, 0.0), &cells, 8, 8, &PatternStyle { supersample: 0, ..st.clone() }).is_err());
+        assert!(render_pattern(
+            &mut c,
+            &scale_h(10.0, 0.0, 0.0),
+            &cells,
+            8,
+            8,
+            &PatternStyle { supersample: 0, ..st.clone() }
+        )
+        .is_err());
         // Far off the image, huge, and crossing the horizon: fine, no panic.
         render_pattern(&mut c, &scale_h(10.0, 1e9, -1e9), &cells, 8, 8, &st).unwrap();
         render_pattern(&mut c, &scale_h(1e7, -5e6, -5e6), &cells, 8, 8, &st).unwrap();
@@ -732,7 +787,8 @@ mod tests {
                 [p[0] / p[2], p[1] / p[2]]
             })
             .collect();
-        let area: f64 = (0..4).map(|i| q[i][0] * q[(i + 1) % 4][1] - q[i][1] * q[(i + 1) % 4][0]).sum::<f64>().abs() / 2.0;
+        let area: f64 =
+            (0..4).map(|i| q[i][0] * q[(i + 1) % 4][1] - q[i][1] * q[(i + 1) % 4][0]).sum::<f64>().abs() / 2.0;
         assert!((covered - area).abs() < 2.0, "{covered} vs {area}");
     }
 
@@ -764,8 +820,20 @@ mod tests {
         let (w, h) = (80, 70);
         let mut a = vec![0u8; w * h * 3];
         let mut b = vec![0u8; w * h * 3];
-        overlay(&mut Canvas::contiguous(&mut a, w, h, 3).unwrap(), &hm, &ImageView::new(&bgr, tw, th, tw * 3, 3).unwrap(), 1.0).unwrap();
-        overlay(&mut Canvas::contiguous(&mut b, w, h, 3).unwrap(), &hm, &ImageView::new(&bgra, tw, th, tw * 4, 4).unwrap(), 1.0).unwrap();
+        overlay(
+            &mut Canvas::contiguous(&mut a, w, h, 3).unwrap(),
+            &hm,
+            &ImageView::new(&bgr, tw, th, tw * 3, 3).unwrap(),
+            1.0,
+        )
+        .unwrap();
+        overlay(
+            &mut Canvas::contiguous(&mut b, w, h, 3).unwrap(),
+            &hm,
+            &ImageView::new(&bgra, tw, th, tw * 4, 4).unwrap(),
+            1.0,
+        )
+        .unwrap();
         assert_eq!(a, b);
         assert!(a.iter().filter(|&&v| v > 0).count() > 1000);
     }

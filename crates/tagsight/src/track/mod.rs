@@ -185,17 +185,7 @@ pub fn square_to_quad(q: &Quad) -> Option<Matrix3<f64>> {
     }
     let g = (sx * dy2 - dx2 * sy) / den;
     let h = (dx1 * sy - sx * dy1) / den;
-    let m = Matrix3::new(
-        x1 - x0 + g * x1,
-        x3 - x0 + h * x3,
-        x0,
-        y1 - y0 + g * y1,
-        y3 - y0 + h * y3,
-        y0,
-        g,
-        h,
-        1.0,
-    );
+    let m = Matrix3::new(x1 - x0 + g * x1, x3 - x0 + h * x3, x0, y1 - y0 + g * y1, y3 - y0 + h * y3, y0, g, h, 1.0);
     if m.iter().all(|v| v.is_finite()) && m.determinant().abs() > 0.0 {
         Some(m)
     } else {
@@ -209,10 +199,7 @@ fn apply(h: &Matrix3<f64>, x: f64, y: f64) -> Option<[f64; 2]> {
     if w.abs() < 1e-12 {
         return None;
     }
-    Some([
-        (h[(0, 0)] * x + h[(0, 1)] * y + h[(0, 2)]) / w,
-        (h[(1, 0)] * x + h[(1, 1)] * y + h[(1, 2)]) / w,
-    ])
+    Some([(h[(0, 0)] * x + h[(0, 1)] * y + h[(0, 2)]) / w, (h[(1, 0)] * x + h[(1, 1)] * y + h[(1, 2)]) / w])
 }
 
 fn quad_of(h: &Matrix3<f64>) -> Option<Quad> {
@@ -530,7 +517,13 @@ fn ncc(tpl: &Template, warped: &[f64]) -> (f64, usize) {
 /// predicted corners in `next`; pass `prev_corners` when there is no prediction). Images: gray or
 /// BGR(A) views; they may differ in size (`prev` can be a crop around the tag, its corners in the
 /// crop's coordinates). See the module documentation for the method.
-pub fn align(prev: &ImageView, prev_corners: &Quad, next: &ImageView, init: &Quad, p: &AlignParams) -> Result<Alignment> {
+pub fn align(
+    prev: &ImageView,
+    prev_corners: &Quad,
+    next: &ImageView,
+    init: &Quad,
+    p: &AlignParams,
+) -> Result<Alignment> {
     if !(p.margin >= 0.0 && p.margin <= 2.0) {
         return invalid(format!("margin must be in [0, 2], got {}", p.margin));
     }
@@ -602,7 +595,16 @@ pub fn align(prev: &ImageView, prev_corners: &Quad, next: &ImageView, init: &Qua
             .map(|(c, g)| {
                 let (x, y) = (c[0], c[1]);
                 let (gx, gy) = (g[0], g[1]);
-                SVector::<f64, 8>::from([gx * x, gx * y, gx, gy * x, gy * y, gy, -(gx * x + gy * y) * x, -(gx * x + gy * y) * y])
+                SVector::<f64, 8>::from([
+                    gx * x,
+                    gx * y,
+                    gx,
+                    gy * x,
+                    gy * y,
+                    gy,
+                    -(gx * x + gy * y) * x,
+                    -(gx * x + gy * y) * y,
+                ])
             })
             .collect();
         let to_level = ln.from_full();
@@ -827,11 +829,7 @@ impl TagTrack {
         self.raw = *corners;
         self.time = t;
         self.age += 1;
-        self.corners = if params.smooth {
-            unflat(&self.filter.filter(t, &flat(corners))?)
-        } else {
-            *corners
-        };
+        self.corners = if params.smooth { unflat(&self.filter.filter(t, &flat(corners))?) } else { *corners };
         Ok(self.corners)
     }
 
@@ -878,12 +876,17 @@ impl TagTrack {
 }
 
 /// The pose choice of [`TagTrack::choose_pose`] without a track: `previous` = the last rotation.
-pub fn choose_pose(previous: Option<&Matrix3<f64>>, candidates: &[(Matrix3<f64>, f64)], params: &TrackParams) -> Result<usize> {
+pub fn choose_pose(
+    previous: Option<&Matrix3<f64>>,
+    candidates: &[(Matrix3<f64>, f64)],
+    params: &TrackParams,
+) -> Result<usize> {
     if candidates.is_empty() {
         return invalid("no pose candidates to choose from");
     }
     let errs: Vec<f64> = candidates.iter().map(|c| if c.1.is_finite() { c.1 } else { f64::INFINITY }).collect();
-    let (best_i, best) = errs.iter().copied().enumerate().fold((0, f64::INFINITY), |a, (i, e)| if e < a.1 { (i, e) } else { a });
+    let (best_i, best) =
+        errs.iter().copied().enumerate().fold((0, f64::INFINITY), |a, (i, e)| if e < a.1 { (i, e) } else { a });
     let Some(prev) = previous else { return Ok(best_i) };
     if !best.is_finite() {
         return Ok(best_i);
@@ -1268,7 +1271,9 @@ mod tests {
         }
         let tag_c = tag.map(|p| [p[0] - 120.0, p[1] - 70.0]);
         let a = align(&crop.view(), &tag_c, &next.view(), &tag, &AlignParams::default()).unwrap();
-        let err = (0..4).map(|i| (a.corners[i][0] - truth[i][0]).abs().max((a.corners[i][1] - truth[i][1]).abs())).fold(0.0, f64::max);
+        let err = (0..4)
+            .map(|i| (a.corners[i][0] - truth[i][0]).abs().max((a.corners[i][1] - truth[i][1]).abs()))
+            .fold(0.0, f64::max);
         assert!(err < 0.1, "{err}");
     }
 
