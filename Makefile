@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 export VIRTUAL_ENV := $(VENV)
 export PATH := $(VENV)/bin:$(PATH)
 
-.PHONY: setup build test test-rust test-py demo bench clean
+.PHONY: setup build test lint test-rust test-py demo bench clean
 
 setup: $(VENV)/.deps-stamp build
 
@@ -22,7 +22,12 @@ $(VENV)/.deps-stamp: pyproject.toml
 build: $(VENV)/.deps-stamp
 	$(VENV)/bin/maturin develop --release -q
 
-test: setup test-rust test-py
+test: setup lint test-rust test-py
+
+# The lint gate: one format, no clippy warnings (missing docs on the core's public API are errors).
+lint:
+	cargo fmt --all --check
+	cargo clippy --all-targets --release -q -- -D warnings
 
 test-rust:
 	cargo test --release -p tagsight -q

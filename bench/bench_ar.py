@@ -232,7 +232,7 @@ def synthetic_lag(n_frames, seed=7):
     from tagsight import synth
     from tagsight.ar import ARPipeline
 
-    K = synth.default_K(1280, 720)
+    K = tagsight.default_camera(1280, 720)
     frames = list(synth.handheld_sequence(n_frames, 1280, 720, seed=seed, K=K))
     rows = {}
     for m, kw in {"no tracking": dict(track=False), "tracking, no smoothing": dict(track=True, smooth=False),

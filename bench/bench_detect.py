@@ -25,8 +25,8 @@ sys.path.insert(0, str(HERE))
 import cv2  # noqa: E402
 
 import tagsight  # noqa: E402
-from eval_detect import evaluate, summary  # noqa: E402
-from peers import apriltag_detector  # noqa: E402
+from tagsight.evaluate import evaluate, summary  # noqa: E402
+from tagsight.peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
 N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100, "decoys": 60}
@@ -85,7 +85,7 @@ def main() -> None:
     # How much rotation error corner error alone causes: the true corners of the sets' tags plus Gaussian
     # noise of a given RMS, through the same pose solver (the limit any detector of that corner accuracy
     # meets on those poses; the hard set's 14-40 px tags make the rotation very sensitive).
-    from eval_detect import rotation_error_deg
+    from tagsight.evaluate import rotation_error_deg
 
     rng = np.random.default_rng(0)
     noise = (0.01, 0.02, 0.04, 0.064, 0.1)

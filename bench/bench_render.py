@@ -34,7 +34,7 @@ import tagsight
 from tagsight import synth
 
 W, H = 1920, 1080
-K = synth.default_K(W, H)
+K = tagsight.default_camera(W, H)
 OUT = pathlib.Path(__file__).resolve().parent / "out"
 
 

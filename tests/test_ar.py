@@ -281,7 +281,7 @@ def test_progress_bar_draws_only_on_a_terminal():
 
 
 def test_several_tags_each_get_their_template():
-    K = synth.default_K(480, 320)
+    K = tagsight.default_camera(480, 320)
     Ra = tagsight.rodrigues([0.3, 0.1, 0.0])
     Rb = tagsight.rodrigues([-0.2, 0.3, 0.1])
     tags = [dict(id=3, R=Ra, t=[-2.2, -0.5, 7.0], margin=0.3), dict(id=9, R=Rb, t=[1.0, -0.6, 7.5], margin=0.3)]
@@ -319,6 +319,6 @@ def test_interrupted_run_leaves_valid_output(tmp_path, clip, monkeypatch):
     monkeypatch.setattr(ar.ARPipeline, "process", process)
     out, poses = tmp_path / "o.mp4", tmp_path / "p.jsonl"
     with pytest.raises(KeyboardInterrupt):
-        ar.run_ar(inp, out, cube=True, camera=synth.default_K(W, H), poses_path=poses, progress=False)
+        ar.run_ar(inp, out, cube=True, camera=tagsight.default_camera(W, H), poses_path=poses, progress=False)
     assert len(list(video.open_source(out))) == 5
     assert [json.loads(x)["frame"] for x in poses.read_text().splitlines()] == [0, 1, 2, 3, 4]

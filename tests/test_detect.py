@@ -16,11 +16,10 @@ from tagsight import synth
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
-sys.path.insert(0, str(ROOT / "bench"))
-from eval_detect import evaluate, rotation_error_deg, summary  # noqa: E402
+from tagsight.evaluate import evaluate, rotation_error_deg, summary
 
 W, H = 640, 480
-K = synth.default_K(W, H)
+K = tagsight.default_camera(W, H)
 
 
 def _rot(ax, ay, az):
@@ -148,7 +147,7 @@ def test_over_exposed_blurred_tags_are_never_misread():
 
 
 def _over_exposed(tag_id, seed=3, blur=18, exposure=2.5):
-    K = synth.default_K(640, 480)
+    K = tagsight.default_camera(640, 480)
     R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
     t = np.array([-0.5, -0.5, 6.0])
     return synth.render_scene(640, 480, K, [dict(id=tag_id, R=R, t=t)], background=120,
@@ -167,9 +166,9 @@ def _lone_black_cell_renders(n, seed=5):
     """Small tags whose ID has one black cell, Gaussian blur 1.3-2 px, then 1.3-1.7x exposure: the
     black cell reads about 0.75 of white, past the threshold by a wide margin."""
     rng = np.random.default_rng(seed)
-    K = synth.default_K(640, 480)
+    K = tagsight.default_camera(640, 480)
     for i in range(n):
-        sheet = synth._sheet(rng, K, 640, 480, (22, 34), 50)
+        sheet = synth.random_sheet(rng, K, 640, 480, (22, 34), 50)
         sheet["id"] = (7, 11, 13, 14)[i % 4]
         yield synth.render_scene(640, 480, K, [sheet], gaussian_blur=float(rng.uniform(1.3, 2.0)),
                                  exposure=float(rng.uniform(1.3, 1.7)), seed=rng)
@@ -197,10 +196,10 @@ def test_crushed_blacks_never_give_a_wrong_id():
     # can survive it as white. The detector read 33 of 600 such renders as another ID before it
     # learned to spot clipped blacks (found in review).
     rng = np.random.default_rng(1)
-    K = synth.default_K(320, 240)
+    K = tagsight.default_camera(320, 240)
     read = 0
     for i in range(120):
-        sheet = synth._sheet(rng, K, 320, 240, (22, 60), 40)
+        sheet = synth.random_sheet(rng, K, 320, 240, (22, 60), 40)
         sheet["id"] = (7, 11, 13, 14, 15, 3, 5)[i % 7]
         mb = (float(rng.uniform(4, 20)), float(rng.uniform(0, 180))) if i % 2 else None
         img, _ = synth.render_scene(320, 240, K, [sheet], background=120, gaussian_blur=float(rng.uniform(0.8, 3.5)),
@@ -243,7 +242,7 @@ def test_a_toe_in_the_tone_curve_stops_the_hidden_cell_bound(case):
     # large lift of a lone black cell, which its shoulder then pushes to white. The black orientation
     # corners give it away: they read above the sum of their two one-sided border lifts.
     sheet, blur, exposure, k, m = _S_CURVE_CASES[case]
-    K = synth.default_K(320, 240)
+    K = tagsight.default_camera(320, 240)
     tag = dict(sheet, id=7, R=np.array(sheet["R"]), t=np.array(sheet["t"]), side=1.0)
     img, _ = synth.render_scene(320, 240, K, [tag], background=120, gaussian_blur=blur, exposure=exposure, seed=0)
     assert all(d.id == 7 for d in tagsight.detect(_s_curve(img, k, m)))
@@ -315,7 +314,7 @@ def _degrading_sequence(ids):
     """Frames of one tag drifting 3 px a frame to the right; frame i shows ID ids[i]. Frames 0-3 and
     10-11 are clean; 4-9 are over-exposed (2.5x) with 18 px motion blur, where a lone black ID cell
     vanishes and no reading alone can tell ID 15 from 14, 13, 11 or 7."""
-    K = synth.default_K(640, 480)
+    K = tagsight.default_camera(640, 480)
     R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
     for i, tag_id in enumerate(ids):
         t = np.array([-0.5 + 0.03 * i, -0.5, 6.0])
@@ -358,7 +357,7 @@ def test_detect_near_searches_a_window_in_image_coordinates():
 def test_video_detector_keeps_several_tags_apart():
     # Three tags, two of them with the same ID, through the same degraded stretch: each is found at its
     # own place in every frame, none twice.
-    K = synth.default_K(960, 480)
+    K = tagsight.default_camera(960, 480)
     R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
     vd = tagsight.VideoDetector()
     for i in range(12):
@@ -379,7 +378,7 @@ def test_video_detector_keeps_several_tags_apart():
 def test_video_detector_follows_a_fast_tag():
     # A tag jumping 1.2 of its sides a frame: the memory follows it (one entry, the right velocity)
     # instead of keeping a stale twin per frame.
-    K = synth.default_K(640, 480)
+    K = tagsight.default_camera(640, 480)
     vd = tagsight.VideoDetector()
     for i in range(6):
         img, _ = synth.render_scene(640, 480, K, [dict(id=9, R=np.eye(3), t=np.array([-3.0 + 1.2 * i, -0.5, 8.0]))],

@@ -513,11 +513,10 @@ def test_pose_ambiguity_regression_tag0_frame_495():
     prev = ts.rodrigues([-0.834, -0.201, 0.506])
     assert rot_err_deg(p.R, prev) < 1.0 and rot_err_deg(alt.R, ts.rodrigues([0.658, 0.308, 0.450])) < 1.0
     # Each is a local minimum: LM started from it (or from the previous frame's rotation) stays there.
-    obj = ts.tag_object_points(1.0)[:, :2].tolist()
     for start_R, start_t, sol in [(p.R, p.t, p), (alt.R, alt.t, alt), (prev, alt.t, p)]:
-        R, t, e = ts._core.refine_pose_from(K_REAL.tolist(), obj, TAG0_495.tolist(), start_R.tolist(), list(start_t))
-        assert e >= sol.reprojection_error - 1e-9
-        assert rot_err_deg(np.asarray(R), sol.R) < 0.01
+        r = ts.refine_pose(TAG0_495, K_REAL, ts.Pose(start_R, start_t), side=1.0)
+        assert r.reprojection_error >= sol.reprojection_error - 1e-9
+        assert rot_err_deg(r.R, sol.R) < 0.01
     # The same with OpenCV (K without skew): its IPPE pair refined = our two solutions.
     q = ts.estimate_pose(TAG0_495, K_NOSKEW, side=1.0)
     cv = sorted(ippe_square_pair_refined(TAG0_495, K_NOSKEW), key=lambda s: s[2])

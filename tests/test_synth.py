@@ -8,6 +8,8 @@ import sys
 
 import cv2
 import numpy as np
+
+import tagsight
 import pytest
 
 from tagsight import synth
@@ -18,7 +20,7 @@ def rot(rx, ry, rz):
 
 
 W, H = 640, 480
-K = synth.default_K(W, H)
+K = tagsight.default_camera(W, H)
 
 
 def poly_area_centroid(c):
@@ -176,7 +178,7 @@ def test_presets_deliver_what_they_promise(preset):
         w, h = pr["size"]
         assert img.shape == (h, w, 3) and img.dtype == np.uint8
         assert truth["preset"] == preset and len(truth["tags"]) == pr["n"]
-        assert np.allclose(truth["K"], synth.default_K(w, h))
+        assert np.allclose(truth["K"], tagsight.default_camera(w, h))
         for tag in truth["tags"]:
             c = np.asarray(tag["corners"])
             assert pr["px"][0] * 0.999 <= tag["side_px"] <= pr["px"][1] * 1.001
@@ -374,7 +376,7 @@ def test_apriltag_finds_rendered_tag36h11_corners_at_the_truth():
     # An external oracle for the corner convention: AprilTag 3 (pupil-apriltags, no decimation) on
     # clean renders of tag36h11 lands on the truth corners (after its +0.5 px origin shift).
     pytest.importorskip("pupil_apriltags")
-    from peers import apriltag_detector  # bench/peers.py: a destructor that does not corrupt the heap
+    from tagsight.peers import apriltag_detector  # a destructor that does not corrupt the heap
 
     det = apriltag_detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=True)
     rng = np.random.default_rng(12)

@@ -25,34 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from .geometry import default_camera, refine_pose, rotation_angle, square_homography
 from .track import Tracker, align_tag
 
 __all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record"]
-
-
-def default_camera(width: int, height: int) -> np.ndarray:
-    """A guess of K for an unknown camera: f = 0.9 * max(width, height) px (about a 58° horizontal field of
-    view for a landscape frame, typical of phones and webcams), principal point at the image centre."""
-    f = 0.9 * max(width, height)
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_angle(A, B) -> float:
-    return math.acos(float(np.clip((np.trace(np.asarray(A).T @ np.asarray(B)) - 1) / 2, -1, 1)))
-
-
-def _square_homography(c) -> np.ndarray:
-    """The homography mapping the unit square (TL=(0,0), TR=(1,0), BR=(1,1), BL=(0,1)) to corners c."""
-    c = np.asarray(c, dtype=np.float64)
-    A = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, (u, v) in enumerate(((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))):
-        x, y = c[i]
-        A[2 * i] = [u, v, 1, 0, 0, 0, -u * x, -v * x]
-        A[2 * i + 1] = [0, 0, 0, u, v, 1, -u * y, -v * y]
-        b[2 * i], b[2 * i + 1] = x, y
-    h = np.linalg.solve(A, b)
-    return np.append(h, 1.0).reshape(3, 3)
 
 
 def pose_record(pose) -> dict | None:
@@ -212,11 +188,11 @@ class ARPipeline:
         cands = [pose] if alt is None else [pose, alt]
         errs = [float("inf") if p.reprojection_error is None else float(p.reprojection_error) for p in cands]
         prev = self._last_pose.get(tag_id) if self.tracker.rotation(tag_id) is not None else None
-        if prev is not None and self.dist is None:
+        if prev is not None:
             # Both solutions far from the track's branch: the solver's refinement can collapse onto one
             # minimum (small, blurred tags). Refine from the previous pose too, so the branch the track is
             # on stays available.
-            if min(_rot_angle(prev.R, p.R) for p in cands) > math.radians(25):
+            if min(rotation_angle(prev.R, p.R) for p in cands) > math.radians(25):
                 extra = self._refine_from(corners, prev)
                 if extra is not None:
                     cands.append(extra)
@@ -228,14 +204,8 @@ class ARPipeline:
         return chosen
 
     def _refine_from(self, corners, prev):
-        from . import _core
-        from .geometry import Pose
-
-        obj = [[0.0, 0.0], [self.tag_size, 0.0], [self.tag_size, self.tag_size], [0.0, self.tag_size]]
         try:
-            R, t, err = _core.refine_pose_from(self.K.tolist(), obj, np.asarray(corners, dtype=float).tolist(),
-                                               np.asarray(prev.R).tolist(), [float(v) for v in prev.t])
-            return Pose(np.asarray(R), np.asarray(t), K=self.K, reprojection_error=err)
+            return refine_pose(corners, self.K, prev, side=self.tag_size, dist=self.dist)
         except ValueError:
             return None
 
@@ -337,7 +307,7 @@ class ARPipeline:
             if np.abs(raw - np.asarray(d.corners, dtype=np.float64)).max() > 1e-9:
                 self.stats["reoriented"] += 1
             self._keys[tid] = self._key_crop(frame, raw)
-            H = _square_homography(c)
+            H = square_homography(c)
             pose = self._pose(c, tid)
             tracked = bool(np.abs(c - raw).max() > 1e-9)
             records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin, d.id_from_track))
@@ -362,7 +332,7 @@ class ARPipeline:
             if c is None:
                 self.tracker.missed(tid)
                 continue
-            H = _square_homography(c)
+            H = square_homography(c)
             pose = self._pose(c, tid)
             records.append(self._record(tid, c, H, pose, True, "bridged", None))
             self.stats["bridged"] += 1

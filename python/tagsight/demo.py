@@ -25,15 +25,12 @@ import numpy as np
 __all__ = ["run_demo"]
 
 
-def _angle_deg(A, B) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(np.asarray(A).T @ np.asarray(B)) - 1) / 2, -1, 1))))
-
-
 def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: bool | None = None,
              verbose: bool = True) -> dict:
     """Generates the demo input, runs the AR pipeline, writes the outputs; returns a summary dict."""
     from . import synth
     from .ar import run_ar
+    from .geometry import default_camera, rotation_angle
     from .plot import read_poses
     from .progress import Progress
     from .video import open_sink, read_image, write_image
@@ -47,7 +44,7 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     fps = 30.0
     n = max(2, int(round(seconds * fps)))
     w, h = 1280, 720
-    K = synth.default_K(w, h)
+    K = default_camera(w, h)
     inp = out / "demo_input.mp4"
     tpl_path = out / "demo_template.png"
     truth_path = out / "demo_truth.jsonl"
@@ -91,7 +88,7 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
                 continue
             corner_err.append(float(np.abs(np.asarray(d["corners"]) - np.asarray(gt["corners"])).max()))
             if d.get("pose"):
-                rot_err.append(_angle_deg(d["pose"]["R"], gt["R"]))
+                rot_err.append(math.degrees(rotation_angle(d["pose"]["R"], gt["R"])))
                 trans_err.append(float(np.linalg.norm(np.asarray(d["pose"]["t"]) - np.asarray(gt["t"]))))
         with_pose += any(d.get("pose") for d in fr["detections"])
 

@@ -53,8 +53,9 @@ class Detection:
     @property
     def center(self) -> np.ndarray:
         """The tag's centre: the image of the square's centre (not the corners' mean)."""
-        p = self.homography @ np.array([0.5, 0.5, 1.0])
-        return p[:2] / p[2]
+        from .geometry import apply_homography
+
+        return apply_homography(self.homography, (0.5, 0.5))
 
     def to_dict(self) -> dict:
         d = {
@@ -92,56 +93,38 @@ def _as_image(image) -> np.ndarray:
 class Detector:
     """A configured detector. The defaults need no tuning.
 
-    Parameters:
+    ``Detector(**params)`` takes every parameter of the Rust core by name (the defaults are written
+    only there); ``Detector().params`` shows them all with their values, ``Detector.param_docs()`` what
+    each does. The ones a user may want:
+
         decimate: the search stages (threshold, components, quads) run on the image shrunk by this
             integer factor; corners and cells are always measured at full resolution. 2 (default) finds
             tags from about 14 px; 1 for tinier tags, 3-4 for speed on large frames with big tags.
         min_tag_size: smallest tag side reported, in pixels.
         refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
         threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
-        tile_size: adaptive threshold tile side (decimated pixels).
-        min_contrast: minimum local contrast (gray levels) for a pixel to be classified at all.
-        refine_radius: half-width of the edge search window in pixels.
-        decode_min_margin: every cell must read at least this far (relative contrast, 0..0.5) from the
-            black/white midpoint, or the quad is rejected.
-        decode_min_contrast: minimum white-minus-black contrast at the tag (gray levels).
+
+    and per stage ``threshold_*``, ``quad_*``, ``refine_*``, ``decode_*`` (see `param_docs`). An unknown
+    name or a value out of range raises ValueError naming it.
     """
 
-    def __init__(
-        self,
-        decimate: int = 2,
-        min_tag_size: float = 12.0,
-        refine_edges: bool = True,
-        threads: int = 0,
-        tile_size: int = 3,
-        min_contrast: int = 24,
-        refine_radius: float = 2.5,
-        decode_min_margin: float = 0.12,
-        decode_min_contrast: float = 20.0,
-    ):
-        for name, v in (("decimate", decimate), ("threads", threads), ("tile_size", tile_size), ("min_contrast", min_contrast)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise ValueError(f"{name} must be a non-negative integer, not {v!r}")
-        if min_contrast > 255:
-            raise ValueError(f"min_contrast must be 0..255, not {min_contrast}")
-        self._core = _core.Detector(
-            decimate=int(decimate),
-            min_tag_size=float(min_tag_size),
-            refine_edges=bool(refine_edges),
-            threads=int(threads),
-            tile_size=int(tile_size),
-            min_contrast=int(min_contrast),
-            refine_radius=float(refine_radius),
-            decode_min_margin=float(decode_min_margin),
-            decode_min_contrast=float(decode_min_contrast),
-        )
+    def __init__(self, **params):
+        self._core = _core.Detector(params)
 
     @property
     def params(self) -> dict:
+        """Every parameter and its value (defaults from the Rust core unless given)."""
         return dict(self._core.params())
 
+    @staticmethod
+    def param_docs() -> list:
+        """[(name, default, what it does)] for every parameter."""
+        return [tuple(x) for x in _core.Detector.param_docs()]
+
     def __repr__(self) -> str:
-        return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in self.params.items()) + ")"
+        defaults = {name: value for name, value, _ in _core.Detector.param_docs()}
+        changed = {k: v for k, v in self.params.items() if defaults.get(k) != v}
+        return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
 
     def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None,
                expect_id: Optional[int] = None) -> list[Detection]:
@@ -163,34 +146,17 @@ class Detector:
             detections sorted by id (then by x).
         """
         image = _as_image(image)
-        if expect_id is not None:
-            if isinstance(expect_id, bool) or not isinstance(expect_id, (int, np.integer)) or not 0 <= expect_id < 16:
-                raise ValueError(f"expect_id must be a tag ID 0..15 or None, not {expect_id!r}")
-            expect_id = int(expect_id)
-        raw = self._core.detect(image, expect_id)
-        K = None
-        if camera is not None:
-            from .geometry import camera_matrix
+        expect_id = _expect(expect_id)
+        pose_args = _pose_args(camera, tag_size, dist)
+        return self._wrap(self._core.detect(image, expect_id), pose_args)
 
-            K = camera_matrix(camera)
-            if not (np.isfinite(tag_size) and tag_size > 0):
-                raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
-        out = []
-        for tag_id, corners, H, margin, from_prior in raw:
-            pose = None
-            if K is not None:
-                from .geometry import estimate_pose
-
-                pose = estimate_pose(corners, K, side=tag_size, dist=dist)
-            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_prior)))
-        return out
-
-    def detect_near(self, image: np.ndarray, quad, expect_id: Optional[int] = None, grow: float = 0.4) -> list[Detection]:
+    def detect_near(self, image: np.ndarray, quad, expect_id: Optional[int] = None, grow: float = 0.4,
+                    camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
         """Detects in the part of `image` around `quad` (a (4, 2) array of pixel corners, e.g. a tag's
         predicted position) grown by `grow` times its size each way, plus 16 px; corners and
         homographies are in `image` coordinates. `expect_id` as in `detect`. A tag touching the edge of
-        that window (not the image's) may be cut by it, and is not reported. No pose: the caller has
-        the camera. Cheaper than a full search when the window is small."""
+        that window (not the image's) may be cut by it, and is not reported. Cheaper than a full search
+        when the window is small."""
         image = _as_image(image)
         try:
             q = np.asarray(quad, dtype=np.float64)
@@ -198,25 +164,44 @@ class Detector:
             raise ValueError(f"quad must be a (4, 2) array of corners, not {type(quad).__name__}") from None
         if q.shape != (4, 2) or not np.isfinite(q).all():
             raise ValueError(f"quad must be a finite (4, 2) array of corners, not shape {q.shape}")
-        h, w = image.shape[:2]
-        size = max(np.ptp(q[:, 0]), np.ptp(q[:, 1]))
-        pad = grow * size + 16
-        x0 = int(max(0, math.floor(q[:, 0].min() - pad)))
-        y0 = int(max(0, math.floor(q[:, 1].min() - pad)))
-        x1 = int(min(w, math.ceil(q[:, 0].max() + pad) + 1))
-        y1 = int(min(h, math.ceil(q[:, 1].max() + pad) + 1))
-        if x1 - x0 < 16 or y1 - y0 < 16:
-            return []
-        T = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+        if not (isinstance(grow, (int, float, np.floating, np.integer)) and math.isfinite(grow) and grow >= 0):
+            raise ValueError(f"grow must be a non-negative number, not {grow!r}")
+        pose_args = _pose_args(camera, tag_size, dist)
+        return self._wrap(self._core.detect_near(image, q, float(grow), _expect(expect_id)), pose_args)
+
+    @staticmethod
+    def _wrap(raw, pose_args) -> list[Detection]:
         out = []
-        for d in self.detect(image[y0:y1, x0:x1], expect_id=expect_id):  # the crop is a view
-            c = np.asarray(d.corners, dtype=np.float64) + (x0, y0)
-            if (c[:, 0].min() < x0 + 2 and x0 > 0) or (c[:, 1].min() < y0 + 2 and y0 > 0) \
-                    or (c[:, 0].max() > x1 - 3 and x1 < w) or (c[:, 1].max() > y1 - 3 and y1 < h):
-                continue
-            H = T @ np.asarray(d.homography, dtype=np.float64)
-            out.append(Detection(d.id, c, H / H[2, 2], d.margin, None, d.id_from_track))
+        for tag_id, corners, H, margin, from_track in raw:
+            pose = None
+            if pose_args is not None:
+                from .geometry import estimate_pose
+
+                K, tag_size, dist = pose_args
+                pose = estimate_pose(corners, K, side=tag_size, dist=dist)
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track)))
         return out
+
+
+def _expect(expect_id) -> Optional[int]:
+    if expect_id is None:
+        return None
+    if isinstance(expect_id, bool) or not isinstance(expect_id, (int, np.integer)) or not 0 <= expect_id < 16:
+        raise ValueError(f"expect_id must be a tag ID 0..15 or None, not {expect_id!r}")
+    return int(expect_id)
+
+
+def _pose_args(camera, tag_size, dist):
+    """(K, tag_size, dist) checked up front, or None without a camera."""
+    if camera is None:
+        return None
+    from .geometry import _dist, camera_matrix
+
+    K = camera_matrix(camera)
+    if isinstance(tag_size, bool) or not isinstance(tag_size, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(tag_size) and tag_size > 0):
+        raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
+    return K, float(tag_size), _dist(dist)
 
 
 class VideoDetector:

@@ -36,8 +36,13 @@ __all__ = [
     "rvec_from_matrix",
     "tag_object_points",
     "camera_matrix",
+    "default_camera",
     "load_camera",
     "parse_camera",
+    "rotation_angle",
+    "square_homography",
+    "apply_homography",
+    "refine_pose",
 ]
 
 
@@ -98,24 +103,13 @@ def _rotation(R, name: str = "R") -> np.ndarray:
 
 
 def _dist(dist) -> Optional[list]:
-    """OpenCV distortion coefficients → [k1, k2, p1, p2, k3] or None (None / all zero)."""
+    """OpenCV distortion coefficients → [k1, k2, p1, p2, k3] or None (None / all zero); validated in Rust
+    (the one check: 4 or 5 coefficients, or more with zeros past the fifth; finite)."""
     if dist is None:
         return None
     a = _array(dist, "dist").reshape(-1)
-    if a.size in (4, 5):
-        pass
-    elif a.size > 5 and not np.any(a[5:]):
-        a = a[:5]
-    else:
-        raise DegenerateError(
-            f"dist must hold OpenCV's (k1, k2, p1, p2[, k3]): 4 or 5 coefficients, got {a.size}"
-            + (" (the rational/thin-prism models are not supported)" if a.size > 5 else "")
-        )
-    if not np.all(np.isfinite(a)):
-        raise DegenerateError("distortion coefficients must be finite")
-    if not np.any(a):
-        return None
-    return [float(v) for v in a]
+    d = _core.check_distortion([float(v) for v in a])
+    return None if d is None else list(d)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -152,12 +146,7 @@ class Pose:
             raise DegenerateError("pose R and t must be finite")
         K = None if self.K is None else _as_f64(self.K, (3, 3), "K")
         rvec = _core.rvec_from_matrix(R)
-        P = None
-        if K is not None:
-            Rt = np.empty((3, 4))
-            Rt[:, :3] = R
-            Rt[:, 3] = t
-            P = K @ Rt
+        P = None if K is None else _core.projection_matrix(K, R, t)
         for a in (R, t, K, rvec, P):
             if a is not None:
                 a.flags.writeable = False
@@ -327,6 +316,31 @@ def pose_from_homography(H, K, method: str = "fixed") -> Pose:
     return Pose(R, t, K=Km)
 
 
+def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
+    """The (N, 2) planar object points for image points `img`: the tag's corners of side `side`, or the
+    caller's (N, 2) or (N, 3) with z = 0."""
+    if object_points is None:
+        if img.shape[0] != 4:
+            raise DegenerateError(
+                f"image_points must be the tag's 4 corners, shape (4, 2), got {_shape(img)} "
+                "(pass object_points for other point sets)"
+            )
+        side = float(side)
+        if not (math.isfinite(side) and side > 0):
+            raise DegenerateError(f"side must be a positive number, not {side!r}")
+        return tag_object_points(side)[:, :2]
+    obj = _array(object_points, "object_points")
+    if obj.ndim != 2 or obj.shape[1] not in (2, 3):
+        raise DegenerateError(f"object_points must have shape (N, 2) or (N, 3), got {_shape(obj)}")
+    if obj.shape[1] == 3:
+        if np.any(obj[:, 2] != 0):
+            raise DegenerateError("object_points must be planar with z = 0")
+        obj = obj[:, :2]
+    if obj.shape[0] != img.shape[0]:
+        raise DegenerateError(f"image_points has {img.shape[0]} points but object_points has {obj.shape[0]}")
+    return obj
+
+
 def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = True, object_points=None) -> Pose:
     """The camera pose from the tag's 4 image corners (TL, TR, BR, BL, pixels as observed).
 
@@ -343,31 +357,44 @@ def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = 
         object_points: optional (N, 2) or (N, 3) (z = 0) planar points instead of the tag corners.
     """
     img = _points(image_points, "image_points")
-    if object_points is None:
-        if img.shape[0] != 4:
-            raise DegenerateError(
-                f"image_points must be the tag's 4 corners, shape (4, 2), got {_shape(img)} "
-                "(pass object_points for other point sets)"
-            )
-        side = float(side)
-        if not (math.isfinite(side) and side > 0):
-            raise DegenerateError(f"side must be a positive number, not {side!r}")
-        obj = tag_object_points(side)[:, :2]
-    else:
-        obj = _array(object_points, "object_points")
-        if obj.ndim != 2 or obj.shape[1] not in (2, 3):
-            raise DegenerateError(f"object_points must have shape (N, 2) or (N, 3), got {_shape(obj)}")
-        if obj.shape[1] == 3:
-            if np.any(obj[:, 2] != 0):
-                raise DegenerateError("object_points must be planar with z = 0")
-            obj = obj[:, :2]
-        if obj.shape[0] != img.shape[0]:
-            raise DegenerateError(f"image_points has {img.shape[0]} points but object_points has {obj.shape[0]}")
+    obj = _object_points(img, side, object_points)
     Km = camera_matrix(K)
     Km.flags.writeable = False
     best, alt = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine))
     alternative = None if alt is None else Pose._from_core(alt, Km)
     return Pose._from_core(best, Km, alternative)
+
+
+def rotation_angle(A, B) -> float:
+    """The angle (radians) of the rotation taking A to B: the geodesic distance between two rotations."""
+    return _core.rotation_angle(_rotation(A, "A"), _rotation(B, "B"))
+
+
+def square_homography(corners) -> np.ndarray:
+    """The homography (3, 3), H[2,2] = 1, mapping the unit tag square (TL (0,0), TR (1,0), BR (1,1), BL (0,1))
+    onto `corners` (4, 2) in the same order (closed form). DegenerateError if three corners are collinear."""
+    return _core.square_to_quad(_points(corners, "corners"))
+
+
+def apply_homography(H, points) -> np.ndarray:
+    """Maps points (N, 2) (or one point (2,)) through H; NaN for points mapped to infinity."""
+    p = np.asarray(points, dtype=np.float64)
+    one = p.shape == (2,)
+    out = _core.apply_homography(_mat3(H, "H"), _points(p.reshape(1, 2) if one else p, "points"))
+    return out[0] if one else out
+
+
+def refine_pose(image_points, K, start, side: float = 1.0, dist=None, object_points=None,
+                max_iterations: int = 50) -> "Pose":
+    """Levenberg–Marquardt refinement of a tag's pose from a given start (a `Pose`, e.g. the previous
+    frame's), through the distortion model: the local minimum of the reprojection error nearest the start."""
+    if not isinstance(start, Pose):
+        raise TypeError(f"start must be a tagsight.Pose, not {type(start).__name__}")
+    img = _points(image_points, "image_points")
+    obj = _object_points(img, side, object_points)
+    Km = camera_matrix(K)
+    raw = _core.refine_pose_from(img, obj, Km, start.R, start.t, _dist(dist), int(max_iterations))
+    return Pose._from_core(raw, Km)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -378,38 +405,33 @@ def _k_array(K) -> np.ndarray:
     return _mat3(K, "K") if isinstance(K, np.ndarray) and K.shape == (3, 3) else camera_matrix(K)
 
 
-_NUM = re.compile(r"[\s,;]+")
-
-
 def camera_matrix(spec) -> np.ndarray:
     """An intrinsic matrix K (3, 3) float64 from a 3x3 array-like, a (fx, fy, cx, cy) or
-    (fx, fy, cx, cy, skew) sequence, or a string "fx,fy,cx,cy" (commas or spaces).
+    (fx, fy, cx, cy, skew) sequence, or a string "fx,fy,cx,cy" (commas or spaces; parsed in Rust, the
+    one parser of camera specs).
 
     Raises ValueError (DegenerateError for an unusable K: not finite, not upper triangular, fx or
     fy <= 0)."""
     if isinstance(spec, (str, bytes)):
-        text = spec.decode() if isinstance(spec, bytes) else spec
-        parts = [p for p in _NUM.split(text.strip()) if p]
-        try:
-            vals = [float(p) for p in parts]
-        except ValueError:
-            raise ValueError(
-                f"camera {text!r}: expected 'fx,fy,cx,cy' (4 numbers, optionally a 5th: skew) or a JSON file"
-            ) from None
-        if len(vals) not in (4, 5, 9):
-            raise ValueError(f"camera {text!r}: expected 4 numbers fx,fy,cx,cy (or 5 with skew), got {len(vals)}")
-        spec = vals if len(vals) != 9 else np.reshape(vals, (3, 3))
+        return _core.parse_camera_spec(spec.decode() if isinstance(spec, bytes) else spec)
     try:
         a = np.asarray(spec, dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"camera matrix must be a 3x3 array or (fx, fy, cx, cy), not {spec!r}") from None
     if a.shape in ((4,), (5,)):
-        fx, fy, cx, cy = a[:4]
-        skew = a[4] if a.size == 5 else 0.0
-        a = np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    elif a.shape != (3, 3):
+        return _core.parse_camera_spec(",".join(repr(float(v)) for v in a))
+    if a.shape != (3, 3):
         raise ValueError(f"camera matrix must be a 3x3 array or (fx, fy, cx, cy), got shape {_shape(a)}")
     return _core.check_camera(np.ascontiguousarray(a))
+
+
+def default_camera(width: int, height: int) -> np.ndarray:
+    """A guess of K for an unknown camera: f = 0.9 * max(width, height) px (about a 58° horizontal field of
+    view for a landscape frame, typical of phones and webcams), principal point at the image centre."""
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+            raise ValueError(f"{name} must be a positive number of pixels, not {v!r}")
+    return _core.default_camera(int(width), int(height))
 
 
 _CV_MATRIX = re.compile(

@@ -40,9 +40,9 @@ import numpy as np
 
 from . import _core
 from . import render as _render
+from .geometry import apply_homography, default_camera, projection_matrix, rodrigues
 
 __all__ = [
-    "default_K",
     "tag_homography",
     "tag_corners",
     "random_tag_pose",
@@ -59,6 +59,7 @@ __all__ = [
     "camera_path",
     "handheld_sequence",
     "make_template_image",
+    "random_sheet",
     "register_cli",
 ]
 
@@ -67,13 +68,6 @@ DECOY_KINDS = ("blank_frame", "random_cells", "checker", "square", "text", "apri
 
 
 # ------------------------------------------------------------------------------------------ geometry
-
-
-def default_K(width: int, height: int, f_scale: float = 0.9) -> np.ndarray:
-    """The presets' camera: f = f_scale * width, principal point at the image centre ((w-1)/2, (h-1)/2
-    in the pixel-centre convention), no skew."""
-    f = f_scale * width
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
 def _mat(a, shape, name) -> np.ndarray:
@@ -109,25 +103,21 @@ def tag_homography(K, R, t, side: float = 1.0) -> np.ndarray:
     when possible."""
     K, R = _check_K(K), _check_R(R)
     t = _mat(t, (3,), "t")
-    H = K @ np.column_stack([R[:, 0] * side, R[:, 1] * side, t])
+    # The columns of P = K [R | t] for x, y and the origin, x and y scaled to the tag's side.
+    H = projection_matrix(K, R, t)[:, [0, 1, 3]] * np.array([side, side, 1.0])
     return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
 
 
 def tag_corners(H) -> np.ndarray:
     """The images of the unit square's corners TL, TR, BR, BL under H, (4, 2)."""
-    H = np.asarray(H, dtype=np.float64)
-    q = H @ np.array([[0, 1, 1, 0], [0, 0, 1, 1], [1, 1, 1, 1]], dtype=np.float64)
-    return (q[:2] / q[2]).T
+    return apply_homography(H, _UNIT_SQUARE)
+
+
+_UNIT_SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 
 
 def _rodrigues(w) -> np.ndarray:
-    w = np.asarray(w, dtype=np.float64)
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+    return rodrigues(np.asarray(w, dtype=np.float64))
 
 
 def _rotation_between(a, b) -> np.ndarray:
@@ -614,7 +604,7 @@ def render_scene(
     rng = np.random.default_rng(seed)
     if isinstance(decoys, (str, dict)):
         decoys = [decoys]
-    decoys = [_sheet(rng, K, width, height, (min(30, width // 4), min(300, width // 2, height // 2)), 60,
+    decoys = [random_sheet(rng, K, width, height, (min(30, width // 4), min(300, width // 2, height // 2)), 60,
                      pattern=decoy_pattern(d, rng), kind=d) if isinstance(d, str) else d for d in decoys]
     dspecs = [_tag_spec(d, i) for i, d in enumerate(decoys)]
     img = _prepare_background(background, width, height, rng)
@@ -690,7 +680,10 @@ class Preset:
     make: Callable
 
 
-def _sheet(rng, K, w, h, side_px, tilt, tag_id=None, pattern=None, kind=None, margin=None, inside=True):
+def random_sheet(rng, K, w, h, side_px, tilt, tag_id=None, pattern=None, kind=None, margin=None, inside=True):
+    """A random tag on a sheet of paper for `render_scene`: a pose (`random_tag_pose` with sides in `side_px`
+    (lo, hi) and tilt up to `tilt` degrees), a paper margin, ink and paper levels, and the tag's ID
+    (random unless `tag_id`) or a `pattern` (a decoy of `kind`)."""
     R, t = random_tag_pose(K, w, h, side_px, tilt, rng, inside=inside)
     d = dict(R=R, t=t, side=1.0, margin=float(rng.uniform(0.12, 0.5) if margin is None else margin),
              black=float(rng.uniform(5, 50)), white=float(rng.uniform(190, 250)))
@@ -733,7 +726,7 @@ def _place_many(rng, K, w, h, n, side_px, tilt, make_one, max_tries=300):
 
 
 def _base(rng, w, h, tags, **kw):
-    K = default_K(w, h)
+    K = default_camera(w, h)
     out = dict(width=w, height=h, K=K, tags=tags, background=None, supersample=4,
                gaussian_blur=float(rng.uniform(0, 0.6)), noise_sigma=float(rng.uniform(0, 3)))
     out.update(kw)
@@ -741,17 +734,17 @@ def _base(rng, w, h, tags, **kw):
 
 
 def _p_standard(rng, w, h):
-    K = default_K(w, h)
-    return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.8, 1.0)), 1.0))
+    K = default_camera(w, h)
+    return _base(rng, w, h, [random_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.8, 1.0)), 1.0))
 
 
 def _hard(max_tilt_deg):
     """The hard set (14-40 px tags, blur, noise, JPEG) with tilt up to `max_tilt_deg`."""
 
     def make(rng, w, h):
-        K = default_K(w, h)
+        K = default_camera(w, h)
         return _base(
-            rng, w, h, [_sheet(rng, K, w, h, (14, 40), max_tilt_deg)], supersample=8,
+            rng, w, h, [random_sheet(rng, K, w, h, (14, 40), max_tilt_deg)], supersample=8,
             gaussian_blur=float(rng.uniform(0, 1.5)), noise_sigma=float(rng.uniform(0, 8)),
             jpeg_quality=int(rng.integers(60, 96)), lighting=(float(rng.uniform(0.7, 1.0)), 1.0),
         )
@@ -764,37 +757,37 @@ _p_hard_tilted = _hard(60)
 
 
 def _p_motion(rng, w, h):
-    K = default_K(w, h)
-    return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], gaussian_blur=float(rng.uniform(0, 0.4)),
+    K = default_camera(w, h)
+    return _base(rng, w, h, [random_sheet(rng, K, w, h, (40, 400), 60)], gaussian_blur=float(rng.uniform(0, 0.4)),
                  motion_blur=(float(rng.uniform(0, 9)), float(rng.uniform(0, 180))))
 
 
 def _p_overexposed(rng, w, h):
     # Any ID, so the black ID cells that blur and clipping can erase are exercised.
-    K = default_K(w, h)
-    sheet = _sheet(rng, K, w, h, (30, 200), 60)
+    K = default_camera(w, h)
+    sheet = random_sheet(rng, K, w, h, (30, 200), 60)
     return _base(rng, w, h, [sheet], gaussian_blur=float(rng.uniform(0, 1.0)),
                  motion_blur=(float(rng.uniform(0, 30)), float(rng.uniform(0, 180))),
                  exposure=float(rng.uniform(1.2, 3.0)))
 
 
 def _p_lighting(rng, w, h):
-    K = default_K(w, h)
-    return _base(rng, w, h, [_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.45, 0.6)), 1.0))
+    K = default_camera(w, h)
+    return _base(rng, w, h, [random_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.45, 0.6)), 1.0))
 
 
 def _p_multi(rng, w, h):
-    K = default_K(w, h)
+    K = default_camera(w, h)
     ids = [int(v) for v in rng.choice(16, size=3, replace=False)]
-    tags = _place_many(rng, K, w, h, 3, (40, 300), 60, _sheet)
+    tags = _place_many(rng, K, w, h, 3, (40, 300), 60, random_sheet)
     for d, tag_id in zip(tags, ids):
         d["id"] = tag_id
     return _base(rng, w, h, tags, lighting=(float(rng.uniform(0.7, 1.0)), 1.0))
 
 
 def _p_cut(rng, w, h):
-    K = default_K(w, h)
-    return _base(rng, w, h, [_sheet(rng, K, w, h, (60, 400), 60, inside=False)])
+    K = default_camera(w, h)
+    return _base(rng, w, h, [random_sheet(rng, K, w, h, (60, 400), 60, inside=False)])
 
 
 def _decoy_sheet(rng, K, w, h, side_px, tilt):
@@ -805,11 +798,11 @@ def _decoy_sheet(rng, K, w, h, side_px, tilt):
         kinds = [k for k in kinds if k not in ("apriltag", "aruco")]
     kind = str(rng.choice(kinds))
     margin = 0.0 if kind in ("text", "checker") and rng.random() < 0.5 else None
-    return _sheet(rng, K, w, h, side_px, tilt, pattern=decoy_pattern(kind, rng), kind=kind, margin=margin)
+    return random_sheet(rng, K, w, h, side_px, tilt, pattern=decoy_pattern(kind, rng), kind=kind, margin=margin)
 
 
 def _p_decoys(rng, w, h):
-    K = default_K(w, h)
+    K = default_camera(w, h)
     n = int(rng.integers(2, 6))
     decoys = _place_many(rng, K, w, h, n, (30, 300), 60, _decoy_sheet)
     return _base(rng, w, h, [], decoys=decoys, gaussian_blur=float(rng.uniform(0, 1.0)),
@@ -1058,7 +1051,7 @@ def handheld_sequence(n_frames: int = 120, width: int = 1280, height: int = 720,
     follows :func:`camera_path`; each frame gets motion blur along the tag centre's image motion during
     the ``exposure`` (fraction of a frame), Gaussian blur and noise. ``truth`` is render_scene's plus
     ``frame`` and ``time``."""
-    K = default_K(width, height) if K is None else _check_K(K)
+    K = default_camera(width, height) if K is None else _check_K(K)
     poses = camera_path(n_frames, fps, seed, **path_kw)
     floor = _floor_texture(int(seed))
     rng = np.random.default_rng([int(seed), 1])

@@ -23,6 +23,7 @@ pub fn to_py(e: Error) -> PyErr {
     match e {
         Error::Degenerate(m) => DegenerateError::new_err(m),
         Error::Invalid(m) => PyValueError::new_err(m),
+        Error::Memory(m) => pyo3::exceptions::PyMemoryError::new_err(m),
     }
 }
 
@@ -53,17 +54,46 @@ pub fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> Result<T, Error> + 
 /// An 8-bit image borrowed from numpy when its pixels are contiguous within rows (any row stride,
 /// e.g. a crop), copied otherwise.
 pub enum ImageArg<'py> {
-    Borrowed(PyReadonlyArrayDyn<'py, u8>, usize, usize, usize, usize),
+    /// The numpy array's own pixels (width, height, row stride, channels), kept from being resized or
+    /// freed while borrowed by the [`ResizeGuard`].
+    Borrowed(PyReadonlyArrayDyn<'py, u8>, usize, usize, usize, usize, #[allow(dead_code)] ResizeGuard<'py>),
+    /// A contiguous copy.
     Owned(ImageBuf),
+}
+
+/// Keeps the buffers of a borrowed numpy array from being resized (and so freed) by another Python
+/// thread while the GIL is released: numpy refuses `ndarray.resize` — even with `refcheck=False` — on
+/// an array that has weak references, so the guard holds one on the array and on every array up its
+/// `base` chain (a view's memory belongs to its base). A buffer owned by another object (bytes, a
+/// bytearray, an mmap) is protected by the buffer export numpy holds on it.
+pub struct ResizeGuard<'py>(#[allow(dead_code)] Vec<Bound<'py, pyo3::types::PyWeakrefReference>>);
+
+/// The [`ResizeGuard`] of `arr`.
+pub fn resize_guard<'py>(arr: &Bound<'py, PyAny>) -> PyResult<ResizeGuard<'py>> {
+    let mut refs = Vec::new();
+    let mut cur = arr.clone();
+    for _ in 0..64 {
+        if cur.cast::<numpy::PyUntypedArray>().is_err() {
+            break;
+        }
+        refs.push(pyo3::types::PyWeakrefReference::new(&cur)?);
+        let base = cur.getattr("base")?;
+        if base.is_none() {
+            break;
+        }
+        cur = base;
+    }
+    Ok(ResizeGuard(refs))
 }
 
 impl<'py> ImageArg<'py> {
     pub fn view(&self) -> ImageView<'_> {
         match self {
-            ImageArg::Borrowed(a, w, h, stride, c) => {
+            ImageArg::Borrowed(a, w, h, stride, c, _) => {
                 let need = if *h == 0 { 0 } else { (h - 1) * stride + w * c };
-                // SAFETY: the array is kept alive and read-only-borrowed by `a`; `need` bytes from its
-                // data pointer are inside its buffer (checked in `image_arg`).
+                // SAFETY: the array is kept alive and read-only-borrowed by `a`, and its buffer cannot be
+                // resized away by another thread while the GIL is released (the `ResizeGuard`); `need`
+                // bytes from its data pointer are inside its buffer (checked in `image_arg`).
                 let data = unsafe { std::slice::from_raw_parts(a.as_array().as_ptr(), need) };
                 ImageView { data, width: *w, height: *h, stride: *stride, channels: *c }
             }
@@ -101,7 +131,8 @@ pub fn image_arg<'py>(arr: &Bound<'py, PyAny>) -> PyResult<ImageArg<'py>> {
     }
     if pix_ok && strides[0] >= (w * c) as isize && h > 0 && w > 0 {
         let stride = strides[0] as usize;
-        return Ok(ImageArg::Borrowed(ro, w, h, stride, c));
+        let guard = resize_guard(arr)?;
+        return Ok(ImageArg::Borrowed(ro, w, h, stride, c, guard));
     }
     // General strides (negative, transposed, ...): copy into a contiguous buffer.
     let view = ro.as_array();
@@ -110,4 +141,76 @@ pub fn image_arg<'py>(arr: &Bound<'py, PyAny>) -> PyResult<ImageArg<'py>> {
         buf.data[i] = *v;
     }
     Ok(ImageArg::Owned(buf))
+}
+
+/// A named parameter's value from Python: bool, int (any size: out of range is the parameter's own
+/// error, not an OverflowError) or float, numpy scalars included.
+pub fn param_value(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<tagsight::params::Value> {
+    use pyo3::types::{PyBool, PyFloat, PyInt};
+    use tagsight::params::Value;
+    // numpy's bool is not a Python bool (nor an int).
+    if obj.is_instance_of::<PyBool>() || obj.get_type().name()?.to_cow()? == "bool" {
+        return Ok(Value::Bool(obj.is_truthy()?));
+    }
+    if obj.is_instance_of::<PyInt>() || obj.hasattr("__index__")? && !obj.is_instance_of::<PyFloat>() {
+        if let Ok(i) = obj.call_method0("__index__").and_then(|i| i.extract::<i64>()) {
+            return Ok(Value::Int(i));
+        }
+        let text = obj.str().map(|s| s.to_string()).unwrap_or_default();
+        return Err(PyValueError::new_err(format!("{name} = {text} is out of range")));
+    }
+    if let Ok(x) = obj.extract::<f64>() {
+        return Ok(Value::Float(x));
+    }
+    Err(pyo3::exceptions::PyTypeError::new_err(format!(
+        "{name} must be a number or a bool, not {}",
+        obj.get_type().name()?
+    )))
+}
+
+/// A named parameter's value as a Python object.
+pub fn param_object(py: Python<'_>, v: tagsight::params::Value) -> PyResult<Py<PyAny>> {
+    use tagsight::params::Value;
+    Ok(match v {
+        Value::Bool(b) => pyo3::types::PyBool::new(py, b).to_owned().into_any().unbind(),
+        Value::Int(i) => i.into_pyobject(py)?.into_any().unbind(),
+        Value::Float(x) => x.into_pyobject(py)?.into_any().unbind(),
+    })
+}
+
+/// A parameter struct from a Python dict of named parameters over the Rust defaults.
+pub fn params_from_dict<T: tagsight::params::Named>(d: Option<&Bound<'_, pyo3::types::PyDict>>) -> PyResult<T> {
+    let mut p = T::default();
+    if let Some(d) = d {
+        for (k, v) in d.iter() {
+            let name: String = k.extract()?;
+            let value = param_value(&name, &v)?;
+            p.set(&name, value).map_err(to_py)?;
+        }
+    }
+    Ok(p)
+}
+
+/// A parameter struct as a Python dict {name: value}, in declaration order.
+pub fn params_to_dict<'py, T: tagsight::params::Named>(
+    py: Python<'py>,
+    p: &T,
+) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let d = pyo3::types::PyDict::new(py);
+    for (name, v) in p.values() {
+        d.set_item(name, param_object(py, v)?)?;
+    }
+    Ok(d)
+}
+
+/// The parameters of `T` with their documentation: [(name, default, doc)].
+pub fn params_docs<T: tagsight::params::Named>(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+    let d = T::default();
+    T::fields()
+        .into_iter()
+        .map(|f| {
+            let v = d.get(&f.name).expect("listed field");
+            Ok((f.name, param_object(py, v)?, f.doc.to_string()))
+        })
+        .collect()
 }

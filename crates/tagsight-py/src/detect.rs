@@ -6,6 +6,7 @@ use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 use tagsight::detect::{Detector, DetectorParams};
 
+type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
 type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
@@ -15,29 +16,21 @@ pub struct PyDetector {
 
 #[pymethods]
 impl PyDetector {
+    /// `Detector(params=None)`: `params` a dict of named parameters (see `Detector.param_docs()`); the
+    /// others keep the Rust defaults.
     #[new]
-    #[pyo3(signature = (decimate=2, min_tag_size=12.0, refine_edges=true, threads=0, tile_size=3, min_contrast=24, refine_radius=2.5, decode_min_margin=0.12, decode_min_contrast=20.0))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        decimate: usize,
-        min_tag_size: f64,
-        refine_edges: bool,
-        threads: usize,
-        tile_size: usize,
-        min_contrast: u8,
-        refine_radius: f64,
-        decode_min_margin: f64,
-        decode_min_contrast: f64,
-    ) -> PyResult<Self> {
+    #[pyo3(signature = (params=None))]
+    fn new(params: Option<&Bound<'_, pyo3::types::PyDict>>) -> PyResult<Self> {
         crate::convert::guard(|| {
-            let mut p = DetectorParams { decimate, min_tag_size, refine_edges, threads, ..Default::default() };
-            p.threshold.tile_size = tile_size;
-            p.threshold.min_contrast = min_contrast;
-            p.refine.search_radius = refine_radius;
-            p.decode.min_margin = decode_min_margin;
-            p.decode.min_contrast = decode_min_contrast;
+            let p: DetectorParams = crate::convert::params_from_dict(params)?;
             Detector::new(p).map(|inner| Self { inner }).map_err(crate::convert::to_py)
         })
+    }
+
+    /// [(name, default, doc)] of every parameter, from the Rust definitions.
+    #[staticmethod]
+    fn param_docs(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+        crate::convert::params_docs::<DetectorParams>(py)
     }
 
     /// Detects tags; returns a list of (id, corners (4,2), homography (3,3), margin, id_from_prior). `expect`: an ID
@@ -52,26 +45,12 @@ impl PyDetector {
         let arg = image_arg(image)?;
         let view = arg.view();
         let dets = detached(py, || Ok(self.inner.detect_expecting(&view, expect)))?;
-        Ok(dets
-            .into_iter()
-            .map(|d| {
-                let corners =
-                    PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>()).expect("4x2");
-                let h: Vec<Vec<f64>> =
-                    (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
-                let h = PyArray2::from_vec2(py, &h).expect("3x3");
-                (d.id, corners, h, d.margin, d.id_from_prior)
-            })
-            .collect())
+        Ok(dets.into_iter().map(|d| raw(py, d)).collect())
     }
 
     /// Intermediate results: (binary image of the search stage, [(coarse corners (4,2), outcome)]) where
     /// outcome is the detected id or the reason the candidate was rejected.
-    fn debug<'py>(
-        &self,
-        py: Python<'py>,
-        image: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>)> {
+    fn debug<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<DebugOut<'py>> {
         let arg = image_arg(image)?;
         let view = arg.view();
         let (bin, cands) = detached(py, || Ok(self.inner.debug(&view)))?;
@@ -88,21 +67,36 @@ impl PyDetector {
         Ok((bin_arr, out))
     }
 
-    /// The effective parameters, as a dict-friendly list of (name, value).
-    fn params(&self, py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>)>> {
-        let p = &self.inner.params;
-        Ok(vec![
-            ("decimate".into(), p.decimate.into_pyobject(py)?.into_any().unbind()),
-            ("min_tag_size".into(), p.min_tag_size.into_pyobject(py)?.into_any().unbind()),
-            ("refine_edges".into(), pyo3::types::PyBool::new(py, p.refine_edges).to_owned().into_any().unbind()),
-            ("threads".into(), p.threads.into_pyobject(py)?.into_any().unbind()),
-            ("tile_size".into(), p.threshold.tile_size.into_pyobject(py)?.into_any().unbind()),
-            ("min_contrast".into(), p.threshold.min_contrast.into_pyobject(py)?.into_any().unbind()),
-            ("refine_radius".into(), p.refine.search_radius.into_pyobject(py)?.into_any().unbind()),
-            ("decode_min_margin".into(), p.decode.min_margin.into_pyobject(py)?.into_any().unbind()),
-            ("decode_min_contrast".into(), p.decode.min_contrast.into_pyobject(py)?.into_any().unbind()),
-        ])
+    /// Every parameter's value, as a dict {name: value}.
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        crate::convert::params_to_dict(py, &self.inner.params)
     }
+
+    /// Detects in the window around `quad` (the tag's predicted corners) grown by `grow` times its
+    /// size; same tuples as `detect`, in the image's coordinates.
+    #[pyo3(signature = (image, quad, grow, expect=None))]
+    fn detect_near<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        quad: &Bound<'py, PyAny>,
+        grow: f64,
+        expect: Option<u32>,
+    ) -> PyResult<Vec<RawDetection<'py>>> {
+        let q = quad_arg(quad)?;
+        let arg = image_arg(image)?;
+        let view = arg.view();
+        let dets = detached(py, || Ok(self.inner.detect_near(&view, &q, grow, expect)))?;
+        Ok(dets.into_iter().map(|d| raw(py, d)).collect())
+    }
+}
+
+fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
+    let corners = PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>()).expect("4x2");
+    let h: Vec<Vec<f64>> =
+        (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
+    let h = PyArray2::from_vec2(py, &h).expect("3x3");
+    (d.id, corners, h, d.margin, d.id_from_track)
 }
 
 /// The upright 8x8 cell pattern of tag `id` (1 = white), for renderers and tests.
@@ -121,7 +115,7 @@ fn to_gray<'py>(py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResult<Bound<'p
     let view = arg.view();
     let g = detached(py, || Ok(view.to_gray()))?;
     let flat = PyArray1::from_vec(py, g.data);
-    Ok(flat.reshape([g.height, g.width])?)
+    flat.reshape([g.height, g.width])
 }
 
 fn quad_arg(corners: &Bound<'_, PyAny>) -> PyResult<[[f64; 2]; 4]> {
@@ -175,15 +169,7 @@ fn read_cells<'py>(
 ) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
     let (q, arg) = gray_and_quad(image, corners, "read_cells")?;
     let view = arg.view();
-    let r = detached(py, || {
-        Ok(tagsight::decode::square_to_quad(&q).and_then(|h| {
-            tagsight::decode::read_cells(
-                &view,
-                &h,
-                bloom.unwrap_or_else(|| tagsight::decode::estimate_bloom(&view, &h)),
-            )
-        }))
-    })?;
+    let r = detached(py, || Ok(tagsight::debug::read_cells(&view, &q, bloom)))?;
     Ok(r.map(|c| PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("8x8")))
 }
 
@@ -192,7 +178,7 @@ fn read_cells<'py>(
 fn estimate_bloom(py: Python<'_>, image: &Bound<'_, PyAny>, corners: &Bound<'_, PyAny>) -> PyResult<Option<[f64; 2]>> {
     let (q, arg) = gray_and_quad(image, corners, "estimate_bloom")?;
     let view = arg.view();
-    detached(py, || Ok(tagsight::decode::square_to_quad(&q).map(|h| tagsight::decode::estimate_bloom(&view, &h))))
+    detached(py, || Ok(tagsight::debug::estimate_bloom(&view, &q)))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -52,16 +52,7 @@ fn points2(name: &str, a: &PyReadonlyArrayDyn<'_, f64>) -> PyResult<Vec<[f64; 2]
 fn distortion(dist: Option<Vec<f64>>) -> PyResult<Option<Distortion>> {
     match dist {
         None => Ok(None),
-        Some(d) => {
-            if d.len() != 4 && d.len() != 5 {
-                return Err(bad(format!(
-                    "dist must hold OpenCV's (k1, k2, p1, p2[, k3]): 4 or 5 coefficients, got {}",
-                    d.len()
-                )));
-            }
-            let k3 = if d.len() == 5 { d[4] } else { 0.0 };
-            Ok(Some(Distortion { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3 }))
-        }
+        Some(d) => Distortion::from_slice(&d).map_err(to_py),
     }
 }
 
@@ -113,9 +104,11 @@ fn batch_points(name: &str, a: &Bound<'_, PyAny>) -> PyResult<(Vec<[f64; 2]>, us
         if sh.len() != 3 || sh[2] != 2 {
             return Err(bad(format!("{name} must have shape (B, N, 2), got {}", shape_str(&sh))));
         }
+        // `as_slice` also accepts a Fortran-ordered array (contiguous, but not in (B, N, 2) order).
+        let c_order = ro.is_c_contiguous();
         let pts: Vec<[f64; 2]> = match ro.as_slice() {
-            Ok(s) => s.chunks_exact(2).map(|c| [c[0].into(), c[1].into()]).collect(),
-            Err(_) => {
+            Ok(s) if c_order => s.chunks_exact(2).map(|c| [c[0].into(), c[1].into()]).collect(),
+            _ => {
                 let v = ro.as_array();
                 let mut out = Vec::with_capacity(sh[0] * sh[1]);
                 for b in 0..sh[0] {
@@ -184,6 +177,9 @@ fn homographies<'py>(
     PyArray1::from_vec(py, flat).reshape([bs, 3, 3])
 }
 
+/// (R, t) as numpy arrays.
+type RawRt<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
+
 /// pose_from_homography(H, K, handout) -> (R, t)
 #[pyfunction]
 #[pyo3(signature = (h, k, handout=false))]
@@ -192,7 +188,7 @@ fn pose_from_homography<'py>(
     h: PyReadonlyArrayDyn<'py, f64>,
     k: PyReadonlyArrayDyn<'py, f64>,
     handout: bool,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+) -> PyResult<RawRt<'py>> {
     let hm = mat3("H", &h)?;
     let km = mat3("K", &k)?;
     let p = guard(|| {
@@ -244,6 +240,87 @@ fn estimate_pose<'py>(
         )
     };
     Ok((conv(&est.best), est.alternative.as_ref().map(conv)))
+}
+
+/// refine_pose_from(image_points (N,2), object_points (N,2), K, R0, t0, dist=None, max_iterations=50)
+///   -> (R, t, err, rvec, P): Levenberg–Marquardt from a given start (the one pose refinement).
+#[pyfunction]
+#[pyo3(signature = (image_points, object_points, k, r0, t0, dist=None, max_iterations=50))]
+#[allow(clippy::too_many_arguments)]
+fn refine_pose_from<'py>(
+    py: Python<'py>,
+    image_points: PyReadonlyArrayDyn<'py, f64>,
+    object_points: PyReadonlyArrayDyn<'py, f64>,
+    k: PyReadonlyArrayDyn<'py, f64>,
+    r0: PyReadonlyArrayDyn<'py, f64>,
+    t0: PyReadonlyArrayDyn<'py, f64>,
+    dist: Option<Vec<f64>>,
+    max_iterations: usize,
+) -> PyResult<RawPose<'py>> {
+    let img = points2("image_points", &image_points)?;
+    let obj = points2("object_points", &object_points)?;
+    let cam = camera_of(&k, dist)?;
+    let start = ps::Pose { r: mat3("R0", &r0)?, t: vec3("t0", &t0)?, reprojection_error: None };
+    let p = guard(|| ps::refine_pose_from(&img, &obj, &cam, &start, max_iterations).map_err(to_py))?;
+    Ok((
+        out_mat3(py, &p.r),
+        out_vec3(py, &p.t),
+        p.reprojection_error,
+        out_vec3(py, &cm::rvec_from_matrix(&p.r)),
+        out_mat34(py, &cm::projection_matrix(&cam.k, &p.r, &p.t)),
+    ))
+}
+
+/// rotation_angle(A, B) -> the geodesic angle between two rotations, radians.
+#[pyfunction]
+fn rotation_angle(a: PyReadonlyArrayDyn<'_, f64>, b: PyReadonlyArrayDyn<'_, f64>) -> PyResult<f64> {
+    Ok(ps::rotation_angle(&mat3("A", &a)?, &mat3("B", &b)?))
+}
+
+/// square_to_quad(corners (4,2)) -> H (3,3) mapping the unit square (TL, TR, BR, BL) onto the corners.
+#[pyfunction]
+fn square_to_quad<'py>(py: Python<'py>, corners: PyReadonlyArrayDyn<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let q = points2("corners", &corners)?;
+    if q.len() != 4 {
+        return Err(bad(format!("corners must have shape (4, 2), got {}", shape_str(corners.shape()))));
+    }
+    let h = hg::square_to_quad(&[q[0], q[1], q[2], q[3]]).ok_or_else(|| {
+        crate::convert::DegenerateError::new_err("the corners do not form a quadrilateral (three are collinear)")
+    })?;
+    Ok(out_mat3(py, &h))
+}
+
+/// apply_homography(H (3,3), points (N,2)) -> (N,2); NaN rows for points mapped to infinity.
+#[pyfunction]
+fn apply_homography<'py>(
+    py: Python<'py>,
+    h: PyReadonlyArrayDyn<'py, f64>,
+    points: PyReadonlyArrayDyn<'py, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let h = mat3("H", &h)?;
+    let pts = points2("points", &points)?;
+    let out: Vec<[f64; 2]> = pts.iter().map(|&p| hg::apply(&h, p).unwrap_or([f64::NAN, f64::NAN])).collect();
+    Ok(out_points(py, out))
+}
+
+/// default_camera(width, height) -> K (3,3): the guess for an unknown camera (see `Camera::guess`).
+#[pyfunction]
+fn default_camera(py: Python<'_>, width: usize, height: usize) -> PyResult<Bound<'_, PyArray2<f64>>> {
+    let c = Camera::guess(width, height).map_err(to_py)?;
+    Ok(out_mat3(py, &c.k))
+}
+
+/// parse_camera_spec(text) -> K (3,3) from "fx,fy,cx,cy", "fx,fy,cx,cy,skew" or 9 numbers.
+#[pyfunction]
+fn parse_camera_spec<'py>(py: Python<'py>, spec: &str) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let c = Camera::from_spec(spec).map_err(to_py)?;
+    Ok(out_mat3(py, &c.k))
+}
+
+/// check_distortion(coeffs) -> [k1, k2, p1, p2, k3] or None (all zero).
+#[pyfunction]
+fn check_distortion(coeffs: Vec<f64>) -> PyResult<Option<[f64; 5]>> {
+    Ok(Distortion::from_slice(&coeffs).map_err(to_py)?.map(|d| d.coeffs()))
 }
 
 /// project(points (N,3), K, R, t, dist) -> (N,2); NaN for points at or behind the camera plane.
@@ -335,6 +412,17 @@ fn check_camera<'py>(
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    for f in [
+        wrap_pyfunction!(refine_pose_from, m)?,
+        wrap_pyfunction!(rotation_angle, m)?,
+        wrap_pyfunction!(square_to_quad, m)?,
+        wrap_pyfunction!(apply_homography, m)?,
+        wrap_pyfunction!(default_camera, m)?,
+        wrap_pyfunction!(parse_camera_spec, m)?,
+        wrap_pyfunction!(check_distortion, m)?,
+    ] {
+        m.add_function(f)?;
+    }
     m.add_function(wrap_pyfunction!(homography, m)?)?;
     m.add_function(wrap_pyfunction!(homographies, m)?)?;
     m.add_function(wrap_pyfunction!(pose_from_homography, m)?)?;

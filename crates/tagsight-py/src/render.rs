@@ -15,6 +15,7 @@ type Bgr = (u8, u8, u8);
 /// A writable image borrowed from numpy for the duration of one call.
 struct MutImage<'py> {
     _arr: PyReadwriteArrayDyn<'py, u8>,
+    _guard: crate::convert::ResizeGuard<'py>,
     ptr: usize,
     len: usize,
     width: usize,
@@ -27,7 +28,8 @@ impl MutImage<'_> {
     /// The canvas over the borrowed buffer. Safe while `self` (holding the numpy write borrow) lives.
     fn canvas(&self) -> tagsight::Result<Canvas<'static>> {
         // SAFETY: `ptr..ptr+len` lies inside the array's buffer (checked in `mut_image`); the exclusive
-        // numpy borrow in `_arr` outlives every use of the canvas (it is dropped after the call).
+        // numpy borrow in `_arr` outlives every use of the canvas (it is dropped after the call), and the
+        // `_guard` keeps other Python threads from resizing the buffer away while the GIL is released.
         let data = unsafe { std::slice::from_raw_parts_mut(self.ptr as *mut u8, self.len) };
         Canvas::new(data, self.width, self.height, self.stride, self.channels)
     }
@@ -50,6 +52,7 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
         // Nothing to draw on (numpy gives empty arrays arbitrary strides).
         return Ok(MutImage {
             _arr: rw,
+            _guard: crate::convert::resize_guard(obj)?,
             ptr: std::ptr::NonNull::<u8>::dangling().as_ptr() as usize,
             len: 0,
             width: w,
@@ -64,7 +67,16 @@ fn mut_image<'py>(obj: &Bound<'py, PyAny>) -> PyResult<MutImage<'py>> {
     }
     let len = if h == 0 || w == 0 { 0 } else { (h - 1) * stride + w * c };
     let ptr = rw.as_array_mut().as_mut_ptr() as usize;
-    Ok(MutImage { _arr: rw, ptr, len, width: w, height: h, stride, channels: c })
+    Ok(MutImage {
+        _arr: rw,
+        _guard: crate::convert::resize_guard(obj)?,
+        ptr,
+        len,
+        width: w,
+        height: h,
+        stride,
+        channels: c,
+    })
 }
 
 fn mat3(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Matrix3<f64>> {

@@ -70,6 +70,9 @@ impl PyOneEuro {
 
 /// align(prev, prev_corners, next, init_corners, margin, template_size, levels, max_iters, eps)
 /// -> (corners, homography, score, coverage, iterations, converged). Images: uint8 gray or BGR.
+/// An alignment as Python gets it: (corners, H, score, coverage, iterations, converged).
+type RawAlignment = (QuadV, [[f64; 3]; 3], f64, f64, usize, bool);
+
 #[pyfunction]
 #[pyo3(signature = (prev, prev_corners, next, init_corners, margin=0.25, template_size=192, levels=0, max_iters=40, eps=0.01))]
 #[allow(clippy::too_many_arguments)]
@@ -84,7 +87,7 @@ fn align(
     levels: usize,
     max_iters: usize,
     eps: f64,
-) -> PyResult<(QuadV, [[f64; 3]; 3], f64, f64, usize, bool)> {
+) -> PyResult<RawAlignment> {
     let pc = quad_arg(prev_corners, "prev_corners")?;
     let ic = quad_arg(init_corners, "init_corners")?;
     let a = image_arg(prev)?;
@@ -229,28 +232,7 @@ impl PyTracker {
     }
 }
 
-/// refine_pose_from(K, object_points (N,2), image_points (N,2), R0, t0, iters=30) -> (R, t, rms_px).
-#[pyfunction]
-#[pyo3(signature = (k, object_points, image_points, r0, t0, iters=30))]
-fn refine_pose_from(
-    k: Vec<Vec<f64>>,
-    object_points: Vec<[f64; 2]>,
-    image_points: Vec<[f64; 2]>,
-    r0: Vec<Vec<f64>>,
-    t0: [f64; 3],
-    iters: usize,
-) -> PyResult<([[f64; 3]; 3], [f64; 3], f64)> {
-    guard(|| {
-        let km = mat3_arg(&k).map_err(|_| PyValueError::new_err("K must be 3x3"))?;
-        let r = mat3_arg(&r0)?;
-        let t = nalgebra::Vector3::new(t0[0], t0[1], t0[2]);
-        let (r, t, e) = core::refine_pose_from(&km, &object_points, &image_points, &r, &t, iters).map_err(to_py)?;
-        Ok((mat3_out(&r), [t.x, t.y, t.z], e))
-    })
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(refine_pose_from, m)?)?;
     m.add_class::<PyOneEuro>()?;
     m.add_class::<PyTracker>()?;
     m.add_function(wrap_pyfunction!(align, m)?)?;

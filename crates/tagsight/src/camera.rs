@@ -14,10 +14,15 @@ use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x4, Vector2, Vector3};
 /// terms, applied to normalised image coordinates (x/z, y/z).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Distortion {
+    /// Radial coefficient of r².
     pub k1: f64,
+    /// Radial coefficient of r⁴.
     pub k2: f64,
+    /// First tangential coefficient.
     pub p1: f64,
+    /// Second tangential coefficient.
     pub p2: f64,
+    /// Radial coefficient of r⁶.
     pub k3: f64,
 }
 
@@ -25,6 +30,25 @@ impl Distortion {
     /// From OpenCV's coefficient order `[k1, k2, p1, p2, k3]`.
     pub fn from_coeffs(c: [f64; 5]) -> Distortion {
         Distortion { k1: c[0], k2: c[1], p1: c[2], p2: c[3], k3: c[4] }
+    }
+
+    /// From a coefficient list as OpenCV gives it: `[k1, k2, p1, p2]` or `[k1, k2, p1, p2, k3]`; a longer
+    /// list (OpenCV's rational, thin-prism and tilted models: 8, 12 or 14) is accepted only when every
+    /// coefficient past the fifth is zero. `None` for all zeros (no distortion). The one validation of
+    /// distortion coefficients: the bindings and every Python entry point call it.
+    pub fn from_slice(c: &[f64]) -> Result<Option<Distortion>> {
+        let n = c.len();
+        if n < 4 || (n > 5 && c[5..].iter().any(|&v| v != 0.0)) {
+            return degenerate(format!(
+                "dist must hold OpenCV's (k1, k2, p1, p2[, k3]): 4 or 5 coefficients, got {n}{}",
+                if n > 5 { " (the rational, thin-prism and tilted models are not supported)" } else { "" }
+            ));
+        }
+        if let Some(v) = c.iter().find(|v| !v.is_finite()) {
+            return degenerate(format!("distortion coefficients must be finite, got {v}"));
+        }
+        let d = Distortion::from_coeffs([c[0], c[1], c[2], c[3], if n > 4 { c[4] } else { 0.0 }]);
+        Ok((!d.is_zero()).then_some(d))
     }
 
     /// `[k1, k2, p1, p2, k3]`.
@@ -125,7 +149,9 @@ impl Distortion {
 /// lens distortion.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Camera {
+    /// Intrinsic matrix, K[2,2] = 1.
     pub k: Matrix3<f64>,
+    /// Lens distortion (`None`: a pinhole).
     pub dist: Option<Distortion>,
 }
 
@@ -180,11 +206,56 @@ impl Camera {
         Ok(Camera { k, dist })
     }
 
+    /// A guess of the camera for an unknown one, from the image size: f = 0.9·max(width, height) px
+    /// (about a 58° horizontal field of view for a landscape frame, typical of phones and webcams), the
+    /// principal point at the image centre ((w−1)/2, (h−1)/2 with pixel centres at integers), no skew,
+    /// no distortion. The one home of the default camera (the AR pipeline without `--camera`, the
+    /// synthetic presets).
+    pub fn guess(width: usize, height: usize) -> Result<Camera> {
+        if width == 0 || height == 0 {
+            return crate::error::invalid(format!("cannot guess a camera for a {width}x{height} image"));
+        }
+        let f = 0.9 * width.max(height) as f64;
+        let (cx, cy) = ((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0);
+        Camera::new(Matrix3::new(f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0), None)
+    }
+
+    /// Parses a camera given as text: `"fx,fy,cx,cy"`, `"fx,fy,cx,cy,skew"` or the 9 entries of K row by
+    /// row (commas, semicolons or white space between numbers). The one parser of camera specs (files are
+    /// read by the Python package, which passes their K and dist to [`Camera::new`]).
+    pub fn from_spec(spec: &str) -> Result<Camera> {
+        let parts: Vec<&str> =
+            spec.split(|c: char| c == ',' || c == ';' || c.is_whitespace()).filter(|p| !p.is_empty()).collect();
+        let vals: Vec<f64> = match parts.iter().map(|p| p.parse::<f64>()).collect::<std::result::Result<_, _>>() {
+            Ok(v) => v,
+            Err(_) => {
+                return crate::error::invalid(format!(
+                    "camera {spec:?}: expected 'fx,fy,cx,cy' (4 numbers, optionally a 5th: skew) or a camera file"
+                ))
+            }
+        };
+        let k = match vals.len() {
+            4 | 5 => Matrix3::new(vals[0], *vals.get(4).unwrap_or(&0.0), vals[2], 0.0, vals[1], vals[3], 0.0, 0.0, 1.0),
+            9 => Matrix3::from_row_slice(&vals),
+            n => {
+                return crate::error::invalid(format!(
+                    "camera {spec:?}: expected 4 numbers fx,fy,cx,cy (or 5 with skew, or 9: K row by row), got {n}"
+                ))
+            }
+        };
+        Camera::new(k, None).map_err(|e| match e {
+            crate::Error::Degenerate(m) => crate::Error::Degenerate(format!("camera {spec:?}: {m}")),
+            other => other,
+        })
+    }
+
     #[inline]
+    /// Focal length along x, pixels.
     pub fn fx(&self) -> f64 {
         self.k[(0, 0)]
     }
     #[inline]
+    /// Focal length along y, pixels.
     pub fn fy(&self) -> f64 {
         self.k[(1, 1)]
     }
@@ -501,5 +572,31 @@ mod tests {
         assert!((r.determinant() - 1.0).abs() < 1e-12);
         let refl = Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0);
         assert!((nearest_rotation(&refl).unwrap().determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn camera_guess_and_specs() {
+        let c = Camera::guess(1920, 1080).unwrap();
+        assert_eq!(c.k, Matrix3::new(1728.0, 0.0, 959.5, 0.0, 1728.0, 539.5, 0.0, 0.0, 1.0));
+        assert_eq!(Camera::guess(480, 640).unwrap().fx(), 576.0); // portrait: the long side
+        assert!(Camera::guess(0, 10).is_err());
+        let c = Camera::from_spec("1406.08, 1418.0 1014.14;566.35").unwrap();
+        assert_eq!((c.fx(), c.fy(), c.k[(0, 2)], c.k[(1, 2)], c.k[(0, 1)]), (1406.08, 1418.0, 1014.14, 566.35, 0.0));
+        assert_eq!(Camera::from_spec("800,810,320,240,2.5").unwrap().k[(0, 1)], 2.5);
+        assert_eq!(Camera::from_spec("800 0 320 0 810 240 0 0 1").unwrap().fy(), 810.0);
+        for bad in ["1,2,3", "a,b,c,d", "", "800,-810,320,240", "800,810,320,nan", "1,2,3,4,5,6"] {
+            let e = Camera::from_spec(bad).unwrap_err().to_string();
+            assert!(e.contains("camera"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn distortion_lists() {
+        assert_eq!(Distortion::from_slice(&[0.0; 5]).unwrap(), None);
+        assert_eq!(Distortion::from_slice(&[0.1, 0.0, 0.0, 0.0]).unwrap().unwrap().k1, 0.1);
+        assert_eq!(Distortion::from_slice(&[0.1, 0.2, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0]).unwrap().unwrap().k3, 0.3);
+        assert!(Distortion::from_slice(&[0.1, 0.2, 0.0, 0.0, 0.3, 0.1, 0.0, 0.0]).is_err());
+        assert!(Distortion::from_slice(&[0.1, 0.2, 0.3]).is_err());
+        assert!(Distortion::from_slice(&[0.1, f64::NAN, 0.0, 0.0]).is_err());
     }
 }

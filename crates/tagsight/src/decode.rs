@@ -11,66 +11,52 @@
 //! unambiguous, by at least `min_margin`. The white orientation cell fixes the rotation; the corners are
 //! re-ordered TL, TR, BR, BL of the upright tag.
 
+use crate::homography::{apply, square_to_quad};
 use crate::image::{sample_bilinear, ImageView};
 use crate::tag::{self, GRID, ID_CELLS, ORIENT_CELLS, RING_CELLS};
 use nalgebra::{Matrix3, Vector3};
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct DecodeParams {
-    /// Minimum local white-minus-black contrast (gray levels) at the tag.
-    pub min_contrast: f64,
-    /// Minimum distance of every orientation and ID cell from the threshold, in units of the local
-    /// black-to-white contrast.
-    pub min_margin: f64,
-    /// Minimum gap between the brightest border cell and the darkest ring cell, same units.
-    pub min_gap: f64,
-    /// Model decoding: the largest cell residual allowed, relative to the fitted cell contrast.
-    pub max_residual: f64,
-    /// Model decoding: the largest allowed ratio of RMS residuals, best hypothesis to runner-up.
-    pub max_ratio: f64,
-    /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
-    /// (strong bloom and saturation are outside the model).
-    pub sure_margin: f64,
-    /// Largest bloom (see [`estimate_bloom`], measured-square units) at which a reading is trusted as
-    /// it is. Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04)
-    /// a lone black ID cell between white ones can vanish altogether and read white, so the ID would
-    /// be a guess (e.g. ID 14 read as 15). Past it the reading stands only if the hidden-cell bound
-    /// clears it (`min_hidden_gap`); otherwise the quad is rejected rather than misread.
-    pub max_bloom: f64,
-    /// The largest normalised value (0 black .. 1 white) a black orientation corner may read. Blur
-    /// lifts a lone black ID cell about twice as much (four white neighbours against two), and with
-    /// clipped whites past the point where it reads white; 0.25 keeps such a cell below the midpoint.
-    pub max_corner_lift: f64,
-    /// A quad past `max_bloom` or `max_corner_lift` is still read when every ID cell that reads white
-    /// is brighter, by this much (normalised units), than any black cell could read there (the bound
-    /// measured on the border, see [`hidden_cell_bound`]).
-    pub min_hidden_gap: f64,
-    /// How much more than the sum of its two one-sided border lifts a black orientation corner may read
-    /// before the tone response is taken to have a toe (convex at the dark end), under which the
-    /// hidden-cell bound is not trusted (see [`response_has_toe`]).
-    pub max_toe: f64,
-}
-
-impl Default for DecodeParams {
-    fn default() -> Self {
-        Self {
-            min_contrast: 20.0,
-            min_margin: 0.12,
-            min_gap: 0.25,
-            max_residual: 0.45,
-            max_ratio: 0.6,
-            sure_margin: 0.4,
-            max_bloom: 0.04,
-            max_corner_lift: 0.25,
-            min_hidden_gap: 0.15,
-            max_toe: 0.05,
-        }
+crate::params! {
+    /// Parameters of the decode stage.
+    pub struct DecodeParams {
+        /// Minimum local white-minus-black contrast (gray levels) at the tag.
+        min_contrast: f64 = 20.0,
+        /// Minimum distance of every orientation and ID cell from the threshold, in units of the local
+        /// black-to-white contrast.
+        min_margin: f64 = 0.12,
+        /// Minimum gap between the brightest border cell and the darkest ring cell, same units.
+        min_gap: f64 = 0.25,
+        /// Model decoding: the largest cell residual allowed, relative to the fitted cell contrast.
+        max_residual: f64 = 0.45,
+        /// Model decoding: the largest allowed ratio of RMS residuals, best hypothesis to runner-up.
+        max_ratio: f64 = 0.6,
+        /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
+        /// (strong bloom and saturation are outside the model).
+        sure_margin: f64 = 0.4,
+        /// Largest bloom (see [`estimate_bloom`], measured-square units) at which a reading is trusted as
+        /// it is. Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04)
+        /// a lone black ID cell between white ones can vanish altogether and read white, so the ID would
+        /// be a guess (e.g. ID 14 read as 15). Past it the reading stands only if the hidden-cell bound
+        /// clears it (`min_hidden_gap`); otherwise the quad is rejected rather than misread.
+        max_bloom: f64 = 0.04,
+        /// The largest normalised value (0 black .. 1 white) a black orientation corner may read. Blur
+        /// lifts a lone black ID cell about twice as much (four white neighbours against two), and with
+        /// clipped whites past the point where it reads white; 0.25 keeps such a cell below the midpoint.
+        max_corner_lift: f64 = 0.25,
+        /// A quad past `max_bloom` or `max_corner_lift` is still read when every ID cell that reads white
+        /// is brighter, by this much (normalised units), than any black cell could read there (the bound
+        /// measured on the border, see [`hidden_cell_bound`]).
+        min_hidden_gap: f64 = 0.15,
+        /// How much more than the sum of its two one-sided border lifts a black orientation corner may read
+        /// before the tone response is taken to have a toe (convex at the dark end), under which the
+        /// hidden-cell bound is not trusted (see [`response_has_toe`]).
+        max_toe: f64 = 0.05,
     }
 }
 
 /// A decoded tag.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Decoded {
+    /// The tag's ID (0..15).
     pub id: u32,
     /// Corners TL, TR, BR, BL of the upright tag.
     pub corners: [[f64; 2]; 4],
@@ -81,29 +67,6 @@ pub struct Decoded {
     /// The reading alone could not rule out IDs with hidden black cells; the ID is the expected one
     /// ([`decode_expecting`]).
     pub id_from_prior: bool,
-}
-
-/// Homography mapping the unit square (0,0),(1,0),(1,1),(0,1) onto the quad `q` (closed form,
-/// Heckbert 1989). `None` for a degenerate quad.
-pub fn square_to_quad(q: &[[f64; 2]; 4]) -> Option<Matrix3<f64>> {
-    let [[x0, y0], [x1, y1], [x2, y2], [x3, y3]] = *q;
-    let sx = x0 - x1 + x2 - x3;
-    let sy = y0 - y1 + y2 - y3;
-    let (dx1, dx2, dy1, dy2) = (x1 - x2, x3 - x2, y1 - y2, y3 - y2);
-    let den = dx1 * dy2 - dx2 * dy1;
-    if den.abs() < 1e-12 {
-        return None;
-    }
-    let g = (sx * dy2 - dx2 * sy) / den;
-    let h = (dx1 * sy - sx * dy1) / den;
-    let m = Matrix3::new(x1 - x0 + g * x1, x3 - x0 + h * x3, x0, y1 - y0 + g * y1, y3 - y0 + h * y3, y0, g, h, 1.0);
-    m.iter().all(|v| v.is_finite()).then_some(m)
-}
-
-#[inline]
-fn apply(h: &Matrix3<f64>, u: f64, v: f64) -> Option<[f64; 2]> {
-    let p = h * Vector3::new(u, v, 1.0);
-    (p.z.abs() > 1e-12).then(|| [p.x / p.z, p.y / p.z])
 }
 
 /// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean).
@@ -141,7 +104,7 @@ fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i32, c: i32)
         for i in 0..3 {
             let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
             let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
-            let p = apply(h, u, v)?;
+            let p = apply(h, [u, v])?;
             acc += sample_bilinear(img, p[0], p[1])?;
         }
     }
@@ -150,7 +113,7 @@ fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i32, c: i32)
 
 /// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
 /// stretched by `bloom`.
-pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
+pub(crate) fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
     let mut cells = [[0.0; GRID]; GRID];
     for (r, row) in cells.iter_mut().enumerate() {
         for (c, cell) in row.iter_mut().enumerate() {
@@ -169,7 +132,7 @@ pub fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<
 /// white along one direction only, so δ is estimated separately across the left/right sides (δu) and
 /// the top/bottom sides (δv). Returns [δu, δv] (measured square units, each clamped to [-0.03, 0.15];
 /// 0 where the inner edges cannot be measured).
-pub fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> [f64; 2] {
+pub(crate) fn estimate_bloom(img: &ImageView, h: &Matrix3<f64>) -> [f64; 2] {
     [estimate_bloom_axis(img, h, [1, 3]), estimate_bloom_axis(img, h, [0, 2])]
 }
 
@@ -187,7 +150,7 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
                 2 => (1.0 - s, 1.0 - nominal, 0.0, -1.0),
                 _ => (nominal, 1.0 - s, 1.0, 0.0),
             };
-            let (Some(p0), Some(p1)) = (apply(h, u, v), apply(h, u + 0.01 * du, v + 0.01 * dv)) else { continue };
+            let (Some(p0), Some(p1)) = (apply(h, [u, v]), apply(h, [u + 0.01 * du, v + 0.01 * dv])) else { continue };
             let (dx, dy) = (p1[0] - p0[0], p1[1] - p0[1]);
             let px_per_unit = (dx * dx + dy * dy).sqrt() / 0.01;
             if px_per_unit < 1e-6 {
@@ -218,14 +181,14 @@ fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usize; 2]) -> 
 /// the 8 ring cells must be clearly brighter than the 48 border cells (medians compared). Rejects
 /// the solid dark blobs that most textures produce without spending an edge fit on them; lenient
 /// enough for corners a pixel or two off.
-pub fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
+pub(crate) fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
     let Some(h) = square_to_quad(corners) else { return false };
     let g = GRID as f64;
     let mut border = [0.0f64; 48];
     let mut nb = 0;
     let mut ring = [0.0f64; 8];
     let value = |r: usize, c: usize| -> Option<f64> {
-        let p = apply(&h, (c as f64 + 0.5) / g, (r as f64 + 0.5) / g)?;
+        let p = apply(&h, [(c as f64 + 0.5) / g, (r as f64 + 0.5) / g])?;
         sample_bilinear(img, p[0], p[1])
     };
     for r in 0..GRID {
@@ -350,6 +313,9 @@ fn hypotheses() -> &'static [Hypothesis] {
     })
 }
 
+/// A reading's verdict: (id, rotation, margin) or why it failed.
+type Reading = Result<(u32, usize, f64), &'static str>;
+
 /// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
 /// grid, and each is fitted to the normalised cell values with a linear cross-talk model
 /// `z = a + b·P + c·NV + d·NH + e·ND`, where P is the hypothesis' own cell (1 = white), NV, NH and ND
@@ -358,11 +324,7 @@ fn hypotheses() -> &'static [Hypothesis] {
 /// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
 /// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
 /// below `max_residual`·b) and is clearly better than the runner-up.
-fn model_decode(
-    z: &[[f64; GRID]; GRID],
-    max_residual: f64,
-    min_ratio: f64,
-) -> (Option<(u32, usize)>, Result<(u32, usize, f64), &'static str>) {
+fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, max_ratio: f64) -> (Option<(u32, usize)>, Reading) {
     use nalgebra::SVector;
     let zz: f64 = z.iter().flatten().map(|v| v * v).sum();
     let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
@@ -402,7 +364,7 @@ fn model_decode(
         Err("a cell contradicts the best-fitting tag")
     } else {
         let ratio = (sse / second.max(1e-12)).sqrt();
-        if ratio > min_ratio {
+        if ratio > max_ratio {
             Err("two tags fit the cells about equally well")
         } else {
             Ok((id, k, 1.0 - ratio))
@@ -420,7 +382,7 @@ pub fn decode(img: &ImageView, corners: &[[f64; 2]; 4], params: &DecodeParams) -
 }
 
 /// [`decode`], saying why a quad was rejected.
-pub fn decode_verbose(
+pub(crate) fn decode_verbose(
     img: &ImageView,
     corners: &[[f64; 2]; 4],
     params: &DecodeParams,
@@ -434,7 +396,7 @@ pub fn decode_verbose(
 /// `read_with`) is then read anyway and accepted as `expect` when the reading is compatible with it:
 /// the same orientation, and every ID cell that reads black black in `expect` too. Clean quads decode
 /// as without a prior.
-pub fn decode_expecting(
+pub(crate) fn decode_expecting(
     img: &ImageView,
     corners: &[[f64; 2]; 4],
     params: &DecodeParams,
@@ -478,7 +440,7 @@ fn decode_on_grid(
     let corners = if b == [0.0, 0.0] {
         corners
     } else {
-        let at = |u: f64, v: f64| apply(h, u, v).ok_or("degenerate quad");
+        let at = |u: f64, v: f64| apply(h, [u, v]).ok_or("degenerate quad");
         stretched = [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?];
         &stretched
     };
@@ -559,7 +521,7 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
 /// `y` must be normalised from a level at or below the true black: a black level lifted by β
 /// (normalised) would lower the bound by about 3β, so [`read_with`] passes cells normalised from the
 /// darkest border cell, not from the fitted black plane.
-pub fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
+pub(crate) fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
     one_sided_lifts(y).iter().sum()
 }
 
@@ -575,7 +537,7 @@ fn one_sided_lifts(y: &[[f64; GRID]; GRID]) -> [f64; 4] {
 /// so under blur and a concave response its lift is at most the sum of the two one-sided lifts the
 /// border shows (the border cells beside the ring, as in [`hidden_cell_bound`]). A corner lifted more
 /// than that, by `tol`, means small lifts were squeezed (a toe) relative to larger ones.
-pub fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
+pub(crate) fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
     let [east, west, south, north] = one_sided_lifts(y);
     // Orientation corners (image order TL, TR, BR, BL) and the two directions their white lies in.
     let sums = [east + south, west + south, west + north, east + north];
@@ -793,7 +755,7 @@ mod tests {
         let q = [[10.0, 12.0], [50.0, 9.0], [55.0, 48.0], [8.0, 44.0]];
         let h = square_to_quad(&q).unwrap();
         for (k, (u, v)) in [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)].iter().enumerate() {
-            let p = apply(&h, *u, *v).unwrap();
+            let p = apply(&h, [*u, *v]).unwrap();
             assert!((p[0] - q[k][0]).abs() < 1e-9 && (p[1] - q[k][1]).abs() < 1e-9);
         }
     }
@@ -847,12 +809,9 @@ mod tests {
             let mut img = render_tag(58, 58, id, &h);
             box_blur(&mut img, 58, 58, 2);
             let view = ImageView::gray(&img, 58, 58).unwrap();
-            match decode(&view, &base, &DecodeParams::default()) {
-                Some(d) => {
-                    assert_eq!(d.id, id, "wrong id");
-                    right += 1;
-                }
-                None => {}
+            if let Some(d) = decode(&view, &base, &DecodeParams::default()) {
+                assert_eq!(d.id, id, "wrong id");
+                right += 1;
             }
         }
         assert!(right >= 10, "only {right} of 16 read"); // 11 measured

@@ -16,41 +16,34 @@ use crate::segment::{self, SegmentParams};
 use crate::threshold::{self, ThresholdParams};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct DetectorParams {
-    /// Integer decimation of the search stages (1 = full resolution). 2 finds tags from about 14 px.
-    pub decimate: usize,
-    /// Smallest tag side to report (full-resolution pixels).
-    pub min_tag_size: f64,
-    /// Subpixel edge refinement (off: corners straight from the decimated quad fit).
-    pub refine_edges: bool,
-    /// Worker threads (0 = all cores, 1 = run on the calling thread only).
-    pub threads: usize,
-    pub threshold: ThresholdParams,
-    pub quad: QuadParams,
-    pub refine: RefineParams,
-    pub decode: DecodeParams,
-}
-
-impl Default for DetectorParams {
-    fn default() -> Self {
-        Self {
-            decimate: 2,
-            min_tag_size: 12.0,
-            refine_edges: true,
-            threads: 0,
-            threshold: ThresholdParams::default(),
-            quad: QuadParams::default(),
-            refine: RefineParams::default(),
-            decode: DecodeParams::default(),
-        }
+crate::params! {
+    /// Parameters of the whole detector: its own and each stage's (flattened for Python as
+    /// `threshold_tile_size`, `decode_min_contrast`, ...; see [`crate::params`]).
+    pub struct DetectorParams {
+        /// Integer decimation of the search stages (1 = full resolution). 2 finds tags from about 14 px.
+        decimate: usize = 2,
+        /// Smallest tag side to report (full-resolution pixels).
+        min_tag_size: f64 = 12.0,
+        /// Subpixel edge refinement (off: corners straight from the decimated quad fit).
+        refine_edges: bool = true,
+        /// Worker threads (0 = all cores, 1 = run on the calling thread only).
+        threads: usize = 0,
+        ;
+        /// The threshold stage.
+        nested threshold: ThresholdParams,
+        /// The quad stage.
+        nested quad: QuadParams,
+        /// The refine stage.
+        nested refine: RefineParams,
+        /// The decode stage.
+        nested decode: DecodeParams,
     }
 }
 
 /// One detected tag.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Detection {
+    /// The tag's ID (0..15).
     pub id: u32,
     /// Outer corners of the black border, TL, TR, BR, BL of the upright tag (pixel centres at integers).
     pub corners: [[f64; 2]; 4],
@@ -59,17 +52,20 @@ pub struct Detection {
     /// Decoding margin in 0..1: the weakest cell's distance from the black/white midpoint, relative to
     /// the tag's own contrast (1 = every cell fully black or white).
     pub margin: f64,
-    /// The ID comes from the caller's prior ([`Detector::detect_expecting`]): the quad was found and read
-    /// here, but its reading alone could not rule out IDs with hidden black cells.
-    pub id_from_prior: bool,
+    /// The ID comes from the caller's prior ([`Detector::detect_expecting`], a video track's ID): the quad
+    /// was found and read here, but its reading alone could not rule out IDs with hidden black cells.
+    pub id_from_track: bool,
 }
 
+/// A configured detector with its worker threads; reuse it across frames.
 pub struct Detector {
+    /// The parameters it was made with (validated).
     pub params: DetectorParams,
     pool: Option<rayon::ThreadPool>,
 }
 
 impl Detector {
+    /// Validates the parameters and starts the worker threads (`threads` > 1).
     pub fn new(params: DetectorParams) -> Result<Self> {
         if !(1..=8).contains(&params.decimate) {
             return invalid(format!("decimate must be 1..=8, not {}", params.decimate));
@@ -85,6 +81,14 @@ impl Detector {
         }
         if !(0.0..0.5).contains(&params.decode.min_margin) {
             return invalid("decode min_margin must be in [0, 0.5)");
+        }
+        let max_threads = max_threads();
+        if params.threads > max_threads {
+            return invalid(format!(
+                "threads must be 0 (all cores) to {max_threads} (4x the {} cores, at least 64), not {}",
+                std::thread::available_parallelism().map_or(1, |n| n.get()),
+                params.threads
+            ));
         }
         let pool = if params.threads == 0 {
             None
@@ -114,6 +118,38 @@ impl Detector {
             Some(_) => self.run(gray, false, expect),
             None => self.run(gray, rayon::current_num_threads() > 1, expect),
         })
+    }
+
+    /// Detects in a region of interest of `img`: the window [`crop_around`] `quad` (a tag's predicted
+    /// corners) grown by `grow` times its size each way. Corners and homographies are in `img`'s
+    /// coordinates. A tag touching the window's edge (not the image's) may be cut by it and is not
+    /// reported. `expect` as in [`detect_expecting`](Self::detect_expecting).
+    pub fn detect_near(&self, img: &ImageView, quad: &[[f64; 2]; 4], grow: f64, expect: Option<u32>) -> Vec<Detection> {
+        let Some(roi) = crop_around(quad, grow, img.width, img.height) else { return Vec::new() };
+        let Ok(sub) = img.crop(roi.x0, roi.y0, roi.x1 - roi.x0, roi.y1 - roi.y0) else { return Vec::new() };
+        let (ox, oy) = (roi.x0 as f64, roi.y0 as f64);
+        let shift = Matrix3::new(1.0, 0.0, ox, 0.0, 1.0, oy, 0.0, 0.0, 1.0);
+        let cut = |d: &Detection| {
+            d.corners.iter().any(|c| {
+                (c[0] < 2.0 && roi.x0 > 0)
+                    || (c[1] < 2.0 && roi.y0 > 0)
+                    || (c[0] > (roi.x1 - roi.x0) as f64 - 3.0 && roi.x1 < img.width)
+                    || (c[1] > (roi.y1 - roi.y0) as f64 - 3.0 && roi.y1 < img.height)
+            })
+        };
+        self.detect_expecting(&sub, expect)
+            .into_iter()
+            .filter(|d| !cut(d))
+            .map(|mut d| {
+                for c in d.corners.iter_mut() {
+                    c[0] += ox;
+                    c[1] += oy;
+                }
+                let h = shift * d.homography;
+                d.homography = h / h[(2, 2)];
+                d
+            })
+            .collect()
     }
 
     fn run(&self, gray: &ImageView, parallel: bool, expect: Option<u32>) -> Vec<Detection> {
@@ -150,7 +186,8 @@ impl Detector {
             drop_border: true,
         };
         let comps = segment::segment(&bin, &seg_params);
-        let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side.min(min_side_dec)), ..p.quad.clone() };
+        // The quad stage's own bound (decimated pixels) or the one min_tag_size implies, whichever is larger.
+        let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side), ..p.quad.clone() };
         let quads = quad::fit_quads(&bin, &comps, &qp, parallel);
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
@@ -205,17 +242,14 @@ impl Detector {
                 c
             };
             let d = decode::decode_expecting(gray, &refined, &p.decode, expect)?;
-            let homography = decode::square_to_quad(&d.corners).ok_or("degenerate quad")?;
-            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_prior: d.id_from_prior })
+            let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
+            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_track: d.id_from_prior })
         }
     }
 
     /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
     /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome.
-    pub fn debug(
-        &self,
-        img: &ImageView,
-    ) -> (ImageBuf, Vec<([[f64; 2]; 4], std::result::Result<Detection, &'static str>)>) {
+    pub fn debug(&self, img: &ImageView) -> (ImageBuf, Vec<Candidate>) {
         img.with_gray(|gray| {
             if gray.width < 8 || gray.height < 8 {
                 return (ImageBuf::new(0, 0, 1), Vec::new());
@@ -225,6 +259,53 @@ impl Detector {
             (bin, out)
         })
     }
+}
+
+/// A candidate quad of [`Detector::debug`] (full-resolution coarse corners) and its outcome.
+pub type Candidate = ([[f64; 2]; 4], std::result::Result<Detection, &'static str>);
+
+/// The largest number of worker threads a [`Detector`] may start: 4x the cores, at least 64.
+fn max_threads() -> usize {
+    (4 * std::thread::available_parallelism().map_or(1, |n| n.get())).max(64)
+}
+
+/// A region of interest: pixels `x0..x1`, `y0..y1` (exclusive ends).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Roi {
+    /// First column.
+    pub x0: usize,
+    /// First row.
+    pub y0: usize,
+    /// One past the last column.
+    pub x1: usize,
+    /// One past the last row.
+    pub y1: usize,
+}
+
+/// The search window around a tag's predicted corners: their bounding box grown by `grow` times the
+/// quad's size (the larger side of the box) plus 16 px on every side, clipped to the `width` x
+/// `height` image. `None` when the window is smaller than 16 px either way or the corners are not
+/// finite. The one home of the crop window (the video detector and the AR pipeline both use it).
+pub fn crop_around(quad: &[[f64; 2]; 4], grow: f64, width: usize, height: usize) -> Option<Roi> {
+    if quad.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) || !grow.is_finite() || grow < 0.0 {
+        return None;
+    }
+    let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for p in quad {
+        xmin = xmin.min(p[0]);
+        xmax = xmax.max(p[0]);
+        ymin = ymin.min(p[1]);
+        ymax = ymax.max(p[1]);
+    }
+    let pad = grow * (xmax - xmin).max(ymax - ymin) + 16.0;
+    let clip = |v: f64, hi: usize| v.clamp(0.0, hi as f64) as usize;
+    let roi = Roi {
+        x0: clip((xmin - pad).floor(), width),
+        y0: clip((ymin - pad).floor(), height),
+        x1: clip((xmax + pad).ceil() + 1.0, width),
+        y1: clip((ymax + pad).ceil() + 1.0, height),
+    };
+    (roi.x1 >= roi.x0 + 16 && roi.y1 >= roi.y0 + 16).then_some(roi)
 }
 
 fn centre(d: &Detection) -> [f64; 2] {
@@ -260,7 +341,7 @@ pub fn detect(img: &ImageView) -> Vec<Detection> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::decode::square_to_quad;
+    use crate::homography::square_to_quad;
 
     #[test]
     fn finds_rendered_tags_at_both_decimations() {

@@ -38,11 +38,55 @@ impl Default for HomographyParams {
     }
 }
 
-/// Applies H to a point: the Euclidean point of H [x, y, 1]ᵀ (±inf/NaN if it maps to infinity).
+/// Applies H to a point: the Euclidean point of H [x, y, 1]ᵀ, or `None` when it maps to (or near)
+/// infinity (|w| ≤ 1e-12) or the result is not finite. The one home of this map: the detector, the
+/// tracker, the renderer and the bindings all call it.
 #[inline]
-pub fn apply(h: &Matrix3<f64>, p: [f64; 2]) -> [f64; 2] {
+pub fn apply(h: &Matrix3<f64>, p: [f64; 2]) -> Option<[f64; 2]> {
+    let w = h[(2, 0)] * p[0] + h[(2, 1)] * p[1] + h[(2, 2)];
+    if !(w.abs() > 1e-12) {
+        return None;
+    }
+    let q =
+        [(h[(0, 0)] * p[0] + h[(0, 1)] * p[1] + h[(0, 2)]) / w, (h[(1, 0)] * p[0] + h[(1, 1)] * p[1] + h[(1, 2)]) / w];
+    (q[0].is_finite() && q[1].is_finite()).then_some(q)
+}
+
+/// [`apply`] without the checks, for inner loops whose points are known to map to finite points
+/// (±inf/NaN when they do not).
+#[inline]
+pub(crate) fn apply_unchecked(h: &Matrix3<f64>, p: [f64; 2]) -> [f64; 2] {
     let w = h[(2, 0)] * p[0] + h[(2, 1)] * p[1] + h[(2, 2)];
     [(h[(0, 0)] * p[0] + h[(0, 1)] * p[1] + h[(0, 2)]) / w, (h[(1, 0)] * p[0] + h[(1, 1)] * p[1] + h[(1, 2)]) / w]
+}
+
+/// The unit tag square's corners in the order of the conventions: TL (0,0), TR (1,0), BR (1,1), BL (0,1).
+pub const UNIT_SQUARE: [[f64; 2]; 4] = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+
+/// The homography mapping the unit square ([`UNIT_SQUARE`]: TL, TR, BR, BL) onto the quad `q` (same
+/// order), H[2,2] = 1, in closed form (Heckbert 1989: the square's projective map, no solve). `None`
+/// for a degenerate quad (three corners collinear, non-finite corners, or a singular map). The one home
+/// of the unit-square homography: every tag's H comes from here.
+pub fn square_to_quad(q: &[[f64; 2]; 4]) -> Option<Matrix3<f64>> {
+    let [[x0, y0], [x1, y1], [x2, y2], [x3, y3]] = *q;
+    let sx = x0 - x1 + x2 - x3;
+    let sy = y0 - y1 + y2 - y3;
+    let (dx1, dx2, dy1, dy2) = (x1 - x2, x3 - x2, y1 - y2, y3 - y2);
+    let den = dx1 * dy2 - dx2 * dy1;
+    // Relative to the quad's extent, so the test does not depend on the units of the coordinates.
+    let scale = (dx1.abs() + dx2.abs()) * (dy1.abs() + dy2.abs());
+    if !(den.abs() > 1e-12 * scale.max(1e-300)) || !den.is_finite() {
+        return None;
+    }
+    let g = (sx * dy2 - dx2 * sy) / den;
+    let h = (dx1 * sy - sx * dy1) / den;
+    let m = Matrix3::new(x1 - x0 + g * x1, x3 - x0 + h * x3, x0, y1 - y0 + g * y1, y3 - y0 + h * y3, y0, g, h, 1.0);
+    (m.iter().all(|v| v.is_finite()) && m.determinant().abs() > 0.0).then_some(m)
+}
+
+/// The image of the unit square's corners under `h` (TL, TR, BR, BL), `None` if one maps to infinity.
+pub fn quad_of(h: &Matrix3<f64>) -> Option<[[f64; 2]; 4]> {
+    Some([apply(h, UNIT_SQUARE[0])?, apply(h, UNIT_SQUARE[1])?, apply(h, UNIT_SQUARE[2])?, apply(h, UNIT_SQUARE[3])?])
 }
 
 /// Hartley normalisation of a point set: `T` with T p = s (p − c), mean distance √2 from the origin.
@@ -415,7 +459,7 @@ pub fn transfer_error(h: &Matrix3<f64>, src: &[[f64; 2]], dst: &[[f64; 2]]) -> f
     src.iter()
         .zip(dst)
         .map(|(s, d)| {
-            let p = apply(h, *s);
+            let p = apply_unchecked(h, *s);
             (p[0] - d[0]).powi(2) + (p[1] - d[1]).powi(2)
         })
         .sum()
@@ -556,7 +600,7 @@ pub fn estimate_homographies(
     if n_per < 4 {
         return vec![degenerate(format!("a homography needs at least 4 point pairs, got {n_per}"))];
     }
-    if src.len() != dst.len() || src.len() % n_per != 0 {
+    if src.len() != dst.len() || !src.len().is_multiple_of(n_per) {
         return vec![degenerate(format!(
             "batch shapes do not match: src has {} points, dst has {}, points per homography {}",
             src.len(),
@@ -591,7 +635,7 @@ mod tests {
         [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
     }
     fn map4(h: &Matrix3<f64>, s: &[[f64; 2]; 4]) -> [[f64; 2]; 4] {
-        [apply(h, s[0]), apply(h, s[1]), apply(h, s[2]), apply(h, s[3])]
+        [apply_unchecked(h, s[0]), apply_unchecked(h, s[1]), apply_unchecked(h, s[2]), apply_unchecked(h, s[3])]
     }
 
     use crate::testutil::Rng;
@@ -616,7 +660,7 @@ mod tests {
         let h = h_true();
         let mut rng = Rng(12345);
         let src: Vec<[f64; 2]> = (0..30).map(|_| [rng.uniform() * 2.0 - 0.5, rng.uniform() * 2.0 - 0.5]).collect();
-        let dst: Vec<[f64; 2]> = src.iter().map(|&p| apply(&h, p)).collect();
+        let dst: Vec<[f64; 2]> = src.iter().map(|&p| apply_unchecked(&h, p)).collect();
         let e = estimate_homography(&src, &dst, &HomographyParams::default()).unwrap();
         assert!(transfer_error(&e, &src, &dst) < 1e-16);
         let noisy: Vec<[f64; 2]> = dst.iter().map(|p| [p[0] + rng.normal(), p[1] + rng.normal()]).collect();
@@ -663,7 +707,7 @@ mod tests {
         let hn = h / h.norm();
         assert!((e - hn).abs().max() < 1e-9, "{e} vs {hn}");
         for p in src.iter() {
-            let (q, r) = (apply(&e, *p), apply(&h, *p));
+            let (q, r) = (apply_unchecked(&e, *p), apply_unchecked(&h, *p));
             assert!((q[0] - r[0]).abs() < 1e-9 && (q[1] - r[1]).abs() < 1e-9);
         }
     }
@@ -742,7 +786,7 @@ mod tests {
         let dst: Vec<[f64; 2]> = src
             .iter()
             .map(|&p| {
-                let q = apply(&hs, p);
+                let q = apply_unchecked(&hs, p);
                 [q[0] + 0.5 * rng.normal(), q[1] + 0.5 * rng.normal()]
             })
             .collect();

@@ -8,11 +8,15 @@ use crate::error::{invalid, Result};
 /// A borrowed, possibly strided, 8-bit image with 1..=4 interleaved channels.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageView<'a> {
+    /// The pixel bytes (at least `(height - 1) * stride + width * channels`).
     pub data: &'a [u8],
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
     /// Bytes from one row to the next (>= width * channels).
     pub stride: usize,
+    /// Interleaved channels per pixel (1 gray, 3 BGR, 4 BGRA).
     pub channels: usize,
 }
 
@@ -32,12 +36,29 @@ impl<'a> ImageView<'a> {
         Ok(Self { data, width, height, stride, channels })
     }
 
+    /// The sub-image of `w` x `h` pixels from (x0, y0): a view of the same buffer (same row stride).
+    pub fn crop(&self, x0: usize, y0: usize, w: usize, h: usize) -> Result<ImageView<'a>> {
+        if x0 + w > self.width || y0 + h > self.height {
+            return invalid(format!(
+                "crop {w}x{h} at ({x0}, {y0}) does not fit in the {}x{} image",
+                self.width, self.height
+            ));
+        }
+        if w == 0 || h == 0 {
+            return Ok(ImageView { data: &[], width: w, height: h, stride: self.stride, channels: self.channels });
+        }
+        let start = y0 * self.stride + x0 * self.channels;
+        let need = (h - 1) * self.stride + w * self.channels;
+        ImageView::new(&self.data[start..start + need], w, h, self.stride, self.channels)
+    }
+
     /// A gray view of a contiguous single-channel buffer.
     pub fn gray(data: &'a [u8], width: usize, height: usize) -> Result<Self> {
         Self::new(data, width, height, width, 1)
     }
 
     #[inline]
+    /// The `width * channels` bytes of row `y`.
     pub fn row(&self, y: usize) -> &'a [u8] {
         let s = y * self.stride;
         &self.data[s..s + self.width * self.channels]
@@ -45,6 +66,7 @@ impl<'a> ImageView<'a> {
 
     /// Gray value of pixel (x, y); no bounds check beyond the slice's own.
     #[inline]
+    /// The first channel of pixel (x, y).
     pub fn get(&self, x: usize, y: usize) -> u8 {
         self.data[y * self.stride + x * self.channels]
     }
@@ -88,21 +110,28 @@ impl<'a> ImageView<'a> {
 /// An owned contiguous 8-bit image (row stride = width * channels).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ImageBuf {
+    /// The pixel bytes, row-major, channels interleaved.
     pub data: Vec<u8>,
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// Interleaved channels per pixel.
     pub channels: usize,
 }
 
 impl ImageBuf {
+    /// A black image.
     pub fn new(width: usize, height: usize, channels: usize) -> Self {
         Self { data: vec![0; width * height * channels], width, height, channels }
     }
 
+    /// An image with every byte `value`.
     pub fn filled(width: usize, height: usize, channels: usize, value: u8) -> Self {
         Self { data: vec![value; width * height * channels], width, height, channels }
     }
 
+    /// A borrowed view of the whole image.
     pub fn view(&self) -> ImageView<'_> {
         ImageView {
             data: &self.data,
@@ -114,11 +143,13 @@ impl ImageBuf {
     }
 
     #[inline]
+    /// The first channel of pixel (x, y) (panics outside the image).
     pub fn get(&self, x: usize, y: usize) -> u8 {
         self.data[(y * self.width + x) * self.channels]
     }
 
     #[inline]
+    /// Sets the first channel of pixel (x, y).
     pub fn set(&mut self, x: usize, y: usize, v: u8) {
         let i = (y * self.width + x) * self.channels;
         self.data[i] = v;

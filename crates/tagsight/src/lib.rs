@@ -21,8 +21,11 @@
 //! frame of the handout: origin at the tag's top-left corner, x towards the top-right corner, y towards
 //! the bottom-left corner, z into the tag (away from the camera).
 
+#![deny(missing_docs)]
+
 pub mod error;
 pub mod image;
+pub mod params;
 
 pub mod camera;
 pub mod homography;
@@ -37,6 +40,7 @@ pub mod refine;
 pub mod segment;
 pub mod threshold;
 
+pub mod debug;
 pub mod render;
 pub mod track;
 

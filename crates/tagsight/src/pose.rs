@@ -25,7 +25,9 @@ use nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
 /// A camera pose: world (tag) → camera, `Xc = R Xw + t`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
+    /// Rotation, world → camera.
     pub r: Matrix3<f64>,
+    /// Translation: the world origin (the tag's top-left corner) in camera coordinates.
     pub t: Vector3<f64>,
     /// RMS reprojection error in pixels, sqrt(mean ‖observed − projected‖²), when computed from points.
     pub reprojection_error: Option<f64>,
@@ -53,7 +55,9 @@ impl Default for PoseParams {
 /// solutions. `None` only if the mirror solution puts points behind the camera.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseEstimate {
+    /// The solution with the lower reprojection error.
     pub best: Pose,
+    /// The other solution of the planar ambiguity (see above).
     pub alternative: Option<Pose>,
 }
 
@@ -180,6 +184,42 @@ fn refine_pose(cam: &Camera, start: PoseState, img: &[[f64; 2]], obj: &[[f64; 2]
         (rodrigues(&dw) * s.0, s.1 + Vector3::new(d[3], d[4], d[5]))
     };
     levenberg_marquardt(start, lin, cost, retract, iters)
+}
+
+/// Levenberg–Marquardt refinement of the pose of a planar target from a given start (e.g. the previous
+/// frame's pose, or the other branch of the ambiguity): object points (x, y) on z = 0, image points in
+/// pixels as observed (distorted; the camera's distortion model is applied, as in [`estimate_pose`]).
+/// The one pose refinement of the crate: [`estimate_pose`] and the tracker both use it. Errors: fewer
+/// than 3 or unmatched points, non-finite input, a start that puts a point behind the camera.
+pub fn refine_pose_from(
+    image_points: &[[f64; 2]],
+    object_points: &[[f64; 2]],
+    camera: &Camera,
+    start: &Pose,
+    max_iterations: usize,
+) -> Result<Pose> {
+    let n = image_points.len();
+    if n < 3 || object_points.len() != n {
+        return degenerate(format!(
+            "pose refinement needs at least 3 matching points, got {} image and {} object points",
+            n,
+            object_points.len()
+        ));
+    }
+    if image_points.iter().chain(object_points).any(|p| !p[0].is_finite() || !p[1].is_finite())
+        || start.r.iter().chain(start.t.iter()).any(|v| !v.is_finite())
+    {
+        return degenerate("pose refinement: points and the start pose must be finite");
+    }
+    let camera = Camera::new(camera.k, camera.dist)?;
+    let r0 = nearest_rotation(&start.r).ok_or_else(|| crate::Error::Degenerate("start R is not a rotation".into()))?;
+    if reproj_cost(&camera, &r0, &start.t, image_points, object_points).is_none() {
+        return degenerate("pose refinement: the start pose puts the target behind the camera");
+    }
+    let (r, t) = refine_pose(&camera, (r0, start.t), image_points, object_points, max_iterations.max(1));
+    let c = reproj_cost(&camera, &r, &t, image_points, object_points)
+        .ok_or_else(|| crate::Error::Degenerate("pose refinement left the target behind the camera".into()))?;
+    Ok(Pose { r, t, reprojection_error: Some((c / n as f64).sqrt()) })
 }
 
 /// Least-squares translation for a known rotation, from normalised (undistorted) image points.
@@ -604,5 +644,26 @@ mod tests {
         let mut hn = Matrix3::identity();
         hn[(1, 1)] = f64::INFINITY;
         assert!(pose_from_homography(&hn, &k_skew()).unwrap_err().to_string().contains("non-finite"));
+    }
+
+    #[test]
+    fn refine_pose_from_finds_the_nearby_minimum_with_distortion() {
+        use nalgebra::Rotation3;
+        let dist = Distortion::from_coeffs([-0.2, 0.05, 0.001, -0.002, 0.0]);
+        for d in [None, Some(dist)] {
+            let cam = Camera::new(Matrix3::new(800.0, 1.5, 320.0, 0.0, 790.0, 240.0, 0.0, 0.0, 1.0), d).unwrap();
+            let obj = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+            let r_true = Rotation3::from_scaled_axis(Vector3::new(0.4, -0.2, 0.1)).into_inner();
+            let t_true = Vector3::new(-0.3, -0.4, 6.0);
+            let img: Vec<[f64; 2]> = obj.iter().map(|o| cam.project(&r_true, &t_true, &[o[0], o[1], 0.0])).collect();
+            let r0 = Rotation3::from_scaled_axis(Vector3::new(0.3, -0.1, 0.15)).into_inner();
+            let start = Pose { r: r0, t: t_true + Vector3::new(0.1, 0.0, 0.3), reprojection_error: None };
+            let p = refine_pose_from(&img, &obj, &cam, &start, 50).unwrap();
+            assert!(p.reprojection_error.unwrap() < 1e-6, "{p:?}");
+            assert!(rotation_angle(&p.r, &r_true) < 1e-6 && (p.t - t_true).norm() < 1e-6);
+            assert!(refine_pose_from(&img[..2], &obj[..2], &cam, &start, 10).is_err());
+            let behind = Pose { t: -t_true, ..start };
+            assert!(refine_pose_from(&img, &obj, &cam, &behind, 10).is_err());
+        }
     }
 }

@@ -9,24 +9,20 @@
 use crate::image::ImageBuf;
 use crate::segment::Component;
 use crate::threshold::BLACK;
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct QuadParams {
-    /// Minimum side of the quad, in binary-image pixels.
-    pub min_side: f64,
-    /// Minimum ratio of the quad's area to the hull's.
-    pub min_fill: f64,
-    /// Maximum RMS distance of boundary pixels to the quad's edges, in binary-image pixels, as
-    /// `max_rms_abs + max_rms_rel * perimeter / 4`.
-    pub max_rms_abs: f64,
-    pub max_rms_rel: f64,
-    /// Minimum interior angle (degrees): rejects slivers.
-    pub min_angle_deg: f64,
-}
-
-impl Default for QuadParams {
-    fn default() -> Self {
-        Self { min_side: 4.0, min_fill: 0.85, max_rms_abs: 0.9, max_rms_rel: 0.03, min_angle_deg: 15.0 }
+crate::params! {
+    /// Parameters of the quad stage.
+    pub struct QuadParams {
+        /// Minimum side of the quad, in binary-image pixels.
+        min_side: f64 = 4.0,
+        /// Minimum ratio of the quad's area to the hull's.
+        min_fill: f64 = 0.85,
+        /// Maximum RMS distance of boundary pixels to the quad's edges, in binary-image pixels, as
+        /// `max_rms_abs + max_rms_rel * perimeter / 4`.
+        max_rms_abs: f64 = 0.9,
+        /// Part of the largest RMS boundary distance that grows with the quad's size (see `max_rms_abs`).
+        max_rms_rel: f64 = 0.03,
+        /// Minimum interior angle (degrees): rejects slivers.
+        min_angle_deg: f64 = 15.0,
     }
 }
 
@@ -34,6 +30,7 @@ impl Default for QuadParams {
 /// coordinates), the first corner arbitrary.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Quad {
+    /// The corners, binary-image pixels.
     pub corners: [[f64; 2]; 4],
 }
 
@@ -41,7 +38,7 @@ const DIRS: [(i32, i32); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1
 
 /// Traces the outer boundary of the 8-connected black component that holds `start` (its first pixel
 /// in scan order), clockwise on screen. Returns the boundary pixels in order.
-pub fn trace_boundary(binary: &ImageBuf, start: (usize, usize), max_len: usize) -> Vec<(i32, i32)> {
+pub(crate) fn trace_boundary(binary: &ImageBuf, start: (usize, usize), max_len: usize) -> Vec<(i32, i32)> {
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |x: i32, y: i32| x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK;
     let s = (start.0 as i32, start.1 as i32);
@@ -88,7 +85,7 @@ fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 
 /// Convex hull (Andrew's monotone chain), counter-clockwise in y-up terms = clockwise on screen is
 /// not assumed: the result is in order of positive cross products (positive shoelace area).
-pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
+pub(crate) fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let mut p = points.to_vec();
     p.sort_unstable_by(|a, b| a[0].partial_cmp(&b[0]).unwrap().then(a[1].partial_cmp(&b[1]).unwrap()));
     p.dedup();
@@ -114,7 +111,7 @@ pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
 }
 
 /// Shoelace area (positive for clockwise-on-screen order in y-down coordinates).
-pub fn polygon_area(p: &[[f64; 2]]) -> f64 {
+pub(crate) fn polygon_area(p: &[[f64; 2]]) -> f64 {
     let n = p.len();
     let mut a = 0.0;
     for i in 0..n {
@@ -172,7 +169,7 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// Fits a quad to one component, or `None` when the component is not quadrilateral.
-pub fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
+pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
     if boundary.len() < 8 {

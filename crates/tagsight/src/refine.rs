@@ -10,23 +10,18 @@
 //! intersections of adjacent lines.
 
 use crate::image::ImageView;
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct RefineParams {
-    /// Half-width (px) of the first search window across each edge; should cover the error of the
-    /// coarse corners (about the decimation factor).
-    pub search_radius: f64,
-    /// Number of measure-and-fit passes (>= 1).
-    pub iterations: usize,
-    /// Sampling step across the edge (px).
-    pub step: f64,
-    /// Upper bound on samples per edge.
-    pub max_samples: usize,
-}
-
-impl Default for RefineParams {
-    fn default() -> Self {
-        Self { search_radius: 2.5, iterations: 2, step: 0.25, max_samples: 64 }
+crate::params! {
+    /// Parameters of the refine stage.
+    pub struct RefineParams {
+        /// Half-width (px) of the first search window across each edge; should cover the error of the
+        /// coarse corners (about the decimation factor).
+        search_radius: f64 = 2.5,
+        /// Number of measure-and-fit passes (>= 1).
+        iterations: usize = 2,
+        /// Sampling step across the edge (px).
+        step: f64 = 0.25,
+        /// Upper bound on samples per edge.
+        max_samples: usize = 64,
     }
 }
 
@@ -54,7 +49,7 @@ fn intersect(a: &Line, b: &Line) -> Option<P2> {
 /// sits as long as it holds the whole run: other edges nearby (the border's inner edge has the
 /// opposite sign) and wide blur profiles (motion blur makes a plateau) are handled alike. Returns the
 /// offset along `n`, the run's total gradient (a weight) and the run's half-width.
-pub fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64)> {
+pub(crate) fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64)> {
     edge_run(img, p, n, radius, step).map(|(o, m, _)| (o, m))
 }
 

@@ -7,6 +7,7 @@ use crate::image::ImageBuf;
 use crate::threshold::BLACK;
 
 #[derive(Clone, Debug, PartialEq)]
+/// Parameters of the segment stage (set by the detector from `min_tag_size`).
 pub struct SegmentParams {
     /// Components with fewer pixels are dropped.
     pub min_area: usize,
@@ -24,12 +25,17 @@ impl Default for SegmentParams {
 }
 
 #[derive(Clone, Debug, PartialEq)]
+/// One connected component of black pixels.
 pub struct Component {
+    /// Number of pixels.
     pub area: usize,
+    /// Bounding box: first column.
     pub x0: usize,
+    /// Bounding box: first row.
     pub y0: usize,
-    /// Exclusive bounds.
+    /// Bounding box: one past the last column.
     pub x1: usize,
+    /// Bounding box: one past the last row.
     pub y1: usize,
     /// First pixel in scan order (top-most row, left-most pixel in it).
     pub start: (usize, usize),

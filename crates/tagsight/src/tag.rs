@@ -62,6 +62,7 @@ pub fn rotate_cw<T: Copy + Default>(g: &[[T; GRID]; GRID], k: usize) -> [[T; GRI
     out
 }
 
+#[cfg(test)]
 /// Reads the ID from an upright pattern, checking every structural cell. `None` when any border cell
 /// is white, any ring cell black, or the orientation cells are not exactly "BR white".
 pub fn read_upright(p: &[[bool; GRID]; GRID]) -> Option<u32> {

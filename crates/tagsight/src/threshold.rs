@@ -11,24 +11,20 @@ use crate::image::{ImageBuf, ImageView};
 
 /// Value of a black pixel in the binary image; everything else is 255.
 pub const BLACK: u8 = 0;
+/// Value of a white (or undecided) pixel in the binary image.
 pub const WHITE: u8 = 255;
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct ThresholdParams {
-    /// Tile side in (decimated) pixels.
-    pub tile_size: usize,
-    /// Minimum max-min contrast of a neighbourhood for its pixels to be classified at all.
-    pub min_contrast: u8,
-    /// Where between the neighbourhood's min and max the threshold sits, in 1/256 (128 = midpoint).
-    /// Slightly below the midpoint (112 = 44%): paper in shadow next to a bright background stays white,
-    /// so the tag's border does not merge with it (it did at 50% on the lighting set); the border itself
-    /// is far darker. Only the search uses this image: it moves no measured edge.
-    pub level_256: u32,
-}
-
-impl Default for ThresholdParams {
-    fn default() -> Self {
-        Self { tile_size: 3, min_contrast: 24, level_256: 112 }
+crate::params! {
+    /// Parameters of the threshold stage.
+    pub struct ThresholdParams {
+        /// Tile side in (decimated) pixels.
+        tile_size: usize = 3,
+        /// Minimum max-min contrast of a neighbourhood for its pixels to be classified at all.
+        min_contrast: u8 = 24,
+        /// Where between the neighbourhood's min and max the threshold sits, in 1/256 (128 = midpoint).
+        /// Slightly below the midpoint (112 = 44%): paper in shadow next to a bright background stays white,
+        /// so the tag's border does not merge with it (it did at 50% on the lighting set); the border itself
+        /// is far darker. Only the search uses this image: it moves no measured edge.
+        level_256: u32 = 112,
     }
 }
 

@@ -43,8 +43,11 @@ impl Default for CubeStyle {
 /// Axis lengths and colours for [`draw_axes`]: x red, y green, z blue by default.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AxesStyle {
+    /// Axis length, in tag sides.
     pub length: f64,
+    /// Line width, pixels.
     pub width: f64,
+    /// BGR colours of the x, y and z axes.
     pub colors: [[u8; 3]; 3],
 }
 

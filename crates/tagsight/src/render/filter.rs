@@ -179,10 +179,12 @@ pub fn resize_area(src: &ImageView, out_w: usize, out_h: usize) -> Result<ImageB
         return invalid(format!("cannot resize {}x{} to {out_w}x{out_h}", src.width, src.height));
     }
     let ch = src.channels;
+    // Sizes come from the caller: allocate fallibly (a MemoryError in Python, not an abort).
+    let data = crate::error::try_vec(&[out_w, out_h, ch], 0u8, "resize_area output")?;
+    let mut tmp = crate::error::try_vec(&[out_w, ch, src.height], 0f32, "resize_area buffer")?;
     let wx = area_weights(src.width, out_w);
     let wy = area_weights(src.height, out_h);
     // Horizontal pass into f32 rows, then vertical into the output.
-    let mut tmp = vec![0f32; out_w * ch * src.height];
     tmp.par_chunks_mut(out_w * ch).enumerate().for_each(|(y, dst)| {
         let row = src.row(y);
         for (j, taps) in wx.iter().enumerate() {
@@ -191,7 +193,7 @@ pub fn resize_area(src: &ImageView, out_w: usize, out_h: usize) -> Result<ImageB
             }
         }
     });
-    let mut out = ImageBuf::new(out_w, out_h, ch);
+    let mut out = ImageBuf { data, width: out_w, height: out_h, channels: ch };
     let rl = out_w * ch;
     out.data.par_chunks_mut(rl).enumerate().for_each(|(y, dst)| {
         let mut acc = vec![0f32; rl];

@@ -40,10 +40,15 @@ use rayon::prelude::*;
 /// A mutable 8-bit image: pixel (x, y) channel c at `data[y * stride + x * channels + c]`.
 #[derive(Debug)]
 pub struct Canvas<'a> {
+    /// The pixel bytes, drawn on in place.
     pub data: &'a mut [u8],
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// Bytes from one row to the next.
     pub stride: usize,
+    /// Interleaved channels per pixel (1, 3 or 4).
     pub channels: usize,
 }
 

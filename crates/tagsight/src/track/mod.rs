@@ -18,7 +18,9 @@
 //!   whose reprojection errors are plausible, the one whose rotation is closest to the previous frame's.
 
 use crate::error::{invalid, Result};
+use crate::homography::{apply, quad_of, square_to_quad};
 use crate::image::ImageView;
+use crate::pose::rotation_angle;
 use nalgebra::{Matrix3, SMatrix, SVector};
 use std::collections::BTreeMap;
 
@@ -50,6 +52,7 @@ impl Default for OneEuroParams {
 }
 
 impl OneEuroParams {
+    /// Checks every parameter (positive cutoffs, beta >= 0).
     pub fn validate(&self) -> Result<()> {
         if !(self.min_cutoff > 0.0 && self.min_cutoff.is_finite()) {
             return invalid(format!("min_cutoff must be a positive number of Hz, got {}", self.min_cutoff));
@@ -73,6 +76,7 @@ fn smoothing_alpha(cutoff: f64, dt: f64) -> f64 {
 /// A One-Euro filter over a vector of `dim` coordinates, grouped into points of `group` coordinates.
 #[derive(Clone, Debug)]
 pub struct OneEuro {
+    /// The filter's parameters.
     pub params: OneEuroParams,
     dim: usize,
     group: usize,
@@ -90,12 +94,13 @@ impl OneEuro {
     /// classic per-coordinate filter.
     pub fn new(params: OneEuroParams, dim: usize, group: usize, link: bool) -> Result<Self> {
         params.validate()?;
-        if dim == 0 || group == 0 || dim % group != 0 {
+        if dim == 0 || group == 0 || !dim.is_multiple_of(group) {
             return invalid(format!("filter dimension {dim} must be a positive multiple of the group size {group}"));
         }
         Ok(Self { params, dim, group, link, x: vec![0.0; dim], dx: vec![0.0; dim], t: None, n: 0 })
     }
 
+    /// Number of filtered values.
     pub fn dim(&self) -> usize {
         self.dim
     }
@@ -168,43 +173,6 @@ impl OneEuro {
 // ------------------------------------------------------------------------------------------------
 // Small geometry helpers (private: the tracker must not depend on the detector's internals)
 // ------------------------------------------------------------------------------------------------
-
-/// The homography mapping the unit square (0,0),(1,0),(1,1),(0,1) to `q` (TL, TR, BR, BL), H[2][2] = 1.
-/// `None` when the quad is degenerate.
-pub fn square_to_quad(q: &Quad) -> Option<Matrix3<f64>> {
-    // Heckbert's closed form.
-    let [[x0, y0], [x1, y1], [x2, y2], [x3, y3]] = *q;
-    let sx = x0 - x1 + x2 - x3;
-    let sy = y0 - y1 + y2 - y3;
-    let (dx1, dx2) = (x1 - x2, x3 - x2);
-    let (dy1, dy2) = (y1 - y2, y3 - y2);
-    let den = dx1 * dy2 - dx2 * dy1;
-    let scale = (dx1.abs() + dx2.abs()) * (dy1.abs() + dy2.abs());
-    if !(den.abs() > 1e-12 * scale.max(1e-300)) || !den.is_finite() {
-        return None;
-    }
-    let g = (sx * dy2 - dx2 * sy) / den;
-    let h = (dx1 * sy - sx * dy1) / den;
-    let m = Matrix3::new(x1 - x0 + g * x1, x3 - x0 + h * x3, x0, y1 - y0 + g * y1, y3 - y0 + h * y3, y0, g, h, 1.0);
-    if m.iter().all(|v| v.is_finite()) && m.determinant().abs() > 0.0 {
-        Some(m)
-    } else {
-        None
-    }
-}
-
-#[inline]
-fn apply(h: &Matrix3<f64>, x: f64, y: f64) -> Option<[f64; 2]> {
-    let w = h[(2, 0)] * x + h[(2, 1)] * y + h[(2, 2)];
-    if w.abs() < 1e-12 {
-        return None;
-    }
-    Some([(h[(0, 0)] * x + h[(0, 1)] * y + h[(0, 2)]) / w, (h[(1, 0)] * x + h[(1, 1)] * y + h[(1, 2)]) / w])
-}
-
-fn quad_of(h: &Matrix3<f64>) -> Option<Quad> {
-    Some([apply(h, 0.0, 0.0)?, apply(h, 1.0, 0.0)?, apply(h, 1.0, 1.0)?, apply(h, 0.0, 1.0)?])
-}
 
 fn quad_ok(q: &Quad) -> bool {
     q.iter().all(|p| p[0].is_finite() && p[1].is_finite())
@@ -291,7 +259,7 @@ struct Level {
 
 impl Level {
     /// The affine map from full-resolution image coordinates to this level's pixel coordinates.
-    fn from_full(&self) -> Matrix3<f64> {
+    fn full_to_level(&self) -> Matrix3<f64> {
         let s = self.s;
         Matrix3::new(s, 0.0, (0.5 - self.x0) * s - 0.5, 0.0, s, (0.5 - self.y0) * s - 0.5, 0.0, 0.0, 1.0)
     }
@@ -390,7 +358,7 @@ fn blur121(src: &[f32], w: usize, h: usize) -> Vec<f32> {
 fn bbox_of(h: &Matrix3<f64>, lo: f64, hi: f64, pad: f64) -> Option<[f64; 4]> {
     let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for (u, v) in [(lo, lo), (hi, lo), (hi, hi), (lo, hi)] {
-        let p = apply(h, u, v)?;
+        let p = apply(h, [u, v])?;
         b[0] = b[0].min(p[0]);
         b[1] = b[1].min(p[1]);
         b[2] = b[2].max(p[0]);
@@ -425,7 +393,7 @@ fn build_template(level: &Level, w_level: &Matrix3<f64>, n: usize) -> Option<Tem
     for j in 0..n {
         for i in 0..n {
             let (cx, cy) = (-1.0 + i as f64 * step, -1.0 + j as f64 * step);
-            if let Some(p) = apply(w_level, cx, cy) {
+            if let Some(p) = apply(w_level, [cx, cy]) {
                 if let Some(v) = level.sample(p[0], p[1]) {
                     vals[j * n + i] = v as f64;
                 }
@@ -465,7 +433,7 @@ fn warp_samples(level: &Level, w_level: &Matrix3<f64>, tpl: &Template) -> (Vec<f
     let mut n = 0usize;
     let (mut s, mut s2) = (0.0, 0.0);
     for (o, c) in out.iter_mut().zip(&tpl.c) {
-        if let Some(p) = apply(w_level, c[0], c[1]) {
+        if let Some(p) = apply(w_level, [c[0], c[1]]) {
             if let Some(v) = level.sample(p[0], p[1]) {
                 let v = v as f64;
                 *o = v;
@@ -578,7 +546,7 @@ pub fn align(
     for l in (finest..levels).rev() {
         let (lp, ln) = (&pyr_prev[l], &pyr_next[l]);
         let n = ((extent * lp.s).round() as usize).clamp(16, p.template_size);
-        let w_tpl = lp.from_full() * h_prev * cu;
+        let w_tpl = lp.full_to_level() * h_prev * cu;
         let Some(tpl) = build_template(lp, &w_tpl, n) else {
             if l == finest {
                 return Err(crate::error::Error::Degenerate(
@@ -607,7 +575,7 @@ pub fn align(
                 ])
             })
             .collect();
-        let to_level = ln.from_full();
+        let to_level = ln.full_to_level();
         converged = false;
         for _ in 0..p.max_iters {
             iterations += 1;
@@ -635,7 +603,7 @@ pub fn align(
             // Largest corner displacement of the update, in this level's pixels.
             let mut shift: f64 = 0.0;
             for (u, v) in [(lo, lo), (hi, lo), (hi, hi), (lo, hi)] {
-                match (apply(&(to_level * h_cur), u, v), apply(&(to_level * new_h), u, v)) {
+                match (apply(&(to_level * h_cur), [u, v]), apply(&(to_level * new_h), [u, v])) {
                     (Some(a), Some(bb)) => shift = shift.max(((a[0] - bb[0]).powi(2) + (a[1] - bb[1]).powi(2)).sqrt()),
                     _ => shift = f64::INFINITY,
                 }
@@ -654,7 +622,7 @@ pub fn align(
         }
     }
     let tpl = final_tpl.ok_or_else(too_small)?;
-    let w_new = pyr_next[finest].from_full() * h_cur * cu;
+    let w_new = pyr_next[finest].full_to_level() * h_cur * cu;
     let (warped, cnt) = warp_samples(&pyr_next[finest], &w_new, &tpl);
     let (score, _) = ncc(&tpl, &warped);
     let corners = quad_of(&h_cur).filter(quad_ok).ok_or_else(bad)?;
@@ -685,6 +653,7 @@ pub enum TrackState {
 }
 
 impl TrackState {
+    /// The state's name in records ("detected", "bridged", "lost").
     pub fn as_str(&self) -> &'static str {
         match self {
             TrackState::Detected => "detected",
@@ -706,6 +675,7 @@ pub struct TrackParams {
     /// Pose choice: a solution is plausible when its reprojection error is at most
     /// `max(ambiguity_ratio * best, best + ambiguity_px)`.
     pub ambiguity_ratio: f64,
+    /// See `ambiguity_ratio`.
     pub ambiguity_px: f64,
     /// A detection farther than this many tag sides from the prediction restarts the track (the filter
     /// would otherwise drag the corners across the image).
@@ -726,6 +696,7 @@ impl Default for TrackParams {
 }
 
 impl TrackParams {
+    /// Checks every parameter.
     pub fn validate(&self) -> Result<()> {
         self.filter.validate()?;
         if !(self.ambiguity_ratio >= 1.0) || !(self.ambiguity_px >= 0.0) {
@@ -741,7 +712,9 @@ impl TrackParams {
 /// The track of one tag ID.
 #[derive(Clone, Debug)]
 pub struct TagTrack {
+    /// The tag's ID.
     pub id: u32,
+    /// Where its current corners come from.
     pub state: TrackState,
     /// Last measured corners (detected or aligned), unsmoothed: the aligner's template comes from here.
     pub raw: Quad,
@@ -770,12 +743,6 @@ fn flat(q: &Quad) -> [f64; 8] {
 
 fn unflat(v: &[f64]) -> Quad {
     [[v[0], v[1]], [v[2], v[3]], [v[4], v[5]], [v[6], v[7]]]
-}
-
-/// Geodesic angle (radians) between two rotations.
-pub fn rotation_angle(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
-    let tr = (a.transpose() * b).trace();
-    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
 }
 
 impl TagTrack {
@@ -906,135 +873,27 @@ pub fn choose_pose(
     Ok(pick)
 }
 
-/// Levenberg–Marquardt refinement of a pose of a planar target from a given start (e.g. the previous
-/// frame's pose): object points (x, y, 0), image points in pixels (undistorted), pinhole K (skew
-/// allowed). Returns (R, t, RMS reprojection error in px). Used when the pose solver's two solutions have
-/// both left the track's branch (its refinement can collapse onto one minimum on small, blurred tags):
-/// the minimum nearest the previous pose is then found from that pose.
-pub fn refine_pose_from(
-    k: &Matrix3<f64>,
-    obj: &[[f64; 2]],
-    img: &[[f64; 2]],
-    r0: &Matrix3<f64>,
-    t0: &nalgebra::Vector3<f64>,
-    iters: usize,
-) -> Result<(Matrix3<f64>, nalgebra::Vector3<f64>, f64)> {
-    use nalgebra::{Rotation3, Vector3};
-    let n = obj.len();
-    if n < 3 || img.len() != n {
-        return invalid(format!("refine_pose_from needs >= 3 matching points, got {} and {}", n, img.len()));
-    }
-    if obj.iter().chain(img).any(|p| !p[0].is_finite() || !p[1].is_finite())
-        || r0.iter().chain(t0.iter()).chain(k.iter()).any(|v| !v.is_finite())
-    {
-        return invalid("refine_pose_from: inputs must be finite");
-    }
-    let residuals = |r: &Matrix3<f64>, t: &Vector3<f64>| -> Option<Vec<f64>> {
-        let mut out = Vec::with_capacity(2 * n);
-        for (o, p) in obj.iter().zip(img) {
-            let xc = r * Vector3::new(o[0], o[1], 0.0) + t;
-            if !(xc.z > 1e-9) {
-                return None;
-            }
-            let q = k * xc;
-            out.push(q.x / q.z - p[0]);
-            out.push(q.y / q.z - p[1]);
-        }
-        Some(out)
-    };
-    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
-    let (mut r, mut t) = (*r0, *t0);
-    let Some(mut res) = residuals(&r, &t) else {
-        return invalid("refine_pose_from: the start pose puts the target behind the camera");
-    };
-    let mut c = cost(&res);
-    let mut lambda = 1e-3;
-    let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &[f64; 6]| {
-        let dr = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])).into_inner();
-        (dr * r, t + Vector3::new(d[3], d[4], d[5]))
-    };
-    for _ in 0..iters.max(1) {
-        // Numeric Jacobian (6 parameters, 2n residuals).
-        let mut jac = vec![[0.0f64; 6]; 2 * n];
-        let scale_t = t.norm().max(1e-6);
-        for j in 0..6 {
-            let h = if j < 3 { 1e-6 } else { 1e-6 * scale_t };
-            let mut d = [0.0; 6];
-            d[j] = h;
-            let (r2, t2) = apply(&r, &t, &d);
-            let Some(res2) = residuals(&r2, &t2) else { continue };
-            for i in 0..2 * n {
-                jac[i][j] = (res2[i] - res[i]) / h;
-            }
-        }
-        let mut jtj = SMatrix::<f64, 6, 6>::zeros();
-        let mut jtr = SVector::<f64, 6>::zeros();
-        for i in 0..2 * n {
-            let row = SVector::<f64, 6>::from(jac[i]);
-            jtj += row * row.transpose();
-            jtr += row * res[i];
-        }
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut a = jtj;
-            for d in 0..6 {
-                a[(d, d)] *= 1.0 + lambda;
-                a[(d, d)] += 1e-12;
-            }
-            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-jtr))) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let d: [f64; 6] = std::array::from_fn(|i| step[i]);
-            let (r2, t2) = apply(&r, &t, &d);
-            if let Some(res2) = residuals(&r2, &t2) {
-                let c2 = cost(&res2);
-                if c2 < c {
-                    let done = c - c2 < 1e-12 * c.max(1e-12);
-                    r = r2;
-                    t = t2;
-                    res = res2;
-                    c = c2;
-                    lambda = (lambda * 0.3).max(1e-9);
-                    improved = !done;
-                    break;
-                }
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
-    // Re-orthonormalise against drift.
-    let svd = r.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let mut r = u * vt;
-    if r.determinant() < 0.0 {
-        let mut u2 = u;
-        u2.column_mut(2).neg_mut();
-        r = u2 * vt;
-    }
-    Ok((r, t, (c / n as f64).sqrt()))
-}
-
 /// All tracks of a video: one per tag ID.
 #[derive(Clone, Debug)]
 pub struct Tracker {
+    /// The tracking parameters.
     pub params: TrackParams,
     tracks: BTreeMap<u32, TagTrack>,
 }
 
 impl Tracker {
+    /// A tracker with no tracks; validates the parameters.
     pub fn new(params: TrackParams) -> Result<Self> {
         params.validate()?;
         Ok(Self { params, tracks: BTreeMap::new() })
     }
 
+    /// The track of tag `id`.
     pub fn track(&self, id: u32) -> Option<&TagTrack> {
         self.tracks.get(&id)
     }
 
+    /// The track of tag `id`, mutable.
     pub fn track_mut(&mut self, id: u32) -> Option<&mut TagTrack> {
         self.tracks.get_mut(&id)
     }
@@ -1126,6 +985,7 @@ impl Tracker {
         self.tracks.retain(|_, t| t.state != TrackState::Lost);
     }
 
+    /// Drops every track.
     pub fn reset(&mut self) {
         self.tracks.clear();
     }
@@ -1164,7 +1024,7 @@ mod tests {
                     for sx in 0..3 {
                         let px = x as f64 + (sx as f64 - 1.0) / 3.0;
                         let py = y as f64 + (sy as f64 - 1.0) / 3.0;
-                        let q = apply(&inv, px, py).unwrap();
+                        let q = apply(&inv, [px, py]).unwrap();
                         s += pattern(q[0], q[1]);
                     }
                 }
@@ -1177,7 +1037,7 @@ mod tests {
     fn warp_quad(h: &Matrix3<f64>, q: &Quad) -> Quad {
         let mut o = *q;
         for p in o.iter_mut() {
-            *p = apply(h, p[0], p[1]).unwrap();
+            *p = apply(h, [p[0], p[1]]).unwrap();
         }
         o
     }
@@ -1364,28 +1224,6 @@ mod tests {
         assert_eq!(picks[0], 0);
         let switch = picks.iter().position(|&k| k == 1).expect("never switched");
         assert!(switch > 2 && picks[switch..].iter().all(|&k| k == 1), "{picks:?}");
-    }
-
-    #[test]
-    fn refine_pose_from_finds_the_nearby_minimum() {
-        use nalgebra::{Rotation3, Vector3};
-        let k = Matrix3::new(800.0, 0.0, 320.0, 0.0, 800.0, 240.0, 0.0, 0.0, 1.0);
-        let obj = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
-        let r_true = Rotation3::from_scaled_axis(Vector3::new(0.4, -0.2, 0.1)).into_inner();
-        let t_true = Vector3::new(-0.3, -0.4, 6.0);
-        let img: Vec<[f64; 2]> = obj
-            .iter()
-            .map(|o| {
-                let q = k * (r_true * Vector3::new(o[0], o[1], 0.0) + t_true);
-                [q.x / q.z, q.y / q.z]
-            })
-            .collect();
-        let r0 = Rotation3::from_scaled_axis(Vector3::new(0.3, -0.1, 0.15)).into_inner();
-        let (r, t, err) = refine_pose_from(&k, &obj, &img, &r0, &(t_true + Vector3::new(0.1, 0.0, 0.3)), 50).unwrap();
-        assert!(err < 1e-6, "err {err}");
-        assert!(rotation_angle(&r, &r_true) < 1e-6 && (t - t_true).norm() < 1e-6);
-        assert!(refine_pose_from(&k, &obj, &img[..2], &r0, &t_true, 10).is_err());
-        assert!(refine_pose_from(&k, &obj, &img, &r0, &(-t_true), 10).is_err());
     }
 
     fn p_default() -> TrackParams {

@@ -1,7 +1,9 @@
-"""Detector accuracy on tagsight.synth presets: recall, false positives, wrong IDs/orientations,
-corner RMS error and pose rotation error against exact ground truth.
+"""Detector accuracy on `tagsight.synth` presets against exact ground truth: recall, false positives,
+wrong IDs and orientations, corner RMS error and pose rotation error.
 
-Used by bench/bench_detect.py (the README table) and tests/test_detect.py (smaller sets, asserted).
+``tagsight.evaluate.evaluate("hard", 100)`` measures the default detector on 100 frames of a preset;
+``summary(...)`` condenses it. bench/bench_detect.py makes the README table with it; the tests assert
+on smaller sets. ``python -m tagsight.evaluate [N] [PRESET...]`` prints summaries.
 """
 
 from __future__ import annotations
@@ -15,9 +17,12 @@ import tagsight
 from tagsight import synth
 
 
+__all__ = ["evaluate", "match", "rotation_error_deg", "summary"]
+
+
 def rotation_error_deg(R1, R2) -> float:
-    c = (np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1) / 2
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    """The angle between two rotations, degrees."""
+    return math.degrees(tagsight.rotation_angle(R1, R2))
 
 
 def match(dets, truth_tags):
@@ -43,6 +48,8 @@ def match(dets, truth_tags):
 
 
 def evaluate(preset: str, n: int, seed: int = 0, detector=None, with_pose: bool = True) -> dict:
+    """Runs `detector` (default: a new `tagsight.Detector()`) on `n` frames of `preset` (seeded) and counts
+    against the truth; corner RMS and rotation errors are lists, one entry per correctly read tag."""
     det = detector or tagsight.Detector()
     stats = dict(preset=preset, frames=n, tags=0, found=0, false_positives=0, wrong_id=0, wrong_orientation=0,
                  corner_rms=[], rot_err=[], seconds=0.0)
@@ -76,6 +83,7 @@ def evaluate(preset: str, n: int, seed: int = 0, detector=None, with_pose: bool 
 
 
 def summary(s: dict) -> dict:
+    """Recall, error counts, median and 90th-percentile corner RMS, median rotation error, ms per frame."""
     cr = np.asarray(s["corner_rms"]) if s["corner_rms"] else np.asarray([np.nan])
     re = np.asarray(s["rot_err"]) if s["rot_err"] else np.asarray([np.nan])
     return dict(

@@ -1,4 +1,5 @@
-"""The peer detectors used as oracles in tests and as benchmark peers, set up safely.
+"""The peer detectors tagsight is compared with (tests use them as oracles, benchmarks as peers), set up
+safely. Needs the dev extras (pupil-apriltags).
 
 pupil-apriltags (1.0.4) destroys a Detector's tag families *before* the detector, and
 `apriltag_detector_destroy` then writes into the freed families (`quick_decode_uninit`): a heap
@@ -7,6 +8,8 @@ numpy calls. `apriltag_detector()` returns a Detector whose destructor runs in t
 """
 
 from __future__ import annotations
+
+__all__ = ["apriltag_detector"]
 
 
 def _safe_del(self) -> None:
