@@ -33,6 +33,11 @@ test-py: setup
 demo: setup
 	$(PY) -m tagsight demo
 
+# Refreshes the README picture (docs/demo_frame.png) from the demo's run; `make demo` writes only under out/.
+.PHONY: docs-picture
+docs-picture: setup
+	$(PY) -m tagsight demo --docs-frame docs/demo_frame.png
+
 bench: setup
 	$(PY) bench/run_all.py
 

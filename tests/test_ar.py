@@ -181,7 +181,12 @@ def test_cli_ar_video_with_poses_and_plot(tmp_path, clip, seq):
     src = video.open_source(out)
     assert (src.width, src.height) == (W, H) and src.fps == pytest.approx(30)
     assert len(list(src)) == N
-    lines = [json.loads(x) for x in poses.read_text().splitlines()]
+    header, *lines = [json.loads(x) for x in poses.read_text().splitlines()]
+    # The header record says what the poses mean: the camera, the tag size, the input.
+    h = header["header"]
+    assert np.allclose(h["K"], seq[0][1]["K"]) and h["tag_size"] == 1.0 and h["dist"] is None
+    assert h["input"] == str(inp) and h["fps"] == pytest.approx(30) and (h["width"], h["height"]) == (W, H)
+    assert h["camera_guessed"] is False and h["tagsight"] == tagsight.__version__
     assert [d["frame"] for d in lines] == list(range(N))
     for d, (_, truth) in zip(lines, seq):
         (det,) = d["detections"]
@@ -199,7 +204,10 @@ def test_cli_ar_csv_and_guessed_camera_warns(tmp_path, clip):
     r = _run("ar", inp, "-o", tmp_path / "o.mp4", "--cube", "--poses", tmp_path / "p.csv", "--no-track")
     assert r.returncode == 0, r.stderr
     assert "guessing K" in r.stderr
-    rows = list(csv.DictReader(open(tmp_path / "p.csv")))
+    with open(tmp_path / "p.csv") as f:
+        first = f.readline()
+        rows = list(csv.DictReader(f))
+    assert first.startswith("# ") and json.loads(first[2:])["header"]["camera_guessed"] is True
     assert len(rows) == N and all(row["tracked"] == "0" for row in rows)
 
 
@@ -233,7 +241,7 @@ def test_cli_truncated_input_leaves_valid_output(tmp_path, clip):
     assert len(warns) == 1 and "truncated" in warns[0]
     n = len(list(video.open_source(out)))
     assert 0 < n < N
-    assert len((tmp_path / "p.jsonl").read_text().splitlines()) == n
+    assert len((tmp_path / "p.jsonl").read_text().splitlines()) == n + 1  # + the header
 
 
 def test_cli_errors_are_one_line(tmp_path, clip):
@@ -321,4 +329,4 @@ def test_interrupted_run_leaves_valid_output(tmp_path, clip, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         ar.run_ar(inp, out, cube=True, camera=synth.default_K(W, H), poses_path=poses, progress=False)
     assert len(list(video.open_source(out))) == 5
-    assert [json.loads(x)["frame"] for x in poses.read_text().splitlines()] == [0, 1, 2, 3, 4]
+    assert [json.loads(x)["frame"] for x in poses.read_text().splitlines()[1:]] == [0, 1, 2, 3, 4]

@@ -13,6 +13,7 @@ result (mp4 or images), optionally the poses (JSON lines or CSV) and a plot.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -25,9 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from ._core import DegenerateError
 from .track import Tracker, align_tag
 
-__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record"]
+__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header"]
 
 
 def default_camera(width: int, height: int) -> np.ndarray:
@@ -68,11 +70,25 @@ def pose_record(pose) -> dict | None:
     }
 
 
+def _check_dist(dist):
+    """Distortion coefficients checked by tagsight.geometry's one rule (OpenCV's k1, k2, p1, p2[, k3], finite):
+    a list, or None when absent or all zero. Raises ValueError (DegenerateError) with the reason."""
+    from .geometry import _dist
+
+    try:
+        return _dist(dist)
+    except DegenerateError as e:
+        raise DegenerateError(f"dist: {e}") from None
+
+
 def _template_image(t, what: str) -> np.ndarray:
     if isinstance(t, (str, os.PathLike)):
         from .video import read_image
 
-        return read_image(t)
+        try:
+            return read_image(t)
+        except (ValueError, OSError) as e:
+            raise type(e)(f"{what}: {e}") from None
     a = np.asarray(t)
     if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
         raise ValueError(f"{what} must be a uint8 image (HxW, HxWx3 BGR or HxWx4), got {a.dtype} {a.shape}")
@@ -119,9 +135,7 @@ class ARPipeline:
         self.tag_size = float(tag_size)
         self.K = None if camera is None else self._camera_matrix(camera)
         self.camera_guessed = camera is None
-        self.dist = None if dist is None else [float(v) for v in np.asarray(dist, dtype=float).ravel()]
-        if self.dist is not None and len(self.dist) not in (4, 5, 8):
-            raise ValueError(f"dist must have 4, 5 or 8 coefficients (OpenCV order), got {len(self.dist)}")
+        self.dist = _check_dist(dist)
         self.templates: dict[int, np.ndarray] = {}
         self.template: np.ndarray | None = None
         if isinstance(template, dict):
@@ -202,7 +216,9 @@ class ARPipeline:
         t0 = _time.perf_counter()
         try:
             pose = estimate_pose(corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
-        except ValueError:
+        except DegenerateError:
+            # The corners give no pose (degenerate quad); the parameters were checked at construction.
+            self.stats["no_pose"] = self.stats.get("no_pose", 0) + 1
             return None
         finally:
             self.timings["pose"] += _time.perf_counter() - t0
@@ -432,48 +448,132 @@ _CSV_FIELDS = ["frame", "time", "id", "state", "tracked",
                "tx", "ty", "tz", "rx", "ry", "rz", "reprojection_error"]
 
 
+def poses_header(K, dist, tag_size: float, input_path=None, fps: float | None = None, width: int | None = None,
+                 height: int | None = None, camera_guessed: bool = False) -> dict:
+    """The header record of a poses file: what the poses mean (camera, distortion, tag size) and where they
+    come from. ``tagsight plot`` draws the tag at ``tag_size``."""
+    from . import __version__
+
+    return {
+        "tagsight": __version__,
+        "input": None if input_path is None else os.fspath(input_path),
+        "width": None if width is None else int(width),
+        "height": None if height is None else int(height),
+        "fps": None if fps is None else round(float(fps), 6),
+        "K": None if K is None else np.asarray(K, dtype=float).round(9).tolist(),
+        "dist": None if dist is None else [float(v) for v in np.ravel(dist)],
+        "camera_guessed": bool(camera_guessed),
+        "tag_size": float(tag_size),
+    }
+
+
 class PosesWriter:
     """Writes per-frame records as JSON lines (one object per frame) or CSV (``.csv``: one row per tag per
-    frame; a frame without tags gets a row with only frame and time). Flushed after every frame."""
+    frame; a frame without tags gets a row with only frame and time). Flushed after every frame.
 
-    def __init__(self, path):
-        self.path = os.fspath(path)
+    The file is created at the first ``write`` (an existing file is not touched before there is a frame
+    to write), starting with the ``header`` record when one is set (:func:`poses_header`): in JSON lines
+    ``{"header": {...}}``, in CSV the same JSON after ``# `` on the first line (``pandas.read_csv(...,
+    comment="#")`` skips it). Write errors raise :class:`tagsight.files.WriteError` naming the file;
+    :meth:`truncate` cuts the file back to its first n frames (to match a video that stopped early)."""
+
+    def __init__(self, path, header: dict | None = None):
+        from .files import check_output
+
+        self.path = check_output(path, "poses file")
         self.csv = self.path.lower().endswith(".csv")
-        parent = pathlib.Path(self.path).parent
-        parent.mkdir(parents=True, exist_ok=True)
+        self.header = header
+        self._f = None
+        self._w = None
+        self._starts: list[int] = []  # file offset where each frame's records begin
+        self.frames_written = 0
+
+    def _fail(self, e: OSError, doing: str):
+        from .files import WriteError
+
+        raise WriteError(e.errno, f"{self.path}: cannot {doing} poses file ({e.strerror or e})") from None
+
+    def _open(self) -> None:
         try:
+            pathlib.Path(self.path).parent.mkdir(parents=True, exist_ok=True)
             self._f = open(self.path, "w", newline="" if self.csv else None, encoding="utf-8")
         except OSError as e:
-            raise OSError(f"{self.path}: cannot write poses file ({e.strerror})") from None
-        self._w = None
-        if self.csv:
-            self._w = csv.writer(self._f)
-            self._w.writerow(_CSV_FIELDS)
+            self._fail(e, "create")
+        try:
+            if self.header is not None:
+                line = json.dumps({"header": self.header}, separators=(",", ":"))
+                self._f.write(("# " + line if self.csv else line) + "\n")
+            if self.csv:
+                self._w = csv.writer(self._f)
+                self._w.writerow(_CSV_FIELDS)
+            self._f.flush()
+        except OSError as e:
+            self._fail(e, "write")
+
+    def _tell(self) -> int | None:
+        try:
+            return self._f.tell()
+        except (OSError, ValueError):
+            return None
 
     def write(self, frame: int, time: float, records: list[dict]) -> None:
-        if self.csv:
-            if not records:
-                self._w.writerow([frame, round(time, 6)] + [""] * (len(_CSV_FIELDS) - 2))
-            for r in records:
-                row: list = [frame, round(time, 6), r["id"], r.get("state", ""), int(bool(r.get("tracked")))]
-                row += [v for p in r["corners"] for v in p]
-                p = r.get("pose")
-                if p:
-                    row += [v for rr in p["R"] for v in rr] + list(p["t"]) + list(p["rvec"])
-                    row.append("" if p["reprojection_error"] is None else p["reprojection_error"])
-                else:
-                    row += [""] * 16
-                self._w.writerow(row)
-        else:
-            dets = [{k: v for k, v in r.items() if not k.startswith("_")} for r in records]
-            self._f.write(json.dumps({"frame": frame, "time": round(time, 6), "detections": dets},
-                                     separators=(",", ":")) + "\n")
-        self._f.flush()
+        if self._f is None:
+            self._open()
+        self._starts.append(self._tell())
+        try:
+            if self.csv:
+                rows = []
+                if not records:
+                    rows.append([frame, round(time, 6)] + [""] * (len(_CSV_FIELDS) - 2))
+                for r in records:
+                    row: list = [frame, round(time, 6), r["id"], r.get("state", ""), int(bool(r.get("tracked")))]
+                    row += [v for p in r["corners"] for v in p]
+                    p = r.get("pose")
+                    if p:
+                        row += [v for rr in p["R"] for v in rr] + list(p["t"]) + list(p["rvec"])
+                        row.append("" if p["reprojection_error"] is None else p["reprojection_error"])
+                    else:
+                        row += [""] * 16
+                    rows.append(row)
+                self._w.writerows(rows)
+            else:
+                dets = [{k: v for k, v in r.items() if not k.startswith("_")} for r in records]
+                self._f.write(json.dumps({"frame": frame, "time": round(time, 6), "detections": dets},
+                                         separators=(",", ":")) + "\n")
+            self._f.flush()
+        except OSError as e:
+            # Whatever part of this frame reached the file is cut off again: the file ends at a frame.
+            self.truncate(len(self._starts) - 1)
+            self._fail(e, "write")
+        self.frames_written += 1
+
+    def truncate(self, n_frames: int) -> None:
+        """Keeps the header and the first ``n_frames`` frames (no-op when the file holds no more)."""
+        n = max(0, int(n_frames))
+        if self._f is None or n >= len(self._starts):
+            return
+        pos = self._starts[n]
+        if pos is None:
+            return
+        try:
+            self._f.flush()
+        except OSError:
+            pass
+        try:
+            self._f.truncate(pos)
+            self._f.seek(pos)
+        except (OSError, ValueError):
+            return
+        del self._starts[n:]
+        self.frames_written = n
 
     def close(self) -> None:
         if self._f is not None:
-            self._f.close()
-            self._f = None
+            f, self._f = self._f, None
+            try:
+                f.close()
+            except OSError as e:
+                self._fail(e, "write")
 
     def __enter__(self):
         return self
@@ -487,62 +587,118 @@ class PosesWriter:
 # ---------------------------------------------------------------------------------------------------
 
 def _parse_camera(spec: str):
-    """--camera fx,fy,cx,cy or FILE.json → (K, dist). Raises CliError with one line on bad input."""
-    from .cli import CliError
+    """--camera fx,fy,cx,cy or FILE (JSON / OpenCV YAML) → (K, dist). Raises CliError with one line on bad
+    input (the same parser and message as every command: :func:`tagsight.cli.camera_option`)."""
+    from .cli import camera_option
 
-    if spec is None:
-        return None, None
-    if not os.path.exists(spec) and not spec.lower().endswith(".json"):
-        from .geometry import camera_matrix
+    return camera_option(spec)
 
-        try:
-            return camera_matrix(spec), None
-        except ValueError as e:
-            raise CliError(f"--camera {spec!r}: {str(e).splitlines()[0]}") from None
-    if not os.path.exists(spec):
-        raise CliError(f"--camera {spec}: no such file (give fx,fy,cx,cy or a JSON file with K and dist)")
-    from .geometry import load_camera
 
-    try:
-        K, dist = load_camera(spec)
-    except (ValueError, KeyError, TypeError, OSError) as e:
-        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
-        raise CliError(f"bad camera file: {msg}") from None
-    return np.asarray(K, dtype=float), (None if dist is None else list(np.asarray(dist, dtype=float).ravel()))
+CAMERA_GUESS_WARNING = ("no --camera given: guessing K with f = 0.9 * max(width, height) px and the principal point "
+                        "at the centre; poses and the cube are approximate (pass --camera fx,fy,cx,cy or FILE.json)")
+
+
+def _check_paths(input_path, output_path, kind: str, template, poses_path, plot_path, extra_inputs=()) -> None:
+    """Every output checked before anything is read or written; no output may be an input or another
+    output (by inode, so symlinks and hard links count)."""
+    from . import files
+    from .plot import check_plot_path
+
+    files.check_output(output_path, "output", folder=(kind == "frames"))
+    if poses_path is not None:
+        files.check_output(poses_path, "--poses")
+    if plot_path is not None:
+        check_plot_path(plot_path)
+    inputs = [("INPUT", input_path)]
+    if isinstance(template, (str, os.PathLike)):
+        inputs.append(("--template", template))
+    inputs += list(extra_inputs)
+    out = os.fspath(output_path)
+    outputs = [("-o", out)]
+    if kind == "pattern":
+        folder, base = os.path.split(out)
+        outputs = [("-o", os.path.join(folder, base % 0))]
+        if os.path.isdir(os.fspath(input_path)):
+            outputs.append(("-o (its folder)", folder or "."))
+    outputs += [("--poses", poses_path), ("--plot", plot_path)]
+    files.check_distinct(inputs, outputs)
 
 
 def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: bool = False, camera=None,
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
            smooth: bool = True,
-           fps: float | None = None, preset: str = "ultrafast", crf: int = 23, progress: bool | None = None,
+           fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
-           cube_alpha: float = 1.0) -> dict:
+           cube_alpha: float = 1.0, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
+           extra_inputs=()) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
-    (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, outputs, timings, stats).
-    ``threads``: decode ahead and encode in background threads (overlapping them with the processing).
-    ``cube_alpha``: opacity of the cube (below 1 the template shows through).
+    (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
+    stats).
 
-    ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`).
-    Raises ValueError / OSError (with the path) on unreadable input.
+    ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`; ``on_warning`` is
+    then told, after the input has been opened). ``dist``: OpenCV's (k1, k2, p1, p2[, k3]), checked here.
+    ``crf``: libx264 quality; None (default) encodes at CRF 23 capped at the input video's bit rate, so the
+    output stays near the input's size. ``frames_dir``: ``output_path`` is a folder of numbered PNGs (a
+    path without a video or image extension is otherwise an error). ``threads``: decode ahead and encode
+    in background threads. ``cube_alpha``: opacity of the cube (below 1 the template shows through).
+    ``stop``: a callable polled after every frame; when it returns true the run ends there as if the input
+    had (``summary["interrupted"]`` holds its value), every output complete. ``max_pixels``: the input
+    frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
+    files the run reads (e.g. the camera file), which no output may overwrite.
+
+    Nothing is written before every input and output has been checked; the video and the poses file are
+    created at the first frame. Raises ValueError / OSError (with the path) on bad input; a failed write
+    raises :class:`tagsight.files.WriteError` after cutting the poses file back to the frames the video
+    holds. On KeyboardInterrupt every output is closed (the plot drawn) and the exception re-raised.
     """
+    from .files import WriteError
+    from .plot import plot_poses
     from .progress import Progress
-    from .video import ThreadedSink, TruncatedVideoWarning, open_sink, open_source, prefetch, read_image
+    from .video import (ThreadedSink, TruncatedVideoWarning, check_fps, count_frames, open_sink, open_source,
+                        output_kind, prefetch)
 
-    tpl = read_image(template) if isinstance(template, (str, os.PathLike)) else template
-    src = open_source(input_path, fps=fps)
-    pipe = ARPipeline(camera=camera, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                      track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
-    sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf)
+    if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
+        raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
+    if not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
+        raise ValueError(f"cube_alpha must be in [0, 1], got {cube_alpha!r}")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
+    if fps is not None:
+        fps = check_fps(fps)
+    dist = _check_dist(dist)
+    K = None
+    if camera is not None:
+        from .geometry import camera_matrix
+
+        K = camera_matrix(camera)
+    kind = output_kind(output_path, frames_dir)
+    _check_paths(input_path, output_path, kind, template, poses_path, plot_path, extra_inputs)
+
+    tpl = _template_image(template, "template") if template is not None else None
+    src = open_source(input_path, fps=fps, threads=threads, max_pixels=max_pixels)
+    try:
+        if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
+            on_warning(CAMERA_GUESS_WARNING)
+        pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
+                          track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
+        sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
+                         frames=frames_dir)
+        poses = PosesWriter(poses_path) if poses_path else None
+    except BaseException:
+        src.close()
+        raise
     if threads:
         sink = ThreadedSink(sink)
-    poses = PosesWriter(poses_path) if poses_path else None
     history: list[dict] = [] if plot_path else None
     bar = Progress(src.frame_count, desc="tagsight ar", enabled=progress)
     n = with_pose = 0
     t0 = _time.perf_counter()
     truncated = False
+    interrupted = None
     timings = {"decode": 0.0, "encode": 0.0, "poses_file": 0.0}
     frames = None
+    failure: BaseException | None = None
+    sink_failed = False
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedVideoWarning)
@@ -557,12 +713,19 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 # The decoder hands over a fresh array per frame: draw on it directly.
                 out, recs = pipe.process(fr.image, fr.time, inplace=True)
                 tc = _time.perf_counter()
-                sink.write(out)
-                td = _time.perf_counter()
-                timings["encode"] += td - tc
                 if poses is not None:
-                    poses.write(fr.index, fr.time, recs)
-                    timings["poses_file"] += _time.perf_counter() - td
+                    if poses.header is None:
+                        poses.header = poses_header(pipe.K, pipe.dist, tag_size, input_path, src.fps, src.width,
+                                                    src.height, pipe.camera_guessed)
+                    poses.write(fr.index, fr.time, recs)  # before the video: a failed poses write leaves both equal
+                td = _time.perf_counter()
+                timings["poses_file"] += td - tc
+                try:
+                    sink.write(out)
+                except WriteError:
+                    sink_failed = True
+                    raise
+                timings["encode"] += _time.perf_counter() - td
                 if history is not None:
                     history.append({"frame": fr.index, "time": fr.time,
                                     "detections": [{k: v for k, v in r.items() if not k.startswith("_")}
@@ -572,6 +735,10 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 bar.update()
                 if max_frames is not None and n >= max_frames:
                     break
+                if stop is not None:
+                    interrupted = stop()
+                    if interrupted:
+                        break
         for w in caught:
             if issubclass(w.category, TruncatedVideoWarning):
                 truncated = True
@@ -579,27 +746,49 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 on_warning(str(w.message))
             else:
                 warnings.warn(str(w.message), w.category, stacklevel=2)
+    except BaseException as e:
+        failure = e
+        raise
     finally:
         if threads and frames is not None:
             frames.close()  # stops the decoding thread before its container is closed
         bar.close()
         te = _time.perf_counter()
+        close_error: BaseException | None = None
         try:
             sink.close()
-        finally:
-            timings["encode"] += _time.perf_counter() - te
-            src.close()
-            if poses is not None:
+        except WriteError as e:
+            sink_failed, close_error = True, e
+        except BaseException as e:  # noqa: BLE001 - e.g. a second interrupt during the flush
+            close_error = e
+        timings["encode"] += _time.perf_counter() - te
+        src.close()
+        if poses is not None:
+            if sink_failed:
+                # The video stopped early: cut the poses file back to the frames it holds.
+                held = count_frames(output_path) if kind == "video" else (
+                    sink.frames_accepted if threads else sink.frames_written)
+                poses.truncate(held)
+            try:
                 poses.close()
+            except WriteError as e:
+                close_error = close_error or e
+        if isinstance(failure, KeyboardInterrupt) and history:
+            # Interrupted by an exception (not through `stop`): the plot of what was done is still drawn.
+            with contextlib.suppress(ValueError, OSError, KeyboardInterrupt):
+                plot_poses(history, plot_path, tag_size=tag_size,
+                           title=f"tagsight ar {os.path.basename(os.fspath(input_path))} (interrupted)")
+        if failure is None and close_error is not None:
+            raise close_error
     seconds = _time.perf_counter() - t0
     if n == 0:
         raise ValueError(f"{input_path}: no frame could be decoded")
-    outputs = [os.fspath(output_path)] + ([os.fspath(poses_path)] if poses_path else [])
+    written = sink.frames_written
+    outputs = [(os.fspath(output_path), written)] + ([(os.fspath(poses_path), poses.frames_written)] if poses else [])
     if plot_path:
-        from .plot import plot_poses
-
-        plot_poses(history, plot_path, tag_size=tag_size, title=f"tagsight ar {os.path.basename(os.fspath(input_path))}")
-        outputs.append(os.fspath(plot_path))
+        plot_poses(history, plot_path, tag_size=tag_size,
+                   title=f"tagsight ar {os.path.basename(os.fspath(input_path))}")
+        outputs.append((os.fspath(plot_path), None))
     return {
         "frames": n,
         "frames_with_pose": with_pose,
@@ -608,82 +797,97 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         "seconds": seconds,
         "fps": n / seconds if seconds > 0 else float("inf"),
         "truncated": truncated,
+        "interrupted": interrupted or None,
         "camera_guessed": pipe.camera_guessed,
-        "outputs": outputs,
+        "outputs": [p for p, _ in outputs],
+        "frames_written": {p: k for p, k in outputs if k is not None},
         "timings": {**timings, **pipe.timings},
         "stats": dict(pipe.stats),
     }
 
 
-def _cmd_ar(args) -> int:
-    from .cli import CliError, warn
-    from .video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, read_image
+def describe_outputs(summary: dict) -> str:
+    """"out.mp4 (554 frames), poses.jsonl (554 frames), traj.png" for a summary of :func:`run_ar`."""
+    fw = summary.get("frames_written", {})
+    return ", ".join(f"{p} ({fw[p]} frame{'s' if fw[p] != 1 else ''})" if p in fw else p for p in summary["outputs"])
 
-    if not (math.isfinite(args.tag_size) and args.tag_size > 0):
-        raise CliError(f"--tag-size must be a positive number, got {args.tag_size}")
-    if not (0.0 <= args.cube_alpha <= 1.0):
-        raise CliError(f"--cube-alpha must be in [0, 1], got {args.cube_alpha}")
+
+def _cmd_ar(args) -> int:
+    import signal
+
+    from . import cli
+    from .cli import CliError, warn
+    from .files import WriteError, describe_error
+
     K, dist = _parse_camera(args.camera)
-    template = None
-    if args.template:
-        try:
-            template = read_image(args.template)
-        except (ValueError, OSError) as e:
-            raise CliError(f"cannot read template: {e}") from None
-    if not os.path.exists(args.input):
-        raise CliError(f"{args.input}: no such file or folder")
-    ext = pathlib.Path(args.output).suffix.lower()
-    if ext and ext not in VIDEO_EXTENSIONS and ext not in IMAGE_EXTENSIONS:
-        raise CliError(f"{args.output}: unknown output type {ext!r} (use .mp4 or an image extension)")
-    if args.plot and pathlib.Path(args.plot).suffix.lower() not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
-        raise CliError(f"--plot {args.plot}: use a .png, .svg, .pdf or .jpg file name")
-    if K is None and (args.cube or args.axes or args.poses or args.plot):
-        warn("no --camera given: guessing K with f = 0.9 * max(width, height) px and the principal point at "
-             "the centre; poses and the cube are approximate (pass --camera fx,fy,cx,cy or FILE.json)")
+    extra = []
+    if args.camera and os.path.exists(args.camera):
+        extra.append(("--camera", args.camera))
     try:
-        summary = run_ar(args.input, args.output, template=template, cube=args.cube, axes=args.axes, camera=K,
-                         dist=dist, tag_size=args.tag_size, poses_path=args.poses, plot_path=args.plot,
-                         track=not args.no_track, smooth=not args.no_smooth, fps=args.fps, preset=args.preset, crf=args.crf,
-                         progress=None if not args.quiet else False, on_warning=warn,
-                         cube_alpha=args.cube_alpha)
+        with cli.graceful() as stop:
+            summary = run_ar(args.input, args.output, template=args.template, cube=args.cube, axes=args.axes,
+                             camera=K, dist=dist, tag_size=args.tag_size, poses_path=args.poses,
+                             plot_path=args.plot, track=not args.no_track, smooth=not args.no_smooth, fps=args.fps,
+                             preset=args.preset, crf=args.crf, progress=None if not args.quiet else False,
+                             on_warning=warn, cube_alpha=args.cube_alpha, frames_dir=args.frames, stop=stop,
+                             extra_inputs=extra)
+    except WriteError as e:
+        raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None
     except (ValueError, OSError) as e:
-        raise CliError(str(e).splitlines()[0] if str(e) else e.__class__.__name__) from None
+        raise CliError(describe_error(e)) from None
+    s = summary
+    if s["interrupted"]:
+        name = signal.Signals(s["interrupted"]).name
+        print(f"tagsight ar: interrupted by {name} after {s['frames']} frames; wrote {describe_outputs(s)}",
+              file=sys.stderr)
+        return cli.exit_code_for(s["interrupted"])
     if not args.quiet:
-        s = summary
         print(f"tagsight ar: {s['frames']} frames in {s['seconds']:.1f} s ({s['fps']:.1f} fps), a pose in "
               f"{s['frames_with_pose']} ({100.0 * s['frames_with_pose'] / s['frames']:.1f}%), "
-              f"{s['bridged']} bridged; wrote {', '.join(s['outputs'])}", file=sys.stderr)
+              f"{s['bridged']} bridged; wrote {describe_outputs(s)}", file=sys.stderr)
     return 0
 
 
 def register_cli(subparsers) -> None:
+    from .cli import add_camera_options, number
+    from .video import MAX_FPS, MIN_FPS, X264_PRESETS
+
     p = subparsers.add_parser(
         "ar",
         help="draw a template and/or a cube on the tags of a video, image or folder of frames",
         description="Augmented reality on a video, an image or a folder of frames: every input frame is "
                     "written to OUTPUT (same size and frame rate; frames without a tag unchanged), with the "
                     "template warped onto each tag and/or a cube standing on it.",
+        epilog="Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input, 130 interrupted "
+               "(SIGINT), 143 terminated (SIGTERM); interrupted runs finish the current frame and close every "
+               "output (plot included).",
     )
     p.add_argument("input", metavar="INPUT", help="video file, image, or folder of images (sorted by name)")
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT",
-                   help="output: .mp4 (H.264), an image (single-frame input), or a folder / name_%%06d.png")
+                   help="output: a video (.mp4, .mkv, .mov, ...; H.264), an image (single-frame input), a "
+                        "name_%%06d.png pattern, or with --frames a folder of PNG frames")
+    p.add_argument("--frames", action="store_true",
+                   help="OUTPUT is a folder: write one PNG per frame (frame_000000.png, ...)")
     p.add_argument("--template", metavar="IMG", help="image warped onto each tag (top edge along TL->TR)")
     p.add_argument("--cube", action="store_true", help="draw a cube (side = tag side) standing on each tag")
-    p.add_argument("--cube-alpha", type=float, default=1.0, metavar="A",
+    p.add_argument("--cube-alpha", type=number(0, 1), default=1.0, metavar="A",
                    help="cube opacity 0..1 (below 1 the template shows through); default 1")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
-    from .cli import add_camera_options
-
     add_camera_options(p, "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
-    p.add_argument("--poses", metavar="FILE", help="write per-frame poses: JSON lines, or CSV if FILE ends in .csv")
+    p.add_argument("--poses", metavar="FILE",
+                   help="write per-frame poses: JSON lines, or CSV if FILE ends in .csv (first line: a header "
+                        "record with K, dist, tag size, input)")
     p.add_argument("--plot", metavar="FILE.png", help="plot the camera trajectory and detection status")
     p.add_argument("--no-track", action="store_true",
                    help="detect every frame independently (no bridging, smoothing or flip resolution)")
     p.add_argument("--no-smooth", action="store_true",
                    help="with tracking, do not smooth the corners (bridging and flip resolution stay on)")
-    p.add_argument("--fps", type=float, default=None, help="frame rate for image/folder inputs (default 30)")
-    p.add_argument("--preset", default="ultrafast",
+    p.add_argument("--fps", type=number(MIN_FPS, MAX_FPS), default=None, metavar="F",
+                   help=f"frame rate for image/folder inputs, {MIN_FPS:g}..{MAX_FPS:g} (default 30)")
+    p.add_argument("--preset", default="ultrafast", choices=X264_PRESETS, metavar="P",
                    help="libx264 preset (ultrafast, superfast, veryfast, ..., default ultrafast)")
-    p.add_argument("--crf", type=int, default=23, help="libx264 quality, 0-51, lower is better (default 23)")
+    p.add_argument("--crf", type=number(0, 51, integer=True), default=None, metavar="N",
+                   help="libx264 quality 0..51, lower is better; default: 23, capped at the input video's bit rate "
+                        "(so the output stays near the input's size)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=_cmd_ar)

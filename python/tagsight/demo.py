@@ -7,8 +7,10 @@
 3. Writes ``out/demo.mp4``, ``out/demo_poses.jsonl``, ``out/demo_trajectory.png`` (plus the input
    ``out/demo_input.mp4``, ``out/demo_template.png``, ``out/demo_truth.jsonl``, ``out/demo_frame.png``),
    compares the poses with the ground truth and prints where everything is.
-   When run from the project root (a ``docs/`` folder is there) it also saves the README's frame,
-   ``docs/demo_frame.png`` (640x360).
+
+Everything is written under the output folder and nowhere else. The README's picture is refreshed only
+when asked for: ``tagsight demo --docs-frame docs/demo_frame.png`` (``make docs-picture``) saves the same
+640x360 frame there too.
 """
 
 from __future__ import annotations
@@ -29,9 +31,12 @@ def _angle_deg(A, B) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(np.asarray(A).T @ np.asarray(B)) - 1) / 2, -1, 1))))
 
 
-def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: bool | None = None,
-             verbose: bool = True) -> dict:
-    """Generates the demo input, runs the AR pipeline, writes the outputs; returns a summary dict."""
+def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame=None, verbose: bool = True,
+             stop=None) -> dict:
+    """Generates the demo input, runs the AR pipeline, writes the outputs under ``out_dir``; returns a
+    summary dict. ``docs_frame``: a path where the 640x360 still is also saved (for the README), or None.
+    ``stop``: polled between frames, as in :func:`tagsight.ar.run_ar`."""
+    from .files import check_distinct, check_output
     from . import synth
     from .ar import run_ar
     from .plot import read_poses
@@ -42,7 +47,14 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
         if verbose:
             print(msg, file=sys.stderr, flush=True)
 
-    out = pathlib.Path(out_dir)
+    out = pathlib.Path(check_output(out_dir, "output folder", folder=True))
+    if docs_frame is not None:
+        docs_frame = pathlib.Path(check_output(docs_frame, "--docs-frame"))
+        if docs_frame.suffix.lower() != ".png":
+            raise ValueError(f"--docs-frame {docs_frame}: must be a .png file")
+        names = ("demo_input.mp4", "demo_template.png", "demo_truth.jsonl", "demo.mp4", "demo_poses.jsonl",
+                 "demo_trajectory.png", "demo_frame.png")
+        check_distinct([], [("--docs-frame", docs_frame)] + [(n, out / n) for n in names])
     out.mkdir(parents=True, exist_ok=True)
     fps = 30.0
     n = max(2, int(round(seconds * fps)))
@@ -60,6 +72,8 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     try:
         with open_sink(inp, fps=fps, crf=16) as sink, open(truth_path, "w") as tf:
             for frame, truth in synth.handheld_sequence(n, w, h, fps=fps, seed=seed, K=K):
+                if stop is not None and stop():
+                    break
                 sink.write(frame)
                 tags = [{"id": int(t["id"]), "corners": np.asarray(t["corners"]).tolist(),
                          "R": np.asarray(t["R"]).tolist(), "t": np.asarray(t["t"]).tolist()}
@@ -78,7 +92,7 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     plot_out = out / "demo_trajectory.png"
     summary = run_ar(inp, video_out, template=read_image(tpl_path), cube=True, camera=K, tag_size=1.0,
                      poses_path=poses_out, plot_path=plot_out, track=True,
-                     progress=None if verbose else False, cube_alpha=0.6)
+                     progress=None if verbose else False, cube_alpha=0.6, stop=stop)
 
     # Compare with the ground truth.
     frames = read_poses(poses_out)
@@ -109,15 +123,14 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
     if still is not None:
         from PIL import Image
 
+        from .files import atomic_path
+
         # 640x360, 256 colours: small enough to commit.
         small = Image.fromarray(still[:, :, ::-1]).resize((640, 360), Image.LANCZOS).quantize(256)
-        small.save(frame_png, optimize=True)
-        wrote.append(frame_png)
-        if docs_frame is None:
-            docs_frame = pathlib.Path("docs").is_dir()
-        if docs_frame:
-            small.save(pathlib.Path("docs") / "demo_frame.png", optimize=True)
-            wrote.append(pathlib.Path("docs") / "demo_frame.png")
+        for dest in [frame_png] + ([docs_frame] if docs_frame is not None else []):
+            with atomic_path(dest, "image") as tmp:
+                small.save(tmp, format="PNG", optimize=True)
+            wrote.append(dest)
 
     res = {
         "frames": summary["frames"],
@@ -131,20 +144,29 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame: boo
         "translation_error_median": float(np.median(trans_err)) if trans_err else None,
         "outputs": [str(video_out), str(poses_out), str(plot_out)],
         "extra": [str(inp), str(tpl_path), str(truth_path), *map(str, wrote)],
+        "interrupted": summary.get("interrupted"),
     }
     return res
 
 
 def _cmd_demo(args) -> int:
-    from .cli import CliError
+    import signal
 
-    if not (0 < args.seconds <= 60):
-        raise CliError(f"--seconds must be in (0, 60], got {args.seconds}")
+    from . import cli
+    from .cli import CliError
+    from .files import WriteError, describe_error
+
     try:
-        r = run_demo(args.output, seconds=args.seconds, seed=args.seed,
-                     docs_frame=False if args.no_docs_frame else None)
+        with cli.graceful() as stop:
+            r = run_demo(args.output, seconds=args.seconds, seed=args.seed, docs_frame=args.docs_frame, stop=stop)
+    except WriteError as e:
+        raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None
     except (ValueError, OSError) as e:
-        raise CliError(str(e).splitlines()[0]) from None
+        raise CliError(describe_error(e)) from None
+    if r.get("interrupted"):
+        print(f"tagsight demo: interrupted by {signal.Signals(r['interrupted']).name} after {r['frames']} frames; "
+              f"wrote {', '.join(r['outputs'])}", file=sys.stderr)
+        return cli.exit_code_for(r["interrupted"])
     ce = r["corner_error_px_median"]
     re_ = r["rotation_error_deg_median"]
     print(f"tagsight demo: {r['frames']} frames, a pose in {r['frames_with_pose']} "
@@ -164,12 +186,18 @@ def _cmd_demo(args) -> int:
 
 
 def register_cli(subparsers) -> None:
+    from .cli import number
+
     p = subparsers.add_parser("demo", help="render a synthetic hand-held video and run tagsight ar on it",
                               description="Renders a few seconds of 1280x720 hand-held video over a course tag "
                                           "(tagsight.synth), runs the AR pipeline (template + cube) and writes "
-                                          "OUT/demo.mp4, OUT/demo_poses.jsonl and OUT/demo_trajectory.png.")
+                                          "OUT/demo.mp4, OUT/demo_poses.jsonl and OUT/demo_trajectory.png. "
+                                          "Nothing is written outside OUT unless --docs-frame is given.")
     p.add_argument("-o", "--output", default="out", metavar="OUT", help="output folder (default out/)")
-    p.add_argument("--seconds", type=float, default=4.0, help="length of the generated video (default 4 s)")
-    p.add_argument("--seed", type=int, default=7, help="random seed of the camera path and noise")
-    p.add_argument("--no-docs-frame", action="store_true", help="do not write docs/demo_frame.png")
+    p.add_argument("--seconds", type=number(0, 60, lo_open=True), default=4.0,
+                   help="length of the generated video, (0, 60] s (default 4 s)")
+    p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=7,
+                   help="random seed of the camera path and noise")
+    p.add_argument("--docs-frame", metavar="FILE.png", default=None,
+                   help="also save the 640x360 still there (the README picture: make docs-picture)")
     p.set_defaults(func=_cmd_demo)

@@ -345,67 +345,81 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
 
 
 def _cli_detect(args) -> int:
+    """``tagsight detect``: each input in turn; a bad input is reported on one line and the others are
+    still processed (exit 2 if any was bad). SIGINT/SIGTERM stop after the current frame (exit 130/143)."""
     import os
+    import signal
 
-    from .cli import CliError, error
+    from . import cli
+    from .cli import CliError, camera_option, error
+    from .files import describe_error
     from .video import IMAGE_EXTENSIONS, open_source
 
-    K = dist = None
-    if args.camera is not None:
-        from .geometry import parse_camera
-
-        try:
-            K, dist = parse_camera(args.camera)
-        except ValueError as e:
-            raise CliError(f"--camera: {e}") from None
-    if not (args.tag_size > 0):
-        raise CliError(f"--tag-size must be positive, not {args.tag_size}")
+    K, dist = camera_option(args.camera)
     try:
         detector = Detector(decimate=args.decimate)
     except ValueError as e:
         raise CliError(str(e)) from None
     out = sys.stdout
-    failures = 0
-    for path in args.inputs:
-        try:
-            if os.path.isdir(path):
-                raise ValueError(f"{path}: is a folder; pass the image files (e.g. {path}/*.png)")
-            source = open_source(path)
-            is_video = source.kind == "video" and os.path.splitext(path)[1].lower() not in IMAGE_EXTENSIONS
-            # A video's frames are searched in order, each tag also near where it was (VideoDetector);
-            # --independent-frames searches each frame on its own.
-            per_frame = VideoDetector(detector) if is_video and not args.independent_frames else detector
-            pipe = None
-            if is_video and args.bridge:
-                from .ar import ARPipeline
+    bad = 0
+    frames_done = 0
+    with cli.graceful() as stop:
+        for path in args.inputs:
+            if stop():
+                break
+            try:
+                if os.path.isdir(path):
+                    raise ValueError(f"{path}: is a folder; pass the image files (e.g. {path}/*.png)")
+                source = open_source(path)
+            except (OSError, ValueError) as e:
+                msg = describe_error(e)
+                error(msg if path in msg else f"{path}: {msg}")
+                bad += 1
+                continue
+            try:
+                is_video = source.kind == "video" and os.path.splitext(path)[1].lower() not in IMAGE_EXTENSIONS
+                # A video's frames are searched in order, each tag also near where it was (VideoDetector);
+                # --independent-frames searches each frame on its own.
+                per_frame = VideoDetector(detector) if is_video and not args.independent_frames else detector
+                pipe = None
+                if is_video and args.bridge:
+                    from .ar import ARPipeline
 
-                # The AR pipeline's tracker without smoothing: detections as they are, plus frames bridged
-                # by aligning the tag's last detected appearance.
-                pipe = ARPipeline(camera=K, dist=dist, tag_size=args.tag_size, cube=False, outline=False,
-                                  smooth=False, detector=detector)
-            for frame in source:
-                if pipe is not None:
-                    _, records = pipe.process(frame.image, time=frame.time, draw=False)
-                    dets = [_bridged_detection(r, K is not None) for r in records]
-                else:
-                    dets = per_frame.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
-                if args.json:
-                    rec = {"image": path}
-                    if is_video:
-                        rec["frame"] = frame.index
-                    rec["detections"] = [d.to_dict() for d in dets]
-                    out.write(json.dumps(rec) + "\n")
-                else:
-                    _print_table(path, frame.index if is_video else None, dets, out)
-                out.flush()
-            source.close()
-        except BrokenPipeError:
-            raise
-        except (OSError, ValueError) as e:
-            msg = str(e)
-            error(msg if path in msg else f"{path}: {msg}")
-            failures += 1
-    return 1 if failures else 0
+                    # The AR pipeline's tracker without smoothing: detections as they are, plus frames bridged
+                    # by aligning the tag's last detected appearance.
+                    pipe = ARPipeline(camera=K, dist=dist, tag_size=args.tag_size, cube=False, outline=False,
+                                      smooth=False, detector=detector)
+                for frame in source:
+                    if pipe is not None:
+                        _, records = pipe.process(frame.image, time=frame.time, draw=False)
+                        dets = [_bridged_detection(r, K is not None) for r in records]
+                    else:
+                        dets = per_frame.detect(frame.image, camera=K, tag_size=args.tag_size, dist=dist)
+                    if args.json:
+                        rec = {"image": path}
+                        if is_video:
+                            rec["frame"] = frame.index
+                        rec["detections"] = [d.to_dict() for d in dets]
+                        out.write(json.dumps(rec) + "\n")
+                    else:
+                        _print_table(path, frame.index if is_video else None, dets, out)
+                    out.flush()
+                    frames_done += 1
+                    if stop():
+                        break
+            except BrokenPipeError:
+                raise
+            except (OSError, ValueError) as e:
+                msg = describe_error(e)
+                error(msg if path in msg else f"{path}: {msg}")
+                bad += 1
+            finally:
+                source.close()
+        if stop():
+            name = signal.Signals(stop()).name
+            print(f"tagsight detect: interrupted by {name} after {frames_done} frames", file=sys.stderr)
+            return cli.exit_code_for(stop())
+    return cli.EXIT_USAGE if bad else cli.EXIT_OK
 
 
 def _bridged_detection(record: dict, with_pose: bool) -> "Detection":
@@ -423,14 +437,18 @@ def register_cli(sub) -> None:
         help="detect course AR tags in images or videos",
         description="Detect course AR tags in image files or video files. Prints a table, or with --json one "
         "JSON object per image or video frame.",
+        epilog="Exit codes: 0 success, 2 bad usage or an input that could not be read (the other inputs are still "
+               "processed), 130 interrupted (SIGINT), 143 terminated (SIGTERM).",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or video files")
     from .cli import add_camera_options
 
     add_camera_options(p, "with it, each tag's pose is reported")
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
-    p.add_argument("--decimate", type=int, default=2, metavar="N",
-                   help="search at 1/N resolution (default 2; 1 finds the tiniest tags, slower)")
+    from .cli import number
+
+    p.add_argument("--decimate", type=number(1, 16, integer=True), default=2, metavar="N",
+                   help="search at 1/N resolution, 1..16 (default 2; 1 finds the tiniest tags, slower)")
     video = p.add_mutually_exclusive_group()
     video.add_argument("--independent-frames", action="store_true",
                    help="search each video frame on its own; by default a tag seen in the last frames is also "

@@ -439,14 +439,24 @@ def load_camera(path) -> tuple:
     ``.yml`` / ``.yaml``: OpenCV's calibration output (FileStorage, ``camera_matrix`` and
     ``distortion_coefficients``). Returns (K (3,3) float64, dist list of 5 floats or None). Raises
     ValueError with the file name and the problem."""
+    from .files import open_regular
+
     p = os.fspath(path)
+    # A regular file only (a FIFO or device would block or never end), and small: a camera file is a few
+    # hundred bytes.
     try:
-        with open(p, "r", encoding="utf-8") as f:
-            text = f.read()
-    except OSError as e:
-        raise ValueError(f"camera file {p!r}: cannot read it ({e.strerror or e})") from None
+        with open_regular(p, max_bytes=1 << 20) as f:
+            text = f.read().decode("utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"camera file {p!r}: cannot read it (no such file)") from None
     except UnicodeDecodeError:
         raise ValueError(f"camera file {p!r}: not a text file") from None
+    except ValueError as e:
+        msg = str(e)
+        msg = msg[len(p) + 2:] if msg.startswith(f"{p}: ") else msg
+        raise ValueError(f"camera file {p!r}: {msg}") from None
+    except OSError as e:
+        raise ValueError(f"camera file {p!r}: cannot read it ({e.strerror or e})") from None
     if text.lstrip().startswith("%YAML") or p.lower().endswith((".yml", ".yaml")):
         data = _opencv_yaml(text, p)
         if "camera_matrix" not in data:
@@ -456,6 +466,8 @@ def load_camera(path) -> tuple:
             data = json.loads(text)
         except json.JSONDecodeError as e:
             raise ValueError(f"camera file {p!r}: not valid JSON ({e})") from None
+        except RecursionError:
+            raise ValueError(f"camera file {p!r}: JSON nested too deeply to be a camera file") from None
     if isinstance(data, dict) and "K" not in data and "camera_matrix" in data:
         data = dict(data, K=data["camera_matrix"])
     if not isinstance(data, dict) or "K" not in data:

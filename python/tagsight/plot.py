@@ -3,12 +3,16 @@ reprojection error. ``tagsight plot POSES.jsonl -o FILE.png`` (and ``tagsight ar
 
 The camera centre in the tag's frame is C = −Rᵀ t (handout frame: origin at the tag's top-left corner,
 x toward its top-right, y toward its bottom-left, z into the tag). The 3-D view shows the height above
-the tag as −z, so the camera appears above the tag square.
+the tag as −z, so the camera appears above the tag square. Lengths are in the unit of the tag size the
+poses were computed with (the poses file's header records it; the tag is drawn at that size). Points are
+coloured by time (a colour bar gives the seconds; start and end are marked); frames without a pose
+leave gaps in the lines rather than being bridged by them.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -16,57 +20,152 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["read_poses", "plot_poses", "camera_centers"]
+__all__ = ["read_poses", "plot_poses", "camera_centers", "check_plot_path", "PLOT_EXTENSIONS"]
+
+PLOT_EXTENSIONS = (".png", ".svg", ".pdf", ".jpg", ".jpeg")
 
 
-def read_poses(path) -> list[dict]:
+# ---------------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------------
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_detection(d) -> str | None:
+    """What is wrong with one detection record, or None."""
+    if not isinstance(d, dict):
+        return "not an object"
+    if not isinstance(d.get("id"), int) or isinstance(d.get("id"), bool):
+        return 'no integer "id"'
+    c = d.get("corners")
+    if not (isinstance(c, list) and len(c) == 4 and all(isinstance(p, list) and len(p) == 2 and all(map(_finite, p))
+                                                        for p in c)):
+        return '"corners" must be 4 [x, y] pairs of numbers'
+    pose = d.get("pose")
+    if pose is not None:
+        if not isinstance(pose, dict):
+            return '"pose" must be an object or null'
+        R, t = pose.get("R"), pose.get("t")
+        if not (isinstance(R, list) and len(R) == 3 and all(isinstance(r, list) and len(r) == 3 and all(map(_finite, r))
+                                                            for r in R)):
+            return '"pose.R" must be 3x3 numbers'
+        if not (isinstance(t, list) and len(t) == 3 and all(map(_finite, t))):
+            return '"pose.t" must be 3 numbers'
+        err = pose.get("reprojection_error")
+        if err is not None and not _finite(err):
+            return '"pose.reprojection_error" must be a number or null'
+    st = d.get("state", "detected")
+    if not isinstance(st, str):
+        return '"state" must be a string'
+    return None
+
+
+def _check_frame(d) -> str | None:
+    if not isinstance(d, dict) or "frame" not in d or not isinstance(d.get("detections"), list):
+        return 'expected {"frame": N, "time": S, "detections": [...]}'
+    if not isinstance(d["frame"], int) or isinstance(d["frame"], bool):
+        return '"frame" must be an integer'
+    if "time" in d and d["time"] is not None and not _finite(d["time"]):
+        return '"time" must be a number'
+    for j, det in enumerate(d["detections"]):
+        why = _check_detection(det)
+        if why:
+            return f"detection {j}: {why}"
+    return None
+
+
+def _parse_header(text: str, p: str, line: int) -> dict:
+    try:
+        h = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{p}: line {line}: not a tagsight poses header ({e.__class__.__name__})") from None
+    if not isinstance(h, dict) or not isinstance(h.get("header"), dict):
+        raise ValueError(f'{p}: line {line}: expected {{"header": {{...}}}}')
+    h = h["header"]
+    ts = h.get("tag_size")
+    if ts is not None and not (_finite(ts) and ts > 0):
+        raise ValueError(f"{p}: line {line}: header tag_size must be a positive number, not {ts!r}")
+    return h
+
+
+def read_poses(path, with_header: bool = False):
     """Reads a poses file (JSON lines as written by ``tagsight ar --poses``, or its CSV form) into a list of
-    frame dicts ``{"frame", "time", "detections": [...]}``. Raises ValueError naming the file and line."""
+    frame dicts ``{"frame", "time", "detections": [...]}``; ``with_header=True``: ``(header, frames)``,
+    header the file's header record (camera, tag size, ...; None in files written before it existed).
+    Raises ValueError naming the file and line. Only a regular file is read."""
+    from .files import open_regular
+
     p = os.fspath(path)
     try:
-        f = open(p, encoding="utf-8", newline="")
-    except OSError as e:
-        raise OSError(f"{p}: cannot read poses file ({e.strerror})") from None
+        raw = open_regular(p, "poses file")
+    except FileNotFoundError:
+        raise FileNotFoundError(2, f"{p}: cannot read poses file (no such file)") from None
     frames: list[dict] = []
-    with f:
-        if p.lower().endswith(".csv"):
-            rows = csv.DictReader(f)
-            by_frame: dict[int, dict] = {}
-            for i, row in enumerate(rows, start=2):
-                try:
-                    n = int(row["frame"])
-                    fr = by_frame.setdefault(n, {"frame": n, "time": float(row["time"]), "detections": []})
-                    if row.get("id") in (None, ""):
+    header = None
+    with io.TextIOWrapper(raw, encoding="utf-8", newline="") as f:
+        try:
+            if p.lower().endswith(".csv"):
+                first = f.readline()
+                if first.startswith("#"):
+                    header = _parse_header(first[1:].strip(), p, 1)
+                    body, columns_line = f, 2
+                else:
+                    body, columns_line = _chain(first, f), 1
+                rows = csv.DictReader(body)
+                by_frame: dict[int, dict] = {}
+                for i, row in enumerate(rows, start=columns_line + 1):
+                    try:
+                        n = int(row["frame"])
+                        fr = by_frame.setdefault(n, {"frame": n, "time": float(row["time"]), "detections": []})
+                        if row.get("id") in (None, ""):
+                            continue
+                        corners = [[float(row[f"x{k}"]), float(row[f"y{k}"])] for k in range(4)]
+                        pose = None
+                        if row.get("tx") not in (None, ""):
+                            R = [[float(row[f"R{a}{b}"]) for b in range(3)] for a in range(3)]
+                            err = row.get("reprojection_error")
+                            pose = {"R": R, "t": [float(row[k]) for k in ("tx", "ty", "tz")],
+                                    "rvec": [float(row[k]) for k in ("rx", "ry", "rz")],
+                                    "reprojection_error": float(err) if err not in (None, "") else None}
+                        det = {"id": int(row["id"]), "corners": corners, "pose": pose,
+                               "tracked": row.get("tracked") in ("1", "True", "true"),
+                               "state": row.get("state") or "detected"}
+                        why = _check_detection(det)
+                        if why:
+                            raise ValueError(why)
+                        fr["detections"].append(det)
+                    except (KeyError, ValueError, TypeError) as e:
+                        raise ValueError(f"{p}: line {i}: not a tagsight poses row ({e})") from None
+                frames = [by_frame[k] for k in sorted(by_frame)]
+            else:
+                for i, line in enumerate(f, start=1):
+                    line = line.strip()
+                    if not line:
                         continue
-                    corners = [[float(row[f"x{k}"]), float(row[f"y{k}"])] for k in range(4)]
-                    pose = None
-                    if row.get("tx") not in (None, ""):
-                        R = [[float(row[f"R{a}{b}"]) for b in range(3)] for a in range(3)]
-                        err = row.get("reprojection_error")
-                        pose = {"R": R, "t": [float(row[k]) for k in ("tx", "ty", "tz")],
-                                "rvec": [float(row[k]) for k in ("rx", "ry", "rz")],
-                                "reprojection_error": float(err) if err not in (None, "") else None}
-                    fr["detections"].append({"id": int(row["id"]), "corners": corners, "pose": pose,
-                                             "tracked": row.get("tracked") in ("1", "True", "true"),
-                                             "state": row.get("state") or "detected"})
-                except (KeyError, ValueError, TypeError) as e:
-                    raise ValueError(f"{p}: line {i}: not a tagsight poses row ({e})") from None
-            frames = [by_frame[k] for k in sorted(by_frame)]
-        else:
-            for i, line in enumerate(f, start=1):
-                line = line.strip()
-                if not line:
-                    continue
-                try:
-                    d = json.loads(line)
-                    if not isinstance(d, dict) or "frame" not in d or not isinstance(d.get("detections"), list):
-                        raise ValueError('expected {"frame": N, "time": S, "detections": [...]}')
-                except (json.JSONDecodeError, ValueError) as e:
-                    raise ValueError(f"{p}: line {i}: not a tagsight poses line ({e})") from None
-                frames.append(d)
+                    if not frames and header is None and line.startswith('{"header"'):
+                        header = _parse_header(line, p, i)
+                        continue
+                    try:
+                        d = json.loads(line)
+                    except (json.JSONDecodeError, RecursionError) as e:
+                        raise ValueError(f"{p}: line {i}: not a tagsight poses line ({e.__class__.__name__}: "
+                                         f"{str(e)[:80]})") from None
+                    why = _check_frame(d)
+                    if why:
+                        raise ValueError(f"{p}: line {i}: not a tagsight poses line ({why})")
+                    frames.append(d)
+        except UnicodeDecodeError:
+            raise ValueError(f"{p}: not a text file (a tagsight poses file is JSON lines or CSV)") from None
     if not frames:
         raise ValueError(f"{p}: no frames in the poses file")
-    return frames
+    return (header, frames) if with_header else frames
+
+
+def _chain(first: str, f):
+    yield first
+    yield from f
 
 
 def camera_centers(frames: list[dict], tag_id: int | None = None):
@@ -83,86 +182,165 @@ def camera_centers(frames: list[dict], tag_id: int | None = None):
     return np.asarray(idx, dtype=int), np.asarray(cs, dtype=float).reshape(-1, 3)
 
 
-def plot_poses(frames_or_path, out_path, tag_size: float = 1.0, title: str | None = None, dpi: int = 110) -> str:
+# ---------------------------------------------------------------------------------------------------
+# Drawing
+# ---------------------------------------------------------------------------------------------------
+
+def check_plot_path(path) -> str:
+    """Checks an output plot path before a run: a known extension and a writable location."""
+    from .files import check_output
+
+    p = os.fspath(path)
+    if pathlib.Path(p).suffix.lower() not in PLOT_EXTENSIONS:
+        raise ValueError(f"{p}: a plot must be a .png, .svg, .pdf or .jpg file")
+    return check_output(p, "plot")
+
+
+def _with_gaps(frames_idx: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inserts a NaN row wherever consecutive samples are more than one frame apart (lines break there)."""
+    if len(frames_idx) < 2:
+        return frames_idx.astype(float), values
+    gap = np.flatnonzero(np.diff(frames_idx) > 1)
+    if not len(gap):
+        return frames_idx.astype(float), values
+    x = np.insert(frames_idx.astype(float), gap + 1, np.nan)
+    nan = np.full((len(gap),) + values.shape[1:], np.nan)
+    v = np.insert(values, gap + 1, nan, axis=0)
+    return x, v
+
+
+def _unit_note(tag_size: float) -> str:
+    if tag_size == 1.0:
+        return "lengths in tag sides (the tag's side = 1)"
+    return f"lengths in the unit of the tag size (the tag's side = {tag_size:g})"
+
+
+def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: str | None = None,
+               dpi: int = 110) -> str:
     """Draws the trajectory / status / error figure of a poses file (or of the frame dicts
-    :func:`read_poses` returns) and saves it to ``out_path`` (png, svg, pdf). Returns the path."""
+    :func:`read_poses` returns) and saves it to ``out_path`` (png, svg, pdf, jpg). ``tag_size``: the tag's
+    side in the poses' unit (default: the file's header, else 1). The file is written under a temporary
+    name and renamed when complete. Returns the path."""
     import matplotlib
+    from matplotlib import cm as _cm
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    from .files import atomic_path
 
-    frames = read_poses(frames_or_path) if isinstance(frames_or_path, (str, os.PathLike)) else list(frames_or_path)
+    header = None
+    if isinstance(frames_or_path, (str, os.PathLike)):
+        header, frames = read_poses(frames_or_path, with_header=True)
+    else:
+        frames = list(frames_or_path)
     if not frames:
         raise ValueError("nothing to plot: no frames")
+    if tag_size is None:
+        tag_size = float(header["tag_size"]) if header and header.get("tag_size") else 1.0
+    if not (_finite(tag_size) and tag_size > 0):
+        raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
+    out_path = os.fspath(out_path)
+    ext = pathlib.Path(out_path).suffix.lower()
+    if ext not in PLOT_EXTENSIONS:
+        raise ValueError(f"{out_path}: a plot must be a .png, .svg, .pdf or .jpg file")
+
+    s = float(tag_size)
+    times = np.array([float(fr.get("time") or 0.0) for fr in frames])
+    frame_no = np.array([int(fr["frame"]) for fr in frames])
+    time_of = dict(zip(frame_no.tolist(), times.tolist()))
+    t_lo, t_hi = float(times.min()), float(times.max())
+    norm = Normalize(vmin=t_lo, vmax=t_hi if t_hi > t_lo else t_lo + 1e-9)
+    cmap = matplotlib.colormaps["viridis"]
     ids = sorted({d["id"] for fr in frames for d in fr["detections"]})
-    fig = plt.figure(figsize=(11, 7.5))
-    gs = fig.add_gridspec(3, 2, height_ratios=[3.2, 0.55, 1.3], hspace=0.45, wspace=0.12)
+    markers = ["o", "^", "s", "D", "v", "P"]
+
+    fig = Figure(figsize=(11.5, 8.2))
+    gs = fig.add_gridspec(3, 3, height_ratios=[3.3, 0.45, 1.35], width_ratios=[1, 1, 0.035], hspace=0.55,
+                          wspace=0.18, left=0.06, right=0.94, top=0.9, bottom=0.07)
     ax3 = fig.add_subplot(gs[0, 0], projection="3d")
     axtop = fig.add_subplot(gs[0, 1])
-    axs = fig.add_subplot(gs[1, :])
-    axe = fig.add_subplot(gs[2, :], sharex=axs)
-    s = float(tag_size)
+    cax = fig.add_subplot(gs[0, 2])
+    axs = fig.add_subplot(gs[1, :2])
+    axe = fig.add_subplot(gs[2, :2], sharex=axs)
+
     sq = np.array([[0, 0], [s, 0], [s, s], [0, s], [0, 0]], dtype=float)
     ax3.plot(sq[:, 0], sq[:, 1], np.zeros(5), color="k", lw=2)
     ax3.plot([0, s], [0, 0], [0, 0], color="r", lw=2)
     ax3.plot([0, 0], [0, s], [0, 0], color="g", lw=2)
     axtop.fill(sq[:, 0], sq[:, 1], color="0.85", ec="k")
-    cmaps = ["viridis", "plasma", "cividis", "cool"]
-    all_c = [sq[:, [0, 1]].tolist()]
+    axtop.plot([0, s], [0, 0], color="r", lw=2)
+    axtop.plot([0, 0], [0, s], color="g", lw=2)
+
+    pts = [sq[:, :2]]
+    zs = [0.0]
+    tag_handles = []
     for k, tid in enumerate(ids):
         fidx, C = camera_centers(frames, tid)
         if len(C) == 0:
             continue
-        cm = plt.get_cmap(cmaps[k % len(cmaps)])
-        col = cm(np.linspace(0, 1, len(C)))
-        ax3.plot(C[:, 0], C[:, 1], -C[:, 2], color=cm(0.5), lw=1, alpha=0.6)
-        ax3.scatter(C[:, 0], C[:, 1], -C[:, 2], c=col, s=6, depthshade=False, label=f"tag {tid}")
-        axtop.plot(C[:, 0], C[:, 1], color=cm(0.5), lw=1, alpha=0.6)
-        axtop.scatter(C[:, 0], C[:, 1], c=col, s=6, label=f"tag {tid}")
-        all_c.append(C[:, :2].tolist())
+        mk = markers[k % len(markers)]
+        col = cmap(norm(np.array([time_of[f] for f in fidx])))
+        gx, gC = _with_gaps(fidx, C)
+        ax3.plot(gC[:, 0], gC[:, 1], -gC[:, 2], color="0.45", lw=0.8, alpha=0.7)
+        ax3.scatter(C[:, 0], C[:, 1], -C[:, 2], c=col, s=7, marker=mk, depthshade=False)
+        axtop.plot(gC[:, 0], gC[:, 1], color="0.45", lw=0.8, alpha=0.7)
+        axtop.scatter(C[:, 0], C[:, 1], c=col, s=7, marker=mk)
+        for (i, label) in ((0, "start"), (len(C) - 1, "end")):
+            axtop.annotate(label, C[i, :2], xytext=(4, 4), textcoords="offset points", fontsize=8)
+            ax3.text(C[i, 0], C[i, 1], -C[i, 2], f" {label}", fontsize=7)
+        tag_handles.append(Line2D([], [], ls="", marker=mk, color="0.3", label=f"tag {tid}"))
+        pts.append(C[:, :2])
+        zs.extend((-C[:, 2]).tolist())
+    have_pose = len(pts) > 1
     # Equal scale on the 3-D axes (trajectory and tag visible together).
-    pts = [np.asarray(c) for c in all_c]
     xy = np.vstack(pts)
-    zs = [0.0]
-    for tid in ids:
-        _, C = camera_centers(frames, tid)
-        if len(C):
-            zs.extend((-C[:, 2]).tolist())
     lo = np.array([xy[:, 0].min(), xy[:, 1].min(), min(zs)])
     hi = np.array([xy[:, 0].max(), xy[:, 1].max(), max(zs)])
     mid, half = (lo + hi) / 2, max((hi - lo).max() / 2, s)
     ax3.set_xlim(mid[0] - half, mid[0] + half)
     ax3.set_ylim(mid[1] + half, mid[1] - half)  # y toward the tag's bottom: drawn away from the viewer
     ax3.set_zlim(max(0.0, mid[2] - half) if min(zs) >= 0 else mid[2] - half, mid[2] + half)
-    ax3.set_xlabel("x (tag TL→TR)")
-    ax3.set_ylabel("y (tag TL→BL)")
-    ax3.set_zlabel("height above tag (−z)")
-    ax3.set_title("camera centre C = −Rᵀt in the tag frame")
-    if ax3.get_legend_handles_labels()[0]:
-        ax3.legend(loc="upper left", fontsize=8)
+    ax3.set_xlabel("x (tag TL→TR)", fontsize=8)
+    ax3.set_ylabel("y (tag TL→BL)", fontsize=8)
+    ax3.set_zlabel("height above tag (−z)", fontsize=8)
+    ax3.tick_params(labelsize=7)
+    ax3.set_title("camera centre C = −Rᵀt in the tag frame", fontsize=10)
+    if len(tag_handles) > 1:
+        ax3.legend(handles=tag_handles, loc="upper left", fontsize=8)
+    if not have_pose:
+        axtop.text(0.5, 0.5, "no pose in any frame", transform=axtop.transAxes, ha="center", va="center")
     axtop.set_aspect("equal", adjustable="datalim")
     axtop.invert_yaxis()
-    axtop.set_xlabel("x")
-    axtop.set_ylabel("y")
-    axtop.set_title("seen from above (tag in grey)")
+    axtop.set_xlabel("x (tag TL→TR)", fontsize=9)
+    axtop.set_ylabel("y (tag TL→BL)", fontsize=9)
+    axtop.set_title("seen from above (the tag in grey, x red, y green)", fontsize=10)
     axtop.grid(alpha=0.3)
+    sm = _cm.ScalarMappable(norm=norm, cmap=cmap)
+    cb = fig.colorbar(sm, cax=cax)
+    cb.set_label("time (s)")
+    cb.set_ticks(sorted({t_lo, *np.linspace(t_lo, t_hi, 5).round(2).tolist(), t_hi}) if t_hi > t_lo else [t_lo])
 
     # Status strip and reprojection error per frame.
-    n = np.array([fr["frame"] for fr in frames])
-    status = np.zeros(len(frames), dtype=int)  # 0 none, 1 detected, 2 bridged
+    status = np.zeros(len(frames), dtype=int)  # 0 none, 1 detected, 2 bridged / tracked
     for i, fr in enumerate(frames):
         st = [d.get("state", "detected") for d in fr["detections"]]
         status[i] = 1 if "detected" in st else (2 if st else 0)
     colors = {0: "0.8", 1: "tab:green", 2: "tab:orange"}
-    labels = {0: "no tag", 1: "detected", 2: "bridged (aligned)"}
-    for v in (0, 1, 2):
+    labels = {0: "no tag", 1: "detected", 2: "bridged / tracked"}
+    handles = []
+    for v in (1, 2, 0):
         m = status == v
         if m.any():
-            axs.bar(n[m], np.ones(m.sum()), width=1.0, color=colors[v], label=f"{labels[v]} ({m.sum()})", linewidth=0)
+            axs.bar(frame_no[m], np.ones(m.sum()), width=1.0, color=colors[v], linewidth=0)
+        handles.append(Patch(color=colors[v], label=f"{labels[v]}: {int(m.sum())}"))
     axs.set_yticks([])
     axs.set_ylim(0, 1)
-    axs.set_title("detection status per frame", fontsize=10)
-    axs.legend(loc="upper right", fontsize=8, ncol=3, bbox_to_anchor=(1.0, 1.9))
+    axs.set_title("detection status per frame", fontsize=10, loc="left")
+    axs.legend(handles=handles, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=3, fontsize=8, frameon=False,
+               borderaxespad=0.1)
+    plt_any = False
     for k, tid in enumerate(ids):
         xs, es = [], []
         for fr in frames:
@@ -172,47 +350,67 @@ def plot_poses(frames_or_path, out_path, tag_size: float = 1.0, title: str | Non
                     es.append(d["pose"]["reprojection_error"])
                     break
         if xs:
-            axe.plot(xs, es, ".-", ms=2, lw=0.8, label=f"tag {tid}")
+            gx, ge = _with_gaps(np.asarray(xs), np.asarray(es, dtype=float))
+            axe.plot(gx, ge, ".-", ms=2, lw=0.8, label=f"tag {tid}")
+            plt_any = True
     axe.set_xlabel("frame")
     axe.set_ylabel("reprojection error (px)")
+    axe.set_title("reprojection error (gaps: frames without a pose)", fontsize=10, loc="left")
     axe.grid(alpha=0.3)
-    if axe.get_legend_handles_labels()[0]:
+    axe.set_xlim(frame_no.min() - 0.5, frame_no.max() + 0.5)
+    if plt_any and len(ids) > 1:
         axe.legend(loc="upper right", fontsize=8)
     with_pose = sum(1 for fr in frames if any(d.get("pose") for d in fr["detections"]))
     fig.suptitle((title or "tagsight poses") + f" — {len(frames)} frames, a pose in {with_pose} "
                  f"({100.0 * with_pose / len(frames):.1f}%)", fontsize=11)
-    out_path = os.fspath(out_path)
-    pathlib.Path(out_path).parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out_path, dpi=dpi, bbox_inches="tight")
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{out_path}: cannot save plot ({e})") from None
-    finally:
-        plt.close(fig)
+    fig.text(0.06, 0.935, _unit_note(s) + (f"; camera guessed" if header and header.get("camera_guessed") else ""),
+             fontsize=8, color="0.3")
+    with atomic_path(out_path, "plot") as tmp:
+        try:
+            fig.savefig(tmp, dpi=dpi, format=ext.lstrip(".").replace("jpg", "jpeg"))
+        except ValueError as e:
+            raise ValueError(f"{out_path}: cannot save plot ({e})") from None
     return out_path
 
 
-def _cmd_plot(args) -> int:
-    from .cli import CliError
+# ---------------------------------------------------------------------------------------------------
+# The command
+# ---------------------------------------------------------------------------------------------------
 
-    if not (math.isfinite(args.tag_size) and args.tag_size > 0):
-        raise CliError(f"--tag-size must be a positive number, got {args.tag_size}")
+def _cmd_plot(args) -> int:
+    from . import cli
+    from .cli import CliError
+    from .files import WriteError, check_distinct, describe_error
+
     try:
-        frames = read_poses(args.poses)
-        out = plot_poses(frames, args.output, tag_size=args.tag_size,
+        check_plot_path(args.output)
+        check_distinct([("POSES", args.poses)], [("-o", args.output)])
+        header, frames = read_poses(args.poses, with_header=True)
+        tag_size = args.tag_size
+        if tag_size is not None and header and header.get("tag_size") and abs(header["tag_size"] - tag_size) > 1e-12:
+            cli.warn(f"--tag-size {tag_size:g} overrides the poses file's tag size {header['tag_size']:g}")
+        if tag_size is None:
+            tag_size = float(header["tag_size"]) if header and header.get("tag_size") else 1.0
+        out = plot_poses(frames, args.output, tag_size=tag_size,
                          title=f"tagsight plot {os.path.basename(args.poses)}")
+    except WriteError as e:
+        raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None
     except (ValueError, OSError) as e:
-        raise CliError(str(e).splitlines()[0]) from None
-    print(f"tagsight plot: wrote {out}")
+        raise CliError(describe_error(e)) from None
+    print(f"tagsight plot: wrote {out} ({len(frames)} frames)")
     return 0
 
 
 def register_cli(subparsers) -> None:
+    from .cli import number
+
     p = subparsers.add_parser("plot", help="plot the camera trajectory and detection status of a poses file",
                               description="Camera trajectory relative to the tag (C = -R^T t) and, per frame, "
                                           "detection status and reprojection error, from a poses file written "
                                           "by `tagsight ar --poses`.")
     p.add_argument("poses", metavar="POSES", help="poses file (.jsonl or .csv) from tagsight ar --poses")
-    p.add_argument("-o", "--output", required=True, metavar="FILE.png", help="output image (png, svg, pdf)")
-    p.add_argument("--tag-size", type=float, default=1.0, help="tag side in the poses' units (for the drawing)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.png", help="output image (png, svg, pdf, jpg)")
+    p.add_argument("--tag-size", type=number(0, 1e9, lo_open=True), default=None, metavar="S",
+                   help="tag side in the poses' unit, for the drawing (default: the poses file's header; 1 for "
+                        "files without one)")
     p.set_defaults(func=_cmd_plot)

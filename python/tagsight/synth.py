@@ -1138,29 +1138,26 @@ def register_cli(subparsers) -> None:
         + "\n".join(f"  {k:<9} {v.description} ({v.size[0]}x{v.size[1]})" for k, v in PRESETS.items())
         + "\n  handheld  a hand-held camera moving over tag 15 on a textured floor (1280x720; use --video)",
     )
+    from .cli import number
+
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--preset", default="standard", help="preset name (default: standard)")
-    p.add_argument("-n", type=int, default=100, help="number of frames (default: 100)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("-n", type=number(1, 1_000_000, integer=True), default=100, help="number of frames (default: 100)")
+    p.add_argument("--seed", type=number(0, 2**63 - 1, integer=True), default=0, help="random seed (default: 0)")
     p.add_argument("--video", action="store_true", help="write video.mp4 (H.264) + truth.jsonl instead of images")
     p.add_argument("--size", help="image size WxH (default: the preset's)")
     p.add_argument("--format", default="png", choices=["png", "jpg"], help="image file format (default: png)")
-    p.add_argument("--fps", type=int, default=30, help="frame rate of --video (default: 30)")
+    p.add_argument("--fps", type=number(1, 240, integer=True), default=30, help="frame rate of --video (default: 30)")
     p.set_defaults(func=_cli)
 
 
 def _cli(args) -> int:
-    from .cli import CliError
+    from .cli import EXIT_FAILURE, CliError
+    from .files import WriteError, check_output, describe_error
 
     names = list(PRESETS) + ["handheld"]
     if args.preset not in names:
         raise CliError(f"unknown preset {args.preset!r}; choose one of {', '.join(names)}")
-    if args.n < 1:
-        raise CliError(f"-n must be at least 1, got {args.n}")
-    if args.seed < 0:
-        raise CliError(f"--seed must be non-negative, got {args.seed}")
-    if args.fps < 1:
-        raise CliError(f"--fps must be at least 1, got {args.fps}")
     size = None
     if args.size:
         try:
@@ -1169,11 +1166,17 @@ def _cli(args) -> int:
         except ValueError:
             raise CliError(f"--size must be WxH with 64..8192 pixels per side, got {args.size!r}") from None
     out = pathlib.Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"output {str(out)!r} exists and is not a folder")
+    try:
+        check_output(out, "output folder", folder=True)
+    except ValueError as e:
+        raise CliError(str(e)) from None
     try:
         path = write_dataset(out, args.preset, args.n, args.seed, video=args.video, size=size,
                              image_format=args.format, fps=args.fps)
+    except WriteError as e:
+        raise CliError(describe_error(e), code=EXIT_FAILURE) from None
+    except OSError as e:
+        raise CliError(f"{out}: cannot write the data set ({describe_error(e)})", code=EXIT_FAILURE) from None
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"wrote {args.n} frame(s) of '{args.preset}' to {out}/ (ground truth: {path})")

@@ -6,15 +6,24 @@ Frames are HxWx3 ``uint8`` BGR arrays (OpenCV's order, what :func:`tagsight.dete
   :class:`FrameSource`: iterate it for :class:`Frame` objects (``index``, ``time`` in seconds,
   ``image``). A truncated or corrupt video yields the frames that decode, then warns once and stops.
 * :func:`open_sink` opens an output: an H.264 mp4 (libx264, yuv420p; yuv444p when the size is odd, since
-  4:2:0 needs even sizes), an image file (one frame), or a folder / ``%d`` pattern of numbered images.
-  Use it as a context manager: the file is finalised even when the run is interrupted. The mp4 is
-  written *fragmented* (a fragment per key frame, a key frame every 2 s), so even a killed run leaves a
-  file that plays up to the last fragment.
+  4:2:0 needs even sizes), an image file (one frame), a ``%d`` pattern of numbered images, or (asked for
+  explicitly) a folder of numbered PNGs. Use it as a context manager: the file is finalised even when the
+  run is interrupted. The mp4 is created at the first frame and written *fragmented* (a fragment per key
+  frame, a key frame every 2 s), so even a killed run leaves a file that plays up to the last fragment;
+  images are written to a temporary name and renamed when complete.
+
+Robustness: only regular files are read (a FIFO, device or folder is refused without blocking); a video is
+handed to FFmpeg as a file object (its name is never parsed as a URL or protocol) and opened only by the
+demuxers of real container formats (:data:`VIDEO_DEMUXERS`: no playlists, concat lists or devices); images
+and video frames above the pixel cap (:func:`tagsight.files.max_pixels`, 64 Mpx by default,
+``$TAGSIGHT_MAX_PIXELS``) are refused from their header, before decoding. A failed write (disk full, file
+size limit) raises :class:`tagsight.files.WriteError` naming the file, and the sink writes nothing more.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import pathlib
 import sys
@@ -22,6 +31,8 @@ import warnings
 from typing import Iterator
 
 import numpy as np
+
+from . import files as _files
 
 __all__ = [
     "Frame",
@@ -36,6 +47,13 @@ __all__ = [
     "TruncatedVideoWarning",
     "prefetch",
     "ThreadedSink",
+    "VIDEO_DEMUXERS",
+    "output_kind",
+    "check_fps",
+    "MIN_FPS",
+    "MAX_FPS",
+    "X264_PRESETS",
+    "count_frames",
 ]
 
 VIDEO_EXTENSIONS = {".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv"}
@@ -56,30 +74,48 @@ class Frame:
     """HxWx3 uint8 BGR."""
 
 
-def read_image(path) -> np.ndarray:
-    """Reads an image file as HxWx3 uint8 BGR. Raises ValueError naming the file when it cannot."""
+def _pillow_bomb_message(p: str, e: Exception, cap: int) -> str:
+    import re
+
+    m = re.search(r"\((\d+) pixels\)", str(e))
+    size = f"{int(m.group(1)) / 1e6:.1f} Mpx" if m else "too many pixels"
+    return (f"{p}: image claims {size}, over the size cap of {cap} pixels ({cap / 1e6:.1f} Mpx) and Pillow's "
+            "decompression-bomb limit; refused before decoding")
+
+
+def read_image(path, max_pixels: int | None = None) -> np.ndarray:
+    """Reads an image file as HxWx3 uint8 BGR. Raises FileNotFoundError / ValueError naming the file when it
+    cannot: not a regular file (FIFOs, devices and folders are refused without blocking), not an image, or
+    larger than the pixel cap (``max_pixels``, default :func:`tagsight.files.max_pixels`: 64 Mpx or
+    ``$TAGSIGHT_MAX_PIXELS``) — the size is read from the header, before anything is decoded."""
     from PIL import Image, UnidentifiedImageError
 
     path = os.fspath(path)
+    cap = _files.max_pixels(max_pixels)
+    f = _files.open_regular(path)
     try:
-        with Image.open(path) as im:
+        with f, Image.open(f) as im:
+            _files.check_pixels(im.size[0], im.size[1], path, "image", cap)
             im.load()
             if im.mode not in ("RGB", "L"):
                 im = im.convert("RGBA").convert("RGB") if "A" in im.mode or im.mode == "P" else im.convert("RGB")
             if im.mode == "L":
                 im = im.convert("RGB")
             a = np.asarray(im, dtype=np.uint8)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ValueError(f"{path}: is a folder, not an image") from None
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+    except Image.DecompressionBombError as e:
+        raise ValueError(_pillow_bomb_message(path, e, cap)) from None
+    except (UnidentifiedImageError, OSError, SyntaxError, EOFError) as e:
         raise ValueError(f"{path}: cannot read image ({e.__class__.__name__}: {e})") from None
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{path}: cannot read image (unexpected pixel layout {a.shape})")
     return np.ascontiguousarray(a[:, :, ::-1])
 
 
 def write_image(path, image: np.ndarray) -> None:
-    """Writes an HxW gray or HxWx3 BGR uint8 image; the format follows the extension."""
+    """Writes an HxW gray or HxWx3 BGR uint8 image; the format follows the extension. The file is written
+    under a temporary name in its folder and renamed when complete (an existing file is replaced only by a
+    whole new one). Raises ValueError on a bad array or format, :class:`tagsight.files.WriteError` (an
+    OSError naming the path) when it cannot be written."""
     from PIL import Image
 
     a = np.asarray(image)
@@ -89,13 +125,17 @@ def write_image(path, image: np.ndarray) -> None:
         a = a[:, :, ::-1]
     elif a.ndim == 3:
         a = a[:, :, 0]
-    path = pathlib.Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        Image.fromarray(np.ascontiguousarray(a)).save(path)
-    except (ValueError, KeyError) as e:
-        raise ValueError(f"{path}: cannot write image ({e})") from None
+    p = os.fspath(path)
+    im = Image.fromarray(np.ascontiguousarray(a))
+    ext = pathlib.Path(p).suffix.lower()
+    fmt = Image.registered_extensions().get(ext)
+    if fmt is None:
+        raise ValueError(f"{p}: cannot write image (unknown image extension {ext!r})")
+    with _files.atomic_path(p, "image") as tmp:
+        try:
+            im.save(tmp, format=fmt)
+        except (ValueError, KeyError) as e:
+            raise ValueError(f"{p}: cannot write image ({e})") from None
 
 
 def _warn(message: str) -> None:
@@ -129,6 +169,8 @@ class FrameSource(_Closeable):
         self.frame_count = frame_count
         self.frames_read = 0
         self.truncated = False
+        self.bit_rate: int | None = None
+        """The input's bit rate in bits/s when the container says (videos), else None."""
 
     def __iter__(self) -> Iterator[Frame]:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -138,23 +180,59 @@ class FrameSource(_Closeable):
                 f"@{self.fps:g} fps, {self.frame_count} frames>")
 
 
+# The demuxers a video input may be opened with: container formats that hold their own media. Formats that
+# make FFmpeg open other files or devices (HLS/DASH playlists, concat lists, image sequences, devices, network
+# protocols) are not among them. Each entry matches a demuxer name (FFmpeg's "mov,mp4,m4a,3gp,3g2,mj2" etc.).
+VIDEO_DEMUXERS = ("mov", "matroska", "webm", "avi", "mpegts", "mpeg", "flv", "asf", "h264", "hevc", "m4v",
+                  "ivf", "mjpeg", "yuv4mpegpipe", "ogg", "nut", "mxf", "rm", "dv")
+
+
+def _sniff_refused(head: bytes) -> str | None:
+    """A clear reason when the first bytes show a list of other files rather than a video."""
+    h = head.lstrip(b"\xef\xbb\xbf \t\r\n")
+    if h.startswith(b"#EXTM3U") or h.startswith(b"#EXT-X"):
+        return "is an HLS playlist (m3u8)"
+    if h.startswith(b"ffconcat"):
+        return "is an FFmpeg concat list"
+    if h.startswith(b"<?xml") and b"<MPD" in head:
+        return "is a DASH manifest"
+    return None
+
+
 class _VideoSource(FrameSource):
     kind = "video"
 
-    def __init__(self, path, threads: bool = True):
+    def __init__(self, path, threads: bool = True, max_pixels: int | None = None):
         import av
 
         p = os.fspath(path)
-        if not os.path.exists(p):
-            raise FileNotFoundError(f"{p}: no such file")
-        if os.path.isdir(p):
-            raise ValueError(f"{p}: is a folder, not a video")
+        cap = _files.max_pixels(max_pixels)
+        # Opened by us (a regular file only) and handed to FFmpeg as a file object: the path is never read as
+        # a URL or protocol ("concat:", "pipe:", devices), and only real container formats are probed.
+        self._file = _files.open_regular(p)
         try:
-            self._container = av.open(p)
-        except av.FFmpegError as e:
-            raise ValueError(f"{p}: cannot read video ({_av_message(e)})") from None
+            head = self._file.read(512)
+            self._file.seek(0)
+            why = _sniff_refused(head)
+            if why:
+                raise ValueError(f"{p}: {why}; lists of other files are not opened (give the video file itself)")
+            try:
+                self._container = av.open(self._file, "r", container_options={
+                    "format_whitelist": ",".join(VIDEO_DEMUXERS), "protocol_whitelist": "file"})
+            except av.FFmpegError as e:
+                if getattr(e, "errno", None) == 22:  # EINVAL: no allowed demuxer recognised it
+                    raise ValueError(f"{p}: not a video file tagsight reads (container formats: mp4/mov, mkv/webm, "
+                                     "avi, mpeg-ts/ps, flv, asf/wmv, ogg, raw h264/hevc)") from None
+                raise ValueError(f"{p}: cannot read video ({_av_message(e)})") from None
+        except BaseException:
+            self._file.close()
+            raise
+        fmt_names = set(str(self._container.format.name).split(","))
+        if not fmt_names & set(VIDEO_DEMUXERS):
+            self.close()
+            raise ValueError(f"{p}: container format {self._container.format.name!r} is not opened by tagsight")
         if not self._container.streams.video:
-            self._container.close()
+            self.close()
             raise ValueError(f"{p}: no video stream in the file")
         st = self._container.streams.video[0]
         if threads:
@@ -167,9 +245,16 @@ class _VideoSource(FrameSource):
             fps = 30.0
         count = st.frames or None
         if not cc.width or not cc.height:
-            self._container.close()
+            self.close()
             raise ValueError(f"{p}: video stream has no frame size (corrupt header?)")
+        try:
+            _files.check_pixels(cc.width, cc.height, p, "video frame", cap)
+        except ValueError:
+            self.close()
+            raise
         super().__init__(p, cc.width, cc.height, fps, count)
+        br = st.bit_rate or self._container.bit_rate
+        self.bit_rate = int(br) if br and br > 0 else None
 
     def __iter__(self) -> Iterator[Frame]:
         import av
@@ -222,6 +307,7 @@ class _VideoSource(FrameSource):
             self._container.close()
         except Exception:  # noqa: BLE001 - closing a broken container must not mask the real error
             pass
+        self._file.close()
 
 
 def _av_message(e: Exception) -> str:
@@ -230,11 +316,33 @@ def _av_message(e: Exception) -> str:
     return s
 
 
+def count_frames(path) -> int:
+    """The frames a video file holds as written (packets of its first video stream, demuxed without
+    decoding): after a failed write, how much of it a player will show. 0 when it cannot be read."""
+    import av
+
+    try:
+        src = _VideoSource(path, threads=False)
+    except (ValueError, OSError):
+        return 0
+    n = 0
+    try:
+        for pkt in src._container.demux(src._stream):
+            if pkt.size:
+                n += 1
+    except (av.FFmpegError, ValueError, OSError):
+        pass
+    finally:
+        src.close()
+    return n
+
+
 class _ImageListSource(FrameSource):
-    def __init__(self, path, files: list[pathlib.Path], fps: float, kind: str):
+    def __init__(self, path, files: list[pathlib.Path], fps: float, kind: str, max_pixels: int | None = None):
         self.kind = kind
         self._files = files
-        first = read_image(files[0])
+        self._max_pixels = max_pixels
+        first = read_image(files[0], max_pixels)
         self._first = first
         super().__init__(path, first.shape[1], first.shape[0], fps, len(files))
 
@@ -243,7 +351,7 @@ class _ImageListSource(FrameSource):
             if i == 0 and self._first is not None:
                 img = self._first
             else:
-                img = read_image(f)
+                img = read_image(f, self._max_pixels)
             if img.shape[:2] != (self.height, self.width):
                 raise ValueError(f"{f}: size {img.shape[1]}x{img.shape[0]} differs from the first frame's "
                                  f"{self.width}x{self.height}")
@@ -251,29 +359,48 @@ class _ImageListSource(FrameSource):
             yield Frame(i, i / self.fps, img)
 
 
-def open_source(path, fps: float | None = None, threads: bool = True) -> FrameSource:
+MIN_FPS, MAX_FPS = 0.01, 1000.0
+"""The frame rates tagsight reads images at and writes videos with."""
+
+
+def check_fps(fps, what: str = "fps") -> float:
+    """``fps`` as a float when it is a finite number in [MIN_FPS, MAX_FPS], else ValueError."""
+    try:
+        v = float(fps)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {fps!r}") from None
+    if not (MIN_FPS <= v <= MAX_FPS):
+        raise ValueError(f"{what} must be in [{MIN_FPS:g}, {MAX_FPS:g}] frames per second, got {fps!r}")
+    return v
+
+
+def open_source(path, fps: float | None = None, threads: bool = True, max_pixels: int | None = None) -> FrameSource:
     """Opens a video file, an image file or a folder of images (sorted by file name) as frames.
 
     ``fps`` sets the frame rate of image inputs (default 30; a video's own rate is kept).
+    ``max_pixels`` caps the frame size (default :func:`tagsight.files.max_pixels`), checked from the header.
+    Only regular files are opened, and videos only in container formats that hold their own media
+    (:data:`VIDEO_DEMUXERS`; playlists, concat lists and devices are refused).
     Raises FileNotFoundError / ValueError with the path when the input cannot be read.
     """
     p = pathlib.Path(os.fspath(path))
-    if fps is not None and not (fps > 0):
-        raise ValueError(f"fps must be positive, got {fps}")
+    if fps is not None:
+        fps = check_fps(fps)
     if p.is_dir():
         files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS)
         if not files:
             raise ValueError(f"{p}: folder holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})")
-        return _ImageListSource(p, files, fps or 30.0, "folder")
-    if not p.exists():
+        return _ImageListSource(p, files, fps or 30.0, "folder", max_pixels)
+    if not os.path.lexists(p):
         raise FileNotFoundError(f"{p}: no such file")
     if p.suffix.lower() in IMAGE_EXTENSIONS:
-        return _ImageListSource(p, [p], fps or 30.0, "image")
-    return _VideoSource(p, threads=threads)
+        return _ImageListSource(p, [p], fps or 30.0, "image", max_pixels)
+    return _VideoSource(p, threads=threads, max_pixels=max_pixels)
 
 
 class FrameSink(_Closeable):
-    """Where output frames go. ``write(image)``, ``close()``; a context manager. ``frames_written``."""
+    """Where output frames go. ``write(image)``, ``close()``; a context manager. ``frames_written``: the
+    frames accepted so far (after a failed write: those before it)."""
 
     def __init__(self, path):
         self.path = os.fspath(path)
@@ -292,40 +419,170 @@ def _check_frame(image: np.ndarray, size=None) -> np.ndarray:
     return a
 
 
+class _GuardedFile:
+    """The output file FFmpeg writes the video through (a Python file object, so FFmpeg never parses the
+    path). A failed write is recorded, not handed to FFmpeg: the muxer always sees success (its state stays
+    sound — a muxer that saw a failed write crashes when written to again), and the sink checks ``error``
+    after every call into FFmpeg and stops there. Once failed or closed, writes are dropped."""
+
+    def __init__(self, path: str):
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(path, flags, 0o666)
+        except OSError as e:
+            raise _files.WriteError(e.errno, f"{path}: cannot create video ({e.strerror or e})") from None
+        try:
+            import stat
+
+            mode = os.fstat(fd).st_mode
+            if not (stat.S_ISREG(mode) or stat.S_ISCHR(mode)):
+                raise _files.WriteError(errno.EINVAL, f"{path}: is a {_files.file_kind(mode)}; outputs must be "
+                                                      "regular files")
+            if hasattr(os, "set_blocking"):
+                os.set_blocking(fd, True)
+            self._f = os.fdopen(fd, "wb", buffering=0)
+        except BaseException:
+            os.close(fd)
+            raise
+        self.name = path
+        self.error: OSError | None = None
+        self.closed = False
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        try:
+            return self._f.seekable()
+        except (OSError, ValueError):
+            return False
+
+    def write(self, data) -> int:
+        n = len(data)
+        if self.error is not None or self.closed:
+            return n
+        view = memoryview(data)
+        done = 0
+        try:
+            while done < n:
+                k = self._f.write(view[done:])
+                if not k:
+                    raise OSError(errno.EIO, "the file accepted no bytes")
+                done += k
+        except OSError as e:
+            self.error = e
+        return n
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        if self.error is not None or self.closed:
+            return 0
+        try:
+            return self._f.seek(offset, whence)
+        except OSError as e:
+            self.error = e
+            return 0
+
+    def tell(self) -> int:
+        if self.error is not None or self.closed:
+            return 0
+        try:
+            return self._f.tell()
+        except OSError as e:
+            self.error = e
+            return 0
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._f.close()
+        except OSError as e:
+            if self.error is None:
+                self.error = e
+
+
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow",
+                "placebo")
+
+
 class _VideoSink(FrameSink):
-    def __init__(self, path, fps: float, preset: str = "ultrafast", crf: int = 23, codec: str = "libx264",
-                 threads: int = 0, fragmented: bool = True):
+    """H.264 video. Created at the first frame (so an existing file is not touched before there is
+    something to write). A write error (disk full, file size limit, I/O error) raises
+    :class:`tagsight.files.WriteError` naming the file; the sink is then *broken*: nothing more is written
+    and ``close()`` only releases it (no flush into the failed file)."""
+
+    def __init__(self, path, fps: float, preset: str = "ultrafast", crf: int | None = None, codec: str = "libx264",
+                 threads: int = 0, fragmented: bool = True, max_bitrate: int | None = None):
         super().__init__(path)
-        if not (fps > 0 and np.isfinite(fps)):
-            raise ValueError(f"fps must be positive, got {fps}")
-        self.fps = fps
+        self.fps = check_fps(fps)
+        if preset not in X264_PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(X264_PRESETS)}, got {preset!r}")
+        if crf is not None and (isinstance(crf, bool) or not isinstance(crf, (int, np.integer)) or not 0 <= crf <= 51):
+            raise ValueError(f"crf must be an integer 0..51, got {crf!r}")
+        if max_bitrate is not None and not (isinstance(max_bitrate, (int, np.integer)) and max_bitrate > 0):
+            raise ValueError(f"max_bitrate must be a positive number of bits/s, got {max_bitrate!r}")
         self.preset = preset
         self.crf = crf
+        self.max_bitrate = None if max_bitrate is None else int(max_bitrate)
         self.codec = codec
         self.threads = threads
         self.fragmented = fragmented
+        self.broken = False
         self._container = None
+        self._file: _GuardedFile | None = None
         self._stream = None
         self._size = None
         self._pix_fmt = None
-        parent = pathlib.Path(self.path).parent
-        if not parent.exists():
-            parent.mkdir(parents=True, exist_ok=True)
+
+    def encoder_options(self) -> dict:
+        """The libx264 options used: the preset, and CRF 23 (or ``crf``); with ``max_bitrate`` (and no
+        explicit ``crf``) the rate is capped there (VBV, a 2-second buffer), so a re-encoded video stays near
+        its input's size."""
+        opts = {"preset": self.preset, "crf": str(23 if self.crf is None else int(self.crf))}
+        if self.max_bitrate and self.crf is None:
+            kbps = max(1, int(round(self.max_bitrate / 1000)))
+            opts.update(maxrate=f"{kbps}k", bufsize=f"{2 * kbps}k")
+        return opts
+
+    def _io_open(self, url: str, flags: int, options: dict):
+        """FFmpeg asks to open another file: only the output itself, for reading back (``+faststart`` moves
+        the index to the front at the end); anything else is refused."""
+        if url == self.path and not flags & 2:  # AVIO_FLAG_WRITE
+            return _files.open_regular(self.path, "video output")
+        raise PermissionError(errno.EACCES, f"{self.path}: FFmpeg asked to open {url!r}; refused")
+
+    def _fail(self, e: OSError) -> None:
+        self.broken = True
+        msg = e.strerror or str(e) or e.__class__.__name__
+        raise _files.WriteError(e.errno, f"{self.path}: cannot write video ({msg}); {self.frames_written} frames "
+                                         "were accepted before the error") from None
+
+    def _check_file(self) -> None:
+        if self._file is not None and self._file.error is not None:
+            self._fail(self._file.error)
 
     def _open(self, w: int, h: int) -> None:
         import av
         from fractions import Fraction
 
+        pathlib.Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        ext = pathlib.Path(self.path).suffix.lower()
+        fmt = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska", ".webm": "webm", ".avi": "avi",
+               ".mpg": "mpeg", ".mpeg": "mpeg", ".ts": "mpegts", ".wmv": "asf", ".flv": "flv"}.get(ext, "mp4")
         opts = {}
-        if pathlib.Path(self.path).suffix.lower() in (".mp4", ".m4v", ".mov"):
+        if fmt in ("mp4", "mov"):
             opts["movflags"] = "frag_keyframe+empty_moov+default_base_moof" if self.fragmented else "+faststart"
         if self.fragmented:
             # Hand every fragment to the OS as soon as it is complete (not when the I/O buffer fills).
             opts["flush_packets"] = "1"
+        self._file = _GuardedFile(self.path)
         try:
-            self._container = av.open(self.path, "w", options=opts)
-        except (av.FFmpegError, OSError) as e:
-            raise OSError(f"{self.path}: cannot create video ({_av_message(e)})") from None
+            self._container = av.open(self._file, "w", format=fmt, container_options=opts, io_open=self._io_open)
+        except (av.FFmpegError, OSError, ValueError) as e:
+            self._file.close()
+            self.broken = True
+            raise _files.WriteError(errno.EIO, f"{self.path}: cannot create video ({_av_message(e)})") from None
         rate = Fraction(self.fps).limit_denominator(1001)
         codec = self.codec
         if codec == "libx264" and "libx264" not in av.codecs_available:
@@ -338,7 +595,7 @@ class _VideoSink(FrameSink):
         self._pix_fmt = "yuv420p" if (w % 2 == 0 and h % 2 == 0) or codec != "libx264" else "yuv444p"
         st.pix_fmt = self._pix_fmt
         if codec == "libx264":
-            st.options = {"preset": self.preset, "crf": str(self.crf)}
+            st.options = self.encoder_options()
         st.codec_context.gop_size = max(1, int(round(2 * self.fps)))
         # Say what the pixels are (BT.601, limited range), so players do not guess BT.709 for HD sizes.
         for attr, val in (("colorspace", 6), ("color_range", 1), ("color_primaries", 6), ("color_trc", 6)):
@@ -355,6 +612,9 @@ class _VideoSink(FrameSink):
     def write(self, image: np.ndarray) -> None:
         import av
 
+        if self.broken:
+            raise _files.WriteError(errno.EIO, f"{self.path}: the video could not be written earlier; "
+                                               f"{self.frames_written} frames were accepted")
         a = _check_frame(image, self._size)
         if self._container is None:
             self._open(a.shape[1], a.shape[0])
@@ -362,23 +622,59 @@ class _VideoSink(FrameSink):
         vf = av.VideoFrame.from_numpy_buffer(np.ascontiguousarray(a), format="bgr24").reformat(format=self._pix_fmt)
         vf.pts = self.frames_written
         vf.time_base = self._tb
-        for pkt in self._stream.encode(vf):
-            self._container.mux(pkt)
+        try:
+            for pkt in self._stream.encode(vf):
+                self._container.mux(pkt)
+                self._check_file()
+        except av.FFmpegError as e:
+            self._check_file()  # a write error shows as itself
+            self._fail(OSError(getattr(e, "errno", None) or errno.EIO, _av_message(e)))
+        self._check_file()
         self.frames_written += 1
 
-    def close(self) -> None:
-        if self._container is None:
-            return
+    def _release(self) -> None:
+        """Drops the container without writing anything more (the file first: FFmpeg then skips the
+        trailer, which would write into the failed file)."""
         c, self._container = self._container, None
+        if self._file is not None:
+            self._file.close()
+        if c is not None:
+            try:
+                c.close()
+            except Exception:  # noqa: BLE001 - releasing a failed container must not mask the real error
+                pass
+
+    def close(self) -> None:
+        import av
+
+        if self._container is None:
+            if self._file is not None:
+                self._file.close()
+            return
+        if self.broken:
+            self._release()
+            return
+        c = self._container
         try:
             for pkt in self._stream.encode():
                 c.mux(pkt)
-        finally:
+                self._check_file()
             c.close()
+            self._container = None
+            self._check_file()
+            self._file.close()
+            self._check_file()
+        except av.FFmpegError as e:
+            self._release()
+            self._fail(OSError(getattr(e, "errno", None) or errno.EIO, _av_message(e)))
+        except BaseException:
+            self._release()
+            raise
 
 
 class _ImageSink(FrameSink):
-    """One image file (exactly one frame) or numbered images in a folder / from a %d pattern."""
+    """One image file (exactly one frame) or numbered images in a folder / from a %d pattern. Every file
+    is written under a temporary name and renamed when complete."""
 
     def __init__(self, path, single: bool):
         super().__init__(path)
@@ -386,49 +682,75 @@ class _ImageSink(FrameSink):
 
     def _name(self, i: int) -> str:
         p = self.path
-        if "%" in os.path.basename(p):
-            return p % i
+        folder, base = os.path.split(p)
+        if "%" in base:
+            return os.path.join(folder, base % i)
         return os.path.join(p, f"frame_{i:06d}.png")
 
     def write(self, image: np.ndarray) -> None:
         a = _check_frame(image)
         if self.single:
             if self.frames_written:
-                raise ValueError(f"{self.path}: an image output holds one frame; use an .mp4, a folder or a "
-                                 "%06d pattern for several")
+                raise ValueError(f"{self.path}: an image output holds one frame; use an .mp4, a folder of frames "
+                                 "or a %06d pattern for several")
             write_image(self.path, a)
         else:
-            name = self._name(self.frames_written)
-            write_image(name, a)
+            write_image(self._name(self.frames_written), a)
         self.frames_written += 1
 
 
-def open_sink(path, fps: float = 30.0, *, preset: str = "ultrafast", crf: int = 23,
-              fragmented: bool = True) -> FrameSink:
-    """Opens an output for frames: a video (by extension: .mp4, .mkv, .mov, .avi, ...; H.264), an image
-    file (one frame), or a folder / ``name_%06d.png`` pattern (one PNG per frame).
+def output_kind(path, frames: bool = False) -> str:
+    """What :func:`open_sink` writes for ``path``: "video", "image", "pattern" (numbered images from a
+    ``%d`` file name) or "frames" (numbered PNGs in a folder; only with ``frames=True``). Raises ValueError
+    naming the path when it has no known video or image extension."""
+    p = os.fspath(path)
+    base = os.path.basename(p.rstrip("/" + os.sep)) if frames else os.path.basename(p)
+    ext = pathlib.Path(base).suffix.lower()
+    if frames:
+        if ext in VIDEO_EXTENSIONS or ext in IMAGE_EXTENSIONS:
+            raise ValueError(f"{p}: a folder of frames was asked for, but the name ends in {ext!r} (give a folder "
+                             "name, or drop the folder-of-frames option)")
+        return "frames"
+    if ext in VIDEO_EXTENSIONS:
+        return "video"  # a '%' in a video's name is a plain character
+    if ext in IMAGE_EXTENSIONS:
+        if "%" in base:
+            try:
+                base % 1
+            except (TypeError, ValueError):
+                raise ValueError(f"{p}: bad frame-number pattern (use e.g. frame_%06d.png)") from None
+            return "pattern"
+        return "image"
+    if not ext:
+        raise ValueError(f"{p}: no video or image extension (use e.g. .mp4 or .png; for a folder of PNG frames "
+                         "ask for one explicitly: --frames on the command line, frames=True in Python)")
+    raise ValueError(f"{p}: unknown output type {ext!r} (use .mp4, an image extension, or a folder of frames)")
 
-    The video is created at the first frame, with that frame's size. ``preset``/``crf`` are libx264's.
+
+def open_sink(path, fps: float = 30.0, *, preset: str = "ultrafast", crf: int | None = None,
+              max_bitrate: int | None = None, fragmented: bool = True, frames: bool = False) -> FrameSink:
+    """Opens an output for frames: a video (by extension: .mp4, .mkv, .mov, .avi, ...; H.264), an image
+    file (one frame), a ``name_%06d.png`` pattern (one image per frame), or — only with ``frames=True`` —
+    a folder of ``frame_000000.png`` ... A path without a known extension is an error (it used to become a
+    folder of PNGs silently).
+
+    The video is created at the first frame, with that frame's size (nothing is touched before).
+    ``preset``/``crf`` are libx264's (crf default 23); ``max_bitrate`` (bits/s, e.g. the input's) caps the
+    rate when no ``crf`` is given. Images are written to a temporary name and renamed when complete.
     """
     p = os.fspath(path)
-    ext = pathlib.Path(p).suffix.lower()
-    if "%" in os.path.basename(p):
-        try:
-            os.path.basename(p) % 1
-        except (TypeError, ValueError):
-            raise ValueError(f"{p}: bad frame-number pattern (use e.g. frame_%06d.png)") from None
-        if ext not in IMAGE_EXTENSIONS:
-            raise ValueError(f"{p}: a frame pattern needs an image extension ({', '.join(sorted(IMAGE_EXTENSIONS))})")
-        pathlib.Path(p).parent.mkdir(parents=True, exist_ok=True)
-        return _ImageSink(p, single=False)
-    if ext in VIDEO_EXTENSIONS:
-        return _VideoSink(p, fps, preset=preset, crf=crf, fragmented=fragmented)
-    if ext in IMAGE_EXTENSIONS:
+    kind = output_kind(p, frames)
+    if kind == "video":
+        return _VideoSink(p, fps, preset=preset, crf=crf, fragmented=fragmented, max_bitrate=max_bitrate)
+    if kind == "image":
         return _ImageSink(p, single=True)
-    if os.path.isdir(p) or p.endswith(os.sep) or not ext:
-        os.makedirs(p, exist_ok=True)
+    if kind == "pattern":
         return _ImageSink(p, single=False)
-    raise ValueError(f"{p}: unknown output type {ext!r} (use .mp4, an image extension or a folder)")
+    try:
+        os.makedirs(p, exist_ok=True)
+    except OSError as e:
+        raise _files.WriteError(e.errno, f"{p}: cannot create the folder of frames ({e.strerror or e})") from None
+    return _ImageSink(p, single=False)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -484,8 +806,9 @@ def prefetch(source, depth: int = 6) -> Iterator[Frame]:
 
 class ThreadedSink(FrameSink):
     """Wraps a sink so that ``write`` only queues the frame and a background thread encodes it (at most
-    ``depth`` frames queued). An encoding error is raised at the next ``write`` or at ``close``; ``close``
-    always finalises the file."""
+    ``depth`` frames queued). An encoding error is raised at the next ``write`` or at ``close`` (once);
+    ``close`` always finalises the file. ``frames_written`` counts the frames queued; ``frames_accepted``
+    those the wrapped sink took (after an error: the frames before it)."""
 
     def __init__(self, sink: FrameSink, depth: int = 6):
         import queue
@@ -495,9 +818,14 @@ class ThreadedSink(FrameSink):
         self.sink = sink
         self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self._err: BaseException | None = None
+        self._raised = False
         self._th = threading.Thread(target=self._run, name="tagsight-encode", daemon=True)
         self._th.start()
         self._closed = False
+
+    @property
+    def frames_accepted(self) -> int:
+        return self.sink.frames_written
 
     def _run(self):
         while True:
@@ -511,9 +839,13 @@ class ThreadedSink(FrameSink):
             except BaseException as e:  # noqa: BLE001 - handed to the producer
                 self._err = e
 
+    def _raise(self):
+        self._raised = True
+        raise self._err
+
     def write(self, image: np.ndarray) -> None:
         if self._err is not None:
-            raise self._err
+            self._raise()
         if self._closed:
             raise ValueError(f"{self.path}: sink is closed")
         self._q.put(image)
@@ -528,5 +860,5 @@ class ThreadedSink(FrameSink):
         try:
             self.sink.close()
         finally:
-            if self._err is not None:
-                raise self._err
+            if self._err is not None and not self._raised:
+                self._raise()
