@@ -15,7 +15,8 @@ $(VENV)/.deps-stamp: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "maturin>=1.7,<2" "numpy>=1.23" "av>=12" "matplotlib>=3.6" "pillow>=9" \
-		"pytest>=7" "hypothesis>=6" "opencv-python-headless>=4.8" "pupil-apriltags>=1.0.4"
+		"pytest>=7" "hypothesis>=6" "opencv-python-headless>=4.8" "pupil-apriltags>=1.0.4" \
+		"pyarrow>=14" "ray>=2.9"
 	touch $@
 
 # Builds the Rust extension (release) and installs tagsight into .venv in development mode.
