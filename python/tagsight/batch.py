@@ -48,7 +48,7 @@ FORMAT = "tagsight-batch/1"
 MANIFEST = "_manifest.json"
 _LOCK = ".tagsight-batch.lock"
 SIDECAR_SUFFIXES = (".camera.json", ".camera.yml", ".camera.yaml")
-ROW_GROUP_ROWS = 16384
+ROW_GROUP_ROWS = 8192
 """Rows buffered per worker before they are written as one Parquet row group (memory stays flat)."""
 
 # (name, Arrow type name, meaning). The one list of the table's columns.
@@ -174,6 +174,7 @@ class _Input:
 
 
 _GLOB_CHARS = re.compile(r"[*?\[]")
+_TMP_NAME = re.compile(r"^\.(.+-[0-9a-f]{10}\.parquet|_manifest\.json)\.tmp$")  # what a killed run leaves
 
 
 def _output_name(key: str) -> str:
@@ -616,7 +617,11 @@ def _run_ray(tasks: list, workers: Optional[int], address: Optional[str], on_eve
         if address:
             ray.init(address=address, **kw)
         else:
-            ray.init(num_cpus=workers, **kw)
+            try:
+                cores = len(os.sched_getaffinity(0))
+            except AttributeError:
+                cores = os.cpu_count() or 1
+            ray.init(num_cpus=workers or cores, **kw)
         started = True
     try:
         @ray.remote(num_cpus=0)
@@ -835,7 +840,7 @@ def run(inputs, out, *, engine: str = "local", workers: Optional[int] = None, ad
         except AttributeError:
             workers = os.cpu_count() or 1
         if engine == "ray":
-            workers = None if address else workers
+            workers = None  # a local instance gets the cores; at most its (or the cluster's) CPUs at once
 
     common = {"decimate": int(decimate), "tag_size": float(tag_size), "independent_frames": bool(independent_frames),
               "detector": detector_params}
@@ -844,7 +849,7 @@ def run(inputs, out, *, engine: str = "local", workers: Optional[int] = None, ad
     with _Lock(out):
         # Left over by a killed run (this run holds the lock: no other run is writing them).
         for name in os.listdir(out):
-            if name.startswith(".") and name.endswith(".tmp"):
+            if _TMP_NAME.match(name):
                 try:
                     os.remove(os.path.join(out, name))
                 except OSError:
@@ -983,8 +988,17 @@ def load(out, columns: Optional[list] = None, include_partial: bool = True):
     out = os.fspath(out)
     m = read_manifest(out)
     ok = ("done", "partial") if include_partial else ("done",)
-    files = [os.path.join(out, e["output"]) for e in m["inputs"]
-             if e.get("status") in ok and e.get("output") and os.path.isfile(os.path.join(out, e["output"]))]
+    files = []
+    for e in m["inputs"]:
+        f = os.path.join(out, e.get("output") or "")
+        if e.get("output") and os.path.isfile(f):
+            # The footer is the truth (a killed run's manifest may still say "pending" for a finished file).
+            try:
+                info = file_metadata(f)
+            except ValueError:
+                continue
+            if info["result"].get("status") in ok and info.get("input") == e.get("input"):
+                files.append(f)
     if columns is not None:
         bad = [c for c in columns if c not in _NAMES]
         if bad:
