@@ -66,6 +66,31 @@ def timed_run(inputs, out, **kw) -> dict:
             "load": load0}
 
 
+def _spin(_=None) -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(12_000_000):
+        x += i
+    return time.perf_counter() - t0
+
+
+def machine_scaling() -> float:
+    """How much faster 2 processes get a fixed CPU-bound job done than 1, on this machine right now:
+    2.0 on 2 free cores, less when other jobs hold some (the ceiling for any 2-worker speed-up)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        pool.map(_spin, [0, 0])  # start-up
+        t0 = time.perf_counter()
+        pool.map(_spin, [0])
+        one = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pool.map(_spin, [0, 0], chunksize=1)
+        two = time.perf_counter() - t0
+    return 2 * one / two
+
+
 def _worker_pids() -> list:
     out = []
     for task in pathlib.Path(f"/proc/{os.getpid()}/task").iterdir():
@@ -164,8 +189,11 @@ def main() -> int:
         what, n_frames = video_set(d / "set", copies)
         # Warm the page cache and the imports once (the first run would pay for them alone).
         timed_run([d / "set"], d / "warm", workers=2)
+        scale = [machine_scaling()]
         one = timed_run([d / "set"], d / "w1", workers=1)
+        scale.append(machine_scaling())
         two = timed_run([d / "set"], d / "w2", workers=2)
+        scale.append(machine_scaling())
         ray_warm = ray_init = None
         ray_same = None
         if not (args.quick or args.no_ray):
@@ -201,8 +229,10 @@ def main() -> int:
         cpu_ratio = (two["cpu"] / two["frames"]) / (one["cpu"] / one["frames"])
         emit(f"\n`--workers 2` / `--workers 1`: **{ratio:.2f}x** (target ≥ 1.8x). CPU time per frame with 2 workers "
              f"/ with 1: {cpu_ratio:.2f} (1.00 = the work per frame does not grow with the number of workers: "
-             "each worker is one process, decoder and detector single-threaded; what is left of the 2x is cores "
-             "taken by other jobs on the shared machine, see the load average).")
+             "each worker is one process, decoder and detector single-threaded).")
+        emit(f"\nThe machine itself, measured between the runs: 2 processes of a fixed pure-Python loop finish "
+             f"{', '.join(f'{x:.2f}x' for x in scale)} as fast as 1 (2.00x on 2 free cores; less when other jobs "
+             f"hold some). The 2-worker speed-up relative to that ceiling: {ratio / np.mean(scale[1:]):.2f}.")
         if ray_warm is not None:
             emit(f"\nRay engine / local engine (2 workers each): **{ray_warm['fps'] / two['fps']:.2f}x** the frames "
                  f"per second (target within 15%: ≥ 0.85x); the same rows: {'yes' if ray_same else 'NO'}. Starting "

@@ -358,6 +358,25 @@ def test_broken_folder(data, tmp_path):
         [MANIFEST_NAME, st["good.mp4"]["output"], st["cut_fragmented.mp4"]["output"]])
 
 
+def test_an_unreadable_image_makes_its_folder_partial(data, tmp_path):
+    root, _, truth = data
+    d = tmp_path / "shoot"
+    d.mkdir()
+    for name in ("000000.png", "000001.png"):
+        (d / name).write_bytes((root / "stills" / name).read_bytes())
+    (d / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    single = root / "stills" / "000003.png"  # an image named on its own is an input by itself
+    m = batch.run([d, single], tmp_path / "o", progress=False)
+    st = {pathlib.Path(e["input"]).name: e for e in m["inputs"]}
+    assert st["shoot"]["status"] == "partial" and st["shoot"]["frames"] == 2
+    assert "000002.png" in st["shoot"]["error"] and "cannot read image" in st["shoot"]["error"]
+    assert st["000003.png"]["status"] == "done" and st["000003.png"]["kind"] == "images"
+    t = batch.load(tmp_path / "o")
+    got = {pathlib.Path(r["source"]).name: r["id"] for r in t.select(["source", "id"]).to_pylist()}
+    assert t.num_rows == 3 and got == {n: truth[str(root / "stills" / n)][0]["tags"][0]["id"]
+                                       for n in ("000000.png", "000001.png", "000003.png")}
+
+
 def test_a_bad_sidecar_fails_that_input_only(data, tmp_path):
     root, _, _ = data
     d = tmp_path / "in"

@@ -438,7 +438,7 @@ def process(task: dict, report: Optional[Callable[[tuple], None]] = None) -> dic
             parent.check()
             if errors:
                 result["status"] = "partial"
-                result["error"] = errors[0] if len(errors) == 1 else \
+                result["error"] = errors[0] if len(errors) == 1 or task["kind"] != "images" else \
                     f"{len(errors)} of {len(task['files'])} images could not be read; first: {errors[0]}"
             else:
                 result["status"] = "done"
@@ -535,6 +535,11 @@ class _Worker:
         self.conn.close()
 
 
+def _failed(task: dict, why: str) -> dict:
+    return {"key": task["key"], "status": "failed", "frames": 0, "detections": 0, "seconds": 0.0,
+            "error": f"{task['key']}: {why}"}
+
+
 def _run_local(tasks: list, workers: int, on_event: Callable[[tuple], None]) -> None:
     import multiprocessing as mp
     from multiprocessing.connection import wait
@@ -546,11 +551,23 @@ def _run_local(tasks: list, workers: int, on_event: Callable[[tuple], None]) -> 
     try:
         for _ in range(min(workers, len(pending))):
             pool.append(_Worker(ctx, me))
+        resent: dict = {}
         while pending or any(w.task is not None for w in pool):
-            for w in pool:
+            for w in list(pool):
                 if w.task is None and pending:
-                    w.task = pending.pop(0)
-                    w.conn.send(w.task)
+                    task = pending.pop(0)
+                    try:
+                        w.conn.send(task)
+                        w.task = task
+                    except OSError:  # the worker died while idle: replace it, the task waits for the next
+                        w.stop(kill=True)
+                        pool.remove(w)
+                        pool.append(_Worker(ctx, me))
+                        resent[task["key"]] = resent.get(task["key"], 0) + 1
+                        if resent[task["key"]] > 2:
+                            on_event(("result", task["key"], _failed(task, "worker processes keep dying at start-up")))
+                        else:
+                            pending.insert(0, task)
             busy = [w for w in pool if w.task is not None]
             ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.5)
             for w in busy:
@@ -572,9 +589,7 @@ def _run_local(tasks: list, workers: int, on_event: Callable[[tuple], None]) -> 
                     w.proc.join()
                     code = w.proc.exitcode
                     how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-                    on_event(("result", w.task["key"], {
-                        "key": w.task["key"], "status": "failed", "frames": 0, "detections": 0, "seconds": 0.0,
-                        "error": f"{w.task['key']}: the worker process died ({how}; out of memory?)"}))
+                    on_event(("result", w.task["key"], _failed(w.task, f"the worker process died ({how}; out of memory?)")))
                     w.task = None
                     w.conn.close()
                     pool.remove(w)
@@ -654,9 +669,8 @@ def _run_ray(tasks: list, workers: Optional[int], address: Optional[str], on_eve
                     try:
                         result = ray.get(ref)
                     except Exception as e:  # noqa: BLE001 - a dead worker or node: this input failed
-                        result = {"key": t["key"], "status": "failed", "frames": 0, "detections": 0, "seconds": 0.0,
-                                  "error": f"{t['key']}: Ray task failed ({e.__class__.__name__}: "
-                                           f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})"}
+                        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+                        result = _failed(t, f"Ray task failed ({e.__class__.__name__}: {first})")
                     for ev in ray.get(progress.take.remote()):
                         on_event(ev)
                     on_event(("result", t["key"], result))
@@ -1051,8 +1065,8 @@ def register_cli(sub) -> None:
         "batch",
         help="detect tags in many videos / image folders into Parquet files (resumable, parallel, Ray)",
         description="Detect course AR tags in every frame of many inputs (video files, image files, folders scanned "
-        "recursively, globs): one Parquet file per input in OUTPUT (one row per detection, plus a \"none\" row "
-        "for each frame without one) and OUTPUT/_manifest.json with each input's status. A rerun skips the inputs "
+        "recursively, globs): one Parquet file per input in RESULTS (one row per detection, plus a \"none\" row "
+        "for each frame without one) and RESULTS/_manifest.json with each input's status. A rerun skips the inputs "
         "already done. Exit status 1 when some input failed.",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="video files, image files, folders, globs")
