@@ -31,7 +31,7 @@ import signal
 import sys
 
 # Modules that provide a subcommand, in the order they appear in --help.
-_SUBCOMMAND_MODULES = ["detect", "synth", "ar", "plot", "demo"]
+_SUBCOMMAND_MODULES = ["detect", "synth", "ar", "plot", "demo", "batch"]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
