@@ -27,6 +27,7 @@ pub mod image;
 pub mod camera;
 pub mod homography;
 
+pub mod family;
 pub mod tag;
 
 pub mod decode;
