@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 
 mod convert;
 mod detect;
+mod family;
 mod geometry;
 mod render;
 mod track;
@@ -18,6 +19,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     detect::register(m)?;
     render::register(m)?;
     track::register(m)?;
+    family::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

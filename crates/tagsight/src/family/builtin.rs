@@ -81,8 +81,9 @@ pub fn lookup(name: &str) -> Result<&'static Family> {
     match aliases().iter().find(|a| a.0 == key) {
         Some(&(_, k)) => Ok(builtin(k)),
         None => invalid(format!(
-            "unknown marker family {name:?}; known families: {} (OpenCV's names such as DICT_4X4_50 or \
+            "unknown marker family '{}'; known families: {} (OpenCV's names such as DICT_4X4_50 or \
              DICT_APRILTAG_36h11 work too)",
+            name.trim(),
             names().join(", ")
         )),
     }

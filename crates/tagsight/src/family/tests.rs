@@ -133,7 +133,7 @@ fn lookup_by_alias_and_unknown_names() {
         assert_eq!(lookup(alias).unwrap().name, name, "{alias}");
     }
     let e = lookup("tag37h11").unwrap_err().to_string();
-    assert!(e.contains("\"tag37h11\"") && e.contains("tag36h11") && e.contains("aruco_mip_36h12"), "{e}");
+    assert!(e.contains("'tag37h11'") && e.contains("tag36h11") && e.contains("aruco_mip_36h12"), "{e}");
     let e = lookup("course").unwrap().cells_of(16, 0).unwrap_err().to_string();
     assert!(e.contains("no ID 16") && e.contains("0..=15"), "{e}");
 }
