@@ -15,7 +15,7 @@ import importlib
 import sys
 
 # Modules that provide a subcommand, in the order they appear in --help.
-_SUBCOMMAND_MODULES = ["detect", "synth", "ar", "plot", "demo"]
+_SUBCOMMAND_MODULES = ["detect", "synth", "ar", "plot", "demo", "marker"]
 
 
 class CliError(Exception):
