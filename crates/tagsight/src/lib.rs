@@ -30,6 +30,7 @@ pub mod params;
 pub mod camera;
 pub mod homography;
 
+pub mod family;
 pub mod tag;
 
 pub mod decode;
