@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import tagsight.family as tf
-from peers import apriltag_detector
+from tagsight.peers import apriltag_detector
 
 DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 TUTORIAL_DICT = DATA / "aruco_photos" / "tutorial_dict.yml"

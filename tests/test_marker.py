@@ -15,7 +15,7 @@ from PIL import Image
 import tagsight
 from tagsight import marker
 from tagsight.cli import main
-from peers import apriltag_detector
+from tagsight.peers import apriltag_detector
 
 DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 

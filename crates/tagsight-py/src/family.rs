@@ -151,13 +151,13 @@ impl PyFamily {
                 Cell::Ignore => -1,
             })
             .collect();
-        Ok(PyArray1::from_vec(py, v).reshape([f.size, f.size])?)
+        PyArray1::from_vec(py, v).reshape([f.size, f.size])
     }
     /// (row, col) of every data bit, bit 0 first: int64 (nbits, 2).
     #[getter]
     fn bit_cells<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<i64>>> {
         let v: Vec<i64> = self.inner.bit_cells().iter().flat_map(|&(r, c)| [r as i64, c as i64]).collect();
-        Ok(PyArray1::from_vec(py, v).reshape([self.inner.nbits, 2])?)
+        PyArray1::from_vec(py, v).reshape([self.inner.nbits, 2])
     }
 
     /// cells(id, rotation=0) -> int8 (size, size): 1 white, 0 black, -1 outside the shape; the marker
@@ -168,7 +168,7 @@ impl PyFamily {
             let f = &self.inner;
             let (id, rot) = check_id(f, id, rotation)?;
             let v: Vec<i8> = f.cells_of(id, rot).map_err(to_py)?.iter().map(|c| c.map_or(-1, |w| w as i8)).collect();
-            Ok(PyArray1::from_vec(py, v).reshape([f.size, f.size])?)
+            PyArray1::from_vec(py, v).reshape([f.size, f.size])
         })
     }
 
@@ -181,7 +181,7 @@ impl PyFamily {
             let (id, rot) = check_id(f, id, rotation)?;
             let (side, p) = f.printable(id, rot).map_err(to_py)?;
             let v: Vec<u8> = p.iter().map(|&w| if w { 255 } else { 0 }).collect();
-            Ok(PyArray1::from_vec(py, v).reshape([side, side])?)
+            PyArray1::from_vec(py, v).reshape([side, side])
         })
     }
 
