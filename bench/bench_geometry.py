@@ -102,6 +102,28 @@ def random_quads(rng, B):
     return q
 
 
+def one_thread_time(src, dst) -> float:
+    """The same float64 batch on one rayon thread: a child process (rayon's pool size is fixed at start-up)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        np.save(f"{d}/src.npy", src)
+        np.save(f"{d}/dst.npy", dst)
+        code = ("import sys, time, numpy as np, tagsight as ts\n"
+                "src, dst = np.load(sys.argv[1]), np.load(sys.argv[2])\n"
+                "ts.homographies(src[:1000], dst[:1000])\n"
+                "best = 1e9\n"
+                "for _ in range(3):\n"
+                "    t0 = time.perf_counter(); ts.homographies(src, dst)\n"
+                "    best = min(best, time.perf_counter() - t0)\n"
+                "print(best)\n")
+        env = dict(os.environ, RAYON_NUM_THREADS="1")
+        r = subprocess.run([sys.executable, "-c", code, f"{d}/src.npy", f"{d}/dst.npy"], env=env,
+                           capture_output=True, text=True, check=True)
+    return float(r.stdout.split()[-1])
+
+
 def bench_batch():
     rng = np.random.default_rng(0)
     B = int(200_000 * SCALE)
@@ -112,7 +134,9 @@ def bench_batch():
 
     rows = []
     t_ts = best_time(lambda: ts.homographies(src, dst))
+    t_ts1 = one_thread_time(src, dst)
     t_ts32 = best_time(lambda: ts.homographies(src32, dst32))
+    t_raw = best_time(lambda: ts.homographies(src, dst, normalize=False))
     t_np = best_time(lambda: numpy_dlt_4pt(src, dst), repeat=2)
     n_loop = min(B, int(20_000 * SCALE))
 
@@ -135,19 +159,23 @@ def bench_batch():
     Hts = ts.homographies(src, dst)
     e_ts = max_err(Hts)
     e_ts32 = max_err(ts.homographies(src32, dst32))
+    e_raw = max_err(ts.homographies(src, dst, normalize=False))
     e_np = max_err(numpy_dlt_4pt(src[:2000], dst[:2000]))
     e_cv = max_err(np.stack([cv2.findHomography(src[i], dst[i], 0)[0] for i in range(2000)]))
     e_gpt = max_err(np.stack([cv2.getPerspectiveTransform(src32[i], dst32[i]) for i in range(2000)]))
 
     for name, t, e in [
         ("`tagsight.homographies` float64 (Rust, 2 threads)", t_ts, e_ts),
+        ("`tagsight.homographies` float64, 1 thread", t_ts1, e_ts),
         ("`tagsight.homographies` float32 input", t_ts32, e_ts32),
+        ("`tagsight.homographies(normalize=False)` (the handout's raw DLT)", t_raw, e_raw),
         ("numpy vectorised DLT (batched 8x8 solve)", t_np, e_np),
         ("`cv2.findHomography(src, dst, 0)` Python loop", t_cv, e_cv),
         ("`cv2.getPerspectiveTransform` Python loop", t_gpt, e_gpt),
     ]:
         rows.append((name, t / B * 1e9, B / t / 1e6, t_cv / t, e))
 
+    emit(f"2-thread / 1-thread speed-up: **{t_ts1 / t_ts:.2f}x** (the second core's share; 2.00 is perfect).\n")
     emit(f"### Batch homography: {B} four-point homographies (tag square → random 1080p quads)\n")
     emit("| method | ns / homography | million / s | speed-up vs cv2.findHomography loop | max corner error (px) |")
     emit("|---|---:|---:|---:|---:|")
@@ -184,23 +212,10 @@ def bench_batch():
 # (b) conditioning of the raw DLT
 
 
-def dlt_matrix(s, d):
-    rows = []
-    for (x, y), (u, v) in zip(s, d):
-        rows.append([x, y, 1, 0, 0, 0, -u * x, -u * y, -u])
-        rows.append([0, 0, 0, x, y, 1, -v * x, -v * y, -v])
-    return np.array(rows)
-
-
 def cond8(A):
     """σ1 / σ8 of the DLT matrix: the conditioning of its 1-D null space (σ9 = 0 on exact data)."""
     sv = np.linalg.svd(A, compute_uv=False)
     return sv[0] / sv[7]
-
-
-def hartley(p):
-    c = p.mean(0)
-    return (p - c) * (np.sqrt(2) / np.linalg.norm(p - c, axis=1).mean())
 
 
 def bench_conditioning():
@@ -221,8 +236,8 @@ def bench_conditioning():
     for name, pairs in cases:
         cr, cn, er, en = [], [], [], []
         for s, d in pairs:
-            cr.append(cond8(dlt_matrix(s, d)))
-            cn.append(cond8(dlt_matrix(hartley(s), hartley(d))))
+            cr.append(cond8(ts.dlt_matrix(s, d)))
+            cn.append(cond8(ts.dlt_matrix(ts.hartley_normalize(s)[0], ts.hartley_normalize(d)[0])))
             for norm, acc in ((False, er), (True, en)):
                 Hm = ts.homography(s, d, normalize=norm, refine=False)
                 q = np.c_[s, np.ones(len(s))] @ Hm.T

@@ -125,12 +125,17 @@ def test_raw_dlt_badly_conditioned_in_pixels():
     assert np.median(raw_err) > 100 * np.median(norm_err)
     assert np.median(raw_err) < 1e-3  # still a usable homography, just imprecise
 
-    from bench_geometry import dlt_matrix, hartley  # the handout's A (eq. 7) and Hartley's normalisation
-
     src = rng.uniform(0, 1920, size=(20, 2))
     dst = apply_h(H, src)
-    c_raw = np.linalg.cond(dlt_matrix(src, dst))
-    c_norm = np.linalg.cond(dlt_matrix(hartley(src), hartley(dst)))
+    # The handout's A (eq. 7) and Hartley's normalisation, as tagsight computes them.
+    A = ts.dlt_matrix(src, dst)
+    assert A.shape == (40, 9) and np.abs(A @ (H / H[2, 2]).ravel()).max() < 1e-6 * np.abs(A).max()
+    (sn, Ts), (dn, Td) = ts.hartley_normalize(src), ts.hartley_normalize(dst)
+    np.testing.assert_allclose(sn.mean(0), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(sn, axis=1).mean(), np.sqrt(2))
+    np.testing.assert_allclose(apply_h(Ts, src), sn, atol=1e-12)
+    c_raw = np.linalg.cond(A)
+    c_norm = np.linalg.cond(ts.dlt_matrix(sn, dn))
     assert c_raw > 1e4 * c_norm
 
 

@@ -27,6 +27,8 @@ __all__ = [
     "Pose",
     "homography",
     "homographies",
+    "dlt_matrix",
+    "hartley_normalize",
     "pose_from_homography",
     "estimate_pose",
     "project",
@@ -382,6 +384,18 @@ def apply_homography(H, points) -> np.ndarray:
     one = p.shape == (2,)
     out = _core.apply_homography(_mat3(H, "H"), _points(p.reshape(1, 2) if one else p, "points"))
     return out[0] if one else out
+
+
+def dlt_matrix(src, dst) -> np.ndarray:
+    """The handout's DLT matrix A (eq. 7), 2N x 9, for correspondences src (N, 2) -> dst (N, 2): the
+    homography h (row-major) is its null vector. For teaching and for studying its conditioning."""
+    return _core.dlt_matrix(_points(src, "src"), _points(dst, "dst"))
+
+
+def hartley_normalize(points):
+    """Hartley's isotropic normalisation: (the points moved to centroid 0 and scaled to mean distance √2,
+    the 3x3 T that does it). :func:`homography` applies it before the DLT unless ``normalize=False``."""
+    return _core.hartley_normalize(_points(points, "points"))
 
 
 def refine_pose(image_points, K, start, side: float = 1.0, dist=None, object_points=None,

@@ -3,7 +3,7 @@
 //! batch homography also float32) and check shapes themselves, raising `DegenerateError` for a wrong
 //! shape so that no input reaches the core unchecked.
 
-use crate::convert::{detached, guard, to_py};
+use crate::convert::{detached, guard, resize_guard, to_py, ResizeGuard};
 use nalgebra::{Matrix3, Vector3};
 use numpy::{PyArray1, PyArray2, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -93,39 +93,46 @@ fn homography<'py>(
     Ok(out_mat3(py, &h))
 }
 
-/// Points of a (B, N, 2) float64 or float32 array as a flat Vec (a zero-copy borrow is not possible
-/// across the GIL release for float32, so both are copied; this is a memcpy-speed pass).
-fn batch_points(name: &str, a: &Bound<'_, PyAny>) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
-    fn from<T: Copy + Into<f64> + numpy::Element>(
-        name: &str,
-        ro: PyReadonlyArrayDyn<'_, T>,
-    ) -> PyResult<(Vec<[f64; 2]>, usize, usize)> {
-        let sh = ro.shape().to_vec();
-        if sh.len() != 3 || sh[2] != 2 {
-            return Err(bad(format!("{name} must have shape (B, N, 2), got {}", shape_str(&sh))));
+/// A (B, N, 2) point batch as flat row-major f64: borrowed from numpy when it is C-contiguous float64
+/// (kept from being resized by its [`ResizeGuard`] while the GIL is released), copied otherwise
+/// (float32, Fortran order, any strides — `as_slice` alone would also accept F-order, in the wrong order).
+enum Points<'py> {
+    Borrowed(PyReadonlyArrayDyn<'py, f64>, #[allow(dead_code)] ResizeGuard<'py>),
+    Owned(Vec<f64>),
+}
+
+impl Points<'_> {
+    fn flat(&self) -> &[f64] {
+        match self {
+            Points::Borrowed(ro, _) => ro.as_slice().unwrap_or(&[]),
+            Points::Owned(v) => v,
         }
-        // `as_slice` also accepts a Fortran-ordered array (contiguous, but not in (B, N, 2) order).
-        let c_order = ro.is_c_contiguous();
-        let pts: Vec<[f64; 2]> = match ro.as_slice() {
-            Ok(s) if c_order => s.chunks_exact(2).map(|c| [c[0].into(), c[1].into()]).collect(),
-            _ => {
-                let v = ro.as_array();
-                let mut out = Vec::with_capacity(sh[0] * sh[1]);
-                for b in 0..sh[0] {
-                    for i in 0..sh[1] {
-                        out.push([v[[b, i, 0]].into(), v[[b, i, 1]].into()]);
-                    }
-                }
-                out
-            }
-        };
-        Ok((pts, sh[0], sh[1]))
+    }
+}
+
+fn batch_points<'py>(name: &str, a: &Bound<'py, PyAny>) -> PyResult<(Points<'py>, usize, usize)> {
+    fn shape_of(name: &str, sh: &[usize]) -> PyResult<(usize, usize)> {
+        if sh.len() != 3 || sh[2] != 2 {
+            return Err(bad(format!("{name} must have shape (B, N, 2), got {}", shape_str(sh))));
+        }
+        Ok((sh[0], sh[1]))
+    }
+    fn copied<T: Copy + Into<f64> + numpy::Element>(ro: &PyReadonlyArrayDyn<'_, T>) -> Vec<f64> {
+        ro.as_array().iter().map(|&v| v.into()).collect() // logical (C) order whatever the memory layout
     }
     if let Ok(x) = a.cast::<PyArrayDyn<f64>>() {
-        return from(name, x.readonly());
+        let ro = x.readonly();
+        let (b, n) = shape_of(name, ro.shape())?;
+        if ro.is_c_contiguous() && ro.as_slice().is_ok() {
+            let g = resize_guard(a)?;
+            return Ok((Points::Borrowed(ro, g), b, n));
+        }
+        return Ok((Points::Owned(copied(&ro)), b, n));
     }
     if let Ok(x) = a.cast::<PyArrayDyn<f32>>() {
-        return from(name, x.readonly());
+        let ro = x.readonly();
+        let (b, n) = shape_of(name, ro.shape())?;
+        return Ok((Points::Owned(copied(&ro)), b, n));
     }
     Err(pyo3::exceptions::PyTypeError::new_err(format!("{name} must be a float64 or float32 numpy array")))
 }
@@ -151,30 +158,18 @@ fn homographies<'py>(
         return Err(bad(format!("a homography needs at least 4 point pairs, got {ns}")));
     }
     let p = HomographyParams { normalize, refine, max_iterations };
-    let flat = detached(py, move || {
-        if bs == 0 {
-            return Ok(Vec::new());
+    // The result is written in place into a fresh array that no Python code can see yet.
+    let out = PyArray3::<f64>::zeros(py, [bs, 3, 3], false);
+    {
+        let mut rw = out.readwrite();
+        let o = rw.as_slice_mut().map_err(|e| bad(format!("internal: output not contiguous ({e})")))?;
+        let (sf, df) = (s.flat(), d.flat());
+        let first = detached(py, move || hg::estimate_homographies(sf, df, ns, &p, o))?;
+        if let (Some((b, e)), false) = (first, nan_on_error) {
+            return Err(to_py(Error::Degenerate(format!("homography {b} of the batch: {e}"))));
         }
-        let res = hg::estimate_homographies(&s, &d, ns, &p);
-        let mut out = vec![f64::NAN; bs * 9];
-        for (b, r) in res.into_iter().enumerate() {
-            match r {
-                Ok(h) => {
-                    for rr in 0..3 {
-                        for cc in 0..3 {
-                            out[b * 9 + rr * 3 + cc] = h[(rr, cc)];
-                        }
-                    }
-                }
-                Err(e) if !nan_on_error => {
-                    return Err(Error::Degenerate(format!("homography {b} of the batch: {e}")));
-                }
-                Err(_) => {}
-            }
-        }
-        Ok(out)
-    })?;
-    PyArray1::from_vec(py, flat).reshape([bs, 3, 3])
+    }
+    Ok(out)
 }
 
 /// (R, t) as numpy arrays.
@@ -288,6 +283,34 @@ fn square_to_quad<'py>(py: Python<'py>, corners: PyReadonlyArrayDyn<'py, f64>) -
         crate::convert::DegenerateError::new_err("the corners do not form a quadrilateral (three are collinear)")
     })?;
     Ok(out_mat3(py, &h))
+}
+
+/// dlt_matrix(src (N,2), dst (N,2)) -> A (2N,9): the handout's DLT matrix (eq. 7).
+#[pyfunction]
+fn dlt_matrix<'py>(
+    py: Python<'py>,
+    src: PyReadonlyArrayDyn<'py, f64>,
+    dst: PyReadonlyArrayDyn<'py, f64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (s, d) = (points2("src", &src)?, points2("dst", &dst)?);
+    let a = hg::dlt_matrix(&s, &d).map_err(to_py)?;
+    let flat: Vec<f64> = (0..a.nrows()).flat_map(|r| (0..9).map(move |c| (r, c))).map(|(r, c)| a[(r, c)]).collect();
+    PyArray1::from_vec(py, flat).reshape([a.nrows(), 9])
+}
+
+/// (points (N,2), matrix (3,3)) as numpy arrays.
+type PointsAndMatrix<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>);
+
+/// hartley_normalize(points (N,2)) -> (normalised (N,2), T (3,3)): Hartley's isotropic normalisation.
+#[pyfunction]
+fn hartley_normalize<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArrayDyn<'py, f64>,
+) -> PyResult<PointsAndMatrix<'py>> {
+    let p = points2("points", &points)?;
+    let (n, t) = hg::hartley_normalize(&p).map_err(to_py)?;
+    let flat: Vec<f64> = n.iter().flat_map(|q| [q[0], q[1]]).collect();
+    Ok((PyArray1::from_vec(py, flat).reshape([n.len(), 2])?, out_mat3(py, &t)))
 }
 
 /// apply_homography(H (3,3), points (N,2)) -> (N,2); NaN rows for points mapped to infinity.
@@ -417,6 +440,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
         wrap_pyfunction!(rotation_angle, m)?,
         wrap_pyfunction!(square_to_quad, m)?,
         wrap_pyfunction!(apply_homography, m)?,
+        wrap_pyfunction!(dlt_matrix, m)?,
+        wrap_pyfunction!(hartley_normalize, m)?,
         wrap_pyfunction!(default_camera, m)?,
         wrap_pyfunction!(parse_camera_spec, m)?,
         wrap_pyfunction!(check_distortion, m)?,

@@ -128,6 +128,26 @@ impl Norm {
     fn matrix(&self) -> Matrix3<f64> {
         Matrix3::new(self.s, 0.0, -self.s * self.cx, 0.0, self.s, -self.s * self.cy, 0.0, 0.0, 1.0)
     }
+    /// T_self⁻¹ · hn · T_src without general matrix products (both T are a scale and a shift).
+    #[inline]
+    fn denormalize(&self, hn: &Matrix3<f64>, src: &Norm) -> Matrix3<f64> {
+        // M = hn · T_src: columns 0 and 1 scaled by s, column 2 shifted.
+        let mut m = *hn;
+        for r in 0..3 {
+            let (a, b) = (hn[(r, 0)] * src.s, hn[(r, 1)] * src.s);
+            m[(r, 2)] = hn[(r, 2)] - a * src.cx - b * src.cy;
+            m[(r, 0)] = a;
+            m[(r, 1)] = b;
+        }
+        // T_self⁻¹ · M: rows 0 and 1 divided by s and shifted by the centre times row 2.
+        let is = 1.0 / self.s;
+        for c in 0..3 {
+            let w = m[(2, c)];
+            m[(0, c)] = m[(0, c)] * is + self.cx * w;
+            m[(1, c)] = m[(1, c)] * is + self.cy * w;
+        }
+        m
+    }
     fn inverse_matrix(&self) -> Matrix3<f64> {
         let is = 1.0 / self.s;
         Matrix3::new(is, 0.0, self.cx, 0.0, is, self.cy, 0.0, 0.0, 1.0)
@@ -221,8 +241,7 @@ pub fn homography_4pt(src: &[[f64; 2]; 4], dst: &[[f64; 2]; 4]) -> Result<Matrix
     let adj_s = adjugate(&ms);
     let hn = md * adj_s;
     check_nonsingular(&hn)?;
-    let h = nd.inverse_matrix() * hn * ns.matrix();
-    finish(h)
+    finish(nd.denormalize(&hn, &ns))
 }
 
 /// The matrix [λ1 p1, λ2 p2, λ3 p3] (homogeneous columns) with Σλi pi = p4, up to scale; checks the
@@ -307,26 +326,8 @@ fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]], check_rank: bool) -> Result<Matrix3<f
     if check_rank {
         return dlt_normal(src, dst);
     }
-    let n = src.len();
-    let rows = (2 * n).max(9);
-    let mut a = DMatrix::<f64>::zeros(rows, 9);
-    for i in 0..n {
-        let (x, y) = (src[i][0], src[i][1]);
-        let (u, v) = (dst[i][0], dst[i][1]);
-        let r = 2 * i;
-        a[(r, 0)] = x;
-        a[(r, 1)] = y;
-        a[(r, 2)] = 1.0;
-        a[(r, 6)] = -u * x;
-        a[(r, 7)] = -u * y;
-        a[(r, 8)] = -u;
-        a[(r + 1, 3)] = x;
-        a[(r + 1, 4)] = y;
-        a[(r + 1, 5)] = 1.0;
-        a[(r + 1, 6)] = -v * x;
-        a[(r + 1, 7)] = -v * y;
-        a[(r + 1, 8)] = -v;
-    }
+    // Zero rows pad A to 9 rows so that the thin SVD has all nine right singular vectors.
+    let a = dlt_padded(src, dst, 9);
     let svd = a.svd(false, true);
     let vt = match svd.v_t {
         Some(v) => v,
@@ -353,10 +354,7 @@ fn dlt(src: &[[f64; 2]], dst: &[[f64; 2]], check_rank: bool) -> Result<Matrix3<f
 fn dlt_normal(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<Matrix3<f64>> {
     let mut ata = SMatrix::<f64, 9, 9>::zeros();
     for (s, d) in src.iter().zip(dst) {
-        let (x, y) = (s[0], s[1]);
-        let (u, v) = (d[0], d[1]);
-        let r1 = SVector::<f64, 9>::from([x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u]);
-        let r2 = SVector::<f64, 9>::from([0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v]);
+        let [r1, r2] = a_rows(*s, *d).map(SVector::<f64, 9>::from);
         ata.syger(1.0, &r1, &r1, 1.0);
         ata.syger(1.0, &r2, &r2, 1.0);
     }
@@ -429,7 +427,7 @@ pub fn estimate_homography(src: &[[f64; 2]], dst: &[[f64; 2]], params: &Homograp
 }
 
 fn check_triples(p: &[[f64; 2]], nrm: &Norm, what: &str) -> Result<()> {
-    let q: Vec<[f64; 2]> = p.iter().map(|&x| nrm.apply(x)).collect();
+    let q = [nrm.apply(p[0]), nrm.apply(p[1]), nrm.apply(p[2]), nrm.apply(p[3])];
     for idx in [[0, 1, 2], [1, 2, 3], [0, 2, 3], [0, 1, 3]] {
         if cross3(q[idx[0]], q[idx[1]], q[idx[2]]).abs() < COLLINEAR_EPS {
             return degenerate(format!("{what} points {}, {} and {} are collinear", idx[0], idx[1], idx[2]));
@@ -587,41 +585,182 @@ pub(crate) fn levenberg_marquardt<S: Clone, const P: usize>(
     s
 }
 
-/// Many homographies at once: item b maps `src[b*n_per .. (b+1)*n_per]` to the same range of `dst`.
-/// Rayon-parallel; one `Result` per item (a degenerate item does not stop the others). If the slices
-/// differ in length or do not hold a whole number of `n_per`-point items (or `n_per` < 4), the result
-/// is a single error.
+/// Many homographies at once, written straight into `out`: item b maps points `b*n_per .. (b+1)*n_per`
+/// of `src` to the same points of `dst` (both flat `[x0, y0, x1, y1, …]`), and its H goes row-major into
+/// `out[9*b .. 9*b + 9]` (NaN for an item that has none). Rayon-parallel over blocks of items, with no
+/// allocation per item on the 4-point paths. Returns the first failed item (lowest index) and its
+/// error, if any; a degenerate item does not stop the others. Shapes that do not fit (odd lengths,
+/// `src`/`dst`/`out` disagreeing, `n_per` < 4) are one error.
 pub fn estimate_homographies(
-    src: &[[f64; 2]],
-    dst: &[[f64; 2]],
+    src: &[f64],
+    dst: &[f64],
     n_per: usize,
     params: &HomographyParams,
-) -> Vec<Result<Matrix3<f64>>> {
+    out: &mut [f64],
+) -> Result<Option<(usize, crate::Error)>> {
     if n_per < 4 {
-        return vec![degenerate(format!("a homography needs at least 4 point pairs, got {n_per}"))];
+        return degenerate(format!("a homography needs at least 4 point pairs, got {n_per}"));
     }
-    if src.len() != dst.len() || !src.len().is_multiple_of(n_per) {
-        return vec![degenerate(format!(
-            "batch shapes do not match: src has {} points, dst has {}, points per homography {}",
+    let per = 2 * n_per;
+    if src.len() != dst.len() || !src.len().is_multiple_of(per) || out.len() != src.len() / per * 9 {
+        return degenerate(format!(
+            "batch shapes do not match: src has {} values, dst {}, out {}, points per homography {n_per}",
             src.len(),
             dst.len(),
-            n_per
-        ))];
+            out.len()
+        ));
     }
+    // Blocks large enough that rayon's scheduling is noise next to the work (4-point items take ~50 ns).
+    let block = if n_per == 4 { 2048 } else { 32 };
     let p = *params;
-    if n_per == 4 && params.normalize {
-        src.par_chunks_exact(4)
-            .zip(dst.par_chunks_exact(4))
-            .with_min_len(512)
-            .map(|(s, d)| homography_4pt(&[s[0], s[1], s[2], s[3]], &[d[0], d[1], d[2], d[3]]))
-            .collect()
-    } else {
-        src.par_chunks_exact(n_per)
-            .zip(dst.par_chunks_exact(n_per))
-            .with_min_len(16)
-            .map(|(s, d)| estimate_homography(s, d, &p))
-            .collect()
+    let first = out
+        .par_chunks_mut(9 * block)
+        .enumerate()
+        .map(|(k, o)| {
+            let mut first: Option<(usize, crate::Error)> = None;
+            for (j, h_out) in o.chunks_exact_mut(9).enumerate() {
+                let b = k * block + j;
+                let (s, d) = (&src[b * per..(b + 1) * per], &dst[b * per..(b + 1) * per]);
+                match one_of_batch(s, d, &p) {
+                    Ok(h) => {
+                        for r in 0..3 {
+                            for c in 0..3 {
+                                h_out[3 * r + c] = h[(r, c)];
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        h_out.fill(f64::NAN);
+                        if first.is_none() {
+                            first = Some((b, e));
+                        }
+                    }
+                }
+            }
+            first
+        })
+        .reduce(|| None, |a, b| if a.is_some() { a } else { b });
+    Ok(first)
+}
+
+/// One item of [`estimate_homographies`] from its flat coordinates.
+#[inline]
+fn one_of_batch(s: &[f64], d: &[f64], p: &HomographyParams) -> Result<Matrix3<f64>> {
+    if s.len() == 8 {
+        let q = |v: &[f64]| [[v[0], v[1]], [v[2], v[3]], [v[4], v[5]], [v[6], v[7]]];
+        let (s4, d4) = (q(s), q(d));
+        return if p.normalize { homography_4pt(&s4, &d4) } else { dlt_literal_4pt(&s4, &d4) };
     }
+    let sp: Vec<[f64; 2]> = s.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+    let dp: Vec<[f64; 2]> = d.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+    estimate_homography(&sp, &dp, p)
+}
+
+/// The handout's DLT on raw coordinates for exactly 4 points, without the SVD: the 8x9 matrix A has
+/// rank 8 for 4 points in general position, so its null vector — what the SVD's last right singular
+/// vector is — is also the solution of the 8x8 system with one entry of h fixed. We fix h33 = 1 (LU with
+/// partial pivoting, raw pixel coordinates as the handout has them) and fall back to the SVD when that
+/// system is singular (h33 = 0: the src origin maps to infinity). Same checks as
+/// [`estimate_homography`] with `normalize: false`.
+pub fn dlt_literal_4pt(src: &[[f64; 2]; 4], dst: &[[f64; 2]; 4]) -> Result<Matrix3<f64>> {
+    check_finite(src, "src")?;
+    check_finite(dst, "dst")?;
+    let ns = Norm::of(src, "src")?;
+    let nd = Norm::of(dst, "dst")?;
+    check_coincident(src, &ns, "src")?;
+    check_coincident(dst, &nd, "dst")?;
+    check_triples(src, &ns, "src")?;
+    check_triples(dst, &nd, "dst")?;
+    let h = match solve_h33_one(src, dst) {
+        Some(x) => Matrix3::new(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], 1.0),
+        None => dlt(&src[..], &dst[..], false)?,
+    };
+    let h = finish(h)?;
+    check_nonsingular(&(nd.matrix() * h * ns.inverse_matrix()))?;
+    Ok(h)
+}
+
+/// The two rows of the handout's A (eq. 7) for the correspondence (x, y) → (u, v):
+/// (x, y, 1, 0, 0, 0, −ux, −uy, −u) and (0, 0, 0, x, y, 1, −vx, −vy, −v). The one home of A.
+#[inline]
+fn a_rows(s: [f64; 2], d: [f64; 2]) -> [[f64; 9]; 2] {
+    let (x, y, u, v) = (s[0], s[1], d[0], d[1]);
+    [[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u], [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v]]
+}
+
+/// The 8x8 system A[:, :8] h = −A[:, 8] (h33 = 1) by Gaussian elimination with partial pivoting on
+/// the stack; `None` when a pivot vanishes next to the row scale (h33 = 0, or degenerate points).
+fn solve_h33_one(src: &[[f64; 2]; 4], dst: &[[f64; 2]; 4]) -> Option<[f64; 8]> {
+    let mut m = [[0.0f64; 9]; 8];
+    for i in 0..4 {
+        let [r0, r1] = a_rows(src[i], dst[i]);
+        m[2 * i] = r0;
+        m[2 * i + 1] = r1;
+    }
+    let scale = m.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+    for col in 0..8 {
+        let mut piv = col;
+        for r in col + 1..8 {
+            if m[r][col].abs() > m[piv][col].abs() {
+                piv = r;
+            }
+        }
+        if !(m[piv][col].abs() > 1e-14 * scale) {
+            return None;
+        }
+        m.swap(col, piv);
+        let inv = 1.0 / m[col][col];
+        for r in col + 1..8 {
+            let f = m[r][col] * inv;
+            let pivot_row = m[col];
+            for c in col..9 {
+                m[r][c] -= f * pivot_row[c];
+            }
+        }
+    }
+    // Back substitution; column 8 holds A's last column, so h_i = −(m[i][8] + Σ m[i][j] h_j) / m[i][i].
+    let mut h = [0.0f64; 8];
+    for i in (0..8).rev() {
+        let mut acc = m[i][8];
+        for j in i + 1..8 {
+            acc += m[i][j] * h[j];
+        }
+        h[i] = -acc / m[i][i];
+    }
+    h.iter().all(|v| v.is_finite()).then_some(h)
+}
+
+/// A with at least `rows` rows (zero rows below the 2N of the correspondences).
+fn dlt_padded(src: &[[f64; 2]], dst: &[[f64; 2]], rows: usize) -> DMatrix<f64> {
+    let mut a = DMatrix::<f64>::zeros(rows.max(2 * src.len()), 9);
+    for (i, (s, d)) in src.iter().zip(dst).enumerate() {
+        for (k, row) in a_rows(*s, *d).iter().enumerate() {
+            for c in 0..9 {
+                a[(2 * i + k, c)] = row[c];
+            }
+        }
+    }
+    a
+}
+
+/// The handout's DLT matrix A (eq. 7) for N correspondences, 2N x 9 row-major: the rows the SVD of
+/// the DLT works on (public for teaching and for tests of conditioning).
+pub fn dlt_matrix(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<DMatrix<f64>> {
+    if src.len() != dst.len() {
+        return degenerate(format!("src has {} points but dst has {}", src.len(), dst.len()));
+    }
+    Ok(dlt_padded(src, dst, 2 * src.len()))
+}
+
+/// Hartley's isotropic normalisation of a point set (centroid to the origin, mean distance √2): the
+/// normalised points and the 3x3 matrix T that maps the originals to them.
+pub fn hartley_normalize(pts: &[[f64; 2]]) -> Result<(Vec<[f64; 2]>, Matrix3<f64>)> {
+    check_finite(pts, "points")?;
+    if pts.is_empty() {
+        return degenerate("no points to normalise");
+    }
+    let n = Norm::of(pts, "points")?;
+    Ok((pts.iter().map(|&p| n.apply(p)).collect(), n.matrix()))
 }
 
 #[cfg(test)]
@@ -763,17 +902,69 @@ mod tests {
         }
         // Make item 7 degenerate.
         dst[7 * 4 + 1] = dst[7 * 4];
-        let out = estimate_homographies(&src, &dst, 4, &HomographyParams::default());
-        assert_eq!(out.len(), 2000);
-        for (b, r) in out.iter().enumerate() {
+        let flat = |v: &[[f64; 2]]| v.iter().flat_map(|p| [p[0], p[1]]).collect::<Vec<f64>>();
+        let (fs, fd) = (flat(&src), flat(&dst));
+        let mut out = vec![0.0; 2000 * 9];
+        let first = estimate_homographies(&fs, &fd, 4, &HomographyParams::default(), &mut out).unwrap();
+        for b in 0..2000 {
             let s = [src[4 * b], src[4 * b + 1], src[4 * b + 2], src[4 * b + 3]];
             let d = [dst[4 * b], dst[4 * b + 1], dst[4 * b + 2], dst[4 * b + 3]];
-            assert_eq!(r, &homography_4pt(&s, &d));
+            let o = &out[9 * b..9 * b + 9];
+            match homography_4pt(&s, &d) {
+                Ok(h) => assert!((0..9).all(|i| o[i] == h[(i / 3, i % 3)]), "item {b}"),
+                Err(_) => assert!(o.iter().all(|v| v.is_nan()) && b == 7),
+            }
         }
-        assert!(out[7].is_err());
-        let bad = estimate_homographies(&src[..5], &dst[..5], 4, &HomographyParams::default());
-        assert_eq!(bad.len(), 1);
-        assert!(bad[0].as_ref().unwrap_err().to_string().contains("batch shapes do not match"));
+        let (b, e) = first.expect("item 7 is degenerate");
+        assert_eq!(b, 7);
+        assert!(e.to_string().contains("coincide"), "{e}");
+        let mut short = vec![0.0; 9];
+        let bad = estimate_homographies(&fs[..10], &fd[..10], 4, &HomographyParams::default(), &mut short);
+        assert!(bad.unwrap_err().to_string().contains("batch shapes do not match"));
+        // The literal (raw-coordinate) path agrees with the normalised one on exact data.
+        let raw = HomographyParams { normalize: false, ..Default::default() };
+        let mut out_raw = vec![0.0; 2000 * 9];
+        estimate_homographies(&fs, &fd, 4, &raw, &mut out_raw).unwrap();
+        for b in (0..2000).filter(|&b| b != 7) {
+            let (h, r) = (&out[9 * b..9 * b + 9], &out_raw[9 * b..9 * b + 9]);
+            let scale = h.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(h.iter().zip(r).all(|(a, c)| (a - c).abs() < 1e-6 * scale), "item {b}: {h:?} vs {r:?}");
+        }
+    }
+
+    #[test]
+    fn literal_4pt_matches_the_svd_and_handles_h33_zero() {
+        // On exact data the LU null vector is the SVD's (the handout's method) up to scale.
+        let h = h_true();
+        let d = map4(&h, &square());
+        let lu = dlt_literal_4pt(&square(), &d).unwrap();
+        let svd = finish(dlt(&square(), &d, false).unwrap()).unwrap();
+        assert!((lu - svd).abs().max() < 1e-9 * h.abs().max(), "{lu} vs {svd}");
+        // h33 = 0: the src origin maps to infinity; fixing h33 = 1 is impossible, the SVD takes over.
+        let h0 = Matrix3::new(1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0);
+        let src = [[0.5, 0.5], [2.0, 0.5], [2.0, 2.0], [0.5, 2.0]];
+        let dst = map4(&h0, &src);
+        let e = dlt_literal_4pt(&src, &dst).unwrap();
+        for p in src {
+            let (a, b) = (apply_unchecked(&e, p), apply_unchecked(&h0, p));
+            assert!((a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9);
+        }
+        // The same degeneracy checks as the general path.
+        let mut col = square();
+        col[2] = [2.0, 0.0];
+        assert!(dlt_literal_4pt(&col, &d).unwrap_err().to_string().contains("collinear"));
+    }
+
+    #[test]
+    fn dlt_matrix_is_the_handouts_a() {
+        let a = dlt_matrix(&[[2.0, 3.0]], &[[5.0, 7.0]]).unwrap();
+        assert_eq!(a.nrows(), 2);
+        let want = [2.0, 3.0, 1.0, 0.0, 0.0, 0.0, -10.0, -15.0, -5.0, 0.0, 0.0, 0.0, 2.0, 3.0, 1.0, -14.0, -21.0, -7.0];
+        assert!((0..18).all(|i| a[(i / 9, i % 9)] == want[i]));
+        let (n, t) = hartley_normalize(&[[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]).unwrap();
+        let mean: f64 = n.iter().map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt()).sum::<f64>() / 4.0;
+        assert!((mean - std::f64::consts::SQRT_2).abs() < 1e-12);
+        assert!((apply_unchecked(&t, [2.0, 2.0])[0] - n[2][0]).abs() < 1e-12);
     }
 
     #[test]
