@@ -594,3 +594,31 @@ def test_cli_detect_video_frames_and_truncated_video(tmp_path):
     r = _cli("detect", str(cut), "--json")
     assert "Traceback" not in r.stderr
     assert 0 < len(r.stdout.splitlines()) < 12 or r.returncode != 0
+
+
+def test_border_ruler_undoes_clipping_bias():
+    """Paper over-exposed 1.6x (clipped at 255, ink at ~45), no blur: the gradient centroid of every clipped
+    edge sits on the black side (the quad shrinks by ~0.25 px); the border-as-ruler step (refine.rs) puts the
+    corners back within 0.03 px median. Also with a σ = 0.8 px blur and with 6 px of motion blur on top."""
+    rng = np.random.default_rng(3)
+    W, H = 1280, 720
+    K = tagsight.default_camera(W, H)
+
+    def median_error(detector, **render):
+        errs = []
+        for i in range(12):
+            s = synth.random_sheet(rng, K, W, H, (60, 200), 45)
+            s["black"], s["white"] = 28.0, 235.0
+            img, tr = synth.render_scene(W, H, K, [s], background=128, exposure=1.6, seed=i, **render)
+            gt = tr["tags"][0]["corners"]
+            d = [d for d in detector.detect(img) if np.linalg.norm(d.corners - gt, axis=1).max() < 3]
+            assert len(d) == 1, f"frame {i}: tag not found"
+            errs += list(np.linalg.norm(d[0].corners - gt, axis=1))
+        return float(np.median(errs))
+
+    plain = tagsight.Detector(refine_ruler=False)
+    ruled = tagsight.Detector()
+    assert median_error(plain) > 0.15
+    assert median_error(ruled) < 0.03
+    assert median_error(ruled, gaussian_blur=0.8) < 0.03
+    assert median_error(ruled, motion_blur=(6, 30)) < 0.05

@@ -303,10 +303,7 @@ type PointsAndMatrix<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>
 
 /// hartley_normalize(points (N,2)) -> (normalised (N,2), T (3,3)): Hartley's isotropic normalisation.
 #[pyfunction]
-fn hartley_normalize<'py>(
-    py: Python<'py>,
-    points: PyReadonlyArrayDyn<'py, f64>,
-) -> PyResult<PointsAndMatrix<'py>> {
+fn hartley_normalize<'py>(py: Python<'py>, points: PyReadonlyArrayDyn<'py, f64>) -> PyResult<PointsAndMatrix<'py>> {
     let p = points2("points", &points)?;
     let (n, t) = hg::hartley_normalize(&p).map_err(to_py)?;
     let flat: Vec<f64> = n.iter().flat_map(|q| [q[0], q[1]]).collect();

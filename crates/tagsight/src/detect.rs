@@ -237,7 +237,8 @@ impl Detector {
                 // is three cells from the outer edge.
                 let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / 8.0).max(1.0);
                 let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
-                refine::refine(gray, &c, &rp).ok_or("edge refinement failed")?
+                refine::refine_ruled(gray, &c, &rp, Some(&refine::BorderRuler::COURSE))
+                    .ok_or("edge refinement failed")?
             } else {
                 c
             };

@@ -8,6 +8,15 @@
 //! the estimate has no half-pixel bias. A robust total-least-squares line is fitted to the edge points,
 //! the window is re-centred on that line and the measurement repeated; the corners are the
 //! intersections of adjacent lines.
+//!
+//! **The border as a ruler.** A gradient centroid is unbiased only for a symmetric edge profile. When
+//! the paper clips to white (over-exposure) the white side of every blurred edge is cut off, and the
+//! centroid of what is left sits on the black side: the black border looks thinner from both sides by
+//! the same δ — its outer edge moves inwards, its inner edge outwards (measured: 0.25 px at 1.6x
+//! exposure without blur, 0.7 px with a σ = 0.8 px blur). The tag's geometry says where the inner edge
+//! must be: 2 of 8 cells in, along cells 3–4 of every side (always white inside). [`ruler`] measures
+//! those inner edges the same way, then finds the four per-side shifts δ for which the outer lines moved
+//! out by δ and the inner lines moved in by δ agree with one homography; the corners follow.
 
 use crate::image::ImageView;
 crate::params! {
@@ -22,6 +31,13 @@ crate::params! {
         step: f64 = 0.25,
         /// Upper bound on samples per edge.
         max_samples: usize = 64,
+        /// Use the tag's own border as a ruler to undo the edge shift of clipping and blur (see
+        /// [`ruler`]); off: the corners are where the edges' gradient centroids put them.
+        ruler: bool = true,
+        /// The ruler's shifts are applied only when they exceed this many standard errors of their own
+        /// estimate (from the scatter of the inner-edge points), so an unclipped tag keeps corners that
+        /// the inner edges' noise would only blur.
+        ruler_min_z: f64 = 3.0,
     }
 }
 
@@ -234,16 +250,47 @@ fn measure_edge(
 /// Returns `None` when an edge cannot be measured (too short, off the image, no contrast) or the
 /// refined quad moved implausibly far from the coarse one.
 pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Option<[P2; 4]> {
+    refine_ruled(img, corners, params, None)
+}
+
+/// Where a marker's black border has a clean inner edge, for [`refine_ruled`]: at `depth` (tag units,
+/// from the outer edge) along `span` (tag units along each side), white inside whatever the ID.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BorderRuler {
+    /// Depth of the border's inner edge (the border width), in tag sides.
+    pub depth: f64,
+    /// The stretch of each side (from its first corner, in tag sides) where the cells inside the
+    /// border are always white.
+    pub span: (f64, f64),
+    /// The distance (tag sides) from the inner edge to the nearest other edge on either side of it
+    /// (the window it is read in stays inside).
+    pub clear: f64,
+}
+
+impl BorderRuler {
+    /// The course tag: a 2-of-8-cell border; cells 3–4 of the ring inside it are always white.
+    pub const COURSE: BorderRuler = BorderRuler { depth: 2.0 / 8.0, span: (3.0 / 8.0, 5.0 / 8.0), clear: 1.0 / 8.0 };
+}
+
+/// [`refine`], then (with a `ruler` and `params.ruler`) the border as a ruler: see the module doc.
+pub fn refine_ruled(
+    img: &ImageView,
+    corners: &[P2; 4],
+    params: &RefineParams,
+    border: Option<&BorderRuler>,
+) -> Option<[P2; 4]> {
     let mut lines: [Option<Line>; 4] = [None; 4];
     let mut c = *corners;
     // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
     // that holds the measured edge profile (half-width + 1.5 px) and a fine step.
     let mut radius = [params.search_radius; 4];
+    let mut halves = [0.0f64; 4];
     for it in 0..params.iterations.max(1) {
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
         for i in 0..4 {
             let (l, half) = measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius[i], step, params)?;
+            halves[i] = half;
             new_lines[i] = Some(l);
             radius[i] = (half + 1.5).clamp(1.5, params.search_radius.max(2.0) * 2.0);
         }
@@ -255,6 +302,11 @@ pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Opti
         lines = new_lines;
         c = nc;
     }
+    if let (true, Some(b)) = (params.ruler, border) {
+        if let Some(rc) = ruler(img, &lines, &halves, params, b) {
+            c = rc;
+        }
+    }
     let limit = 2.0 * params.search_radius + 1.5;
     for i in 0..4 {
         let d = ((c[i][0] - corners[i][0]).powi(2) + (c[i][1] - corners[i][1]).powi(2)).sqrt();
@@ -263,6 +315,134 @@ pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Opti
         }
     }
     Some(c)
+}
+
+/// Where the border's inner edge lies in tag units for edge i of the quad (edge 0 from corner 0 to 1 is
+/// v = 0, edge 1 is u = 1, …): the point at `t` ∈ [0, 1] along the ruler's span, at its depth.
+fn inner_point(b: &BorderRuler, edge: usize, t: f64) -> P2 {
+    let a = b.span.0 + t * (b.span.1 - b.span.0);
+    let (d, e) = (b.depth, 1.0 - b.depth);
+    match edge {
+        0 => [a, d],
+        1 => [e, a],
+        2 => [1.0 - a, e],
+        _ => [d, 1.0 - a],
+    }
+}
+
+/// Stage 5b — the border as a ruler (see the module doc). `lines`: the four outer edge lines (normals
+/// outwards). Returns the corrected corners, or `None` when the inner edges cannot be measured (cells
+/// under 3 px, no contrast) or the shifts are not significant (below `ruler_min_z` standard errors).
+fn ruler(
+    img: &ImageView,
+    lines: &[Option<Line>; 4],
+    halves: &[f64; 4],
+    params: &RefineParams,
+    b: &BorderRuler,
+) -> Option<[P2; 4]> {
+    let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
+    let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
+        let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
+        let mut c = [[0.0; 2]; 4];
+        for i in 0..4 {
+            c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
+        }
+        Some(c)
+    };
+    let c0 = corners_of(&[0.0; 4])?;
+    let h0 = crate::homography::square_to_quad(&c0)?;
+    // Measure the inner edges (black border → white ring, read inwards) across cells 3–4 of each side.
+    let mut inner = [Line { n: [0.0; 2], c: 0.0 }; 4];
+    let mut se = [0.0f64; 4];
+    let mut min_room = f64::INFINITY;
+    // Clipping moves an edge's centroid by less than the half-width of its blurred profile.
+    let mut max_shift = [0.0f64; 4];
+    for i in 0..4 {
+        let p0 = crate::homography::apply(&h0, inner_point(b, i, 0.0))?;
+        let p1 = crate::homography::apply(&h0, inner_point(b, i, 1.0))?;
+        // Pixels per tag side here, and the room to the nearest other edge in pixels.
+        let scale = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt() / (b.span.1 - b.span.0);
+        let room = b.clear * scale;
+        if room < 3.0 {
+            return None;
+        }
+        min_room = min_room.min(room);
+        let radius = 0.45 * room;
+        let n_in = [-outer[i].n[0], -outer[i].n[1]];
+        let n_samples = ((scale * (b.span.1 - b.span.0)) as usize).clamp(4, params.max_samples);
+        let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
+        let mut inner_halves: Vec<f64> = Vec::with_capacity(n_samples);
+        for k in 0..n_samples {
+            let t = 0.1 + 0.8 * (k as f64 + 0.5) / n_samples as f64;
+            let p = crate::homography::apply(&h0, inner_point(b, i, t))?;
+            if let Some((off, mass, half)) = edge_run(img, p, n_in, radius, params.step) {
+                pts.push(([p[0] + off * n_in[0], p[1] + off * n_in[1]], mass));
+                inner_halves.push(half);
+            }
+        }
+        if pts.len() < 4 {
+            return None;
+        }
+        // Both edges' profiles must fit inside the inner edge's window (a blur wider than the white ring
+        // mixes in the ID cells, and the ruler's premise — the same shift at both edges — fails).
+        inner_halves.sort_unstable_by(|x, y| x.total_cmp(y));
+        let inner_half = inner_halves[inner_halves.len() / 2];
+        if inner_half.max(halves[i]) > 0.8 * radius {
+            return None;
+        }
+        max_shift[i] = halves[i].max(inner_half);
+        let l = fit_line(&pts, outer[i].n)?;
+        let res: Vec<f64> = pts.iter().map(|(p, _)| l.n[0] * p[0] + l.n[1] * p[1] - l.c).collect();
+        let var = res.iter().map(|r| r * r).sum::<f64>() / (res.len() - 2) as f64;
+        se[i] = (var / res.len() as f64).sqrt();
+        inner[i] = l;
+    }
+    // r_i(δ): the inner line the homography of the shifted outer lines predicts at the middle of side i,
+    // minus the measured inner line shifted inwards by δ_i (signed along the outward normal).
+    let mids: [P2; 4] =
+        [inner_point(b, 0, 0.5), inner_point(b, 1, 0.5), inner_point(b, 2, 0.5), inner_point(b, 3, 0.5)];
+    let resid = |d: &[f64; 4]| -> Option<[f64; 4]> {
+        let h = crate::homography::square_to_quad(&corners_of(d)?)?;
+        let mut r = [0.0; 4];
+        for i in 0..4 {
+            let m = crate::homography::apply(&h, mids[i])?;
+            // The measured inner line (normal outwards, like the outer one), moved inwards by δ_i.
+            let l = &inner[i];
+            r[i] = l.n[0] * m[0] + l.n[1] * m[1] - (l.c - d[i]);
+        }
+        Some(r)
+    };
+    let mut d = [0.0f64; 4];
+    for _ in 0..3 {
+        let r = resid(&d)?;
+        let mut j = nalgebra::Matrix4::<f64>::zeros();
+        let eps = 1e-3;
+        for k in 0..4 {
+            let mut dk = d;
+            dk[k] += eps;
+            let rk = resid(&dk)?;
+            for i in 0..4 {
+                j[(i, k)] = (rk[i] - r[i]) / eps;
+            }
+        }
+        let step = j.lu().solve(&nalgebra::Vector4::from(r))?;
+        for k in 0..4 {
+            d[k] -= step[k];
+        }
+    }
+    // The blur that moves an edge by δ spans at least 2δ; once 2δ passes 0.4 of the white ring, the ring's
+    // two edges (border and ID cells) blur into each other and the premise fails (on the stress renders,
+    // valid shifts stay under 0.15 of the ring and the failures are above 0.3). Nor can clipping move an
+    // edge's centroid by more than its profile's half-width.
+    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.2 * min_room)) {
+        return None;
+    }
+    // Significance: δ_i is about 2/3 of the inner line's misfit, so its standard error ~ se_i.
+    let z = (0..4).map(|i| d[i].abs() / se[i].max(1e-6)).fold(0.0f64, f64::max);
+    if z < params.ruler_min_z {
+        return None;
+    }
+    corners_of(&d)
 }
 
 #[cfg(test)]
