@@ -622,3 +622,36 @@ def test_border_ruler_undoes_clipping_bias():
     assert median_error(ruled) < 0.03
     assert median_error(ruled, gaussian_blur=0.8) < 0.03
     assert median_error(ruled, motion_blur=(6, 30)) < 0.05
+
+
+def test_ids_in_use_are_the_only_hypotheses(tmp_path):
+    """ids=: a degraded ID-15 tag (18 px motion blur, 2.5x exposure) reads as no tag without a prior (its
+    black cells could be hidden), as 15 with ids=[15], and as nothing when two IDs in use are both
+    compatible; a clean tag of another ID is dropped; ID 0's black cells contradict 15."""
+    img, truth = _over_exposed(15)
+    assert tagsight.Detector().detect(img) == []
+    (d,) = tagsight.Detector(ids=[15]).detect(img)
+    assert d.id == 15 and not d.id_from_track and np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5
+    assert [x.id for x in tagsight.detect(img, ids=[15])] == [15]
+    assert tagsight.Detector(ids=[15, 7]).detect(img) == []  # both compatible: no guess
+    img0, _ = _over_exposed(0)
+    assert tagsight.Detector(ids=[15]).detect(img0) == []
+    clean, t6 = _scene(6)
+    assert [x.id for x in tagsight.Detector(ids=[6, 9]).detect(clean)] == [6]
+    assert tagsight.Detector(ids=[9]).detect(clean) == []
+    assert tagsight.Detector(ids="0-3,9").params["ids"] == [0, 1, 2, 3, 9]
+    for bad in ([], [16], [-1], "x", "3-1", [True], 5):
+        with pytest.raises(ValueError, match="ids"):
+            tagsight.Detector(ids=bad)
+    # CLI: --ids on detect (and ar); bad lists are one line, exit 2.
+    from tagsight.video import write_image
+
+    p = tmp_path / "degraded.png"
+    write_image(p, img)
+    r = _cli("detect", str(p), "--json", "--ids", "15")
+    assert r.returncode == 0 and [x["id"] for x in json.loads(r.stdout)["detections"]] == [15], r.stderr
+    for bad in ("", "16", "a,b", "5-2"):
+        for cmd in (["detect", str(p)], ["ar", str(p), "-o", str(tmp_path / "o.png")]):
+            r = _cli(*cmd, "--ids", bad)
+            assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--ids" in r.stderr, (bad, r.stderr)
+            assert "Traceback" not in r.stderr

@@ -600,7 +600,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
            fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
            cube_alpha: float = 1.0, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
-           extra_inputs=()) -> dict:
+           extra_inputs=(), detector=None) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
     stats).
@@ -614,7 +614,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     ``stop``: a callable polled after every frame; when it returns true the run ends there as if the input
     had (``summary["interrupted"]`` holds its value), every output complete. ``max_pixels``: the input
     frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
-    files the run reads (e.g. the camera file), which no output may overwrite.
+    files the run reads (e.g. the camera file), which no output may overwrite. ``detector``: a
+    :class:`tagsight.Detector` (e.g. ``Detector(ids=[7])``), default settings otherwise.
 
     Nothing is written before every input and output has been checked; the video and the poses file are
     created at the first frame. Raises ValueError / OSError (with the path) on bad input; a failed write
@@ -649,7 +650,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     try:
         if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
             on_warning(CAMERA_GUESS_WARNING)
-        pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
+        pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes, detector=detector,
                           track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
         sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
                          frames=frames_dir)
@@ -789,7 +790,14 @@ def _cmd_ar(args) -> int:
     from .cli import CliError, warn
     from .files import WriteError, describe_error
 
+    from .detect import Detector, detector_options
+
     K, dist = _parse_camera(args.camera)
+    try:
+        options = detector_options(args)
+        detector = Detector(**options) if options else None
+    except ValueError as e:
+        raise CliError(str(e)) from None
     extra = []
     if args.camera and os.path.exists(args.camera):
         extra.append(("--camera", args.camera))
@@ -800,7 +808,7 @@ def _cmd_ar(args) -> int:
                              plot_path=args.plot, track=not args.no_track, smooth=not args.no_smooth, fps=args.fps,
                              preset=args.preset, crf=args.crf, progress=None if not args.quiet else False,
                              on_warning=warn, cube_alpha=args.cube_alpha, frames_dir=args.frames, stop=stop,
-                             extra_inputs=extra)
+                             extra_inputs=extra, detector=detector)
     except WriteError as e:
         raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None
     except (ValueError, OSError) as e:
@@ -859,5 +867,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--crf", type=number(0, 51, integer=True), default=None, metavar="N",
                    help="libx264 quality 0..51, lower is better; default: 23, capped at the input video's bit rate "
                         "(so the output stays near the input's size)")
+    from .detect import add_detector_options
+
+    add_detector_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=_cmd_ar)

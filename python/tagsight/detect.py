@@ -90,6 +90,35 @@ def _as_image(image) -> np.ndarray:
     return image
 
 
+def ids_mask(ids) -> int:
+    """The IDs in use (an iterable of ints 0..15, or a string like "7,15" or "0-3,9") as the core's bit mask.
+    Raises ValueError on an empty, malformed or out-of-range set."""
+    if isinstance(ids, str):
+        items = []
+        for part in ids.split(","):
+            part = part.strip()
+            lo, sep, hi = part.partition("-")
+            try:
+                items += list(range(int(lo), int(hi) + 1)) if sep else [int(part)]
+            except ValueError:
+                raise ValueError(f"ids: {part!r} is not an ID (0..15) or a range like 0-3") from None
+            if sep and int(hi) < int(lo):
+                raise ValueError(f"ids: the range {part!r} is empty")
+        ids = items
+    try:
+        ids = list(ids)
+    except TypeError:
+        raise ValueError(f"ids must be a list of IDs 0..15, not {type(ids).__name__}") from None
+    if not ids:
+        raise ValueError("ids: the set of IDs in use is empty")
+    mask = 0
+    for i in ids:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) <= 15:
+            raise ValueError(f"ids: {i!r} is not a course tag ID (an integer 0..15)")
+        mask |= 1 << int(i)
+    return mask
+
+
 class Detector:
     """A configured detector. The defaults need no tuning.
 
@@ -103,18 +132,27 @@ class Detector:
         min_tag_size: smallest tag side reported, in pixels.
         refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
         threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
+        ids: the IDs in use (an iterable of 0..15, default all): only these are hypotheses, as choosing
+            an ArUco dictionary. A clean reading of another ID is dropped; a quad too degraded to read on
+            its own (blur and clipping can hide a black ID cell) is reported as the one ID in use its
+            reading is compatible with, when exactly one is — so with one ID in use, every compatible
+            reading is that ID.
 
     and per stage ``threshold_*``, ``quad_*``, ``refine_*``, ``decode_*`` (see `param_docs`). An unknown
     name or a value out of range raises ValueError naming it.
     """
 
     def __init__(self, **params):
+        if "ids" in params:
+            params["ids"] = ids_mask(params["ids"])
         self._core = _core.Detector(params)
 
     @property
     def params(self) -> dict:
-        """Every parameter and its value (defaults from the Rust core unless given)."""
-        return dict(self._core.params())
+        """Every parameter and its value (defaults from the Rust core unless given); ``ids`` as a list."""
+        p = dict(self._core.params())
+        p["ids"] = [i for i in range(16) if p["ids"] >> i & 1]
+        return p
 
     @staticmethod
     def param_docs() -> list:
@@ -123,6 +161,7 @@ class Detector:
 
     def __repr__(self) -> str:
         defaults = {name: value for name, value, _ in _core.Detector.param_docs()}
+        defaults["ids"] = list(range(16))
         changed = {k: v for k, v in self.params.items() if defaults.get(k) != v}
         return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
 
@@ -299,12 +338,22 @@ class VideoDetector:
 _default: Optional[Detector] = None
 
 
-def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
-    """Detects course AR tags with a default `Detector` (see `Detector.detect`)."""
+def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None, ids=None) -> list[Detection]:
+    """Detects course AR tags with a default `Detector` (see `Detector.detect`); ``ids``: the IDs in use
+    (see `Detector`), None for all."""
     global _default
+    if ids is not None:
+        mask = ids_mask(ids)
+        det = _by_ids.get(mask)
+        if det is None:
+            det = _by_ids.setdefault(mask, Detector(ids=[i for i in range(16) if mask >> i & 1]))
+        return det.detect(image, camera=camera, tag_size=tag_size, dist=dist)
     if _default is None:
         _default = Detector()
     return _default.detect(image, camera=camera, tag_size=tag_size, dist=dist)
+
+
+_by_ids: dict = {}
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -329,6 +378,31 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
         print(line, file=out)
 
 
+def add_detector_options(p) -> None:
+    """The detector options shared by `tagsight detect` and `tagsight ar` (defaults: the Rust core's)."""
+    from .cli import number
+
+    p.add_argument("--decimate", type=number(1, 16, integer=True), default=None, metavar="N",
+                   help="search at 1/N resolution, 1..16 (default 2; 1 finds the tiniest tags, slower)")
+    p.add_argument("--ids", default=None, metavar="LIST",
+                   help="the tag IDs in use, e.g. 7,15 or 0-3,9 (default all 16): other IDs are not reported, and "
+                   "a degraded tag compatible with exactly one of them is read as that one")
+
+
+def detector_options(args) -> dict:
+    """The Detector parameters the detector options of `args` ask for (only those given). Raises
+    ValueError with a one-line message on a bad value."""
+    out = {}
+    if getattr(args, "decimate", None) is not None:
+        out["decimate"] = args.decimate
+    if getattr(args, "ids", None) is not None:
+        try:
+            out["ids"] = [i for i in range(16) if ids_mask(args.ids) >> i & 1]
+        except ValueError as e:
+            raise ValueError(f"--{e}") from None
+    return out
+
+
 def _cli_detect(args) -> int:
     """``tagsight detect``: each input in turn; a bad input is reported on one line and the others are
     still processed (exit 2 if any was bad). SIGINT/SIGTERM stop after the current frame (exit 130/143)."""
@@ -342,7 +416,7 @@ def _cli_detect(args) -> int:
 
     K, dist = camera_option(args.camera)
     try:
-        detector = Detector(decimate=args.decimate)
+        detector = Detector(**detector_options(args))
     except ValueError as e:
         raise CliError(str(e)) from None
     out = sys.stdout
@@ -430,10 +504,7 @@ def register_cli(sub) -> None:
 
     add_camera_options(p, "with it, each tag's pose is reported")
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
-    from .cli import number
-
-    p.add_argument("--decimate", type=number(1, 16, integer=True), default=2, metavar="N",
-                   help="search at 1/N resolution, 1..16 (default 2; 1 finds the tiniest tags, slower)")
+    add_detector_options(p)
     video = p.add_mutually_exclusive_group()
     video.add_argument("--independent-frames", action="store_true",
                    help="search each video frame on its own; by default a tag seen in the last frames is also "

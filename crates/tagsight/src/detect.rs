@@ -28,6 +28,11 @@ crate::params! {
         refine_edges: bool = true,
         /// Worker threads (0 = all cores, 1 = run on the calling thread only).
         threads: usize = 0,
+        /// The IDs in use, as a bit mask (bit i = ID i; default all 16): only these are hypotheses, the
+        /// analogue of choosing an ArUco dictionary. A clean reading of another ID is rejected; a quad too
+        /// degraded to read on its own is accepted as the one ID in use its reading is compatible with,
+        /// when exactly one is (with a single ID in use, any compatible reading is that ID).
+        ids: u32 = 0xFFFF,
         ;
         /// The threshold stage.
         nested threshold: ThresholdParams,
@@ -81,6 +86,12 @@ impl Detector {
         }
         if !(0.0..0.5).contains(&params.decode.min_margin) {
             return invalid("decode min_margin must be in [0, 0.5)");
+        }
+        if params.ids == 0 || params.ids > 0xFFFF {
+            return invalid(format!(
+                "ids must be a non-empty set of IDs 0..15 (a mask 1..=0xFFFF), not {:#x}",
+                params.ids
+            ));
         }
         let max_threads = max_threads();
         if params.threads > max_threads {
@@ -242,7 +253,25 @@ impl Detector {
             } else {
                 c
             };
-            let d = decode::decode_expecting(gray, &refined, &p.decode, expect)?;
+            let in_use = |id: u32| p.ids >> id & 1 == 1;
+            let expect = expect.filter(|&e| e < 16 && in_use(e));
+            let d = match decode::decode_expecting(gray, &refined, &p.decode, expect) {
+                Ok(d) if in_use(d.id) => d,
+                Ok(_) => return Err("an ID not in use"),
+                // Too degraded to read alone: the IDs in use are the only hypotheses; accept the one the
+                // reading is compatible with, if exactly one is.
+                Err(e) if p.ids != 0xFFFF && expect.is_none() => {
+                    let mut found = (0..16u32)
+                        .filter(|&id| in_use(id))
+                        .filter_map(|id| decode::decode_expecting(gray, &refined, &p.decode, Some(id)).ok())
+                        .filter(|d| in_use(d.id));
+                    match (found.next(), found.next()) {
+                        (Some(d), None) => decode::Decoded { id_from_prior: false, ..d },
+                        _ => return Err(e),
+                    }
+                }
+                Err(e) => return Err(e),
+            };
             let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
             Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_track: d.id_from_prior })
         }
