@@ -16,7 +16,7 @@ from tagsight import synth
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
-from tagsight.evaluate import evaluate, rotation_error_deg, summary
+from tagsight.evaluate import evaluate, match, rotation_error_deg, summary
 
 W, H = 640, 480
 K = tagsight.default_camera(W, H)
@@ -655,3 +655,38 @@ def test_ids_in_use_are_the_only_hypotheses(tmp_path):
             r = _cli(*cmd, "--ids", bad)
             assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--ids" in r.stderr, (bad, r.stderr)
             assert "Traceback" not in r.stderr
+
+
+def test_pose_ambiguity_is_judged_against_the_corners_noise():
+    """Each detection carries its corners' noise (from the edge fits); its pose's log-likelihood ratio of
+    best over alternative is Σ(‖r_alt‖² − ‖r_best‖²)/(2σ²), and a pose is flagged ambiguous below
+    AMBIGUITY_LLR. On small noisy tags most poses far off are flagged; on normal tags almost none is."""
+    flagged, far, far_flagged, n = {}, 0, 0, {}
+    for preset in ("standard", "hard"):
+        flagged[preset] = n[preset] = 0
+        for img, tr in synth.make_dataset(preset, 60, seed=404):
+            for t, d in match(tagsight.detect(img, camera=tr["K"]), tr["tags"])[0]:
+                if d is None:
+                    continue
+                assert d.corner_sigma.shape == (4,) and (d.corner_sigma > 0).all()
+                p = d.pose
+                n[preset] += 1
+                flagged[preset] += p.ambiguous
+                if rotation_error_deg(p.R, t["R"]) > 5:
+                    far += 1
+                    far_flagged += p.ambiguous
+                if p.alternative is not None:
+                    obj = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+                    r = lambda q: ((tagsight.project(obj, tr["K"], q.R, q.t) - d.corners) ** 2).sum(1)
+                    want = ((r(p.alternative) - r(p)) / (2 * np.maximum(d.corner_sigma, 1e-3) ** 2)).sum()
+                    assert np.isclose(p.log_likelihood_ratio, want, rtol=1e-6, atol=1e-6)
+                    assert p.ambiguous == (p.log_likelihood_ratio < tagsight.AMBIGUITY_LLR)
+                    js = d.to_dict()["pose"]
+                    assert js["ambiguous"] == p.ambiguous and "alternative" in js
+    assert flagged["standard"] <= 0.05 * n["standard"]
+    assert far >= 5 and far_flagged >= 0.7 * far, (far, far_flagged)
+    # Without a noise level there is no verdict.
+    img, tr = synth.make_dataset("standard", 1, seed=1).__next__()
+    (d,) = tagsight.detect(img)
+    assert tagsight.estimate_pose(d.corners, tr["K"]).log_likelihood_ratio is None
+    assert tagsight.estimate_pose(d.corners, tr["K"], corner_sigma=0.05).log_likelihood_ratio is not None

@@ -13,7 +13,7 @@ Conventions (kept everywhere):
 * arrays are float64 unless the caller passes float32 for speed.
 """
 
-from ._core import DegenerateError, __version__
+from ._core import AMBIGUITY_LLR, DegenerateError, __version__
 from .geometry import *  # noqa: F401,F403
 from .geometry import __all__ as _geometry_all
 from .detect import *  # noqa: F401,F403
@@ -23,4 +23,4 @@ from .render import __all__ as _render_all
 from .ar import *  # noqa: F401,F403
 from .ar import __all__ as _ar_all
 
-__all__ = ["DegenerateError", "__version__", *_geometry_all, *_detect_all, *_render_all, *_ar_all]
+__all__ = ["AMBIGUITY_LLR", "DegenerateError", "__version__", *_geometry_all, *_detect_all, *_render_all, *_ar_all]

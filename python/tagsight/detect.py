@@ -40,6 +40,8 @@ class Detection:
         id_from_track: True when the quad was found and read in this image, but its reading was too
             degraded to rule out other IDs on its own and its ID comes from the tag seen there in the
             previous frames (`VideoDetector`; `Detector.detect` with ``expect_id``).
+        corner_sigma: (4,) per-corner standard deviation of each coordinate (px) from the scatter of the
+            edge points about the fitted edges; ``pose.ambiguous`` is judged against it.
     """
 
     id: int
@@ -49,6 +51,7 @@ class Detection:
     pose: Optional[Any] = None
     id_from_track: bool = False
     bridged: bool = False
+    corner_sigma: Optional[np.ndarray] = None
 
     @property
     def center(self) -> np.ndarray:
@@ -119,6 +122,10 @@ def ids_mask(ids) -> int:
     return mask
 
 
+def _ids_list(mask: int) -> list:
+    return [i for i in range(16) if mask >> i & 1]
+
+
 class Detector:
     """A configured detector. The defaults need no tuning.
 
@@ -151,17 +158,16 @@ class Detector:
     def params(self) -> dict:
         """Every parameter and its value (defaults from the Rust core unless given); ``ids`` as a list."""
         p = dict(self._core.params())
-        p["ids"] = [i for i in range(16) if p["ids"] >> i & 1]
+        p["ids"] = _ids_list(p["ids"])
         return p
 
     @staticmethod
     def param_docs() -> list:
         """[(name, default, what it does)] for every parameter."""
-        return [tuple(x) for x in _core.Detector.param_docs()]
+        return [(n, _ids_list(v) if n == "ids" else v, doc) for n, v, doc in _core.Detector.param_docs()]
 
     def __repr__(self) -> str:
-        defaults = {name: value for name, value, _ in _core.Detector.param_docs()}
-        defaults["ids"] = list(range(16))
+        defaults = {name: value for name, value, _ in self.param_docs()}
         changed = {k: v for k, v in self.params.items() if defaults.get(k) != v}
         return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
 
@@ -211,14 +217,15 @@ class Detector:
     @staticmethod
     def _wrap(raw, pose_args) -> list[Detection]:
         out = []
-        for tag_id, corners, H, margin, from_track in raw:
+        for tag_id, corners, H, margin, from_track, sigma in raw:
             pose = None
+            sigma = np.asarray(sigma, dtype=np.float64)
             if pose_args is not None:
                 from .geometry import estimate_pose
 
                 K, tag_size, dist = pose_args
-                pose = estimate_pose(corners, K, side=tag_size, dist=dist)
-            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track)))
+                pose = estimate_pose(corners, K, side=tag_size, dist=dist, corner_sigma=sigma)
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), corner_sigma=sigma))
         return out
 
 

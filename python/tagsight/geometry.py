@@ -131,6 +131,12 @@ class Pose:
         reprojection_error: RMS pixel error sqrt(mean ‖observed − projected‖²) when computed from
             points, else None.
         alternative: the other solution of the planar pose ambiguity (a Pose, with its own error), or None.
+        log_likelihood_ratio: when the corners' noise is known (detections carry it: ``corner_sigma``),
+            how much better the best solution explains the corners than the alternative,
+            Σ (‖r_alt‖² − ‖r_best‖²) / (2σ²) over the corners; else None.
+        ambiguous: True when that ratio is below ``tagsight.AMBIGUITY_LLR`` (10: the corners, at their
+            measured noise, do not rule the alternative out at odds of e^10): the two poses are hard to
+            tell apart (small, far or noisy tags); a video prior settles it over time.
     """
 
     R: np.ndarray
@@ -138,6 +144,7 @@ class Pose:
     K: Optional[np.ndarray] = None
     reprojection_error: Optional[float] = None
     alternative: Optional["Pose"] = None
+    log_likelihood_ratio: Optional[float] = None
     rvec: np.ndarray = field(init=False, repr=False)
     P: Optional[np.ndarray] = field(init=False, repr=False)
 
@@ -165,15 +172,22 @@ class Pose:
         object.__setattr__(self, "reprojection_error", err)
 
     @classmethod
-    def _from_core(cls, raw, K, alternative=None) -> "Pose":
+    def _from_core(cls, raw, K, alternative=None, llr=None) -> "Pose":
         """Builds a Pose from the core's checked (R, t, err, rvec, P) without re-validating."""
         self = object.__new__(cls)
         R, t, err, rvec, P = raw
         for a in (R, t, rvec, P):
             a.flags.writeable = False
-        for name, v in (("R", R), ("t", t), ("K", K), ("reprojection_error", err), ("alternative", alternative), ("rvec", rvec), ("P", P)):
+        for name, v in (("R", R), ("t", t), ("K", K), ("reprojection_error", err), ("alternative", alternative),
+                        ("log_likelihood_ratio", llr), ("rvec", rvec), ("P", P)):
             object.__setattr__(self, name, v)
         return self
+
+    @property
+    def ambiguous(self) -> bool:
+        """The corners' noise explains the difference between this pose and its alternative (see the class
+        doc); False when unknown (no ``corner_sigma``)."""
+        return self.log_likelihood_ratio is not None and self.log_likelihood_ratio < _core.AMBIGUITY_LLR
 
     @property
     def camera_center(self) -> np.ndarray:
@@ -187,13 +201,21 @@ class Pose:
         return project(points3d, self.K, self.R, self.t, dist)
 
     def to_dict(self) -> dict:
-        """A JSON-friendly dict: {"R": 3x3 list, "t": list, "rvec": list, "reprojection_error": float|None}."""
-        return {
+        """A JSON-friendly dict: {"R": 3x3 list, "t": list, "rvec": list, "reprojection_error": float|None},
+        plus "ambiguous" and "log_likelihood_ratio" when known and "alternative" (R, t, reprojection_error)."""
+        d = {
             "R": self.R.tolist(),
             "t": self.t.tolist(),
             "rvec": self.rvec.tolist(),
             "reprojection_error": self.reprojection_error,
         }
+        if self.log_likelihood_ratio is not None:
+            d["ambiguous"] = self.ambiguous
+            d["log_likelihood_ratio"] = round(float(self.log_likelihood_ratio), 3)
+        if self.alternative is not None:
+            a = self.alternative
+            d["alternative"] = {"R": a.R.tolist(), "t": a.t.tolist(), "reprojection_error": a.reprojection_error}
+        return d
 
     def __repr__(self) -> str:
         err = "None" if self.reprojection_error is None else f"{self.reprojection_error:.4g}"
@@ -343,7 +365,8 @@ def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
     return obj
 
 
-def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = True, object_points=None) -> Pose:
+def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = True, object_points=None,
+                  corner_sigma=None) -> Pose:
     """The camera pose from the tag's 4 image corners (TL, TR, BR, BL, pixels as observed).
 
     Undistort → homography → pose → the second solution of the planar ambiguity (IPPE) →
@@ -357,14 +380,19 @@ def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = 
         dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) or None.
         refine: run the LM refinement (default True).
         object_points: optional (N, 2) or (N, 3) (z = 0) planar points instead of the tag corners.
+        corner_sigma: the image points' noise (px per coordinate; one number or one per point, e.g. a
+            Detection's ``corner_sigma``): with it the pose says whether it is ``ambiguous``.
     """
     img = _points(image_points, "image_points")
     obj = _object_points(img, side, object_points)
     Km = camera_matrix(K)
     Km.flags.writeable = False
-    best, alt = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine))
+    sigma = None
+    if corner_sigma is not None:
+        sigma = np.broadcast_to(np.asarray(corner_sigma, dtype=np.float64), (len(img),)).tolist()
+    best, alt, llr = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine), 50, sigma)
     alternative = None if alt is None else Pose._from_core(alt, Km)
-    return Pose._from_core(best, Km, alternative)
+    return Pose._from_core(best, Km, alternative, llr)
 
 
 def rotation_angle(A, B) -> float:

@@ -208,9 +208,11 @@ fn out_mat34<'py>(py: Python<'py>, p: &nalgebra::Matrix3x4<f64>) -> Bound<'py, P
 }
 
 /// estimate_pose(image_points (N,2), object_points (N,2), K, dist, refine, max_iterations)
-///   -> ((R, t, err, rvec, P), (R, t, err, rvec, P) | None)
+///   -> ((R, t, err, rvec, P), (R, t, err, rvec, P) | None, llr | None); llr with `sigma` (per point, px):
+///   the log-likelihood ratio of the best solution over the alternative.
 #[pyfunction]
-#[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=50))]
+#[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=50, sigma=None))]
+#[allow(clippy::too_many_arguments)]
 fn estimate_pose<'py>(
     py: Python<'py>,
     image_points: PyReadonlyArrayDyn<'py, f64>,
@@ -219,12 +221,17 @@ fn estimate_pose<'py>(
     dist: Option<Vec<f64>>,
     refine: bool,
     max_iterations: usize,
-) -> PyResult<(RawPose<'py>, Option<RawPose<'py>>)> {
+    sigma: Option<Vec<f64>>,
+) -> PyResult<(RawPose<'py>, Option<RawPose<'py>>, Option<f64>)> {
     let img = points2("image_points", &image_points)?;
     let obj = points2("object_points", &object_points)?;
     let cam = camera_of(&k, dist)?;
     let params = PoseParams { refine, max_iterations };
     let est = guard(|| ps::estimate_pose(&img, &obj, &cam, &params).map_err(to_py))?;
+    let llr = match (&sigma, &est.alternative) {
+        (Some(s), Some(alt)) => Some(guard(|| ps::ambiguity_llr(&img, &obj, &cam, &est.best, alt, s).map_err(to_py))?),
+        _ => None,
+    };
     let conv = |p: &ps::Pose| {
         (
             out_mat3(py, &p.r),
@@ -234,7 +241,7 @@ fn estimate_pose<'py>(
             out_mat34(py, &cm::projection_matrix(&cam.k, &p.r, &p.t)),
         )
     };
-    Ok((conv(&est.best), est.alternative.as_ref().map(conv)))
+    Ok((conv(&est.best), est.alternative.as_ref().map(conv), llr))
 }
 
 /// refine_pose_from(image_points (N,2), object_points (N,2), K, R0, t0, dist=None, max_iterations=50)
@@ -445,6 +452,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     ] {
         m.add_function(f)?;
     }
+    m.add("AMBIGUITY_LLR", ps::AMBIGUITY_LLR)?;
     m.add_function(wrap_pyfunction!(homography, m)?)?;
     m.add_function(wrap_pyfunction!(homographies, m)?)?;
     m.add_function(wrap_pyfunction!(pose_from_homography, m)?)?;

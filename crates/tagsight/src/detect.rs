@@ -60,6 +60,9 @@ pub struct Detection {
     /// The ID comes from the caller's prior ([`Detector::detect_expecting`], a video track's ID): the quad
     /// was found and read here, but its reading alone could not rule out IDs with hidden black cells.
     pub id_from_track: bool,
+    /// Per-corner standard deviation of each coordinate (px), from the edge fits (see
+    /// [`refine::Refined`]): the noise level a pose from these corners is judged against.
+    pub corner_sigma: [f64; 4],
 }
 
 /// A configured detector with its worker threads; reuse it across frames.
@@ -251,8 +254,10 @@ impl Detector {
                 refine::refine_ruled(gray, &c, &rp, Some(&refine::BorderRuler::COURSE))
                     .ok_or("edge refinement failed")?
             } else {
-                c
+                // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
+                refine::Refined { corners: c, sigma: [0.5 * fs; 4] }
             };
+            let (refined, sigma) = (refined.corners, refined.sigma);
             let in_use = |id: u32| p.ids >> id & 1 == 1;
             let expect = expect.filter(|&e| e < 16 && in_use(e));
             let d = match decode::decode_expecting(gray, &refined, &p.decode, expect) {
@@ -273,7 +278,16 @@ impl Detector {
                 Err(e) => return Err(e),
             };
             let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
-            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_track: d.id_from_prior })
+            // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
+            let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
+            Ok(Detection {
+                id: d.id,
+                corners: d.corners,
+                homography,
+                margin: d.margin,
+                id_from_track: d.id_from_prior,
+                corner_sigma,
+            })
         }
     }
 

@@ -61,6 +61,49 @@ pub struct PoseEstimate {
     pub alternative: Option<Pose>,
 }
 
+/// The log-likelihood ratio of `best` over `alternative` under independent Gaussian noise of standard
+/// deviation `sigma[i]` (px, per coordinate) on image point i: Σ (‖r_alt,i‖² − ‖r_best,i‖²) / (2σᵢ²), r the
+/// reprojection residuals (through the distortion model). Large: the data rule the alternative out;
+/// near 0: the two poses explain the points equally well (a coin toss). σ comes from the detector's
+/// edge fits ([`crate::refine::Refined::sigma`]); a σ below 1e-3 px is taken as 1e-3.
+pub fn ambiguity_llr(
+    image_points: &[[f64; 2]],
+    object_points: &[[f64; 2]],
+    camera: &Camera,
+    best: &Pose,
+    alternative: &Pose,
+    sigma: &[f64],
+) -> Result<f64> {
+    if image_points.len() != object_points.len() || sigma.len() != image_points.len() {
+        return degenerate(format!(
+            "{} image points, {} object points and {} sigmas: they must match",
+            image_points.len(),
+            object_points.len(),
+            sigma.len()
+        ));
+    }
+    if sigma.iter().any(|s| !(*s >= 0.0) || !s.is_finite()) {
+        return degenerate("corner sigmas must be finite and non-negative");
+    }
+    let mut llr = 0.0;
+    for ((q, o), s) in image_points.iter().zip(object_points).zip(sigma) {
+        let sq = |p: &Pose| {
+            let u = camera.project(&p.r, &p.t, &[o[0], o[1], 0.0]);
+            (u[0] - q[0]).powi(2) + (u[1] - q[1]).powi(2)
+        };
+        llr += (sq(alternative) - sq(best)) / (2.0 * s.max(1e-3).powi(2));
+    }
+    Ok(llr)
+}
+
+/// A pose is flagged ambiguous when the log-likelihood ratio of its best solution over the alternative
+/// ([`ambiguity_llr`]) is below this: the corners, at their own measured noise, do not rule the
+/// alternative out at odds of e^10. Why 10 and not a "coin toss" 1–3: the edge-fit σ underestimates the
+/// true corner error on small noisy tags (0.036 vs 0.053 px median on `hard`), and the flag must catch the
+/// poses that are really off. Chosen on 5 synthetic sets of 150 frames (see docs/detect.md, "Ambiguous
+/// poses"): it flags 50 of the 57 poses more than 5° off, and 2% of `standard`'s poses.
+pub const AMBIGUITY_LLR: f64 = 10.0;
+
 /// The tag's corners in the handout's world frame (z = 0 implied): TL (0,0), TR (side,0),
 /// BR (side,side), BL (0,side).
 pub fn tag_object_points(side: f64) -> [[f64; 2]; 4] {

@@ -198,7 +198,7 @@ fn measure_edge(
     radius: f64,
     step: f64,
     params: &RefineParams,
-) -> Option<(Line, f64)> {
+) -> Option<(Line, f64, EdgeNoise)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
     if len < 2.0 {
@@ -243,14 +243,73 @@ fn measure_edge(
         l = fit_line(&kept, n)?;
     }
     halves.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
-    Some((l, halves[halves.len() / 2]))
+    let used = if kept.len() >= 3 && kept.len() < pts.len() { &kept } else { &pts };
+    Some((l, halves[halves.len() / 2], EdgeNoise::of(&l, used)))
+}
+
+/// How well one edge line is known, from the scatter of its edge points about it: the residual variance
+/// per point, their number, centroid and spread along the line (the textbook variance of a fitted line).
+#[derive(Clone, Copy, Debug, Default)]
+struct EdgeNoise {
+    s2: f64,
+    n: f64,
+    centroid: P2,
+    sxx: f64,
+}
+
+impl EdgeNoise {
+    fn of(l: &Line, pts: &[(P2, f64)]) -> EdgeNoise {
+        let n = pts.len() as f64;
+        let u = [-l.n[1], l.n[0]];
+        let (mx, my) = (pts.iter().map(|(p, _)| p[0]).sum::<f64>() / n, pts.iter().map(|(p, _)| p[1]).sum::<f64>() / n);
+        let mut ss = 0.0;
+        let mut sxx = 0.0;
+        for (p, _) in pts {
+            let r = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
+            ss += r * r;
+            let x = (p[0] - mx) * u[0] + (p[1] - my) * u[1];
+            sxx += x * x;
+        }
+        EdgeNoise { s2: ss / (n - 2.0).max(1.0), n, centroid: [mx, my], sxx: sxx.max(1e-9) }
+    }
+
+    /// Variance of the line's offset along its normal at point `p` on it.
+    fn var_at(&self, l: &Line, p: P2) -> f64 {
+        let u = [-l.n[1], l.n[0]];
+        let x = (p[0] - self.centroid[0]) * u[0] + (p[1] - self.centroid[1]) * u[1];
+        self.s2 / self.n + x * x * self.s2 / self.sxx
+    }
+}
+
+/// The per-coordinate standard deviation (px) of the corner where lines `a` and `b` meet, from their
+/// offset variances there (the corner moves by M⁻¹ (δa, δb), M's rows the two normals).
+fn corner_sigma(a: &Line, na: &EdgeNoise, b: &Line, nb: &EdgeNoise, p: P2) -> f64 {
+    let det = a.n[0] * b.n[1] - a.n[1] * b.n[0];
+    if det.abs() < 1e-9 {
+        return f64::INFINITY;
+    }
+    // M⁻¹ = [[b.n1, -a.n1], [-b.n0, a.n0]] / det; E‖d‖² = Σ_j var_j ‖column j of M⁻¹‖².
+    let (va, vb) = (na.var_at(a, p), nb.var_at(b, p));
+    let ca = (b.n[1] * b.n[1] + b.n[0] * b.n[0]) / (det * det);
+    let cb = (a.n[1] * a.n[1] + a.n[0] * a.n[0]) / (det * det);
+    ((va * ca + vb * cb) / 2.0).sqrt()
+}
+
+/// The refine stage's result: corners and how well each is known.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Refined {
+    /// The corners, in the order given.
+    pub corners: [P2; 4],
+    /// Per-corner standard deviation of each coordinate (px), from the scatter of the edge points about
+    /// the two lines that meet there: the noise level the pose's ambiguity is judged against.
+    pub sigma: [f64; 4],
 }
 
 /// Stage entry point: refines four corners (clockwise on screen) on the full-resolution gray image.
 /// Returns `None` when an edge cannot be measured (too short, off the image, no contrast) or the
 /// refined quad moved implausibly far from the coarse one.
 pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Option<[P2; 4]> {
-    refine_ruled(img, corners, params, None)
+    refine_ruled(img, corners, params, None).map(|r| r.corners)
 }
 
 /// Where a marker's black border has a clean inner edge, for [`refine_ruled`]: at `depth` (tag units,
@@ -278,8 +337,9 @@ pub fn refine_ruled(
     corners: &[P2; 4],
     params: &RefineParams,
     border: Option<&BorderRuler>,
-) -> Option<[P2; 4]> {
+) -> Option<Refined> {
     let mut lines: [Option<Line>; 4] = [None; 4];
+    let mut noise = [EdgeNoise::default(); 4];
     let mut c = *corners;
     // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
     // that holds the measured edge profile (half-width + 1.5 px) and a fine step.
@@ -289,8 +349,9 @@ pub fn refine_ruled(
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
         for i in 0..4 {
-            let (l, half) = measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius[i], step, params)?;
+            let (l, half, nz) = measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius[i], step, params)?;
             halves[i] = half;
+            noise[i] = nz;
             new_lines[i] = Some(l);
             radius[i] = (half + 1.5).clamp(1.5, params.search_radius.max(2.0) * 2.0);
         }
@@ -314,7 +375,10 @@ pub fn refine_ruled(
             return None;
         }
     }
-    Some(c)
+    let ls: Vec<Line> = lines.iter().map(|l| l.expect("four lines after a pass")).collect();
+    let sigma: [f64; 4] =
+        std::array::from_fn(|i| corner_sigma(&ls[(i + 3) % 4], &noise[(i + 3) % 4], &ls[i], &noise[i], c[i]));
+    Some(Refined { corners: c, sigma })
 }
 
 /// Where the border's inner edge lies in tag units for edge i of the quad (edge 0 from corner 0 to 1 is
