@@ -690,3 +690,27 @@ def test_pose_ambiguity_is_judged_against_the_corners_noise():
     (d,) = tagsight.detect(img)
     assert tagsight.estimate_pose(d.corners, tr["K"]).log_likelihood_ratio is None
     assert tagsight.estimate_pose(d.corners, tr["K"], corner_sigma=0.05).log_likelihood_ratio is not None
+
+
+def test_debug_shows_each_candidate_and_why_it_was_rejected(tmp_path):
+    from tagsight.video import read_image, write_image
+
+    img, _ = _over_exposed(15)
+    (c, outcome), = tagsight.Detector().debug(img)
+    assert c.shape == (4, 2) and "bloomed" in outcome
+    clean, _ = _scene(6)
+    assert [o for _, o in tagsight.Detector().debug(clean) if not isinstance(o, str)] == [6]
+    assert "an ID not in use" in [o for _, o in tagsight.Detector(ids=[9]).debug(clean)]
+    p, out = tmp_path / "deg.png", tmp_path / "deg.debug.png"
+    write_image(p, img)
+    r = _cli("detect", str(p), "--debug", str(out))
+    assert r.returncode == 0 and "rejected: white has bloomed" in r.stdout and out.exists(), r.stderr
+    ann = read_image(out)
+    assert ann.shape == img.shape and (np.abs(ann.astype(int) - img).sum(axis=2) > 0).any()
+    # Red outline where the candidate was (BGR: red is channel 2).
+    red = (ann[:, :, 2] > 200) & (ann[:, :, 1] < 80)
+    assert red[int(c[:, 1].min()) - 3:int(c[:, 1].max()) + 4, int(c[:, 0].min()) - 3:int(c[:, 0].max()) + 4].sum() > 100
+    for bad in ([str(p), str(p), "--debug", str(out)], [str(p), "--debug", str(tmp_path / "x.jpg")],
+                [str(p), "--debug", str(p)]):
+        r = _cli("detect", *bad)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, (bad, r.stderr)

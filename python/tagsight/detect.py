@@ -214,6 +214,45 @@ class Detector:
         pose_args = _pose_args(camera, tag_size, dist)
         return self._wrap(self._core.detect_near(image, q, float(grow), _expect(expect_id)), pose_args)
 
+    def debug(self, image: np.ndarray) -> list:
+        """Every candidate quad the search stages found and what became of it: a list of
+        ``(corners (4, 2) coarse, full resolution; outcome)`` where outcome is the detected ID (int) or the
+        reason it was rejected (str, e.g. "blur could hide a black ID cell ..."). Blobs that touch the
+        image border never become candidates (a tag needs white paper around it)."""
+        image = _as_image(image)
+        _, cands = self._core.debug(image)
+        return [(np.asarray(c, dtype=np.float64), o) for c, o in cands]
+
+    def debug_image(self, image: np.ndarray) -> np.ndarray:
+        """An annotated BGR copy of `image` for diagnosis (``tagsight detect --debug``): each candidate quad
+        drawn green with its ID when detected, red with the reason it was rejected otherwise."""
+        from PIL import Image, ImageDraw
+
+        image = _as_image(image)
+        base = image if image.ndim == 3 and image.shape[2] == 3 else None
+        if base is None:
+            g = image if image.ndim == 2 else image[:, :, 0]
+            base = np.repeat(g[:, :, None], 3, axis=2)
+        pil = Image.fromarray(np.ascontiguousarray(base[:, :, ::-1]))
+        draw = ImageDraw.Draw(pil)
+        h, w = image.shape[:2]
+        cands = self.debug(image)
+        for corners, outcome in cands:
+            ok = isinstance(outcome, int)
+            colour = (40, 220, 40) if ok else (235, 40, 40)
+            pts = [tuple(map(float, p)) for p in corners]
+            draw.line(pts + [pts[0]], fill=colour, width=2)
+            label = f"id {outcome}" if ok else str(outcome)
+            x, y = float(corners[:, 0].min()), float(corners[:, 1].max()) + 3
+            x, y = min(max(x, 0), max(w - 8 * len(label), 0)), min(y, h - 12)
+            draw.rectangle([x - 1, y - 1, x + 6 * len(label) + 1, y + 11], fill=(0, 0, 0))
+            draw.text((x, y), label, fill=colour)
+        n_ok = sum(isinstance(o, int) for _, o in cands)
+        draw.rectangle([0, 0, 8 * 48, 14], fill=(0, 0, 0))
+        draw.text((3, 2), f"{len(cands)} candidates, {n_ok} detected (blobs touching the image border are skipped)",
+                  fill=(255, 255, 255))
+        return np.asarray(pil)[:, :, ::-1].copy()
+
     @staticmethod
     def _wrap(raw, pose_args) -> list[Detection]:
         out = []
@@ -410,6 +449,31 @@ def detector_options(args) -> dict:
     return out
 
 
+def _cli_debug(args, detector) -> int:
+    """``tagsight detect IMAGE --debug OUT.png``: the annotated candidates of one image."""
+    from .cli import CliError
+    from .files import check_distinct, check_output, describe_error
+    from .video import read_image, write_image
+
+    if len(args.inputs) != 1:
+        raise CliError("--debug takes exactly one image input")
+    if not args.debug.lower().endswith(".png"):
+        raise CliError(f"--debug {args.debug}: must be a .png file")
+    try:
+        check_output(args.debug, "--debug")
+        check_distinct([("INPUT", args.inputs[0])], [("--debug", args.debug)])
+        img = read_image(args.inputs[0])
+        cands = detector.debug(img)
+        write_image(args.debug, detector.debug_image(img))
+    except (OSError, ValueError) as e:
+        raise CliError(describe_error(e)) from None
+    for corners, outcome in cands:
+        where = f"({corners[:, 0].mean():.0f}, {corners[:, 1].mean():.0f})"
+        print(f"candidate at {where}: " + (f"id {outcome}" if isinstance(outcome, int) else f"rejected: {outcome}"))
+    print(f"{len(cands)} candidates; wrote {args.debug}")
+    return 0
+
+
 def _cli_detect(args) -> int:
     """``tagsight detect``: each input in turn; a bad input is reported on one line and the others are
     still processed (exit 2 if any was bad). SIGINT/SIGTERM stop after the current frame (exit 130/143)."""
@@ -426,6 +490,8 @@ def _cli_detect(args) -> int:
         detector = Detector(**detector_options(args))
     except ValueError as e:
         raise CliError(str(e)) from None
+    if args.debug is not None:
+        return _cli_debug(args, detector)
     out = sys.stdout
     bad = 0
     frames_done = 0
@@ -512,6 +578,9 @@ def register_cli(sub) -> None:
     add_camera_options(p, "with it, each tag's pose is reported")
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
     add_detector_options(p)
+    p.add_argument("--debug", metavar="OUT.png", default=None,
+                   help="one image: write OUT.png with every candidate quad, green with its ID when detected, red with "
+                   "the reason it was rejected, and list them (the first thing to look at for a missed tag)")
     video = p.add_mutually_exclusive_group()
     video.add_argument("--independent-frames", action="store_true",
                    help="search each video frame on its own; by default a tag seen in the last frames is also "

@@ -60,7 +60,7 @@ impl PyDetector {
             let corners = PyArray2::from_vec2(py, &c.iter().map(|p| p.to_vec()).collect::<Vec<_>>()).expect("4x2");
             let outcome = match r {
                 Ok(d) => d.id.into_pyobject(py)?.into_any().unbind(),
-                Err(why) => why.into_pyobject(py)?.into_any().unbind(),
+                Err(why) => why.to_string().into_pyobject(py)?.into_any().unbind(),
             };
             out.push((corners, outcome));
         }

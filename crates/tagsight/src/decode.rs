@@ -11,6 +11,7 @@
 //! unambiguous, by at least `min_margin`. The white orientation cell fixes the rotation; the corners are
 //! re-ordered TL, TR, BR, BL of the upright tag.
 
+use crate::error::Reject;
 use crate::homography::{apply, square_to_quad};
 use crate::image::{sample_bilinear, ImageView};
 use crate::tag::{self, GRID, ID_CELLS, ORIENT_CELLS, RING_CELLS};
@@ -213,7 +214,7 @@ pub(crate) fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast
 
 /// The plain reading: a threshold in the gap between the known-black border cells and the
 /// known-white ring cells, every orientation and ID cell at least `min_margin` from it.
-fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u32, usize, f64), &'static str> {
+fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u32, usize, f64), Reject> {
     // The threshold sits in the gap between the known-black (border) and known-white (ring) cells.
     // Blur and bloom lift the border cells next to white ones, so the gap's midpoint, not the
     // black/white midpoint, is the threshold; the gap must be wide.
@@ -228,7 +229,7 @@ fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u
     let min_white = RING_CELLS.iter().map(|&(r, c)| z[r][c]).fold(f64::INFINITY, f64::min);
     let gap = min_white - max_black;
     if gap < params.min_gap {
-        return Err(if max_black > 0.5 { "a border cell is not black" } else { "a ring cell is not white" });
+        return Err(if max_black > 0.5 { Reject::BorderCellNotBlack } else { Reject::RingCellNotWhite });
     }
     let tau = 0.5 * (min_white + max_black);
     let mut min_abs = 0.5 * gap;
@@ -237,17 +238,17 @@ fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u
     for (i, &(r, c)) in ORIENT_CELLS.iter().enumerate() {
         let m = z[r][c] - tau;
         if m.abs() < params.min_margin {
-            return Err("an orientation cell is ambiguous");
+            return Err(Reject::OrientationCellAmbiguous);
         }
         min_abs = min_abs.min(m.abs());
         if m > 0.0 {
             if white_corner.is_some() {
-                return Err("more than one white orientation cell");
+                return Err(Reject::SeveralWhiteOrientationCells);
             }
             white_corner = Some(i);
         }
     }
-    let wc = white_corner.ok_or("no white orientation cell")?;
+    let wc = white_corner.ok_or(Reject::NoWhiteOrientationCell)?;
     // In the image, the white corner is at ORIENT_CELLS[wc]; upright it is at index 2 (BR). The image
     // shows the upright tag turned clockwise by k = (wc + 2) % 4 quarter turns (TL->TR->BR->BL).
     let k = (wc + 2) % 4;
@@ -257,7 +258,7 @@ fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u
         let (ri, ci) = ID_CELLS[(b + k) % 4];
         let m = z[ri][ci] - tau;
         if m.abs() < params.min_margin {
-            return Err("an ID cell is ambiguous");
+            return Err(Reject::IdCellAmbiguous);
         }
         min_abs = min_abs.min(m.abs());
         *bit = m > 0.0;
@@ -314,7 +315,7 @@ fn hypotheses() -> &'static [Hypothesis] {
 }
 
 /// A reading's verdict: (id, rotation, margin) or why it failed.
-type Reading = Result<(u32, usize, f64), &'static str>;
+type Reading = Result<(u32, usize, f64), Reject>;
 
 /// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
 /// grid, and each is fitted to the normalised cell values with a linear cross-talk model
@@ -350,7 +351,7 @@ fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, max_ratio: f64) -> (
             }
         }
     }
-    let Some((sse, hi, th)) = best else { return (None, Err("no hypothesis fits")) };
+    let Some((sse, hi, th)) = best else { return (None, Err(Reject::NoHypothesisFits)) };
     let hyp = &hypotheses()[hi];
     let (id, k, b) = (hyp.id, hyp.k, th[1]);
     let mut worst: f64 = 0.0;
@@ -359,13 +360,13 @@ fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, max_ratio: f64) -> (
         worst = worst.max((z[i / GRID][i % GRID] - pred).abs());
     }
     let verdict = if b < 0.15 {
-        Err("cells do not follow any tag pattern")
+        Err(Reject::NoTagPattern)
     } else if worst > max_residual * b {
-        Err("a cell contradicts the best-fitting tag")
+        Err(Reject::CellContradicts)
     } else {
         let ratio = (sse / second.max(1e-12)).sqrt();
         if ratio > max_ratio {
-            Err("two tags fit the cells about equally well")
+            Err(Reject::TwoTagsFit)
         } else {
             Ok((id, k, 1.0 - ratio))
         }
@@ -386,7 +387,7 @@ pub(crate) fn decode_verbose(
     img: &ImageView,
     corners: &[[f64; 2]; 4],
     params: &DecodeParams,
-) -> Result<Decoded, &'static str> {
+) -> Result<Decoded, Reject> {
     decode_expecting(img, corners, params, None)
 }
 
@@ -401,8 +402,8 @@ pub(crate) fn decode_expecting(
     corners: &[[f64; 2]; 4],
     params: &DecodeParams,
     expect: Option<u32>,
-) -> Result<Decoded, &'static str> {
-    let h = square_to_quad(corners).ok_or("degenerate quad")?;
+) -> Result<Decoded, Reject> {
+    let h = square_to_quad(corners).ok_or(Reject::DegenerateQuad)?;
     let est = estimate_bloom(img, &h);
     // Past `max_bloom` the reading is suspect: it stands only if the hidden-cell bound clears it.
     let bloomed = est[0].max(est[1]) > params.max_bloom;
@@ -418,7 +419,7 @@ pub(crate) fn decode_expecting(
             }
         }
     }
-    Err(first_err.unwrap_or("cells outside the image"))
+    Err(first_err.unwrap_or(Reject::CellsOutsideImage))
 }
 
 fn decode_on_grid(
@@ -429,8 +430,8 @@ fn decode_on_grid(
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
-) -> Result<Decoded, &'static str> {
-    let cells = read_cells(img, h, bloom).ok_or("cells outside the image")?;
+) -> Result<Decoded, Reject> {
+    let cells = read_cells(img, h, bloom).ok_or(Reject::CellsOutsideImage)?;
     // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
     // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
     // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
@@ -440,7 +441,7 @@ fn decode_on_grid(
     let corners = if b == [0.0, 0.0] {
         corners
     } else {
-        let at = |u: f64, v: f64| apply(h, [u, v]).ok_or("degenerate quad");
+        let at = |u: f64, v: f64| apply(h, [u, v]).ok_or(Reject::DegenerateQuad);
         stretched = [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?];
         &stretched
     };
@@ -471,7 +472,7 @@ fn decode_on_grid(
             }
         }
     }
-    Err(first_err.unwrap_or("no white reference"))
+    Err(first_err.unwrap_or(Reject::NoWhiteReference))
 }
 
 #[derive(Clone, Copy)]
@@ -548,7 +549,7 @@ pub(crate) fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
 
 /// A suspect reading (a black ID cell could be hidden): rejected without a prior, with one marked
 /// `degraded` so that the prior decides the ID.
-fn suspect(expect: Option<u32>, degraded: &mut bool, why: &'static str) -> Result<(), &'static str> {
+fn suspect(expect: Option<u32>, degraded: &mut bool, why: Reject) -> Result<(), Reject> {
     if expect.is_none() {
         return Err(why);
     }
@@ -565,7 +566,7 @@ fn read_with(
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
-) -> Result<Decoded, &'static str> {
+) -> Result<Decoded, Reject> {
     let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
@@ -593,7 +594,7 @@ fn read_with(
             let b = black[0] + black[1] * u + black[2] * v;
             let w = white[0] + white[1] * u + white[2] * v;
             if w - b < params.min_contrast {
-                return Err("too little contrast");
+                return Err(Reject::TooLittleContrast);
             }
             z[r][c] = (cells[r][c] - b) / (w - b);
             y[r][c] = (cells[r][c] - floor) / (w - floor).max(1e-9);
@@ -620,14 +621,14 @@ fn read_with(
     let (id, k, margin) = match (plain, model) {
         (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
             if (sid, sk) != (mid, mk) {
-                return Err("threshold and model readings disagree");
+                return Err(Reject::ReadingsDisagree);
             }
             (sid, sk, sm.max(mm))
         }
         (Ok((sid, sk, sm)), Err(why)) => {
             // The model sees two tags fitting equally well and a toe makes the bound unreliable: the
             // threshold reading would be a guess between them.
-            if toe && why == "two tags fit the cells about equally well" {
+            if toe && why == Reject::TwoTagsFit {
                 suspect(expect, &mut degraded, why)?;
             }
             // A clean threshold reading outvotes the model's different guess only if none of its white
@@ -651,15 +652,7 @@ fn read_with(
     let lifted =
         ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
     if (bloomed || lifted) && !clears_hidden(id, k) {
-        suspect(
-            expect,
-            &mut degraded,
-            if bloomed {
-                "white has bloomed too far into black to read the cells"
-            } else {
-                "blur could hide a black ID cell (the black corners read too light)"
-            },
-        )?;
+        suspect(expect, &mut degraded, if bloomed { Reject::Bloomed } else { Reject::CornersLifted })?;
     }
     // Crushed blacks: when the darkest border cells sit at the image's floor, a tone curve (levels, a
     // contrast stretch) has clipped the dark side. That erases the lift blur gives the border and the
@@ -677,11 +670,7 @@ fn read_with(
         let ring_dip = RING_CELLS.iter().map(|&(r, c)| y[r][c]).fold(f64::INFINITY, f64::min);
         let inner_half_way = ORIENT_CELLS.iter().chain(ID_CELLS.iter()).any(|&(r, c)| half_way(y[r][c]));
         if border_lift > 0.08 || ring_dip < 0.85 || inner_half_way {
-            suspect(
-                expect,
-                &mut degraded,
-                "the blacks are clipped and the tag is blurred: an ID cell could be hidden",
-            )?;
+            suspect(expect, &mut degraded, Reject::CrushedBlacks)?;
         }
     }
     let id_from_prior = degraded; // (only ever set with a prior)
@@ -689,10 +678,10 @@ fn read_with(
         (true, Some(x)) => {
             // Bits that read black are black (bit b of an ID is white = 1): x may only add black bits.
             if x >= tag::NUM_IDS {
-                return Err("the expected ID is not a tag ID (0..15)");
+                return Err(Reject::BadExpectedId);
             }
             if (x | id) != id {
-                return Err("the degraded reading contradicts the expected tag");
+                return Err(Reject::ContradictsExpected);
             }
             x
         }

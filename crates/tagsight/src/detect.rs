@@ -8,6 +8,7 @@
 //! tags but no accuracy.
 
 use crate::decode::{self, DecodeParams};
+use crate::error::Reject;
 use crate::error::{invalid, Result};
 use crate::image::{ImageBuf, ImageView};
 use crate::quad::{self, QuadParams};
@@ -232,7 +233,7 @@ impl Detector {
         gray: &ImageView,
         c: &[[f64; 2]; 4],
         expect: Option<u32>,
-    ) -> std::result::Result<Detection, &'static str> {
+    ) -> std::result::Result<Detection, Reject> {
         let p = &self.params;
         let fs = p.decimate as f64;
         let c = *c;
@@ -241,18 +242,17 @@ impl Detector {
                 .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
                 .fold(f64::INFINITY, f64::min);
             if side < p.min_tag_size * 0.8 {
-                return Err("smaller than min_tag_size");
+                return Err(Reject::TooSmall);
             }
             if !decode::quick_check(gray, &c, p.decode.min_contrast) {
-                return Err("no tag-like contrast inside");
+                return Err(Reject::NoContrastInside);
             }
             let refined = if p.refine_edges {
                 // Never search past about one and a half cells: the next dark-to-light edge inwards
                 // is three cells from the outer edge.
                 let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / 8.0).max(1.0);
                 let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
-                refine::refine_ruled(gray, &c, &rp, Some(&refine::BorderRuler::COURSE))
-                    .ok_or("edge refinement failed")?
+                refine::refine_ruled(gray, &c, &rp, Some(&refine::BorderRuler::COURSE)).ok_or(Reject::RefineFailed)?
             } else {
                 // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
                 refine::Refined { corners: c, sigma: [0.5 * fs; 4] }
@@ -262,7 +262,7 @@ impl Detector {
             let expect = expect.filter(|&e| e < 16 && in_use(e));
             let d = match decode::decode_expecting(gray, &refined, &p.decode, expect) {
                 Ok(d) if in_use(d.id) => d,
-                Ok(_) => return Err("an ID not in use"),
+                Ok(_) => return Err(Reject::IdNotInUse),
                 // Too degraded to read alone: the IDs in use are the only hypotheses; accept the one the
                 // reading is compatible with, if exactly one is.
                 Err(e) if p.ids != 0xFFFF && expect.is_none() => {
@@ -277,7 +277,7 @@ impl Detector {
                 }
                 Err(e) => return Err(e),
             };
-            let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
+            let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
             // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
             let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
             Ok(Detection {
@@ -306,7 +306,7 @@ impl Detector {
 }
 
 /// A candidate quad of [`Detector::debug`] (full-resolution coarse corners) and its outcome.
-pub type Candidate = ([[f64; 2]; 4], std::result::Result<Detection, &'static str>);
+pub type Candidate = ([[f64; 2]; 4], std::result::Result<Detection, Reject>);
 
 /// The largest number of worker threads a [`Detector`] may start: 4x the cores, at least 64.
 fn max_threads() -> usize {

@@ -52,3 +52,88 @@ pub fn try_vec<T: Clone>(dims: &[usize], value: T, what: &str) -> Result<Vec<T>>
     v.resize(n, value);
     Ok(v)
 }
+
+/// Why a candidate quad was not reported: the outcome of the refine and decode stages, kept per
+/// candidate ([`crate::detect::Detector::debug`], `tagsight detect --debug`); `Display` says it in words.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Reject {
+    /// A cell of the 2-cell border does not read black.
+    BorderCellNotBlack,
+    /// A cell of the white ring inside the border does not read white.
+    RingCellNotWhite,
+    /// The quad's corners do not define a homography.
+    DegenerateQuad,
+    /// Two tags (ID and rotation) fit the cells about equally well.
+    TwoTagsFit,
+    /// Too little contrast between the border and the ring.
+    TooLittleContrast,
+    /// The threshold reading and the model reading disagree.
+    ReadingsDisagree,
+    /// The expected ID is not a tag ID.
+    BadExpectedId,
+    /// A degraded reading that contradicts the expected tag.
+    ContradictsExpected,
+    /// Smaller than `min_tag_size`.
+    TooSmall,
+    /// No white orientation cell.
+    NoWhiteOrientationCell,
+    /// No tag-like contrast inside the quad (the quick pre-check).
+    NoContrastInside,
+    /// No tag hypothesis fits the cells.
+    NoHypothesisFits,
+    /// More than one white orientation cell.
+    SeveralWhiteOrientationCells,
+    /// The subpixel edge refinement failed (an edge too short, off the image or without contrast).
+    RefineFailed,
+    /// Some cells fall outside the image.
+    CellsOutsideImage,
+    /// The cells follow no tag pattern.
+    NoTagPattern,
+    /// An orientation cell reads neither black nor white.
+    OrientationCellAmbiguous,
+    /// A clean reading of an ID not in use (`ids`).
+    IdNotInUse,
+    /// An ID cell reads neither black nor white.
+    IdCellAmbiguous,
+    /// A cell contradicts the best-fitting tag.
+    CellContradicts,
+    /// No white reference to normalise the cells against.
+    NoWhiteReference,
+    /// White has bloomed too far into black to read the cells.
+    Bloomed,
+    /// Blur could hide a black ID cell (the black orientation corners read too light).
+    CornersLifted,
+    /// The blacks are clipped and the tag is blurred: an ID cell could be hidden.
+    CrushedBlacks,
+}
+
+impl std::fmt::Display for Reject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Reject::BorderCellNotBlack => "a border cell is not black",
+            Reject::RingCellNotWhite => "a ring cell is not white",
+            Reject::DegenerateQuad => "degenerate quad",
+            Reject::TwoTagsFit => "two tags fit the cells about equally well",
+            Reject::TooLittleContrast => "too little contrast",
+            Reject::ReadingsDisagree => "threshold and model readings disagree",
+            Reject::BadExpectedId => "the expected ID is not a tag ID (0..15)",
+            Reject::ContradictsExpected => "the degraded reading contradicts the expected tag",
+            Reject::TooSmall => "smaller than min_tag_size",
+            Reject::NoWhiteOrientationCell => "no white orientation cell",
+            Reject::NoContrastInside => "no tag-like contrast inside",
+            Reject::NoHypothesisFits => "no hypothesis fits",
+            Reject::SeveralWhiteOrientationCells => "more than one white orientation cell",
+            Reject::RefineFailed => "edge refinement failed",
+            Reject::CellsOutsideImage => "cells outside the image",
+            Reject::NoTagPattern => "cells do not follow any tag pattern",
+            Reject::OrientationCellAmbiguous => "an orientation cell is ambiguous",
+            Reject::IdNotInUse => "an ID not in use",
+            Reject::IdCellAmbiguous => "an ID cell is ambiguous",
+            Reject::CellContradicts => "a cell contradicts the best-fitting tag",
+            Reject::NoWhiteReference => "no white reference",
+            Reject::Bloomed => "white has bloomed too far into black to read the cells",
+            Reject::CornersLifted => "blur could hide a black ID cell (the black corners read too light)",
+            Reject::CrushedBlacks => "the blacks are clipped and the tag is blurred: an ID cell could be hidden",
+        })
+    }
+}

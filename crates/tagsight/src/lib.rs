@@ -48,5 +48,5 @@ pub mod track;
 #[cfg(test)]
 mod testutil;
 
-pub use error::{Error, Result};
+pub use error::{Error, Reject, Result};
 pub use image::{ImageBuf, ImageView};
