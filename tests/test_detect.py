@@ -146,6 +146,14 @@ def test_over_exposed_blurred_tags_are_never_misread():
     assert s["recall"] >= 0.3, s  # the milder frames still read (0.48 on 400 frames)
 
 
+def _certain(dets, truth_id):
+    """The detections with a certain ID; every unsure one must list `truth_id` among its candidates."""
+    for d in dets:
+        if not d.id_certain:
+            assert truth_id in d.id_candidates and d.id in d.id_candidates, (truth_id, d)
+    return [d for d in dets if d.id_certain]
+
+
 def _over_exposed(tag_id, seed=3, blur=18, exposure=2.5):
     K = tagsight.default_camera(640, 480)
     R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.2, -0.1, 1.0]))
@@ -179,7 +187,7 @@ def test_a_lifted_black_cell_never_outvotes_the_model():
     # margin was large; here that read 7 as 15 (4 of 200 of these, 0 since the hidden-cell bound).
     right = 0
     for img, truth in _lone_black_cell_renders(120):
-        for d in tagsight.detect(img):
+        for d in _certain(tagsight.detect(img), truth["tags"][0]["id"]):
             assert d.id == truth["tags"][0]["id"]
             right += 1
     assert right >= 20  # 36 of 120 read
@@ -204,7 +212,7 @@ def test_crushed_blacks_never_give_a_wrong_id():
         mb = (float(rng.uniform(4, 20)), float(rng.uniform(0, 180))) if i % 2 else None
         img, _ = synth.render_scene(320, 240, K, [sheet], background=120, gaussian_blur=float(rng.uniform(0.8, 3.5)),
                                     motion_blur=mb, exposure=float(rng.uniform(1.0, 2.5)), seed=rng)
-        for d in tagsight.detect(_crush_blacks(img, float(rng.uniform(40, 140)))):
+        for d in _certain(tagsight.detect(_crush_blacks(img, float(rng.uniform(40, 140)))), sheet["id"]):
             assert d.id == sheet["id"], (i, d.id, sheet["id"])
             read += 1
     assert read >= 5  # the milder ones still read (12 of 120)
@@ -245,15 +253,18 @@ def test_a_toe_in_the_tone_curve_stops_the_hidden_cell_bound(case):
     K = tagsight.default_camera(320, 240)
     tag = dict(sheet, id=7, R=np.array(sheet["R"]), t=np.array(sheet["t"]), side=1.0)
     img, _ = synth.render_scene(320, 240, K, [tag], background=120, gaussian_blur=blur, exposure=exposure, seed=0)
-    assert all(d.id == 7 for d in tagsight.detect(_s_curve(img, k, m)))
+    assert all(d.id == 7 for d in _certain(tagsight.detect(_s_curve(img, k, m)), 7))
 
 
 def test_expect_id_reads_degraded_tags_only_when_compatible():
     img, truth = _over_exposed(15)
     det = tagsight.Detector()
-    assert det.detect(img) == []  # ID 15 is indistinguishable from IDs with a hidden black cell
+    # ID 15 is indistinguishable from IDs with a hidden black cell: reported, unsure, every ID a candidate.
+    (u,) = det.detect(img)
+    assert u.id == 15 and not u.id_certain and sorted(u.id_candidates) == list(range(16))
     img14, _ = _over_exposed(14)
-    assert det.detect(img14) == []  # ... as the renders of those IDs show:
+    (u14,) = det.detect(img14)  # ... as the renders of those IDs show: 14 reads as 15, unsure
+    assert not u14.id_certain and u14.id == 15 and 14 in u14.id_candidates
     assert [d.id for d in det.detect(img14, expect_id=15)] == [15]
     (d,) = det.detect(img, expect_id=15)
     assert d.id == 15
@@ -326,8 +337,8 @@ def _degrading_sequence(ids):
 @pytest.mark.parametrize("tag_id", [15, 14])
 def test_video_detector_reads_degraded_frames_by_the_track(tag_id):
     frames = list(_degrading_sequence([tag_id] * 12))
-    alone = [[d.id for d in tagsight.detect(img)] for img, _ in frames]
-    assert alone == [[tag_id]] * 4 + [[]] * 6 + [[tag_id]] * 2
+    alone = [[d.id for d in _certain(tagsight.detect(img), tag_id)] for img, _ in frames]
+    assert alone == [[tag_id]] * 4 + [[]] * 6 + [[tag_id]] * 2  # the degraded ones are unsure alone
     vd = tagsight.VideoDetector()
     for i, (img, truth) in enumerate(frames):
         (d,) = vd.detect(img)
@@ -335,8 +346,8 @@ def test_video_detector_reads_degraded_frames_by_the_track(tag_id):
         assert np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5, i
         d.corners[:] = 0  # the caller's arrays are theirs: the track keeps its own copy
     assert d.to_dict().get("id_from_track") is None
-    vd.reset()  # a new video: no track, so the degraded frames are not read
-    assert vd.detect(frames[5][0]) == []
+    vd.reset()  # a new video: no track, so the degraded frames' IDs stay unsure
+    assert [d.id_certain for d in vd.detect(frames[5][0])] == [False]
 
 
 def test_detect_near_searches_a_window_in_image_coordinates():
@@ -402,8 +413,9 @@ def test_video_detector_never_carries_an_id_over_black_cells_it_sees():
 
 
 def test_cli_detect_tracks_tags_through_a_real_video():
-    """Tag0.mp4 through `tagsight detect`: the track's prior finds the tag in many frames the detector
-    alone must reject (over-exposed, shaking); never another ID."""
+    """Tag0.mp4 through `tagsight detect`: alone, the detector reports the tag in most frames, with an
+    unsure ID (every candidate listed, 15 among them) where blur and clipping could hide a black cell;
+    the track's prior makes those certain. Never another certain ID."""
     path = DATA / "course_artag" / "Tag0.mp4"
     runs = {}
     for flags in ((), ("--independent-frames",)):
@@ -411,12 +423,17 @@ def test_cli_detect_tracks_tags_through_a_real_video():
         assert r.returncode == 0, r.stderr
         recs = [json.loads(x) for x in r.stdout.splitlines()]
         assert len(recs) == 554
-        assert all(d["id"] == 15 for x in recs for d in x["detections"])
+        dets = [d for x in recs for d in x["detections"]]
+        assert all("id_certain" in d for d in dets)
+        assert all(d["id"] == 15 for d in dets if d["id_certain"])
+        assert all(15 in d["id_candidates"] for d in dets if not d["id_certain"])
         runs[flags] = recs
     tracked, alone = runs[()], runs[("--independent-frames",)]
-    n_tracked = sum(bool(x["detections"]) for x in tracked)
+    certain = lambda recs: sum(any(d["id_certain"] for d in x["detections"]) for x in recs)  # noqa: E731
     n_alone = sum(bool(x["detections"]) for x in alone)
-    assert n_alone >= 0.6 * 554 and n_tracked >= n_alone + 60, (n_alone, n_tracked)  # 379 and 470
+    assert n_alone >= 0.8 * 554 and certain(alone) >= 0.6 * 554, (n_alone, certain(alone))  # 473, 375
+    n_tracked = certain(tracked)
+    assert n_tracked >= certain(alone) + 60, (certain(alone), n_tracked)  # 375 and 472
     flagged = sum(d.get("id_from_track", False) for x in tracked for d in x["detections"])
     assert flagged >= 60 and not any("id_from_track" in d for x in alone for d in x["detections"])
     # --bridge: the AR pipeline's tracker also follows the tag through frames it cannot read.
@@ -625,15 +642,16 @@ def test_border_ruler_undoes_clipping_bias():
 
 
 def test_ids_in_use_are_the_only_hypotheses(tmp_path):
-    """ids=: a degraded ID-15 tag (18 px motion blur, 2.5x exposure) reads as no tag without a prior (its
-    black cells could be hidden), as 15 with ids=[15], and as nothing when two IDs in use are both
-    compatible; a clean tag of another ID is dropped; ID 0's black cells contradict 15."""
+    """ids=: a degraded ID-15 tag (18 px motion blur, 2.5x exposure) reads as an unsure ID without a prior
+    (its black cells could be hidden), as 15 certain with ids=[15], as unsure between the two when two IDs
+    in use are both compatible; a clean tag of another ID is dropped; ID 0's black cells contradict 15."""
     img, truth = _over_exposed(15)
-    assert tagsight.Detector().detect(img) == []
+    assert [d.id_certain for d in tagsight.Detector().detect(img)] == [False]
     (d,) = tagsight.Detector(ids=[15]).detect(img)
     assert d.id == 15 and not d.id_from_track and np.abs(d.corners - truth["tags"][0]["corners"]).max() < 1.5
     assert [x.id for x in tagsight.detect(img, ids=[15])] == [15]
-    assert tagsight.Detector(ids=[15, 7]).detect(img) == []  # both compatible: no guess
+    (u,) = tagsight.Detector(ids=[15, 7]).detect(img)  # both compatible: reported, unsure between them
+    assert not u.id_certain and u.id_candidates == [15, 7]
     img0, _ = _over_exposed(0)
     assert tagsight.Detector(ids=[15]).detect(img0) == []
     clean, t6 = _scene(6)
@@ -695,16 +713,17 @@ def test_pose_ambiguity_is_judged_against_the_corners_noise():
 def test_debug_shows_each_candidate_and_why_it_was_rejected(tmp_path):
     from tagsight.video import read_image, write_image
 
-    img, _ = _over_exposed(15)
-    (c, outcome), = tagsight.Detector().debug(img)
-    assert c.shape == (4, 2) and "bloomed" in outcome
+    img, _ = _over_exposed(0)
+    cands = tagsight.Detector(ids=[15]).debug(img)  # ID 0's black cells contradict 15
+    (c,) = [c for c, o in cands if o == "an ID not in use"]
+    assert c.shape == (4, 2) and all(isinstance(o, str) for _, o in cands)
+    assert [o for _, o in tagsight.Detector().debug(img) if not isinstance(o, str)] == [0]
     clean, _ = _scene(6)
     assert [o for _, o in tagsight.Detector().debug(clean) if not isinstance(o, str)] == [6]
-    assert "an ID not in use" in [o for _, o in tagsight.Detector(ids=[9]).debug(clean)]
     p, out = tmp_path / "deg.png", tmp_path / "deg.debug.png"
     write_image(p, img)
-    r = _cli("detect", str(p), "--debug", str(out))
-    assert r.returncode == 0 and "rejected: white has bloomed" in r.stdout and out.exists(), r.stderr
+    r = _cli("detect", str(p), "--debug", str(out), "--ids", "15")
+    assert r.returncode == 0 and "rejected: an ID not in use" in r.stdout and out.exists(), r.stderr
     ann = read_image(out)
     assert ann.shape == img.shape and (np.abs(ann.astype(int) - img).sum(axis=2) > 0).any()
     # Red outline where the candidate was (BGR: red is channel 2).

@@ -17,7 +17,7 @@ class DegenerateError(ValueError):
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
 # (id, corners (4, 2), homography (3, 3), margin, id_from_track)
-RawDetection = tuple[int, F64, F64, float, bool, list[float]]
+RawDetection = tuple[int, F64, F64, float, bool, list[float], int]
 # (R, t, reprojection_error, rvec, P)
 RawPose = tuple[F64, F64, Optional[float], F64, F64]
 

@@ -170,7 +170,9 @@ class ARPipeline:
     def _detect_full(self, frame):
         self.stats["full_searches"] += 1
         t0 = _time.perf_counter()
-        out = list(self.detector.detect(frame))
+        # Certain IDs only: an unsure one (id_certain=False) could put another ID's template on the tag;
+        # the tracker's prior (the crop search with expect_id) reads such tags once their track exists.
+        out = [d for d in self.detector.detect(frame) if d.id_certain]
         self.timings["detect"] += _time.perf_counter() - t0
         return out
 
@@ -180,7 +182,7 @@ class ARPipeline:
         it from IDs with hidden black cells."""
         t0 = _time.perf_counter()
         try:
-            return self.detector.detect_near(frame, quad, expect_id=tag_id)
+            return [d for d in self.detector.detect_near(frame, quad, expect_id=tag_id) if d.id_certain]
         finally:
             self.timings["detect"] += _time.perf_counter() - t0
 

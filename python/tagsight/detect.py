@@ -40,6 +40,10 @@ class Detection:
         id_from_track: True when the quad was found and read in this image, but its reading was too
             degraded to rule out other IDs on its own and its ID comes from the tag seen there in the
             previous frames (`VideoDetector`; `Detector.detect` with ``expect_id``).
+        id_certain: False when the reading cannot tell the ID from others: blur and clipping could have
+            hidden black ID cells, no prior settles it, and several IDs in use fit. The tag, its corners
+            and pose are still as good as any; ``id`` is then the reading as read (the most likely).
+        id_candidates: when not certain, the IDs the tag could be, most likely first (else None).
         corner_sigma: (4,) per-corner standard deviation of each coordinate (px) from the scatter of the
             edge points about the fitted edges; ``pose.ambiguous`` is judged against it.
     """
@@ -52,6 +56,8 @@ class Detection:
     id_from_track: bool = False
     bridged: bool = False
     corner_sigma: Optional[np.ndarray] = None
+    id_certain: bool = True
+    id_candidates: Optional[list] = None
 
     @property
     def center(self) -> np.ndarray:
@@ -66,6 +72,9 @@ class Detection:
             "corners": [[float(x), float(y)] for x, y in self.corners],
             "margin": round(float(self.margin), 4),
         }
+        d["id_certain"] = bool(self.id_certain)
+        if not self.id_certain:
+            d["id_candidates"] = [int(i) for i in self.id_candidates]
         if self.pose is not None:
             d["pose"] = self.pose.to_dict()
         if self.id_from_track:
@@ -78,6 +87,8 @@ class Detection:
         c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
         pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
         flags = "".join(f", {name}=True" for name in ("id_from_track", "bridged") if getattr(self, name))
+        if not self.id_certain:
+            flags += f", id_certain=False, id_candidates={self.id_candidates}"
         return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose}{flags})"
 
 
@@ -120,6 +131,17 @@ def ids_mask(ids) -> int:
             raise ValueError(f"ids: {i!r} is not a course tag ID (an integer 0..15)")
         mask |= 1 << int(i)
     return mask
+
+
+def _could_be(d: "Detection", tag_id: int) -> bool:
+    return d.id == tag_id if d.id_certain else tag_id in d.id_candidates
+
+
+def _candidates(mask: int, best: int) -> list:
+    """The candidate IDs of a mask, most likely first: the reading as read (``best``), then by how few of
+    its white cells must have been black ones lost to blur (most white cells first), then by ID."""
+    ids = _ids_list(mask)
+    return sorted(ids, key=lambda i: (i != best, -bin(i).count("1"), i))
 
 
 def _ids_list(mask: int) -> list:
@@ -256,7 +278,7 @@ class Detector:
     @staticmethod
     def _wrap(raw, pose_args) -> list[Detection]:
         out = []
-        for tag_id, corners, H, margin, from_track, sigma in raw:
+        for tag_id, corners, H, margin, from_track, sigma, cand in raw:
             pose = None
             sigma = np.asarray(sigma, dtype=np.float64)
             if pose_args is not None:
@@ -264,7 +286,9 @@ class Detector:
 
                 K, tag_size, dist = pose_args
                 pose = estimate_pose(corners, K, side=tag_size, dist=dist, corner_sigma=sigma)
-            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), corner_sigma=sigma))
+            cands = _candidates(cand, int(tag_id))
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), corner_sigma=sigma,
+                                 id_certain=len(cands) <= 1, id_candidates=None if len(cands) <= 1 else cands))
         return out
 
 
@@ -331,9 +355,14 @@ class VideoDetector:
             size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
             centre = pred.mean(axis=0)
             dist_to = lambda d: np.linalg.norm(d.center - centre)  # noqa: E731
-            near = [d for d in found if d.id == tid and id(d) not in claimed and dist_to(d) < size]
+            near = [d for d in found if _could_be(d, tid) and id(d) not in claimed and dist_to(d) < size]
             if near:
                 d = min(near, key=dist_to)
+                if not d.id_certain:
+                    # The track's ID is among the reading's candidates: the prior settles it.
+                    i = found.index(d)
+                    d = found[i] = dataclasses.replace(d, id=tid, id_certain=True, id_candidates=None,
+                                                        id_from_track=True)
             else:
                 # Not found by the full search: look near the prediction with the ID as the prior (a
                 # quad where another detection already is, is that one).
@@ -352,7 +381,7 @@ class VideoDetector:
         # takes over the one entry of its ID left unmatched (so it gets a velocity, and no stale twin).
         unmatched = [e for e in self._seen if all(e is not m for m, _ in pending)]
         for d in found:
-            if id(d) in claimed:
+            if id(d) in claimed or not d.id_certain:
                 continue
             same = [e for e in unmatched if e[0] == d.id]
             if len(same) == 1:
@@ -368,7 +397,7 @@ class VideoDetector:
             entry[3] += 1
         self._seen = [e for e in self._seen if e[3] < self.memory]
         for d in found:
-            if id(d) not in claimed:
+            if id(d) not in claimed and d.id_certain:  # an unsure ID starts no track
                 self._seen.append([d.id, np.array(d.corners, dtype=np.float64), np.zeros(2), 0])
         found.sort(key=lambda d: (d.id, float(d.center[0])))
         return found
@@ -413,14 +442,20 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
     note = "  (* ID from the track: the reading alone could not rule out other IDs)" if any(d.id_from_track for d in dets) else ""
     if any(d.bridged for d in dets):
         note += "  (~ bridged: not detected here, followed from its last detection)"
+    if any(not d.id_certain for d in dets):
+        note += "  (? ID unsure: blur or clipping could hide black cells; the candidates follow)"
     print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}{note}", file=out)
     for d in dets:
         corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
-        mark = "~" if d.bridged else "*" if d.id_from_track else " "
+        mark = "~" if d.bridged else "*" if d.id_from_track else "?" if not d.id_certain else " "
         line = f"  id {d.id:2d}{mark} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
         if d.pose is not None:
             t = ", ".join(f"{v:.3f}" for v in d.pose.t)
             line += f"  t ({t})  reproj {d.pose.reprojection_error:.3f} px"
+            if d.pose.ambiguous:
+                line += "  (pose ambiguous)"
+        if not d.id_certain:
+            line += f"  candidates {','.join(map(str, d.id_candidates))}"
         print(line, file=out)
 
 

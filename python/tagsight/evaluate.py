@@ -52,7 +52,7 @@ def evaluate(preset: str, n: int, seed: int = 0, detector=None, with_pose: bool 
     against the truth; corner RMS and rotation errors are lists, one entry per correctly read tag."""
     det = detector or tagsight.Detector()
     stats = dict(preset=preset, frames=n, tags=0, found=0, false_positives=0, wrong_id=0, wrong_orientation=0,
-                 corner_rms=[], rot_err=[], seconds=0.0)
+                 unsure=0, unsure_missing_truth=0, corner_rms=[], rot_err=[], seconds=0.0)
     for img, truth in synth.make_dataset(preset, n, seed=seed):
         K = truth["K"]
         t0 = time.perf_counter()
@@ -65,7 +65,11 @@ def evaluate(preset: str, n: int, seed: int = 0, detector=None, with_pose: bool 
             if d is None:
                 continue
             stats["found"] += 1
-            if t["id"] is not None and d.id != t["id"]:
+            if not d.id_certain:
+                # Reported with an unsure ID: right when the truth is among its candidates.
+                stats["unsure"] += 1
+                stats["unsure_missing_truth"] += t["id"] is not None and t["id"] not in d.id_candidates
+            elif t["id"] is not None and d.id != t["id"]:
                 stats["wrong_id"] += 1
                 continue
             tc = np.asarray(t["corners"])
@@ -83,13 +87,16 @@ def evaluate(preset: str, n: int, seed: int = 0, detector=None, with_pose: bool 
 
 
 def summary(s: dict) -> dict:
-    """Recall, error counts, median and 90th-percentile corner RMS, median rotation error, ms per frame."""
+    """Recall (tags found, with a certain or an unsure ID), error counts (``wrong_id``: certain and wrong;
+    ``unsure``: reported with id_certain=False; ``unsure_missing_truth``: of those, the true ID not among
+    the candidates), median and 90th-percentile corner RMS, median rotation error, ms per frame."""
     cr = np.asarray(s["corner_rms"]) if s["corner_rms"] else np.asarray([np.nan])
     re = np.asarray(s["rot_err"]) if s["rot_err"] else np.asarray([np.nan])
     return dict(
         preset=s["preset"], frames=s["frames"], tags=s["tags"],
         recall=s["found"] / s["tags"] if s["tags"] else float("nan"),
         false_positives=s["false_positives"], wrong_id=s["wrong_id"], wrong_orientation=s["wrong_orientation"],
+        unsure=s.get("unsure", 0), unsure_missing_truth=s.get("unsure_missing_truth", 0),
         corner_rms_median=float(np.median(cr)), corner_rms_p90=float(np.percentile(cr, 90)),
         rot_err_median=float(np.median(re)), ms_per_frame=1000 * s["seconds"] / max(1, s["frames"]),
     )

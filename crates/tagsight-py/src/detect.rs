@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use tagsight::detect::{Detector, DetectorParams};
 
 type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
-type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, Vec<f64>);
+type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, Vec<f64>, u32);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
@@ -96,7 +96,7 @@ fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
     let h: Vec<Vec<f64>> =
         (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
     let h = PyArray2::from_vec2(py, &h).expect("3x3");
-    (d.id, corners, h, d.margin, d.id_from_track, d.corner_sigma.to_vec())
+    (d.id, corners, h, d.margin, d.id_from_track, d.corner_sigma.to_vec(), d.id_candidates)
 }
 
 /// The upright 8x8 cell pattern of tag `id` (1 = white), for renderers and tests.

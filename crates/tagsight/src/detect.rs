@@ -64,6 +64,17 @@ pub struct Detection {
     /// Per-corner standard deviation of each coordinate (px), from the edge fits (see
     /// [`refine::Refined`]): the noise level a pose from these corners is judged against.
     pub corner_sigma: [f64; 4],
+    /// The IDs this tag could be, as a bit mask (bit i = ID i): just `id` when the reading is certain;
+    /// several when blur and clipping could have hidden black ID cells and no prior settles it (then `id`
+    /// is the reading as read, the candidate with the most white cells). See [`Detection::id_certain`].
+    pub id_candidates: u32,
+}
+
+impl Detection {
+    /// The reading rules out every other ID in use (one candidate).
+    pub fn id_certain(&self) -> bool {
+        self.id_candidates.count_ones() <= 1
+    }
 }
 
 /// A configured detector with its worker threads; reuse it across frames.
@@ -260,19 +271,31 @@ impl Detector {
             let (refined, sigma) = (refined.corners, refined.sigma);
             let in_use = |id: u32| p.ids >> id & 1 == 1;
             let expect = expect.filter(|&e| e < 16 && in_use(e));
-            let d = match decode::decode_expecting(gray, &refined, &p.decode, expect) {
-                Ok(d) if in_use(d.id) => d,
+            let (d, candidates) = match decode::decode_expecting(gray, &refined, &p.decode, expect) {
+                Ok(d) if in_use(d.id) => {
+                    let m = 1u32 << d.id;
+                    (d, m)
+                }
                 Ok(_) => return Err(Reject::IdNotInUse),
-                // Too degraded to read alone: the IDs in use are the only hypotheses; accept the one the
-                // reading is compatible with, if exactly one is.
-                Err(e) if p.ids != 0xFFFF && expect.is_none() => {
-                    let mut found = (0..16u32)
-                        .filter(|&id| in_use(id))
-                        .filter_map(|id| decode::decode_expecting(gray, &refined, &p.decode, Some(id)).ok())
-                        .filter(|d| in_use(d.id));
-                    match (found.next(), found.next()) {
-                        (Some(d), None) => decode::Decoded { id_from_prior: false, ..d },
-                        _ => return Err(e),
+                // Too degraded to read alone (a black ID cell could be hidden): the IDs in use the reading
+                // is compatible with are the candidates. One: that is the tag, certain. Several: the tag
+                // is reported with the most likely (the reading as read: the most white bits), uncertain.
+                Err(e) if expect.is_none() => {
+                    let mut mask = 0u32;
+                    let mut best: Option<decode::Decoded> = None;
+                    for id in (0..16u32).filter(|&id| in_use(id)) {
+                        if let Ok(d) = decode::decode_expecting(gray, &refined, &p.decode, Some(id)) {
+                            if d.id == id {
+                                mask |= 1 << id;
+                                if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {
+                                    best = Some(d);
+                                }
+                            }
+                        }
+                    }
+                    match best {
+                        Some(d) => (decode::Decoded { id_from_prior: false, ..d }, mask),
+                        None => return Err(e),
                     }
                 }
                 Err(e) => return Err(e),
@@ -287,6 +310,7 @@ impl Detector {
                 margin: d.margin,
                 id_from_track: d.id_from_prior,
                 corner_sigma,
+                id_candidates: candidates,
             })
         }
     }
