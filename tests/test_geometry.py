@@ -572,7 +572,7 @@ def test_best_never_worse_than_refined_ippe_pair_on_ambiguous_tags():
         (dict(image_points=[[100, 100], [np.nan, 100], [200, 200], [100, 200]]), "image point 1 is not finite"),
         (dict(image_points=SQUARE * 100, side=-1.0), "side must be a positive number"),
         (dict(image_points=SQUARE * 100, dist=[0.1, 0.2]), "4 or 5 coefficients, got 2"),
-        (dict(image_points=SQUARE * 100, dist=[0.1, np.inf, 0, 0]), "distortion coefficients must be finite"),
+        (dict(image_points=SQUARE * 100, dist=[0.1, np.inf, 0, 0]), "dist coefficients must be finite"),
         (dict(image_points=SQUARE * 100, object_points=np.zeros((3, 2))), "image_points has 4 points but object_points has 3"),
         (dict(image_points=SQUARE * 100, object_points=np.ones((4, 3))), "object_points must be planar with z = 0"),
         (dict(image_points=SQUARE * 100, object_points=[[0, 0], [1, 0], [2, 0], [0, 1]]), "object points 0, 1 and 2 are collinear"),
@@ -663,7 +663,7 @@ def test_load_and_parse_camera(tmp_path):
         ("{not json", "not valid JSON"),
         (json.dumps([1, 2]), 'expected a JSON object with a "K" entry'),
         (json.dumps({"K": [[1, 2], [3, 4]]}), r"K: camera matrix must be a 3x3 array"),
-        (json.dumps({"K": K_REAL.tolist(), "dist": [1, 2, 3]}), "dist: .*4 or 5 coefficients, got 3"),
+        (json.dumps({"K": K_REAL.tolist(), "dist": [1, 2, 3]}), "dist must hold.*4 or 5 coefficients, got 3"),
         (json.dumps({"K": [[1000, 0, 0], [0, -5, 0], [0, 0, 1]]}), "K: .*must be > 0"),
     ]
     for text, message in cases:

@@ -48,13 +48,11 @@ def pose_record(pose) -> dict | None:
 
 def _check_dist(dist):
     """Distortion coefficients checked by tagsight.geometry's one rule (OpenCV's k1, k2, p1, p2[, k3], finite):
-    a list, or None when absent or all zero. Raises ValueError (DegenerateError) with the reason."""
+    a list, or None when absent or all zero. Raises ValueError (DegenerateError) with the reason, which
+    starts with "dist"."""
     from .geometry import _dist
 
-    try:
-        return _dist(dist)
-    except DegenerateError as e:
-        raise DegenerateError(f"dist: {e}") from None
+    return _dist(dist)
 
 
 def _template_image(t, what: str) -> np.ndarray:
@@ -659,6 +657,11 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         raise
     if threads:
         sink = ThreadedSink(sink)
+
+    def _header() -> dict:  # the poses file's header record; the plot notes a guessed camera from it too
+        return poses_header(pipe.K, pipe.dist, tag_size, input_path, src.fps, src.width, src.height,
+                            pipe.camera_guessed)
+
     history: list[dict] = [] if plot_path else None
     bar = Progress(src.frame_count, desc="tagsight ar", enabled=progress)
     n = with_pose = 0
@@ -685,8 +688,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 tc = _time.perf_counter()
                 if poses is not None:
                     if poses.header is None:
-                        poses.header = poses_header(pipe.K, pipe.dist, tag_size, input_path, src.fps, src.width,
-                                                    src.height, pipe.camera_guessed)
+                        poses.header = _header()
                     poses.write(fr.index, fr.time, recs)  # before the video: a failed poses write leaves both equal
                 td = _time.perf_counter()
                 timings["poses_file"] += td - tc
@@ -746,7 +748,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         if isinstance(failure, KeyboardInterrupt) and history:
             # Interrupted by an exception (not through `stop`): the plot of what was done is still drawn.
             with contextlib.suppress(ValueError, OSError, KeyboardInterrupt):
-                plot_poses(history, plot_path, tag_size=tag_size,
+                plot_poses(history, plot_path, tag_size=tag_size, header=_header(),
                            title=f"tagsight ar {os.path.basename(os.fspath(input_path))} (interrupted)")
         if failure is None and close_error is not None:
             raise close_error
@@ -756,7 +758,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     written = sink.frames_written
     outputs = [(os.fspath(output_path), written)] + ([(os.fspath(poses_path), poses.frames_written)] if poses else [])
     if plot_path:
-        plot_poses(history, plot_path, tag_size=tag_size,
+        plot_poses(history, plot_path, tag_size=tag_size, header=_header(),
                    title=f"tagsight ar {os.path.basename(os.fspath(input_path))}")
         outputs.append((os.fspath(plot_path), None))
     return {

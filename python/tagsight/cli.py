@@ -177,7 +177,8 @@ def add_camera_options(p: argparse.ArgumentParser, without: str) -> None:
 
 def camera_option(spec: str | None):
     """``--camera`` → (K, dist), the one parser every command uses (a spec "fx,fy,cx,cy" or a camera file,
-    see :func:`tagsight.geometry.parse_camera`). Raises :class:`CliError` with one line, prefixed once."""
+    see :func:`tagsight.geometry.parse_camera`). Raises :class:`CliError` with one line naming the option
+    and the spec once."""
     if spec is None:
         return None, None
     import numpy as np
@@ -187,12 +188,10 @@ def camera_option(spec: str | None):
     try:
         K, dist = parse_camera(spec)
     except (ValueError, OSError) as e:
+        # The parsers' messages start with what they read ('camera "1,2,3": ...', "camera file 'c.json': ...");
+        # the option's name goes in front of that, the spec is not repeated.
         msg = _one_line(e)
-        for prefix in (f"camera {spec!r}: ", f"camera file {spec!r}: ", f"{spec}: "):
-            if msg.startswith(prefix):
-                msg = msg[len(prefix):]
-                break
-        raise CliError(f"--camera {spec!r}: {msg}") from None
+        raise CliError("--" + msg if msg.startswith("camera ") else f"--camera {spec!r}: {msg}") from None
     return np.asarray(K, dtype=float), (None if dist is None else [float(v) for v in np.ravel(dist)])
 
 

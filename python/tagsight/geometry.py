@@ -104,7 +104,8 @@ def _rotation(R, name: str = "R") -> np.ndarray:
 
 def _dist(dist) -> Optional[list]:
     """OpenCV distortion coefficients → [k1, k2, p1, p2, k3] or None (None / all zero); validated in Rust
-    (the one check: 4 or 5 coefficients, or more with zeros past the fifth; finite)."""
+    (the one check: 4 or 5 coefficients, or more with zeros past the fifth; finite). Every message starts
+    with "dist"."""
     if dist is None:
         return None
     a = _array(dist, "dist").reshape(-1)
@@ -506,7 +507,7 @@ def load_camera(path) -> tuple:
         try:
             dist = _dist(dist)
         except ValueError as e:
-            raise ValueError(f"camera file {p!r}: dist: {e}") from None
+            raise ValueError(f"camera file {p!r}: {e}") from None  # the message starts with "dist"
         if dist is not None and len(dist) == 4:
             dist = dist + [0.0]
     return K, dist
@@ -514,9 +515,10 @@ def load_camera(path) -> tuple:
 
 def parse_camera(spec) -> tuple:
     """(K, dist) from a command-line style camera spec: a path to a camera file (JSON or OpenCV YAML,
-    see `load_camera`), "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
+    see `load_camera`; anything that exists is read as a file, so a FIFO or folder is refused as such),
+    "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
     if isinstance(spec, os.PathLike) or (
-        isinstance(spec, str) and (spec.lower().endswith((".json", ".yml", ".yaml")) or os.path.isfile(spec))
+        isinstance(spec, str) and (spec.lower().endswith((".json", ".yml", ".yaml")) or os.path.exists(spec))
     ):
         return load_camera(spec)
     return camera_matrix(spec), None

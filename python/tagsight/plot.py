@@ -20,7 +20,7 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["read_poses", "plot_poses", "camera_centers", "check_plot_path", "PLOT_EXTENSIONS"]
+__all__ = ["read_poses", "plot_poses", "poses_figure", "camera_centers", "check_plot_path", "PLOT_EXTENSIONS"]
 
 PLOT_EXTENSIONS = (".png", ".svg", ".pdf", ".jpg", ".jpeg")
 
@@ -209,6 +209,11 @@ def _with_gaps(frames_idx: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, 
     return x, v
 
 
+def _unit(tag_size: float) -> str:
+    """The unit of the plotted lengths, for axis labels."""
+    return "tag sides" if tag_size == 1.0 else "tag-size units"
+
+
 def _unit_note(tag_size: float) -> str:
     if tag_size == 1.0:
         return "lengths in tag sides (the tag's side = 1)"
@@ -216,11 +221,32 @@ def _unit_note(tag_size: float) -> str:
 
 
 def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: str | None = None,
-               dpi: int = 110) -> str:
+               dpi: int = 110, header=None) -> str:
     """Draws the trajectory / status / error figure of a poses file (or of the frame dicts
-    :func:`read_poses` returns) and saves it to ``out_path`` (png, svg, pdf, jpg). ``tag_size``: the tag's
-    side in the poses' unit (default: the file's header, else 1). The file is written under a temporary
-    name and renamed when complete. Returns the path."""
+    :func:`read_poses` returns; see :func:`poses_figure`) and saves it to ``out_path`` (png, svg, pdf,
+    jpg). ``tag_size``: the tag's side in the poses' unit (default: the file's header, else 1). The file is
+    written under a temporary name and renamed when complete. Returns the path."""
+    from .files import atomic_path
+
+    out_path = os.fspath(out_path)
+    ext = pathlib.Path(out_path).suffix.lower()
+    if ext not in PLOT_EXTENSIONS:
+        raise ValueError(f"{out_path}: a plot must be a .png, .svg, .pdf or .jpg file")
+    fig = poses_figure(frames_or_path, tag_size=tag_size, title=title, header=header)
+    with atomic_path(out_path, "plot") as tmp:
+        try:
+            fig.savefig(tmp, dpi=dpi, format=ext.lstrip(".").replace("jpg", "jpeg"))
+        except ValueError as e:
+            raise ValueError(f"{out_path}: cannot save plot ({e})") from None
+    return out_path
+
+
+def poses_figure(frames_or_path, tag_size: float | None = None, title: str | None = None, header=None):
+    """The matplotlib Figure :func:`plot_poses` saves. Its axes are labelled (``fig.tagsight_axes``:
+    "3d", "top", "colorbar", "status", "error"): the camera centre in 3-D and from above (lengths in the
+    tag size's unit, the tag drawn at ``tag_size``), a colour bar of the time in seconds, the detection
+    status per frame and the reprojection error in px (lines broken where frames have no pose).
+    ``header``: the poses file's header record, when ``frames_or_path`` is a list of frames."""
     import matplotlib
     from matplotlib import cm as _cm
     from matplotlib.colors import Normalize
@@ -228,23 +254,20 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from .files import atomic_path
-
-    header = None
     if isinstance(frames_or_path, (str, os.PathLike)):
         header, frames = read_poses(frames_or_path, with_header=True)
     else:
         frames = list(frames_or_path)
+        for i, fr in enumerate(frames):  # the poses file's own checks
+            why = _check_frame(fr)
+            if why:
+                raise ValueError(f"frame record {i}: {why}")
     if not frames:
         raise ValueError("nothing to plot: no frames")
     if tag_size is None:
         tag_size = float(header["tag_size"]) if header and header.get("tag_size") else 1.0
     if not (_finite(tag_size) and tag_size > 0):
         raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
-    out_path = os.fspath(out_path)
-    ext = pathlib.Path(out_path).suffix.lower()
-    if ext not in PLOT_EXTENSIONS:
-        raise ValueError(f"{out_path}: a plot must be a .png, .svg, .pdf or .jpg file")
 
     s = float(tag_size)
     times = np.array([float(fr.get("time") or 0.0) for fr in frames])
@@ -275,7 +298,6 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
 
     pts = [sq[:, :2]]
     zs = [0.0]
-    tag_handles = []
     for k, tid in enumerate(ids):
         fidx, C = camera_centers(frames, tid)
         if len(C) == 0:
@@ -290,7 +312,6 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
         for (i, label) in ((0, "start"), (len(C) - 1, "end")):
             axtop.annotate(label, C[i, :2], xytext=(4, 4), textcoords="offset points", fontsize=8)
             ax3.text(C[i, 0], C[i, 1], -C[i, 2], f" {label}", fontsize=7)
-        tag_handles.append(Line2D([], [], ls="", marker=mk, color="0.3", label=f"tag {tid}"))
         pts.append(C[:, :2])
         zs.extend((-C[:, 2]).tolist())
     have_pose = len(pts) > 1
@@ -302,19 +323,18 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
     ax3.set_xlim(mid[0] - half, mid[0] + half)
     ax3.set_ylim(mid[1] + half, mid[1] - half)  # y toward the tag's bottom: drawn away from the viewer
     ax3.set_zlim(max(0.0, mid[2] - half) if min(zs) >= 0 else mid[2] - half, mid[2] + half)
-    ax3.set_xlabel("x (tag TL→TR)", fontsize=8)
-    ax3.set_ylabel("y (tag TL→BL)", fontsize=8)
-    ax3.set_zlabel("height above tag (−z)", fontsize=8)
+    unit = _unit(s)
+    ax3.set_xlabel(f"x, TL→TR ({unit})", fontsize=8)
+    ax3.set_ylabel(f"y, TL→BL ({unit})", fontsize=8)
+    ax3.set_zlabel(f"height above tag, −z ({unit})", fontsize=8)
     ax3.tick_params(labelsize=7)
     ax3.set_title("camera centre C = −Rᵀt in the tag frame", fontsize=10)
-    if len(tag_handles) > 1:
-        ax3.legend(handles=tag_handles, loc="upper left", fontsize=8)
     if not have_pose:
         axtop.text(0.5, 0.5, "no pose in any frame", transform=axtop.transAxes, ha="center", va="center")
     axtop.set_aspect("equal", adjustable="datalim")
     axtop.invert_yaxis()
-    axtop.set_xlabel("x (tag TL→TR)", fontsize=9)
-    axtop.set_ylabel("y (tag TL→BL)", fontsize=9)
+    axtop.set_xlabel(f"x, tag TL→TR ({unit})", fontsize=9)
+    axtop.set_ylabel(f"y, tag TL→BL ({unit})", fontsize=9)
     axtop.set_title("seen from above (the tag in grey, x red, y green)", fontsize=10)
     axtop.grid(alpha=0.3)
     sm = _cm.ScalarMappable(norm=norm, cmap=cmap)
@@ -340,7 +360,9 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
     axs.set_title("detection status per frame", fontsize=10, loc="left")
     axs.legend(handles=handles, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=3, fontsize=8, frameon=False,
                borderaxespad=0.1)
-    plt_any = False
+    # One legend for the tags (marker shape in the trajectory views, colour here), above the error panel,
+    # outside every panel.
+    tag_handles = []
     for k, tid in enumerate(ids):
         xs, es = [], []
         for fr in frames:
@@ -350,27 +372,25 @@ def plot_poses(frames_or_path, out_path, tag_size: float | None = None, title: s
                     es.append(d["pose"]["reprojection_error"])
                     break
         if xs:
+            mk = markers[k % len(markers)]
             gx, ge = _with_gaps(np.asarray(xs), np.asarray(es, dtype=float))
-            axe.plot(gx, ge, ".-", ms=2, lw=0.8, label=f"tag {tid}")
-            plt_any = True
+            (ln,) = axe.plot(gx, ge, "-", marker=mk, ms=2.5, lw=0.8, label=f"tag {tid}")
+            tag_handles.append(Line2D([], [], color=ln.get_color(), marker=mk, ms=5, lw=1, label=f"tag {tid}"))
     axe.set_xlabel("frame")
     axe.set_ylabel("reprojection error (px)")
     axe.set_title("reprojection error (gaps: frames without a pose)", fontsize=10, loc="left")
     axe.grid(alpha=0.3)
     axe.set_xlim(frame_no.min() - 0.5, frame_no.max() + 0.5)
-    if plt_any and len(ids) > 1:
-        axe.legend(loc="upper right", fontsize=8)
+    if len(tag_handles) > 1:
+        axe.legend(handles=tag_handles, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=min(6, len(tag_handles)),
+                   fontsize=8, frameon=False, borderaxespad=0.1)
     with_pose = sum(1 for fr in frames if any(d.get("pose") for d in fr["detections"]))
     fig.suptitle((title or "tagsight poses") + f" — {len(frames)} frames, a pose in {with_pose} "
                  f"({100.0 * with_pose / len(frames):.1f}%)", fontsize=11)
     fig.text(0.06, 0.935, _unit_note(s) + (f"; camera guessed" if header and header.get("camera_guessed") else ""),
              fontsize=8, color="0.3")
-    with atomic_path(out_path, "plot") as tmp:
-        try:
-            fig.savefig(tmp, dpi=dpi, format=ext.lstrip(".").replace("jpg", "jpeg"))
-        except ValueError as e:
-            raise ValueError(f"{out_path}: cannot save plot ({e})") from None
-    return out_path
+    fig.tagsight_axes = {"3d": ax3, "top": axtop, "colorbar": cax, "status": axs, "error": axe}
+    return fig
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -391,7 +411,7 @@ def _cmd_plot(args) -> int:
             cli.warn(f"--tag-size {tag_size:g} overrides the poses file's tag size {header['tag_size']:g}")
         if tag_size is None:
             tag_size = float(header["tag_size"]) if header and header.get("tag_size") else 1.0
-        out = plot_poses(frames, args.output, tag_size=tag_size,
+        out = plot_poses(frames, args.output, tag_size=tag_size, header=header,
                          title=f"tagsight plot {os.path.basename(args.poses)}")
     except WriteError as e:
         raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None

@@ -317,8 +317,9 @@ def _av_message(e: Exception) -> str:
 
 
 def count_frames(path) -> int:
-    """The frames a video file holds as written (packets of its first video stream, demuxed without
-    decoding): after a failed write, how much of it a player will show. 0 when it cannot be read."""
+    """The frames a video file holds as written (whole packets of its first video stream, demuxed without
+    decoding, up to the first one cut off): after a failed write, how much of it a player will show. 0 when
+    it cannot be read."""
     import av
 
     try:
@@ -328,6 +329,8 @@ def count_frames(path) -> int:
     n = 0
     try:
         for pkt in src._container.demux(src._stream):
+            if pkt.is_corrupt:  # cut off by the failed write: a player stops before it
+                break
             if pkt.size:
                 n += 1
     except (av.FFmpegError, ValueError, OSError):

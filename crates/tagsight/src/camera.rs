@@ -45,7 +45,7 @@ impl Distortion {
             ));
         }
         if let Some(v) = c.iter().find(|v| !v.is_finite()) {
-            return degenerate(format!("distortion coefficients must be finite, got {v}"));
+            return degenerate(format!("dist coefficients must be finite, got {v}"));
         }
         let d = Distortion::from_coeffs([c[0], c[1], c[2], c[3], if n > 4 { c[4] } else { 0.0 }]);
         Ok((!d.is_zero()).then_some(d))
@@ -199,7 +199,7 @@ impl Camera {
         let k = validate_k(&k)?;
         if let Some(d) = &dist {
             if d.coeffs().iter().any(|c| !c.is_finite()) {
-                return degenerate("distortion coefficients must be finite");
+                return degenerate("dist coefficients must be finite");
             }
         }
         let dist = dist.filter(|d| !d.is_zero());
