@@ -29,7 +29,7 @@ def _frames(tag_size=1.0, n=40, gaps=((10, 14), (25, 26))):
     K = tagsight.default_camera(W, H)
     out = []
     for i in range(n):
-        fr = {"frame": i, "time": round(i / 30, 6), "detections": []}
+        fr = {"frame": i, "time": round(i / 29.97, 6), "detections": []}
         if not any(a <= i < b for a, b in gaps):
             a = 0.4 * math.sin(i / 7)
             R = tagsight.rodrigues([0.5 + 0.1 * a, a, 0.05])
@@ -93,7 +93,16 @@ def test_every_axis_has_its_unit_and_time_has_a_colour_bar():
     cb = ax["colorbar"]
     assert cb.get_ylabel() == "time (s)"
     ticks = cb.get_yticks()
-    assert ticks.min() == pytest.approx(0.0) and ticks.max() == pytest.approx(39 / 30)
+    assert ticks.min() == pytest.approx(0.0) and ticks.max() == pytest.approx(39 / 29.97, abs=1e-6)
+    # Their labels are distinct and do not overlap (the end's time is not printed twice).
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    labels = [t for t in cb.get_yticklabels() if t.get_text()]
+    assert len({t.get_text() for t in labels}) == len(labels) == len(ticks)
+    boxes = sorted((t.get_window_extent(canvas.get_renderer()) for t in labels), key=lambda b: b.y0)
+    assert all(a.y1 <= b.y0 for a, b in zip(boxes, boxes[1:]))
     # Start and end are marked on the trajectory.
     texts = [t.get_text() for t in ax["top"].texts]
     assert "start" in texts and "end" in texts

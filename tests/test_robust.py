@@ -383,14 +383,21 @@ def test_percent_in_a_folder_name_and_paths_in_output_errors(tmp_path, inp):
     r = _run("ar", inp, "-o", d / "o.mp4", "--camera", CAM, "-q", "--poses", d / "p.jsonl", "--plot", d / "t.png")
     assert r.returncode == 0, r.stderr
     assert len(list(video.open_source(d / "o.mp4"))) == N
+    # Outputs that cannot be written: the message names the path.
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for args in (["-o", afile / "o.mp4"], ["-o", tmp_path / "o.mp4", "--poses", afile / "p.jsonl"],
+                 ["-o", tmp_path / "o.mp4", "--plot", afile / "t.png"], ["-o", d]):
+        line = _one_line_error(_run("ar", inp, *args, "--camera", CAM))
+        assert str(args[-1]) in line, line
+    assert afile.read_text() == "x"
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
     try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as root: permissions are not enforced")
-        line = _one_line_error(_run("ar", inp, "-o", ro / "o.mp4", "--camera", CAM))
-        assert str(ro) in line
+        if not os.access(ro, os.W_OK):  # (root writes anyway)
+            line = _one_line_error(_run("ar", inp, "-o", ro / "o.mp4", "--camera", CAM))
+            assert str(ro) in line and "permission" in line
     finally:
         ro.chmod(0o700)
 

@@ -253,6 +253,7 @@ def poses_figure(frames_or_path, tag_size: float | None = None, title: str | Non
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
+    from matplotlib.ticker import FormatStrFormatter
 
     if isinstance(frames_or_path, (str, os.PathLike)):
         header, frames = read_poses(frames_or_path, with_header=True)
@@ -340,7 +341,9 @@ def poses_figure(frames_or_path, tag_size: float | None = None, title: str | Non
     sm = _cm.ScalarMappable(norm=norm, cmap=cmap)
     cb = fig.colorbar(sm, cax=cax)
     cb.set_label("time (s)")
-    cb.set_ticks(sorted({t_lo, *np.linspace(t_lo, t_hi, 5).round(2).tolist(), t_hi}) if t_hi > t_lo else [t_lo])
+    # Five evenly spaced ticks from the first frame's time to the last's (start and end readable).
+    cb.set_ticks(np.linspace(t_lo, t_hi, 5) if t_hi > t_lo else [t_lo])
+    cb.ax.yaxis.set_major_formatter(FormatStrFormatter("%.2f"))
 
     # Status strip and reprojection error per frame.
     status = np.zeros(len(frames), dtype=int)  # 0 none, 1 detected, 2 bridged / tracked
