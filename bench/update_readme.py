@@ -1,5 +1,7 @@
 """Copies the tables of the last `make bench` run (bench/out/*.md) into README.md, between the
-`<!-- bench:begin -->` and `<!-- bench:end -->` markers, so the README shows the numbers measured now."""
+`<!-- bench:begin -->` and `<!-- bench:end -->` markers, so the README shows the numbers measured now; the
+AR tables also go into docs/ar.md (between `<!-- bench_ar:begin -->` and `<!-- bench_ar:end -->`), so the
+two documents always show the same run."""
 
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ import sys
 
 HERE = pathlib.Path(__file__).resolve().parent
 README = HERE.parent / "README.md"
+# Other documents showing one benchmark's tables: (file, the benchmark, heading level of its sections).
+DOCS = [(HERE.parent / "docs" / "ar.md", "bench_ar", "### ")]
 SECTIONS = [
     ("bench_detect", "Detector: accuracy, and speed against OpenCV ArUco and AprilTag 3", "bench/bench_detect.py"),
     ("bench_geometry", "Geometry: homography and pose", "bench/bench_geometry.py"),
@@ -41,6 +45,16 @@ def main(machine: str) -> int:
     new = text[: text.index(begin) + len(begin)] + "\n" + "\n".join(parts) + "\n" + text[text.index(end):]
     README.write_text(new)
     print(f"README.md: benchmark tables refreshed from {HERE / 'out'}")
+    for doc, name, level in DOCS:
+        f = HERE / "out" / f"{name}.md"
+        text = doc.read_text() if doc.exists() else ""
+        b, e = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+        if not f.exists() or b not in text or e not in text:
+            continue
+        body = "\n".join(line for line in f.read_text().strip().splitlines() if not line.startswith("Machine:")).strip()
+        lines = [level + ln.lstrip("#").lstrip() if ln.startswith("#") else ln for ln in body.splitlines()]
+        doc.write_text(text[: text.index(b) + len(b)] + "\n" + "\n".join(lines).strip() + "\n" + text[text.index(e):])
+        print(f"{doc.relative_to(HERE.parent)}: {name} tables refreshed")
     return 0
 
 

@@ -821,7 +821,7 @@ def _cmd_ar(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from .cli import add_camera_options, number
+    from .cli import EXIT_CODES_HELP, add_camera_options, number
     from .video import MAX_FPS, MIN_FPS, X264_PRESETS
 
     p = subparsers.add_parser(
@@ -830,9 +830,7 @@ def register_cli(subparsers) -> None:
         description="Augmented reality on a video, an image or a folder of frames: every input frame is "
                     "written to OUTPUT (same size and frame rate; frames without a tag unchanged), with the "
                     "template warped onto each tag and/or a cube standing on it.",
-        epilog="Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input, 130 interrupted "
-               "(SIGINT), 143 terminated (SIGTERM); interrupted runs finish the current frame and close every "
-               "output (plot included).",
+        epilog=EXIT_CODES_HELP,
     )
     p.add_argument("input", metavar="INPUT", help="video file, image, or folder of images (sorted by name)")
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT",

@@ -40,6 +40,12 @@ EXIT_SIGINT = 128 + int(signal.SIGINT)  # 130
 EXIT_SIGTERM = 128 + int(signal.SIGTERM)  # 143
 
 
+EXIT_CODES_HELP = ("Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input (an unreadable "
+                   "or refused input, an output that would overwrite an input), 130 interrupted (SIGINT), "
+                   "143 terminated (SIGTERM): the current frame is finished and every output closed.")
+"""The exit-code table in one line, the epilog of every command's --help."""
+
+
 class CliError(Exception):
     """An error to report to the user as one line, with exit code 2 (bad usage / bad input) unless given."""
 
@@ -199,8 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
         prog="tagsight",
         description="Planar-marker augmented reality: detect course AR tags, estimate pose, draw on video.",
-        epilog="Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input, "
-               "130 interrupted (SIGINT), 143 terminated (SIGTERM).",
+        epilog=EXIT_CODES_HELP,
     )
     from . import __version__
 

@@ -183,13 +183,14 @@ def _cmd_demo(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from .cli import number
+    from .cli import EXIT_CODES_HELP, number
 
     p = subparsers.add_parser("demo", help="render a synthetic hand-held video and run tagsight ar on it",
                               description="Renders a few seconds of 1280x720 hand-held video over a course tag "
                                           "(tagsight.synth), runs the AR pipeline (template + cube) and writes "
                                           "OUT/demo.mp4, OUT/demo_poses.jsonl and OUT/demo_trajectory.png. "
-                                          "Nothing is written outside OUT unless --docs-frame is given.")
+                                          "Nothing is written outside OUT unless --docs-frame is given.",
+                              epilog=EXIT_CODES_HELP)
     p.add_argument("-o", "--output", default="out", metavar="OUT", help="output folder (default out/)")
     p.add_argument("--seconds", type=number(0, 60, lo_open=True), default=4.0,
                    help="length of the generated video, (0, 60] s (default 4 s)")

@@ -417,13 +417,14 @@ def _bridged_detection(record: dict, with_pose: bool) -> "Detection":
 
 
 def register_cli(sub) -> None:
+    from .cli import EXIT_CODES_HELP
+
     p = sub.add_parser(
         "detect",
         help="detect course AR tags in images or videos",
         description="Detect course AR tags in image files or video files. Prints a table, or with --json one "
         "JSON object per image or video frame.",
-        epilog="Exit codes: 0 success, 2 bad usage or an input that could not be read (the other inputs are still "
-               "processed), 130 interrupted (SIGINT), 143 terminated (SIGTERM).",
+        epilog=EXIT_CODES_HELP + " With several inputs, a bad one is reported and the others still processed.",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or video files")
     from .cli import add_camera_options

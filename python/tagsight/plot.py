@@ -425,12 +425,12 @@ def _cmd_plot(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from .cli import number
+    from .cli import EXIT_CODES_HELP, number
 
     p = subparsers.add_parser("plot", help="plot the camera trajectory and detection status of a poses file",
                               description="Camera trajectory relative to the tag (C = -R^T t) and, per frame, "
                                           "detection status and reprojection error, from a poses file written "
-                                          "by `tagsight ar --poses`.")
+                                          "by `tagsight ar --poses`.", epilog=EXIT_CODES_HELP)
     p.add_argument("poses", metavar="POSES", help="poses file (.jsonl or .csv) from tagsight ar --poses")
     p.add_argument("-o", "--output", required=True, metavar="FILE.png", help="output image (png, svg, pdf, jpg)")
     p.add_argument("--tag-size", type=number(0, 1e9, lo_open=True), default=None, metavar="S",
