@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ._core import DegenerateError
-from .geometry import default_camera, refine_pose, rotation_angle, square_homography
+from .geometry import default_camera, positive_size, refine_pose, rotation_angle, square_homography
 from .track import Tracker, align_tag
 
 __all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header"]
@@ -104,9 +104,7 @@ class ARPipeline:
                  smoothing: dict | None = None, cube_style: dict | None = None):
         from .detect import Detector
 
-        if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
-            raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
-        self.tag_size = float(tag_size)
+        self.tag_size = positive_size(tag_size, "tag_size")
         self.K = None if camera is None else self._camera_matrix(camera)
         self.camera_guessed = camera is None
         self.dist = _check_dist(dist)
@@ -141,19 +139,9 @@ class ARPipeline:
 
     @staticmethod
     def _camera_matrix(camera) -> np.ndarray:
-        try:
-            from .geometry import camera_matrix
+        from .geometry import camera_matrix
 
-            return np.asarray(camera_matrix(camera), dtype=np.float64)
-        except ImportError:  # pragma: no cover - geometry always ships
-            pass
-        a = np.asarray(camera, dtype=np.float64)
-        if a.shape == (4,):
-            fx, fy, cx, cy = a
-            a = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        if a.shape != (3, 3) or not np.all(np.isfinite(a)):
-            raise ValueError(f"camera must be a 3x3 K or (fx, fy, cx, cy), got shape {a.shape}")
-        return a
+        return np.asarray(camera_matrix(camera), dtype=np.float64)
 
     def reset(self) -> None:
         """Forgets all tracks (e.g. after a cut in the video)."""
@@ -625,8 +613,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     from .video import (ThreadedSink, TruncatedVideoWarning, check_fps, count_frames, open_sink, open_source,
                         output_kind, prefetch)
 
-    if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
+    tag_size = positive_size(tag_size, "tag_size")
     if not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
         raise ValueError(f"cube_alpha must be in [0, 1], got {cube_alpha!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):

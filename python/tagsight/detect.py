@@ -195,13 +195,10 @@ def _pose_args(camera, tag_size, dist):
     """(K, tag_size, dist) checked up front, or None without a camera."""
     if camera is None:
         return None
-    from .geometry import _dist, camera_matrix
+    from .geometry import _dist, camera_matrix, positive_size
 
     K = camera_matrix(camera)
-    if isinstance(tag_size, bool) or not isinstance(tag_size, (int, float, np.integer, np.floating)) \
-            or not (math.isfinite(tag_size) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
-    return K, float(tag_size), _dist(dist)
+    return K, positive_size(tag_size, "tag_size"), _dist(dist)
 
 
 class VideoDetector:

@@ -317,6 +317,15 @@ def pose_from_homography(H, K, method: str = "fixed") -> Pose:
     return Pose(R, t, K=Km)
 
 
+def positive_size(v, name: str = "side") -> float:
+    """``v`` as a float when it is a finite number > 0 (a tag's side, in any unit), else DegenerateError
+    (a ValueError) naming ``name``. The one check of tag sizes in the package."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+    if not (ok and math.isfinite(v) and v > 0):
+        raise DegenerateError(f"{name} must be a positive number, not {v!r}")
+    return float(v)
+
+
 def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
     """The (N, 2) planar object points for image points `img`: the tag's corners of side `side`, or the
     caller's (N, 2) or (N, 3) with z = 0."""
@@ -326,10 +335,7 @@ def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
                 f"image_points must be the tag's 4 corners, shape (4, 2), got {_shape(img)} "
                 "(pass object_points for other point sets)"
             )
-        side = float(side)
-        if not (math.isfinite(side) and side > 0):
-            raise DegenerateError(f"side must be a positive number, not {side!r}")
-        return tag_object_points(side)[:, :2]
+        return tag_object_points(positive_size(side))[:, :2]
     obj = _array(object_points, "object_points")
     if obj.ndim != 2 or obj.shape[1] not in (2, 3):
         raise DegenerateError(f"object_points must have shape (N, 2) or (N, 3), got {_shape(obj)}")

@@ -267,8 +267,9 @@ def poses_figure(frames_or_path, tag_size: float | None = None, title: str | Non
         raise ValueError("nothing to plot: no frames")
     if tag_size is None:
         tag_size = float(header["tag_size"]) if header and header.get("tag_size") else 1.0
-    if not (_finite(tag_size) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
+    from .geometry import positive_size
+
+    tag_size = positive_size(tag_size, "tag_size")
 
     s = float(tag_size)
     times = np.array([float(fr.get("time") or 0.0) for fr in frames])

@@ -227,10 +227,6 @@ class _VideoSource(FrameSource):
         except BaseException:
             self._file.close()
             raise
-        fmt_names = set(str(self._container.format.name).split(","))
-        if not fmt_names & set(VIDEO_DEMUXERS):
-            self.close()
-            raise ValueError(f"{p}: container format {self._container.format.name!r} is not opened by tagsight")
         if not self._container.streams.video:
             self.close()
             raise ValueError(f"{p}: no video stream in the file")
