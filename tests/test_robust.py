@@ -153,19 +153,20 @@ def test_output_on_dev_full_fails_cleanly(tmp_path, inp):
     if not os.path.exists("/dev/full"):
         pytest.skip("no /dev/full")
     poses = tmp_path / "p.jsonl"
-    # /dev/full itself has no video extension: refused before anything is read.
-    assert "extension" in _one_line_error(_run("ar", inp, "-o", "/dev/full", "--poses", poses))
-    assert not poses.exists()
-    # Through a name with an extension, every write fails with ENOSPC.
     full = tmp_path / "full.mp4"
     full.symlink_to("/dev/full")
-    r = _run("ar", inp, "-o", full, "--cube", "--camera", CAM, "--poses", poses, "-q")
-    assert r.returncode == 1, (r.returncode, r.stderr)  # not 139 (segfault)
-    line = _one_line_error(r, code=1)
-    assert "full.mp4" in line and "no space left" in line.lower(), line
-    # The video holds no frame, so neither does the poses file (its header only, or nothing).
-    if poses.exists():
-        assert _poses_frames(poses) == []
+    for out in ("/dev/full", full):  # a device is written as a video, with or without an extension
+        r = _run("ar", inp, "-o", out, "--cube", "--camera", CAM, "--poses", poses, "-q")
+        assert r.returncode == 1, (r.returncode, r.stderr)  # not 139 (segfault)
+        line = _one_line_error(r, code=1)
+        assert str(out) in line and "no space left" in line.lower() and "holds 0 frames" in line, line
+        # The video holds no frame, so neither does the poses file (its header only, or nothing).
+        if poses.exists():
+            assert _poses_frames(poses) == []
+    # /dev/null takes the video when only the poses are wanted.
+    r = _run("ar", inp, "-o", "/dev/null", "--camera", CAM, "--poses", poses, "-q")
+    assert r.returncode == 0, r.stderr
+    assert _poses_frames(poses) == list(range(N))
 
 
 def _limit_file_size(nbytes):
@@ -190,13 +191,15 @@ def test_full_disk_mid_video_keeps_video_and_poses_at_the_same_frame(tmp_path, s
     r = _run("ar", src, "-o", out, "--cube", "--camera", CAM, "--poses", poses, "-q", "--crf", "0",
              preexec_fn=_limit_file_size(200_000))
     line = _one_line_error(r, code=1)
-    assert "o.mp4" in line
     held = video.count_frames(out)
+    assert line.endswith(f"{out}: cannot write video (File too large); {out} holds {held} frames, the poses file as "
+                         "many"), line
     got = _poses_frames(poses)
     assert 0 < held < 4 * N
     assert got == list(range(held))
-    # What the video holds plays.
-    assert len(list(video.open_source(out))) == held
+    # What the video holds plays (the reader warns that it was cut off).
+    with pytest.warns(video.TruncatedVideoWarning):
+        assert len(list(video.open_source(out))) == held
 
 
 # ------------------------------------------------------------------- hostile inputs (issue 9)
@@ -433,6 +436,31 @@ def test_signal_finishes_every_output(tmp_path, inp, monkeypatch, capsys, sig):
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Outside the run, the handlers are the ones from before.
     assert signal.getsignal(sig) is not cli._on_signal
+
+
+def test_second_signal_stops_at_once_and_outputs_stay_consistent(tmp_path, inp, monkeypatch, capsys):
+    from tagsight import ar
+
+    real = ar.ARPipeline.process
+    calls = {"n": 0}
+
+    def process(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)  # the second one interrupts this very frame
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ar.ARPipeline, "process", process)
+    out, poses, plot = tmp_path / "o.mp4", tmp_path / "p.jsonl", tmp_path / "t.png"
+    code = cli.main(["ar", str(inp), "-o", str(out), "--cube", "--camera", CAM, "--poses", str(poses),
+                     "--plot", str(plot), "-q"])
+    assert code == 143
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == "tagsight: error: interrupted (SIGTERM)"
+    assert len(list(video.open_source(out))) == 4
+    assert _poses_frames(poses) == [0, 1, 2, 3]
+    assert plot.exists()
 
 
 def test_sigterm_from_outside_finishes_the_outputs(tmp_path, seq):

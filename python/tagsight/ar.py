@@ -607,7 +607,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     raises :class:`tagsight.files.WriteError` after cutting the poses file back to the frames the video
     holds. On KeyboardInterrupt every output is closed (the plot drawn) and the exception re-raised.
     """
-    from .files import WriteError
+    from .files import WriteError, describe_error
     from .plot import plot_poses
     from .progress import Progress
     from .video import (ThreadedSink, TruncatedVideoWarning, check_fps, count_frames, open_sink, open_source,
@@ -722,12 +722,16 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
             close_error = e
         timings["encode"] += _time.perf_counter() - te
         src.close()
-        if poses is not None:
-            if sink_failed:
-                # The video stopped early: cut the poses file back to the frames it holds.
-                held = count_frames(output_path) if kind == "video" else (
-                    sink.frames_accepted if threads else sink.frames_written)
+        held_note = ""
+        if sink_failed:
+            # The video stopped early: cut the poses file back to the frames it holds, and say so.
+            held = count_frames(output_path) if kind == "video" else (
+                sink.frames_accepted if threads else sink.frames_written)
+            if poses is not None:
                 poses.truncate(held)
+            held_note = (f"; {os.fspath(output_path)} holds {held} frame{'s' if held != 1 else ''}"
+                         + (f", the poses file as many" if poses is not None else ""))
+        if poses is not None:
             try:
                 poses.close()
             except WriteError as e:
@@ -737,6 +741,9 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
             with contextlib.suppress(ValueError, OSError, KeyboardInterrupt):
                 plot_poses(history, plot_path, tag_size=tag_size, header=_header(),
                            title=f"tagsight ar {os.path.basename(os.fspath(input_path))} (interrupted)")
+        err = failure if failure is not None else close_error
+        if isinstance(err, WriteError) and held_note:
+            raise WriteError(err.errno, describe_error(err) + held_note) from None
         if failure is None and close_error is not None:
             raise close_error
     seconds = _time.perf_counter() - t0

@@ -554,8 +554,7 @@ class _VideoSink(FrameSink):
     def _fail(self, e: OSError) -> None:
         self.broken = True
         msg = e.strerror or str(e) or e.__class__.__name__
-        raise _files.WriteError(e.errno, f"{self.path}: cannot write video ({msg}); {self.frames_written} frames "
-                                         "were accepted before the error") from None
+        raise _files.WriteError(e.errno, f"{self.path}: cannot write video ({msg})") from None
 
     def _check_file(self) -> None:
         if self._file is not None and self._file.error is not None:
@@ -698,13 +697,25 @@ class _ImageSink(FrameSink):
         self.frames_written += 1
 
 
+def _is_char_device(p: str) -> bool:
+    import stat
+
+    try:
+        return stat.S_ISCHR(os.stat(p).st_mode)
+    except OSError:
+        return False
+
+
 def output_kind(path, frames: bool = False) -> str:
     """What :func:`open_sink` writes for ``path``: "video", "image", "pattern" (numbered images from a
-    ``%d`` file name) or "frames" (numbered PNGs in a folder; only with ``frames=True``). Raises ValueError
-    naming the path when it has no known video or image extension."""
+    ``%d`` file name) or "frames" (numbered PNGs in a folder; only with ``frames=True``). A character
+    device without an extension (``/dev/null``) is a video. Raises ValueError naming the path when it has
+    no known video or image extension."""
     p = os.fspath(path)
     base = os.path.basename(p.rstrip("/" + os.sep)) if frames else os.path.basename(p)
     ext = pathlib.Path(base).suffix.lower()
+    if not frames and not ext and _is_char_device(p):
+        return "video"  # e.g. -o /dev/null (only the poses wanted): an mp4 stream into the device
     if frames:
         if ext in VIDEO_EXTENSIONS or ext in IMAGE_EXTENSIONS:
             raise ValueError(f"{p}: a folder of frames was asked for, but the name ends in {ext!r} (give a folder "
