@@ -186,7 +186,7 @@ def test_overlay_rejects_bad_input():
         tagsight.overlay(f, np.zeros((3, 3)), tpl)
     with pytest.raises(tagsight.DegenerateError, match="infinity"):
         tagsight.overlay(f, np.array([[30.0, 0, 5], [0, 30, 5], [0, 1.5, -0.4]]), tpl)
-    with pytest.raises(ValueError, match="cannot read template"):
+    with pytest.raises(ValueError, match="template /nonexistent/template.png: no such file"):
         tagsight.overlay(f, H, "/nonexistent/template.png")
     ro = f.copy()
     ro.flags.writeable = False

@@ -230,6 +230,31 @@ def _small_png(tmp_path, seq):
     return p
 
 
+def test_template_files_go_through_the_one_image_reader(tmp_path, fifo):
+    """tagsight.overlay / ARPipeline with a template path: regular files only, the pixel cap, transparency
+    kept (the same reader as every image input)."""
+    from PIL import Image
+
+    f = np.zeros((50, 60, 3), np.uint8)
+    H = np.array([[30.0, 0, 5], [0, 30, 5], [0, 0, 1]])
+    with pytest.raises(ValueError, match="FIFO"):
+        tagsight.overlay(f, H, fifo)
+    with pytest.raises(ValueError, match="900.0 Mpx"):
+        tagsight.overlay(f, H, _bomb_png(tmp_path / "bomb.png"))
+    with pytest.raises(ValueError, match="FIFO"):
+        ARPipeline(template=fifo)
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[:, :, 0] = 255  # red
+    rgba[:, :4, 3] = 255  # left half opaque, right half transparent
+    Image.fromarray(rgba).save(tmp_path / "t.png")
+    a = video.read_image(tmp_path / "t.png", keep_alpha=True)
+    assert a.shape == (8, 8, 4) and (a[0, 0] == [0, 0, 255, 255]).all() and a[0, 7, 3] == 0
+    assert video.read_image(tmp_path / "t.png").shape == (8, 8, 3)
+    assert ARPipeline(template=tmp_path / "t.png").template.shape == (8, 8, 4)
+    out = tagsight.overlay(f, H, tmp_path / "t.png")
+    assert out[20, 10, 2] > 200 and out[20, 30].max() == 0  # drawn where opaque, untouched where transparent
+
+
 def test_detect_goes_on_after_a_refused_input(tmp_path, seq):
     bomb = _bomb_png(tmp_path / "bomb.png")
     good = _small_png(tmp_path, seq)

@@ -59,10 +59,7 @@ def _template_image(t, what: str) -> np.ndarray:
     if isinstance(t, (str, os.PathLike)):
         from .video import read_image
 
-        try:
-            return read_image(t)
-        except (ValueError, OSError) as e:
-            raise type(e)(f"{what}: {e}") from None
+        return read_image(t, keep_alpha=True, what=what)  # its transparency kept, as render.overlay does
     a = np.asarray(t)
     if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
         raise ValueError(f"{what} must be a uint8 image (HxW, HxWx3 BGR or HxWx4), got {a.dtype} {a.shape}")

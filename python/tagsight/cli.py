@@ -240,12 +240,6 @@ def main(argv: list[str] | None = None) -> int:
     from .files import WriteError
 
     warnings.showwarning = _one_line_warning
-    try:  # the pixel cap is tagsight's own (tagsight.files), checked before Pillow's bomb warning matters
-        from PIL import Image
-
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-    except ImportError:  # pragma: no cover - Pillow is a dependency
-        pass
     with _signal_handlers():
         try:
             parser = build_parser()

@@ -158,16 +158,13 @@ def _projection(pose_or_P, K) -> np.ndarray:
 
 def _template(template) -> np.ndarray:
     if isinstance(template, (str, os.PathLike)):
-        from PIL import Image, UnidentifiedImageError
+        from .files import describe_error
+        from .video import read_image
 
-        try:
-            with Image.open(template) as im:
-                im = im.convert("RGBA" if "A" in im.getbands() else "RGB")
-                a = np.asarray(im)
-        except (OSError, UnidentifiedImageError) as e:
-            raise ValueError(f"cannot read template image {os.fspath(template)!r}: {e}") from None
-        a = a[:, :, [2, 1, 0, 3]] if a.shape[2] == 4 else a[:, :, ::-1]
-        return np.ascontiguousarray(a)
+        try:  # regular files only, the pixel cap
+            return read_image(template, keep_alpha=True, what="template")
+        except FileNotFoundError as e:  # drawing functions raise ValueError for every bad argument
+            raise ValueError(describe_error(e)) from None
     t = _frame(template, "template")
     if t.shape[0] == 0 or t.shape[1] == 0:
         raise ValueError(f"template is empty, shape {t.shape}")

@@ -83,32 +83,37 @@ def _pillow_bomb_message(p: str, e: Exception, cap: int) -> str:
             "decompression-bomb limit; refused before decoding")
 
 
-def read_image(path, max_pixels: int | None = None) -> np.ndarray:
-    """Reads an image file as HxWx3 uint8 BGR. Raises FileNotFoundError / ValueError naming the file when it
+def read_image(path, max_pixels: int | None = None, keep_alpha: bool = False, what: str = "") -> np.ndarray:
+    """Reads an image file as HxWx3 uint8 BGR (``keep_alpha``: HxWx4 BGRA when the file has transparency).
+    The one image reader of the package. Raises FileNotFoundError / ValueError naming the file when it
     cannot: not a regular file (FIFOs, devices and folders are refused without blocking), not an image, or
     larger than the pixel cap (``max_pixels``, default :func:`tagsight.files.max_pixels`: 64 Mpx or
-    ``$TAGSIGHT_MAX_PIXELS``) — the size is read from the header, before anything is decoded."""
+    ``$TAGSIGHT_MAX_PIXELS``) — the size is read from the header, before anything is decoded (Pillow's own
+    decompression-bomb warning is not shown: the cap decides). ``what`` names the file's role in the
+    messages ("template /x/logo.png: ...")."""
     from PIL import Image, UnidentifiedImageError
 
     path = os.fspath(path)
+    label = f"{what} {path}" if what else path
     cap = _files.max_pixels(max_pixels)
-    f = _files.open_regular(path)
+    f = _files.open_regular(path, what)
     try:
-        with f, Image.open(f) as im:
-            _files.check_pixels(im.size[0], im.size[1], path, "image", cap)
-            im.load()
-            if im.mode not in ("RGB", "L"):
-                im = im.convert("RGBA").convert("RGB") if "A" in im.mode or im.mode == "P" else im.convert("RGB")
-            if im.mode == "L":
-                im = im.convert("RGB")
-            a = np.asarray(im, dtype=np.uint8)
+        with f, warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(f) as im:
+                _files.check_pixels(im.size[0], im.size[1], label, "image", cap)
+                im.load()
+                alpha = keep_alpha and ("A" in im.getbands() or "transparency" in im.info)
+                a = np.asarray(im.convert("RGBA" if alpha else "RGB"), dtype=np.uint8)
     except Image.DecompressionBombError as e:
-        raise ValueError(_pillow_bomb_message(path, e, cap)) from None
-    except (UnidentifiedImageError, OSError, SyntaxError, EOFError) as e:
-        raise ValueError(f"{path}: cannot read image ({e.__class__.__name__}: {e})") from None
-    if a.ndim != 3 or a.shape[2] != 3:
-        raise ValueError(f"{path}: cannot read image (unexpected pixel layout {a.shape})")
-    return np.ascontiguousarray(a[:, :, ::-1])
+        raise ValueError(_pillow_bomb_message(label, e, cap)) from None
+    except UnidentifiedImageError:
+        raise ValueError(f"{label}: cannot read image (not in a format Pillow reads)") from None
+    except (OSError, SyntaxError, EOFError) as e:
+        raise ValueError(f"{label}: cannot read image ({e.__class__.__name__}: {e})") from None
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"{label}: cannot read image (unexpected pixel layout {a.shape})")
+    return np.ascontiguousarray(a[:, :, [2, 1, 0, 3]] if a.shape[2] == 4 else a[:, :, ::-1])
 
 
 def write_image(path, image: np.ndarray) -> None:
