@@ -470,7 +470,7 @@ mod tests {
         let c = Camera::new(k2, None).unwrap();
         assert!((c.k - k_skew()).abs().max() < 1e-12);
         let d = Distortion { k1: f64::INFINITY, ..Default::default() };
-        assert!(Camera::new(k_skew(), Some(d)).unwrap_err().to_string().contains("distortion"));
+        assert!(Camera::new(k_skew(), Some(d)).unwrap_err().to_string().contains("dist coefficients must be finite"));
         assert_eq!(Camera::new(k_skew(), Some(Distortion::default())).unwrap().dist, None);
     }
 
