@@ -136,6 +136,14 @@ def test_poses_or_plot_that_is_the_input_or_the_output_is_refused(tmp_path, inp,
     tpl = tmp_path / "t.png"
     video.write_image(tpl, seq[1][0])
     assert "same file" in _one_line_error(_run("ar", img, "-o", tpl, "--template", tpl))
+    # Nor may an output overwrite the camera file or the template.
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"K": tagsight.default_camera(W, H).tolist()}))
+    cam_before = cam.read_bytes()
+    assert "same file" in _one_line_error(_run("ar", inp, "-o", out, "--camera", cam, "--poses", cam))
+    assert cam.read_bytes() == cam_before
+    assert "same file" in _one_line_error(_run("ar", inp, "-o", out, "--template", tpl, "--plot", tpl))
+    assert tpl.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # tagsight plot: the plot may not overwrite its poses file.
     poses = tmp_path / "p.jsonl"
     assert _run("ar", inp, "-o", out, "--poses", poses, "--camera", CAM, "-q").returncode == 0
