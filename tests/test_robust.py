@@ -367,6 +367,34 @@ def test_bad_distortion_is_refused_by_the_pipeline(tmp_path, inp):
 # --------------------------------------------------------------------- what a user meets (issue 11)
 
 
+def test_template_stays_visible_under_the_cube(seq):
+    """--template with --cube (the README's example): the cube is translucent unless an opacity is asked
+    for, so the template shows through it."""
+    from tagsight.ar import TEMPLATE_CUBE_ALPHA
+
+    frame, truth = seq[0]
+    K = truth["K"]
+    blue = np.zeros((32, 32, 3), np.uint8)
+    blue[:] = (255, 0, 0)  # BGR; the cube's faces are orange
+    c = np.asarray(truth["tags"][0]["corners"]).mean(0).round().astype(int)
+    outs = {}
+    for name, kw in (("default", {}), ("opaque", {"cube_style": {"alpha": 1.0}}), ("none", {"cube": False})):
+        pipe = ARPipeline(camera=K, template=blue, **({"cube": True} | kw))
+        out, recs = pipe.process(frame.copy(), 0.0)
+        assert len(recs) == 1
+        outs[name] = out[c[1] - 1:c[1] + 2, c[0] - 1:c[0] + 2].reshape(-1, 3).astype(float).mean(0)
+        if name == "default":
+            assert pipe.cube_style["alpha"] == TEMPLATE_CUBE_ALPHA
+    assert ARPipeline(camera=K, cube=True).cube_style.get("alpha", 1.0) == 1.0  # no template: opaque
+    # Under the opaque cube the template is hidden; under the default one it shows, in between.
+    blue_of = {k: v[0] - v[1:].mean() for k, v in outs.items()}
+    assert blue_of["none"] > 200
+    assert blue_of["opaque"] < 0
+    # (a 60%-opaque cube: 40% of the template shows through)
+    want = blue_of["opaque"] + (1 - TEMPLATE_CUBE_ALPHA) * (blue_of["none"] - blue_of["opaque"])
+    assert blue_of["default"] == pytest.approx(want, abs=20)
+
+
 def test_output_without_extension_is_an_error_unless_frames_are_asked_for(tmp_path, inp):
     out = tmp_path / "out" / "ar"
     line = _one_line_error(_run("ar", inp, "-o", out, "--camera", CAM))

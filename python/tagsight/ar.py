@@ -30,7 +30,12 @@ from ._core import DegenerateError
 from .geometry import default_camera, positive_size, refine_pose, rotation_angle, square_homography
 from .track import Tracker, align_tag
 
-__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header"]
+__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header",
+           "TEMPLATE_CUBE_ALPHA"]
+
+TEMPLATE_CUBE_ALPHA = 0.6
+"""The cube's opacity when a template is drawn too and no opacity is asked for: the template shows
+through the cube (an opaque cube standing on the tag hides it in every frame)."""
 
 
 def pose_record(pose) -> dict | None:
@@ -78,7 +83,8 @@ class ARPipeline:
         tag_size: the side of the tag's black square; t is in these units.
         template: None, an image (uint8 BGR array or a path) drawn on every tag, or ``{id: image}``.
         cube, axes, outline: what else to draw. ``outline=None`` draws the outline only when nothing else
-            is drawn.
+            is drawn. The cube is opaque, or :data:`TEMPLATE_CUBE_ALPHA` translucent over a template,
+            unless ``cube_style`` gives its ``alpha``.
         track: tracking on (default): crop search, bridging, smoothing, temporally consistent poses.
             Off: every frame is detected on its own and each pose is the lower-error solution.
         smooth: with tracking, smooth the corners with the One-Euro filter (default True).
@@ -122,6 +128,8 @@ class ARPipeline:
         self.min_score = float(min_score)
         self.full_every = max(1, int(full_every))
         self.cube_style = dict(cube_style or {})
+        if self.cube and "alpha" not in self.cube_style and (self.template is not None or self.templates):
+            self.cube_style["alpha"] = TEMPLATE_CUBE_ALPHA
         sm = dict(smoothing or {})
         self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
         self._keys: dict[int, tuple] = {}
@@ -582,7 +590,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
            smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
-           cube_alpha: float = 1.0, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
+           cube_alpha: float | None = None, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
            extra_inputs=()) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
@@ -593,7 +601,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     ``crf``: libx264 quality; None (default) encodes at CRF 23 capped at the input video's bit rate, so the
     output stays near the input's size. ``frames_dir``: ``output_path`` is a folder of numbered PNGs (a
     path without a video or image extension is otherwise an error). ``threads``: decode ahead and encode
-    in background threads. ``cube_alpha``: opacity of the cube (below 1 the template shows through).
+    in background threads. ``cube_alpha``: opacity of the cube (below 1 the template shows through; None:
+    opaque, or :data:`TEMPLATE_CUBE_ALPHA` with a template).
     ``stop``: a callable polled after every frame; when it returns true the run ends there as if the input
     had (``summary["interrupted"]`` holds its value), every output complete. ``max_pixels``: the input
     frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
@@ -611,8 +620,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                         output_kind, prefetch)
 
     tag_size = positive_size(tag_size, "tag_size")
-    if not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
-        raise ValueError(f"cube_alpha must be in [0, 1], got {cube_alpha!r}")
+    if cube_alpha is not None and not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
+        raise ValueError(f"cube_alpha must be in [0, 1] or None, got {cube_alpha!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
         raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
     if fps is not None:
@@ -632,7 +641,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
             on_warning(CAMERA_GUESS_WARNING)
         pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                          track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
+                          track=track, smooth=smooth,
+                          cube_style=None if cube_alpha is None else {"alpha": float(cube_alpha)})
         sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
                          frames=frames_dir)
         poses = PosesWriter(poses_path) if poses_path else None
@@ -831,8 +841,9 @@ def register_cli(subparsers) -> None:
                    help="OUTPUT is a folder: write one PNG per frame (frame_000000.png, ...)")
     p.add_argument("--template", metavar="IMG", help="image warped onto each tag (top edge along TL->TR)")
     p.add_argument("--cube", action="store_true", help="draw a cube (side = tag side) standing on each tag")
-    p.add_argument("--cube-alpha", type=number(0, 1), default=1.0, metavar="A",
-                   help="cube opacity 0..1 (below 1 the template shows through); default 1")
+    p.add_argument("--cube-alpha", type=number(0, 1), default=None, metavar="A",
+                   help=f"cube opacity 0..1 (below 1 the template shows through); default 1, or "
+                        f"{TEMPLATE_CUBE_ALPHA:g} with --template")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
     add_camera_options(p, "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
     p.add_argument("--poses", metavar="FILE",

@@ -89,7 +89,7 @@ def run_demo(out_dir="out", seconds: float = 4.0, seed: int = 7, docs_frame=None
     plot_out = out / "demo_trajectory.png"
     summary = run_ar(inp, video_out, template=read_image(tpl_path), cube=True, camera=K, tag_size=1.0,
                      poses_path=poses_out, plot_path=plot_out, track=True,
-                     progress=None if verbose else False, cube_alpha=0.6, stop=stop)
+                     progress=None if verbose else False, stop=stop)  # the cube translucent over the template
 
     # Compare with the ground truth.
     frames = read_poses(poses_out)
