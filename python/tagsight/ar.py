@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ._core import DegenerateError
-from .geometry import default_camera, positive_size, refine_pose, rotation_angle, square_homography
+from .geometry import _dist, default_camera, positive_size, refine_pose, rotation_angle, square_homography
 from .track import Tracker, align_tag
 
 __all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header",
@@ -49,15 +49,6 @@ def pose_record(pose) -> dict | None:
         "rvec": np.asarray(pose.rvec, dtype=float).round(9).tolist(),
         "reprojection_error": None if err is None or not math.isfinite(err) else round(float(err), 5),
     }
-
-
-def _check_dist(dist):
-    """Distortion coefficients checked by tagsight.geometry's one rule (OpenCV's k1, k2, p1, p2[, k3], finite):
-    a list, or None when absent or all zero. Raises ValueError (DegenerateError) with the reason, which
-    starts with "dist"."""
-    from .geometry import _dist
-
-    return _dist(dist)
 
 
 def _template_image(t, what: str) -> np.ndarray:
@@ -110,7 +101,7 @@ class ARPipeline:
         self.tag_size = positive_size(tag_size, "tag_size")
         self.K = None if camera is None else self._camera_matrix(camera)
         self.camera_guessed = camera is None
-        self.dist = _check_dist(dist)
+        self.dist = _dist(dist)  # the one check (geometry): OpenCV's k1, k2, p1, p2[, k3], finite
         self.templates: dict[int, np.ndarray] = {}
         self.template: np.ndarray | None = None
         if isinstance(template, dict):
@@ -626,7 +617,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
     if fps is not None:
         fps = check_fps(fps)
-    dist = _check_dist(dist)
+    dist = _dist(dist)
     K = None
     if camera is not None:
         from .geometry import camera_matrix
