@@ -395,8 +395,6 @@ def open_source(path, fps: float | None = None, threads: bool = True, max_pixels
         if not files:
             raise ValueError(f"{p}: folder holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})")
         return _ImageListSource(p, files, fps or 30.0, "folder", max_pixels)
-    if not os.path.lexists(p):
-        raise FileNotFoundError(f"{p}: no such file")
     if p.suffix.lower() in IMAGE_EXTENSIONS:
         return _ImageListSource(p, [p], fps or 30.0, "image", max_pixels)
     return _VideoSource(p, threads=threads, max_pixels=max_pixels)
