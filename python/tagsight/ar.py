@@ -27,10 +27,15 @@ from typing import Any
 import numpy as np
 
 from ._core import DegenerateError
-from .geometry import default_camera, refine_pose, rotation_angle, square_homography
+from .geometry import _dist, default_camera, positive_size, refine_pose, rotation_angle, square_homography
 from .track import Tracker, align_tag
 
-__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header"]
+__all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header",
+           "TEMPLATE_CUBE_ALPHA"]
+
+TEMPLATE_CUBE_ALPHA = 0.6
+"""The cube's opacity when a template is drawn too and no opacity is asked for: the template shows
+through the cube (an opaque cube standing on the tag hides it in every frame)."""
 
 
 def pose_record(pose) -> dict | None:
@@ -46,25 +51,11 @@ def pose_record(pose) -> dict | None:
     }
 
 
-def _check_dist(dist):
-    """Distortion coefficients checked by tagsight.geometry's one rule (OpenCV's k1, k2, p1, p2[, k3], finite):
-    a list, or None when absent or all zero. Raises ValueError (DegenerateError) with the reason."""
-    from .geometry import _dist
-
-    try:
-        return _dist(dist)
-    except DegenerateError as e:
-        raise DegenerateError(f"dist: {e}") from None
-
-
 def _template_image(t, what: str) -> np.ndarray:
     if isinstance(t, (str, os.PathLike)):
         from .video import read_image
 
-        try:
-            return read_image(t)
-        except (ValueError, OSError) as e:
-            raise type(e)(f"{what}: {e}") from None
+        return read_image(t, keep_alpha=True, what=what)  # its transparency kept, as render.overlay does
     a = np.asarray(t)
     if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
         raise ValueError(f"{what} must be a uint8 image (HxW, HxWx3 BGR or HxWx4), got {a.dtype} {a.shape}")
@@ -83,7 +74,8 @@ class ARPipeline:
         tag_size: the side of the tag's black square; t is in these units.
         template: None, an image (uint8 BGR array or a path) drawn on every tag, or ``{id: image}``.
         cube, axes, outline: what else to draw. ``outline=None`` draws the outline only when nothing else
-            is drawn.
+            is drawn. The cube is opaque, or :data:`TEMPLATE_CUBE_ALPHA` translucent over a template,
+            unless ``cube_style`` gives its ``alpha``.
         track: tracking on (default): crop search, bridging, smoothing, temporally consistent poses.
             Off: every frame is detected on its own and each pose is the lower-error solution.
         smooth: with tracking, smooth the corners with the One-Euro filter (default True).
@@ -106,12 +98,10 @@ class ARPipeline:
                  smoothing: dict | None = None, cube_style: dict | None = None):
         from .detect import Detector
 
-        if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
-            raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
-        self.tag_size = float(tag_size)
+        self.tag_size = positive_size(tag_size, "tag_size")
         self.K = None if camera is None else self._camera_matrix(camera)
         self.camera_guessed = camera is None
-        self.dist = _check_dist(dist)
+        self.dist = _dist(dist)  # the one check (geometry): OpenCV's k1, k2, p1, p2[, k3], finite
         self.templates: dict[int, np.ndarray] = {}
         self.template: np.ndarray | None = None
         if isinstance(template, dict):
@@ -129,6 +119,8 @@ class ARPipeline:
         self.min_score = float(min_score)
         self.full_every = max(1, int(full_every))
         self.cube_style = dict(cube_style or {})
+        if self.cube and "alpha" not in self.cube_style and (self.template is not None or self.templates):
+            self.cube_style["alpha"] = TEMPLATE_CUBE_ALPHA
         sm = dict(smoothing or {})
         self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
         self._keys: dict[int, tuple] = {}
@@ -143,19 +135,9 @@ class ARPipeline:
 
     @staticmethod
     def _camera_matrix(camera) -> np.ndarray:
-        try:
-            from .geometry import camera_matrix
+        from .geometry import camera_matrix
 
-            return np.asarray(camera_matrix(camera), dtype=np.float64)
-        except ImportError:  # pragma: no cover - geometry always ships
-            pass
-        a = np.asarray(camera, dtype=np.float64)
-        if a.shape == (4,):
-            fx, fy, cx, cy = a
-            a = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        if a.shape != (3, 3) or not np.all(np.isfinite(a)):
-            raise ValueError(f"camera must be a 3x3 K or (fx, fy, cx, cy), got shape {a.shape}")
-        return a
+        return np.asarray(camera_matrix(camera), dtype=np.float64)
 
     def reset(self) -> None:
         """Forgets all tracks (e.g. after a cut in the video)."""
@@ -601,7 +583,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
            smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
-           cube_alpha: float = 1.0, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
+           cube_alpha: float | None = None, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
            extra_inputs=(), detector=None) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
@@ -612,7 +594,8 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     ``crf``: libx264 quality; None (default) encodes at CRF 23 capped at the input video's bit rate, so the
     output stays near the input's size. ``frames_dir``: ``output_path`` is a folder of numbered PNGs (a
     path without a video or image extension is otherwise an error). ``threads``: decode ahead and encode
-    in background threads. ``cube_alpha``: opacity of the cube (below 1 the template shows through).
+    in background threads. ``cube_alpha``: opacity of the cube (below 1 the template shows through; None:
+    opaque, or :data:`TEMPLATE_CUBE_ALPHA` with a template).
     ``stop``: a callable polled after every frame; when it returns true the run ends there as if the input
     had (``summary["interrupted"]`` holds its value), every output complete. ``max_pixels``: the input
     frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
@@ -624,21 +607,20 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     raises :class:`tagsight.files.WriteError` after cutting the poses file back to the frames the video
     holds. On KeyboardInterrupt every output is closed (the plot drawn) and the exception re-raised.
     """
-    from .files import WriteError
+    from .files import WriteError, describe_error
     from .plot import plot_poses
     from .progress import Progress
     from .video import (ThreadedSink, TruncatedVideoWarning, check_fps, count_frames, open_sink, open_source,
                         output_kind, prefetch)
 
-    if not (isinstance(tag_size, (int, float)) and math.isfinite(tag_size) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number, got {tag_size!r}")
-    if not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
-        raise ValueError(f"cube_alpha must be in [0, 1], got {cube_alpha!r}")
+    tag_size = positive_size(tag_size, "tag_size")
+    if cube_alpha is not None and not (isinstance(cube_alpha, (int, float)) and 0.0 <= cube_alpha <= 1.0):
+        raise ValueError(f"cube_alpha must be in [0, 1] or None, got {cube_alpha!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
         raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
     if fps is not None:
         fps = check_fps(fps)
-    dist = _check_dist(dist)
+    dist = _dist(dist)
     K = None
     if camera is not None:
         from .geometry import camera_matrix
@@ -652,8 +634,9 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     try:
         if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
             on_warning(CAMERA_GUESS_WARNING)
-        pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes, detector=detector,
-                          track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
+        pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
+                          track=track, smooth=smooth, detector=detector,
+                          cube_style=None if cube_alpha is None else {"alpha": float(cube_alpha)})
         sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
                          frames=frames_dir)
         poses = PosesWriter(poses_path) if poses_path else None
@@ -662,6 +645,11 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         raise
     if threads:
         sink = ThreadedSink(sink)
+
+    def _header() -> dict:  # the poses file's header record; the plot notes a guessed camera from it too
+        return poses_header(pipe.K, pipe.dist, tag_size, input_path, src.fps, src.width, src.height,
+                            pipe.camera_guessed)
+
     history: list[dict] = [] if plot_path else None
     bar = Progress(src.frame_count, desc="tagsight ar", enabled=progress)
     n = with_pose = 0
@@ -688,8 +676,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
                 tc = _time.perf_counter()
                 if poses is not None:
                     if poses.header is None:
-                        poses.header = poses_header(pipe.K, pipe.dist, tag_size, input_path, src.fps, src.width,
-                                                    src.height, pipe.camera_guessed)
+                        poses.header = _header()
                     poses.write(fr.index, fr.time, recs)  # before the video: a failed poses write leaves both equal
                 td = _time.perf_counter()
                 timings["poses_file"] += td - tc
@@ -736,12 +723,16 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
             close_error = e
         timings["encode"] += _time.perf_counter() - te
         src.close()
-        if poses is not None:
-            if sink_failed:
-                # The video stopped early: cut the poses file back to the frames it holds.
-                held = count_frames(output_path) if kind == "video" else (
-                    sink.frames_accepted if threads else sink.frames_written)
+        held_note = ""
+        if sink_failed:
+            # The video stopped early: cut the poses file back to the frames it holds, and say so.
+            held = count_frames(output_path) if kind == "video" else (
+                sink.frames_accepted if threads else sink.frames_written)
+            if poses is not None:
                 poses.truncate(held)
+            held_note = (f"; {os.fspath(output_path)} holds {held} frame{'s' if held != 1 else ''}"
+                         + (f", the poses file as many" if poses is not None else ""))
+        if poses is not None:
             try:
                 poses.close()
             except WriteError as e:
@@ -749,8 +740,11 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
         if isinstance(failure, KeyboardInterrupt) and history:
             # Interrupted by an exception (not through `stop`): the plot of what was done is still drawn.
             with contextlib.suppress(ValueError, OSError, KeyboardInterrupt):
-                plot_poses(history, plot_path, tag_size=tag_size,
+                plot_poses(history, plot_path, tag_size=tag_size, header=_header(),
                            title=f"tagsight ar {os.path.basename(os.fspath(input_path))} (interrupted)")
+        err = failure if failure is not None else close_error
+        if isinstance(err, WriteError) and held_note:
+            raise WriteError(err.errno, describe_error(err) + held_note) from None
         if failure is None and close_error is not None:
             raise close_error
     seconds = _time.perf_counter() - t0
@@ -759,7 +753,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     written = sink.frames_written
     outputs = [(os.fspath(output_path), written)] + ([(os.fspath(poses_path), poses.frames_written)] if poses else [])
     if plot_path:
-        plot_poses(history, plot_path, tag_size=tag_size,
+        plot_poses(history, plot_path, tag_size=tag_size, header=_header(),
                    title=f"tagsight ar {os.path.basename(os.fspath(input_path))}")
         outputs.append((os.fspath(plot_path), None))
     return {
@@ -829,7 +823,7 @@ def _cmd_ar(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from .cli import add_camera_options, number
+    from .cli import EXIT_CODES_HELP, add_camera_options, number
     from .video import MAX_FPS, MIN_FPS, X264_PRESETS
 
     p = subparsers.add_parser(
@@ -838,9 +832,7 @@ def register_cli(subparsers) -> None:
         description="Augmented reality on a video, an image or a folder of frames: every input frame is "
                     "written to OUTPUT (same size and frame rate; frames without a tag unchanged), with the "
                     "template warped onto each tag and/or a cube standing on it.",
-        epilog="Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input, 130 interrupted "
-               "(SIGINT), 143 terminated (SIGTERM); interrupted runs finish the current frame and close every "
-               "output (plot included).",
+        epilog=EXIT_CODES_HELP,
     )
     p.add_argument("input", metavar="INPUT", help="video file, image, or folder of images (sorted by name)")
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT",
@@ -850,8 +842,9 @@ def register_cli(subparsers) -> None:
                    help="OUTPUT is a folder: write one PNG per frame (frame_000000.png, ...)")
     p.add_argument("--template", metavar="IMG", help="image warped onto each tag (top edge along TL->TR)")
     p.add_argument("--cube", action="store_true", help="draw a cube (side = tag side) standing on each tag")
-    p.add_argument("--cube-alpha", type=number(0, 1), default=1.0, metavar="A",
-                   help="cube opacity 0..1 (below 1 the template shows through); default 1")
+    p.add_argument("--cube-alpha", type=number(0, 1), default=None, metavar="A",
+                   help=f"cube opacity 0..1 (below 1 the template shows through); default 1, or "
+                        f"{TEMPLATE_CUBE_ALPHA:g} with --template")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
     add_camera_options(p, "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
     p.add_argument("--poses", metavar="FILE",

@@ -40,6 +40,12 @@ EXIT_SIGINT = 128 + int(signal.SIGINT)  # 130
 EXIT_SIGTERM = 128 + int(signal.SIGTERM)  # 143
 
 
+EXIT_CODES_HELP = ("Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input (an unreadable "
+                   "or refused input, an output that would overwrite an input), 130 interrupted (SIGINT), "
+                   "143 terminated (SIGTERM): the current frame is finished and every output closed.")
+"""The exit-code table in one line, the epilog of every command's --help."""
+
+
 class CliError(Exception):
     """An error to report to the user as one line, with exit code 2 (bad usage / bad input) unless given."""
 
@@ -177,7 +183,8 @@ def add_camera_options(p: argparse.ArgumentParser, without: str) -> None:
 
 def camera_option(spec: str | None):
     """``--camera`` → (K, dist), the one parser every command uses (a spec "fx,fy,cx,cy" or a camera file,
-    see :func:`tagsight.geometry.parse_camera`). Raises :class:`CliError` with one line, prefixed once."""
+    see :func:`tagsight.geometry.parse_camera`). Raises :class:`CliError` with one line naming the option
+    and the spec once."""
     if spec is None:
         return None, None
     import numpy as np
@@ -187,12 +194,10 @@ def camera_option(spec: str | None):
     try:
         K, dist = parse_camera(spec)
     except (ValueError, OSError) as e:
+        # The parsers' messages start with what they read ('camera "1,2,3": ...', "camera file 'c.json': ...");
+        # the option's name goes in front of that, the spec is not repeated.
         msg = _one_line(e)
-        for prefix in (f"camera {spec!r}: ", f"camera file {spec!r}: ", f"{spec}: "):
-            if msg.startswith(prefix):
-                msg = msg[len(prefix):]
-                break
-        raise CliError(f"--camera {spec!r}: {msg}") from None
+        raise CliError("--" + msg if msg.startswith("camera ") else f"--camera {spec!r}: {msg}") from None
     return np.asarray(K, dtype=float), (None if dist is None else [float(v) for v in np.ravel(dist)])
 
 
@@ -200,8 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
         prog="tagsight",
         description="Planar-marker augmented reality: detect course AR tags, estimate pose, draw on video.",
-        epilog="Exit codes: 0 success, 1 an output could not be written, 2 bad usage or input, "
-               "130 interrupted (SIGINT), 143 terminated (SIGTERM).",
+        epilog=EXIT_CODES_HELP,
     )
     from . import __version__
 
@@ -236,12 +240,6 @@ def main(argv: list[str] | None = None) -> int:
     from .files import WriteError
 
     warnings.showwarning = _one_line_warning
-    try:  # the pixel cap is tagsight's own (tagsight.files), checked before Pillow's bomb warning matters
-        from PIL import Image
-
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-    except ImportError:  # pragma: no cover - Pillow is a dependency
-        pass
     with _signal_handlers():
         try:
             parser = build_parser()

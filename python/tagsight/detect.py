@@ -304,13 +304,10 @@ def _pose_args(camera, tag_size, dist):
     """(K, tag_size, dist) checked up front, or None without a camera."""
     if camera is None:
         return None
-    from .geometry import _dist, camera_matrix
+    from .geometry import _dist, camera_matrix, positive_size
 
     K = camera_matrix(camera)
-    if isinstance(tag_size, bool) or not isinstance(tag_size, (int, float, np.integer, np.floating)) \
-            or not (math.isfinite(tag_size) and tag_size > 0):
-        raise ValueError(f"tag_size must be a positive number, not {tag_size!r}")
-    return K, float(tag_size), _dist(dist)
+    return K, positive_size(tag_size, "tag_size"), _dist(dist)
 
 
 class VideoDetector:
@@ -599,13 +596,14 @@ def _bridged_detection(record: dict, with_pose: bool) -> "Detection":
 
 
 def register_cli(sub) -> None:
+    from .cli import EXIT_CODES_HELP
+
     p = sub.add_parser(
         "detect",
         help="detect course AR tags in images or videos",
         description="Detect course AR tags in image files or video files. Prints a table, or with --json one "
         "JSON object per image or video frame.",
-        epilog="Exit codes: 0 success, 2 bad usage or an input that could not be read (the other inputs are still "
-               "processed), 130 interrupted (SIGINT), 143 terminated (SIGTERM).",
+        epilog=EXIT_CODES_HELP + " With several inputs, a bad one is reported and the others still processed.",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or video files")
     from .cli import add_camera_options

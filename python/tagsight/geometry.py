@@ -106,7 +106,8 @@ def _rotation(R, name: str = "R") -> np.ndarray:
 
 def _dist(dist) -> Optional[list]:
     """OpenCV distortion coefficients → [k1, k2, p1, p2, k3] or None (None / all zero); validated in Rust
-    (the one check: 4 or 5 coefficients, or more with zeros past the fifth; finite)."""
+    (the one check: 4 or 5 coefficients, or more with zeros past the fifth; finite). Every message starts
+    with "dist"."""
     if dist is None:
         return None
     a = _array(dist, "dist").reshape(-1)
@@ -340,6 +341,15 @@ def pose_from_homography(H, K, method: str = "fixed") -> Pose:
     return Pose(R, t, K=Km)
 
 
+def positive_size(v, name: str = "side") -> float:
+    """``v`` as a float when it is a finite number > 0 (a tag's side, in any unit), else DegenerateError
+    (a ValueError) naming ``name``. The one check of tag sizes in the package."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+    if not (ok and math.isfinite(v) and v > 0):
+        raise DegenerateError(f"{name} must be a positive number, not {v!r}")
+    return float(v)
+
+
 def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
     """The (N, 2) planar object points for image points `img`: the tag's corners of side `side`, or the
     caller's (N, 2) or (N, 3) with z = 0."""
@@ -349,10 +359,7 @@ def _object_points(img: np.ndarray, side, object_points) -> np.ndarray:
                 f"image_points must be the tag's 4 corners, shape (4, 2), got {_shape(img)} "
                 "(pass object_points for other point sets)"
             )
-        side = float(side)
-        if not (math.isfinite(side) and side > 0):
-            raise DegenerateError(f"side must be a positive number, not {side!r}")
-        return tag_object_points(side)[:, :2]
+        return tag_object_points(positive_size(side))[:, :2]
     obj = _array(object_points, "object_points")
     if obj.ndim != 2 or obj.shape[1] not in (2, 3):
         raise DegenerateError(f"object_points must have shape (N, 2) or (N, 3), got {_shape(obj)}")
@@ -548,7 +555,7 @@ def load_camera(path) -> tuple:
         try:
             dist = _dist(dist)
         except ValueError as e:
-            raise ValueError(f"camera file {p!r}: dist: {e}") from None
+            raise ValueError(f"camera file {p!r}: {e}") from None  # the message starts with "dist"
         if dist is not None and len(dist) == 4:
             dist = dist + [0.0]
     return K, dist
@@ -556,9 +563,10 @@ def load_camera(path) -> tuple:
 
 def parse_camera(spec) -> tuple:
     """(K, dist) from a command-line style camera spec: a path to a camera file (JSON or OpenCV YAML,
-    see `load_camera`), "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
+    see `load_camera`; anything that exists is read as a file, so a FIFO or folder is refused as such),
+    "fx,fy,cx,cy", a (fx, fy, cx, cy) sequence or a 3x3 array (dist None)."""
     if isinstance(spec, os.PathLike) or (
-        isinstance(spec, str) and (spec.lower().endswith((".json", ".yml", ".yaml")) or os.path.isfile(spec))
+        isinstance(spec, str) and (spec.lower().endswith((".json", ".yml", ".yaml")) or os.path.exists(spec))
     ):
         return load_camera(spec)
     return camera_matrix(spec), None

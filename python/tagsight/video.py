@@ -83,32 +83,37 @@ def _pillow_bomb_message(p: str, e: Exception, cap: int) -> str:
             "decompression-bomb limit; refused before decoding")
 
 
-def read_image(path, max_pixels: int | None = None) -> np.ndarray:
-    """Reads an image file as HxWx3 uint8 BGR. Raises FileNotFoundError / ValueError naming the file when it
+def read_image(path, max_pixels: int | None = None, keep_alpha: bool = False, what: str = "") -> np.ndarray:
+    """Reads an image file as HxWx3 uint8 BGR (``keep_alpha``: HxWx4 BGRA when the file has transparency).
+    The one image reader of the package. Raises FileNotFoundError / ValueError naming the file when it
     cannot: not a regular file (FIFOs, devices and folders are refused without blocking), not an image, or
     larger than the pixel cap (``max_pixels``, default :func:`tagsight.files.max_pixels`: 64 Mpx or
-    ``$TAGSIGHT_MAX_PIXELS``) — the size is read from the header, before anything is decoded."""
+    ``$TAGSIGHT_MAX_PIXELS``) — the size is read from the header, before anything is decoded (Pillow's own
+    decompression-bomb warning is not shown: the cap decides). ``what`` names the file's role in the
+    messages ("template /x/logo.png: ...")."""
     from PIL import Image, UnidentifiedImageError
 
     path = os.fspath(path)
+    label = f"{what} {path}" if what else path
     cap = _files.max_pixels(max_pixels)
-    f = _files.open_regular(path)
+    f = _files.open_regular(path, what)
     try:
-        with f, Image.open(f) as im:
-            _files.check_pixels(im.size[0], im.size[1], path, "image", cap)
-            im.load()
-            if im.mode not in ("RGB", "L"):
-                im = im.convert("RGBA").convert("RGB") if "A" in im.mode or im.mode == "P" else im.convert("RGB")
-            if im.mode == "L":
-                im = im.convert("RGB")
-            a = np.asarray(im, dtype=np.uint8)
+        with f, warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(f) as im:
+                _files.check_pixels(im.size[0], im.size[1], label, "image", cap)
+                im.load()
+                alpha = keep_alpha and ("A" in im.getbands() or "transparency" in im.info)
+                a = np.asarray(im.convert("RGBA" if alpha else "RGB"), dtype=np.uint8)
     except Image.DecompressionBombError as e:
-        raise ValueError(_pillow_bomb_message(path, e, cap)) from None
-    except (UnidentifiedImageError, OSError, SyntaxError, EOFError) as e:
-        raise ValueError(f"{path}: cannot read image ({e.__class__.__name__}: {e})") from None
-    if a.ndim != 3 or a.shape[2] != 3:
-        raise ValueError(f"{path}: cannot read image (unexpected pixel layout {a.shape})")
-    return np.ascontiguousarray(a[:, :, ::-1])
+        raise ValueError(_pillow_bomb_message(label, e, cap)) from None
+    except UnidentifiedImageError:
+        raise ValueError(f"{label}: cannot read image (not in a format Pillow reads)") from None
+    except (OSError, SyntaxError, EOFError) as e:
+        raise ValueError(f"{label}: cannot read image ({e.__class__.__name__}: {e})") from None
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"{label}: cannot read image (unexpected pixel layout {a.shape})")
+    return np.ascontiguousarray(a[:, :, [2, 1, 0, 3]] if a.shape[2] == 4 else a[:, :, ::-1])
 
 
 def write_image(path, image: np.ndarray) -> None:
@@ -227,10 +232,6 @@ class _VideoSource(FrameSource):
         except BaseException:
             self._file.close()
             raise
-        fmt_names = set(str(self._container.format.name).split(","))
-        if not fmt_names & set(VIDEO_DEMUXERS):
-            self.close()
-            raise ValueError(f"{p}: container format {self._container.format.name!r} is not opened by tagsight")
         if not self._container.streams.video:
             self.close()
             raise ValueError(f"{p}: no video stream in the file")
@@ -317,8 +318,9 @@ def _av_message(e: Exception) -> str:
 
 
 def count_frames(path) -> int:
-    """The frames a video file holds as written (packets of its first video stream, demuxed without
-    decoding): after a failed write, how much of it a player will show. 0 when it cannot be read."""
+    """The frames a video file holds as written (whole packets of its first video stream, demuxed without
+    decoding, up to the first one cut off): after a failed write, how much of it a player will show. 0 when
+    it cannot be read."""
     import av
 
     try:
@@ -328,6 +330,8 @@ def count_frames(path) -> int:
     n = 0
     try:
         for pkt in src._container.demux(src._stream):
+            if pkt.is_corrupt:  # cut off by the failed write: a player stops before it
+                break
             if pkt.size:
                 n += 1
     except (av.FFmpegError, ValueError, OSError):
@@ -391,8 +395,6 @@ def open_source(path, fps: float | None = None, threads: bool = True, max_pixels
         if not files:
             raise ValueError(f"{p}: folder holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})")
         return _ImageListSource(p, files, fps or 30.0, "folder", max_pixels)
-    if not os.path.lexists(p):
-        raise FileNotFoundError(f"{p}: no such file")
     if p.suffix.lower() in IMAGE_EXTENSIONS:
         return _ImageListSource(p, [p], fps or 30.0, "image", max_pixels)
     return _VideoSource(p, threads=threads, max_pixels=max_pixels)
@@ -555,8 +557,7 @@ class _VideoSink(FrameSink):
     def _fail(self, e: OSError) -> None:
         self.broken = True
         msg = e.strerror or str(e) or e.__class__.__name__
-        raise _files.WriteError(e.errno, f"{self.path}: cannot write video ({msg}); {self.frames_written} frames "
-                                         "were accepted before the error") from None
+        raise _files.WriteError(e.errno, f"{self.path}: cannot write video ({msg})") from None
 
     def _check_file(self) -> None:
         if self._file is not None and self._file.error is not None:
@@ -699,13 +700,25 @@ class _ImageSink(FrameSink):
         self.frames_written += 1
 
 
+def _is_char_device(p: str) -> bool:
+    import stat
+
+    try:
+        return stat.S_ISCHR(os.stat(p).st_mode)
+    except OSError:
+        return False
+
+
 def output_kind(path, frames: bool = False) -> str:
     """What :func:`open_sink` writes for ``path``: "video", "image", "pattern" (numbered images from a
-    ``%d`` file name) or "frames" (numbered PNGs in a folder; only with ``frames=True``). Raises ValueError
-    naming the path when it has no known video or image extension."""
+    ``%d`` file name) or "frames" (numbered PNGs in a folder; only with ``frames=True``). A character
+    device without an extension (``/dev/null``) is a video. Raises ValueError naming the path when it has
+    no known video or image extension."""
     p = os.fspath(path)
     base = os.path.basename(p.rstrip("/" + os.sep)) if frames else os.path.basename(p)
     ext = pathlib.Path(base).suffix.lower()
+    if not frames and not ext and _is_char_device(p):
+        return "video"  # e.g. -o /dev/null (only the poses wanted): an mp4 stream into the device
     if frames:
         if ext in VIDEO_EXTENSIONS or ext in IMAGE_EXTENSIONS:
             raise ValueError(f"{p}: a folder of frames was asked for, but the name ends in {ext!r} (give a folder "

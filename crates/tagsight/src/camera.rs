@@ -45,7 +45,7 @@ impl Distortion {
             ));
         }
         if let Some(v) = c.iter().find(|v| !v.is_finite()) {
-            return degenerate(format!("distortion coefficients must be finite, got {v}"));
+            return degenerate(format!("dist coefficients must be finite, got {v}"));
         }
         let d = Distortion::from_coeffs([c[0], c[1], c[2], c[3], if n > 4 { c[4] } else { 0.0 }]);
         Ok((!d.is_zero()).then_some(d))
@@ -199,7 +199,7 @@ impl Camera {
         let k = validate_k(&k)?;
         if let Some(d) = &dist {
             if d.coeffs().iter().any(|c| !c.is_finite()) {
-                return degenerate("distortion coefficients must be finite");
+                return degenerate("dist coefficients must be finite");
             }
         }
         let dist = dist.filter(|d| !d.is_zero());
@@ -470,7 +470,7 @@ mod tests {
         let c = Camera::new(k2, None).unwrap();
         assert!((c.k - k_skew()).abs().max() < 1e-12);
         let d = Distortion { k1: f64::INFINITY, ..Default::default() };
-        assert!(Camera::new(k_skew(), Some(d)).unwrap_err().to_string().contains("distortion"));
+        assert!(Camera::new(k_skew(), Some(d)).unwrap_err().to_string().contains("dist coefficients must be finite"));
         assert_eq!(Camera::new(k_skew(), Some(Distortion::default())).unwrap().dist, None);
     }
 
