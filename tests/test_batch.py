@@ -230,8 +230,9 @@ def test_sigkill_at_random_points_then_resume_gives_the_same_rows(data, referenc
     for k in range(5):
         p = _popen(*args)
         time.sleep(rng.uniform(0.1, 0.8) * full)
-        finished = p.poll() is not None
-        os.kill(p.pid, signal.SIGKILL)
+        finished = p.poll() is not None  # (poll reaps a finished run: then there is nothing to kill)
+        if not finished:
+            p.send_signal(signal.SIGKILL)
         p.wait()
         # No worker outlives the killed run.
         deadline = time.time() + 5
