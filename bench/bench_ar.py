@@ -20,6 +20,7 @@ import tempfile
 import time
 
 import numpy as np
+import tagsight
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TAG0 = ROOT.parent / "shared" / "data" / "course_artag" / "Tag0.mp4"
