@@ -3,12 +3,20 @@
 //! → [`refine`](crate::refine) (full resolution) → [`decode`](crate::decode) (full resolution)
 //! → de-duplication → optional [`pose`](crate::pose).
 //!
+//! The families to read are chosen with [`Detector::with_families`] (default: the course tag). The
+//! course tag is read by [`decode`](crate::decode), every other family by
+//! [`decode_family`](crate::decode_family). Families whose detected square is light on a dark
+//! surround ([`Family::reversed`]: tagCircle21h7, tagStandard41h12, tagStandard52h13) are searched and
+//! refined on the inverted image, then read on the image itself.
+//!
 //! Only the cheap search stages run on the decimated image; every measurement that ends up in a
 //! detection (edges, cells) is made on the full-resolution image, so decimation costs recall on tiny
 //! tags but no accuracy.
 
 use crate::decode::{self, DecodeParams};
+use crate::decode_family::{FamilyDecodeParams, FamilyDecoder};
 use crate::error::{invalid, Result};
+use crate::family::Family;
 use crate::image::{ImageBuf, ImageView};
 use crate::quad::{self, QuadParams};
 use crate::refine::{self, RefineParams};
@@ -16,6 +24,7 @@ use crate::segment::{self, SegmentParams};
 use crate::threshold::{self, ThresholdParams};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
+use std::sync::Arc;
 crate::params! {
     /// Parameters of the whole detector: its own and each stage's (flattened for Python as
     /// `threshold_tile_size`, `decode_min_contrast`, ...; see [`crate::params`]).
@@ -35,15 +44,19 @@ crate::params! {
         nested quad: QuadParams,
         /// The refine stage.
         nested refine: RefineParams,
-        /// The decode stage.
+        /// The decode stage (course tag).
         nested decode: DecodeParams,
+        /// The decode stage of the other marker families.
+        nested family: FamilyDecodeParams,
     }
 }
 
 /// One detected tag.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Detection {
-    /// The tag's ID (0..15).
+    /// The marker family's canonical name ("course", "tag36h11", "aruco_4x4_50", ...).
+    pub family: Arc<str>,
+    /// The tag's ID (0..15 for the course tag).
     pub id: u32,
     /// Outer corners of the black border, TL, TR, BR, BL of the upright tag (pixel centres at integers).
     pub corners: [[f64; 2]; 4],
@@ -55,6 +68,14 @@ pub struct Detection {
     /// The ID comes from the caller's prior ([`Detector::detect_expecting`], a video track's ID): the quad
     /// was found and read here, but its reading alone could not rule out IDs with hidden black cells.
     pub id_from_track: bool,
+    /// Hard-bit disagreements between the reading and the code (0 for the course tag, which corrects none).
+    pub hamming: u32,
+    /// AprilTag's decision margin (gray levels; see [`crate::decode_family::FamilyDecoded`]); for the
+    /// course tag its margin times its contrast is not kept, so `margin` x 255.
+    pub decision_margin: f64,
+    /// Log-likelihood ratio (nats) of the code to the next best ([`crate::decode_family`]); infinite
+    /// for the course tag (its decoder does not compute it).
+    pub llr_margin: f64,
 }
 
 /// A configured detector with its worker threads; reuse it across frames.
@@ -62,11 +83,62 @@ pub struct Detector {
     /// The parameters it was made with (validated).
     pub params: DetectorParams,
     pool: Option<rayon::ThreadPool>,
+    /// Read the course tag (with [`decode`](crate::decode)).
+    course: bool,
+    /// The other families whose square is dark on light paper.
+    dark: Vec<FamilyDecoder>,
+    /// The families whose square is light on a dark surround (searched on the inverted image).
+    light: Vec<FamilyDecoder>,
 }
 
+const COURSE: &str = "course";
+
 impl Detector {
-    /// Validates the parameters and starts the worker threads (`threads` > 1).
+    /// Validates the parameters and starts the worker threads (`threads` > 1). Reads the course tag.
     pub fn new(params: DetectorParams) -> Result<Self> {
+        Self::with_families(params, &[])
+    }
+
+    /// [`new`](Self::new) reading the given families (empty = the course tag only); the built-in
+    /// course family selects the course decoder. Two families of the same name are an error.
+    pub fn with_families(params: DetectorParams, families: &[Arc<Family>]) -> Result<Self> {
+        let mut det = Self::checked(params)?;
+        let mut seen: Vec<&str> = Vec::new();
+        for f in families {
+            if seen.contains(&f.name.as_str()) {
+                return invalid(format!("family {} is selected twice", f.name));
+            }
+            seen.push(&f.name);
+        }
+        if !families.is_empty() {
+            det.course = false;
+        }
+        for f in families {
+            if f.name == COURSE && f.source != "custom dictionary" {
+                det.course = true;
+            } else if f.reversed {
+                det.light.push(FamilyDecoder::new(f.clone()));
+            } else {
+                det.dark.push(FamilyDecoder::new(f.clone()));
+            }
+        }
+        if det.params.family.max_hamming < -1 {
+            return invalid("family max_hamming must be -1 (the family's default) or at least 0");
+        }
+        if !(det.params.family.max_cell_llr > 0.0) || !(det.params.family.min_noise > 0.0) {
+            return invalid("family max_cell_llr and min_noise must be positive");
+        }
+        Ok(det)
+    }
+
+    /// The canonical names of the families this detector reads.
+    pub fn family_names(&self) -> Vec<String> {
+        let mut out: Vec<String> = if self.course { vec![COURSE.to_string()] } else { Vec::new() };
+        out.extend(self.dark.iter().chain(self.light.iter()).map(|d| d.family.name.clone()));
+        out
+    }
+
+    fn checked(params: DetectorParams) -> Result<Self> {
         if !(1..=8).contains(&params.decimate) {
             return invalid(format!("decimate must be 1..=8, not {}", params.decimate));
         }
@@ -100,7 +172,7 @@ impl Detector {
                     .map_err(|e| crate::Error::Invalid(format!("cannot start {} threads: {e}", params.threads)))?,
             )
         };
-        Ok(Self { params, pool })
+        Ok(Self { params, pool, course: true, dark: Vec::new(), light: Vec::new() })
     }
 
     /// Detects all tags in an 8-bit image (1 to 4 channels; BGR(A) is converted to gray).
@@ -156,15 +228,37 @@ impl Detector {
         if gray.width < 8 || gray.height < 8 {
             return Vec::new();
         }
-        let (_, quads) = self.search(gray, parallel);
-        let mut dets: Vec<Detection> = if parallel {
-            quads.par_iter().filter_map(|q| self.measure(gray, q, expect).ok()).collect()
-        } else {
-            quads.iter().filter_map(|q| self.measure(gray, q, expect).ok()).collect()
-        };
+        let mut dets: Vec<Detection> = Vec::new();
+        if self.course || !self.dark.is_empty() {
+            let (_, quads) = self.search(gray, parallel);
+            dets.extend(self.measure_all(gray, gray, &quads, false, parallel, expect));
+        }
+        if !self.light.is_empty() {
+            let inv = invert(gray);
+            let (_, quads) = self.search(&inv.view(), parallel);
+            dets.extend(self.measure_all(gray, &inv.view(), &quads, true, parallel, expect));
+        }
         dedupe(&mut dets);
-        dets.sort_by(|a, b| a.id.cmp(&b.id).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap()));
+        dets.sort_by(|a, b| {
+            a.family.cmp(&b.family).then(a.id.cmp(&b.id)).then(a.corners[0][0].partial_cmp(&b.corners[0][0]).unwrap())
+        });
         dets
+    }
+
+    fn measure_all(
+        &self,
+        gray: &ImageView,
+        search: &ImageView,
+        quads: &[[[f64; 2]; 4]],
+        light: bool,
+        parallel: bool,
+        expect: Option<u32>,
+    ) -> Vec<Detection> {
+        if parallel {
+            quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+        } else {
+            quads.iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+        }
     }
 
     /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
@@ -212,39 +306,90 @@ impl Detector {
         (bin, full)
     }
 
-    /// Full-resolution stages for one candidate: refine, decode. The error says which stage rejected it.
+    /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
+    /// `gray` or its inverse for the `light` families), decode (on `gray`). The error says which stage
+    /// rejected it.
     fn measure(
         &self,
         gray: &ImageView,
+        search: &ImageView,
         c: &[[f64; 2]; 4],
+        light: bool,
         expect: Option<u32>,
     ) -> std::result::Result<Detection, &'static str> {
         let p = &self.params;
         let fs = p.decimate as f64;
         let c = *c;
-        {
-            let side = (0..4)
-                .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
-                .fold(f64::INFINITY, f64::min);
-            if side < p.min_tag_size * 0.8 {
-                return Err("smaller than min_tag_size");
-            }
-            if !decode::quick_check(gray, &c, p.decode.min_contrast) {
-                return Err("no tag-like contrast inside");
-            }
-            let refined = if p.refine_edges {
-                // Never search past about one and a half cells: the next dark-to-light edge inwards
-                // is three cells from the outer edge.
-                let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / 8.0).max(1.0);
-                let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
-                refine::refine(gray, &c, &rp).ok_or("edge refinement failed")?
-            } else {
-                c
-            };
-            let d = decode::decode_expecting(gray, &refined, &p.decode, expect)?;
-            let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
-            Ok(Detection { id: d.id, corners: d.corners, homography, margin: d.margin, id_from_track: d.id_from_prior })
+        let side = (0..4)
+            .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
+            .fold(f64::INFINITY, f64::min);
+        if side < p.min_tag_size * 0.8 {
+            return Err("smaller than min_tag_size");
         }
+        let fams = if light { &self.light } else { &self.dark };
+        let course = self.course && !light && decode::quick_check(gray, &c, p.decode.min_contrast);
+        let candidates: Vec<&FamilyDecoder> =
+            fams.iter().filter(|f| f.quick_check(gray, &c, p.family.min_contrast)).collect();
+        if !course && candidates.is_empty() {
+            return Err("no tag-like contrast inside");
+        }
+        // Never search past about one and a half cells: the next edge of the same sign inwards is two
+        // cells (one-cell borders) or three (the course tag's) from the outer edge.
+        let cells = candidates.iter().map(|f| f.family.quad_cells).chain(course.then_some(crate::tag::GRID)).max();
+        let cells = cells.unwrap_or(crate::tag::GRID) as f64;
+        let refined = if p.refine_edges {
+            let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / cells).max(1.0);
+            let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
+            refine::refine(search, &c, &rp).ok_or("edge refinement failed")?
+        } else {
+            c
+        };
+        let mut first_err = None;
+        if course {
+            match decode::decode_expecting(gray, &refined, &p.decode, expect) {
+                Ok(d) => {
+                    let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
+                    return Ok(Detection {
+                        family: Arc::from(COURSE),
+                        id: d.id,
+                        corners: d.corners,
+                        homography,
+                        margin: d.margin,
+                        id_from_track: d.id_from_prior,
+                        hamming: 0,
+                        decision_margin: d.margin * 255.0,
+                        llr_margin: f64::INFINITY,
+                    });
+                }
+                Err(e) => first_err = Some(e),
+            }
+        }
+        let mut best: Option<(crate::decode_family::FamilyDecoded, &FamilyDecoder)> = None;
+        for f in candidates {
+            match f.decode(gray, &refined, &p.family) {
+                Ok(d) => {
+                    if best.as_ref().is_none_or(|(b, _)| d.llr_margin > b.llr_margin) {
+                        best = Some((d, f));
+                    }
+                }
+                Err(e) => {
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+        let (d, f) = best.ok_or(first_err.unwrap_or("no family reads it"))?;
+        let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
+        Ok(Detection {
+            family: Arc::from(f.family.name.as_str()),
+            id: d.id,
+            corners: d.corners,
+            homography,
+            margin: d.margin,
+            id_from_track: false,
+            hamming: d.hamming,
+            decision_margin: d.decision_margin,
+            llr_margin: d.llr_margin,
+        })
     }
 
     /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
@@ -255,7 +400,7 @@ impl Detector {
                 return (ImageBuf::new(0, 0, 1), Vec::new());
             }
             let (bin, quads) = self.search(gray, false);
-            let out = quads.iter().map(|q| (*q, self.measure(gray, q, None))).collect();
+            let out = quads.iter().map(|q| (*q, self.measure(gray, gray, q, false, None))).collect();
             (bin, out)
         })
     }
@@ -314,6 +459,18 @@ fn centre(d: &Detection) -> [f64; 2] {
     [x, y]
 }
 
+/// The photographic negative of a gray image.
+fn invert(gray: &ImageView) -> ImageBuf {
+    let mut out = ImageBuf::new(gray.width, gray.height, 1);
+    for y in 0..gray.height {
+        let src = &gray.row(y)[..gray.width];
+        for (d, s) in out.data[y * gray.width..(y + 1) * gray.width].iter_mut().zip(src) {
+            *d = 255 - s;
+        }
+    }
+    out
+}
+
 /// Drops detections whose centre lies within another, better-margin detection of the same tag.
 fn dedupe(dets: &mut Vec<Detection>) {
     dets.sort_by(|a, b| b.margin.partial_cmp(&a.margin).unwrap());
@@ -360,6 +517,47 @@ mod tests {
                 assert!(e < 0.05, "decimate {dec} corner {i} off by {e}");
             }
         }
+    }
+
+    #[test]
+    fn finds_family_markers_of_both_polarities() {
+        use crate::decode_family::tests_support::render_marker;
+        let (w, h) = (220, 200);
+        let names = ["tag36h11", "aruco_5x5_100", "tagstandard41h12", "tagcircle21h7"];
+        let fams: Vec<Arc<Family>> =
+            names.iter().map(|n| Arc::new(crate::family::lookup(n).unwrap().clone())).collect();
+        let det = Detector::with_families(DetectorParams::default(), &fams).unwrap();
+        assert_eq!(det.family_names(), names);
+        let quad = [[60.3, 50.6], [150.2, 62.1], [141.7, 141.4], [53.9, 130.2]];
+        let hm = square_to_quad(&quad).unwrap();
+        for fam in &fams {
+            let s = 0.45 * fam.quad_cells as f64 / fam.size as f64;
+            // The detected square shrunk about the centre so the whole layout stays in the image.
+            let q = quad.map(|p| [100.0 + (p[0] - 100.0) * s * 2.0, 96.0 + (p[1] - 96.0) * s * 2.0]);
+            let hq = square_to_quad(&q).unwrap();
+            for rot in 0..4 {
+                let img = render_marker(w, h, fam, 3, rot, &hq);
+                let view = ImageView::gray(&img, w, h).unwrap();
+                let d = det.detect(&view);
+                assert_eq!(d.len(), 1, "{} rot {rot}", fam.name);
+                assert_eq!((&*d[0].family, d[0].id, d[0].hamming), (fam.name.as_str(), 3, 0));
+                let mut want = q;
+                want.rotate_left(rot);
+                for i in 0..4 {
+                    let e =
+                        ((d[0].corners[i][0] - want[i][0]).powi(2) + (d[0].corners[i][1] - want[i][1]).powi(2)).sqrt();
+                    assert!(e < 0.05, "{} rot {rot} corner {i} off by {e}", fam.name);
+                }
+            }
+        }
+        // The course tag is not read unless selected.
+        let img = crate::decode::tests_support::render_tag(w, h, 9, &hm);
+        assert!(det.detect(&ImageView::gray(&img, w, h).unwrap()).is_empty());
+        let both = [Arc::new(crate::family::lookup("course").unwrap().clone()), fams[0].clone()];
+        let det = Detector::with_families(DetectorParams::default(), &both).unwrap();
+        let d = det.detect(&ImageView::gray(&img, w, h).unwrap());
+        assert_eq!((d.len(), &*d[0].family, d[0].id), (1, "course", 9));
+        assert!(Detector::with_families(DetectorParams::default(), &[fams[0].clone(), fams[0].clone()]).is_err());
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! | adaptive threshold | [`threshold`] | [`threshold::threshold`] |
 //! | connected components | [`segment`] | [`segment::segment`] |
 //! | quad fitting | [`quad`] | [`quad::fit_quads`] |
-//! | decoding | [`decode`] | [`decode::decode`] |
+//! | decoding (course tag) | [`decode`] | [`decode::decode`] |
+//! | decoding (other families) | [`decode_family`] | [`decode_family::FamilyDecoder::decode`] |
 //! | subpixel edge refinement | [`refine`] | [`refine::refine`] |
 //! | camera pose | [`pose`] | [`pose::estimate_pose`] |
 //!
@@ -34,6 +35,7 @@ pub mod family;
 pub mod tag;
 
 pub mod decode;
+pub mod decode_family;
 pub mod detect;
 pub mod pose;
 pub mod quad;

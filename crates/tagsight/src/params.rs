@@ -87,7 +87,7 @@ macro_rules! int_param {
         }
     )*};
 }
-int_param!(usize, u8, u32);
+int_param!(usize, u8, u32, i32);
 
 /// A parameter struct addressable by flat names. Implemented by [`params!`](crate::params!).
 pub trait Named: Default {

@@ -1,0 +1,522 @@
+//! Stage 4 for the standard marker families (AprilTag, ArUco, custom dictionaries): soft-decision
+//! decoding of a refined quad by maximum likelihood over the family's codebook.
+//!
+//! The course tag keeps its own decoder ([`crate::decode`]); every other [`Family`] is read here:
+//!
+//! 1. **Cells.** Each cell of the layout is the mean of 3x3 bilinear samples over its central 40%,
+//!    through the homography of the detected square (the cell's centre from [`Family::cell_centre`]).
+//! 2. **Levels and noise.** The cells whose colour is known whatever the ID — the layout's black and
+//!    white cells, and for families whose detected square is the outer edge of a black border (ArUco's)
+//!    the ring of quiet-zone cells just outside it — give a black plane and a white plane over the
+//!    marker (a lighting gradient moves both) and the noise: the RMS residual of those cells about their
+//!    planes, at least `min_noise` of the contrast (blur makes neighbours bleed into each other, which
+//!    the residuals of the border cells measure too).
+//! 3. **Per-bit evidence.** Under the two-level Gaussian model a data cell reading `x` where the local
+//!    levels are `b` and `w` has the log-likelihood ratio white : black
+//!    `LLR = (w - b) (x - (b + w) / 2) / σ²`, clipped to `±max_cell_llr` so that one cell (a specular
+//!    highlight, a smudge) cannot outvote the others.
+//! 4. **Maximum likelihood.** The log-likelihood of code `c` read at rotation `k` is, up to a constant,
+//!    `½ Σ_i s_i LLR_i` (`s_i = ±1` its bits): the best hypothesis is the one that minimises the sum of
+//!    `|LLR_i|` over the bits where it disagrees with the hard reading. Every code is precomputed in its
+//!    four rotations once per family ([`FamilyDecoder::new`]); a popcount pass finds the hypotheses
+//!    within `max(min_hamming, max_hamming + 1)` bits of the hard reading, whose penalties are summed
+//!    exactly. Any other hypothesis disagrees in more bits, so its penalty is at least the sum of that
+//!    many + 1 smallest `|LLR_i|`: `llr_margin`, the log-likelihood ratio of the best hypothesis to the
+//!    runner-up, is exact when the runner-up is within that distance and a lower bound otherwise.
+//!
+//! A quad is accepted when its contrast is at least `min_contrast`, at most `max_structure_errors` of
+//! the known cells read the wrong colour, the chosen code's hard-bit Hamming distance is at most the
+//! family's maximum correction (`max_hamming`, see [`FamilyDecodeParams`]) and the `llr_margin` is at
+//! least `min_llr_margin`.
+
+use crate::family::{Cell, Family};
+use crate::homography::{apply, square_to_quad};
+use crate::image::{sample_bilinear, ImageView};
+use nalgebra::{Matrix3, Vector3};
+use std::sync::Arc;
+
+crate::params! {
+    /// Parameters of the family decode stage ([`crate::decode_family`]).
+    pub struct FamilyDecodeParams {
+        /// Largest number of hard-bit errors corrected; -1 = the family's default: AprilTag 3's 2 for its
+        /// families, OpenCV's `maxCorrectionBits` for its dictionaries, each capped at
+        /// `(min_hamming - 1) / 2` so that a correction is never ambiguous.
+        max_hamming: i32 = -1,
+        /// Smallest log-likelihood ratio (nats) of the best code and rotation to the runner-up. 8 nats:
+        /// on the synthetic sets and the decoys of bench/bench_families.py no wrong ID or false positive
+        /// had a margin above 3, while true tags with one or two weak cells still clear it.
+        min_llr_margin: f64 = 8.0,
+        /// Clip of one cell's log-likelihood ratio (nats).
+        max_cell_llr: f64 = 10.0,
+        /// Noise floor: the model's sigma is at least this fraction of the black-to-white contrast.
+        min_noise: f64 = 0.06,
+        /// Minimum white-minus-black contrast (gray levels) of the known cells.
+        min_contrast: f64 = 20.0,
+        /// Largest fraction of the known cells (border, white ring) allowed to read the wrong colour.
+        max_structure_errors: f64 = 0.15,
+    }
+}
+
+/// A family prepared for decoding: its known cells, data cells and every code in its four rotations.
+#[derive(Debug, Clone)]
+pub struct FamilyDecoder {
+    /// The family.
+    pub family: Arc<Family>,
+    /// (rotated code, id, rotation) of every distinct hypothesis: a code equal to one of its own
+    /// rotations appears once.
+    table: Vec<(u64, u32, u8)>,
+    /// (quad u, quad v, data bit) of every data cell.
+    data: Vec<(f64, f64, u16)>,
+    /// (quad u, quad v, white) of every cell of known colour in the layout.
+    known: Vec<(f64, f64, bool)>,
+    /// (quad u, quad v) of the quiet-zone cells (white by convention; only for families whose square is
+    /// the outer edge of a black border).
+    quiet: Vec<(f64, f64)>,
+}
+
+/// A marker read by [`FamilyDecoder::decode`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct FamilyDecoded {
+    /// The ID.
+    pub id: u32,
+    /// Quarter turns (clockwise) of the marker in the image relative to the quad's first corner.
+    pub rotation: usize,
+    /// Corners TL, TR, BR, BL of the upright marker (the detected square's).
+    pub corners: [[f64; 2]; 4],
+    /// Hard-bit disagreements between the reading and the chosen code.
+    pub hamming: u32,
+    /// AprilTag's decision margin (gray levels): the smaller of the mean distance of the white-read data
+    /// bits above the local threshold and of the black-read ones below it.
+    pub decision_margin: f64,
+    /// Log-likelihood ratio (nats) of the chosen code and rotation to the next best (a lower bound,
+    /// see the module documentation).
+    pub llr_margin: f64,
+    /// The weakest data cell's distance from the local threshold relative to the contrast, scaled to
+    /// 0..1 (1 = every cell as black or white as the known cells), as the course decoder's margin.
+    pub margin: f64,
+}
+
+/// Least-squares plane a + b u + c v through (u, v, value) triples (the mean when degenerate).
+fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
+    let n = pts.len() as f64;
+    let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(u, v, z) in pts {
+        su += u;
+        sv += v;
+        sz += z;
+        suu += u * u;
+        svv += v * v;
+        suv += u * v;
+        suz += u * z;
+        svz += v * z;
+    }
+    let a = Matrix3::new(n, su, sv, su, suu, suv, sv, suv, svv);
+    match (pts.len() >= 3).then(|| a.try_inverse()).flatten() {
+        Some(inv) => {
+            let x = inv * Vector3::new(sz, suz, svz);
+            [x[0], x[1], x[2]]
+        }
+        None => [sz / n.max(1.0), 0.0, 0.0],
+    }
+}
+
+fn plane_at(p: &[f64; 3], u: f64, v: f64) -> f64 {
+    p[0] + p[1] * u + p[2] * v
+}
+
+/// Mean of 3x3 bilinear samples over the central 40% of the cell centred at quad coordinates (u, v),
+/// cells `cell` wide (quad units).
+fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Option<f64> {
+    let mut acc = 0.0;
+    for j in -1..=1 {
+        for i in -1..=1 {
+            let p = apply(h, [u + 0.2 * cell * i as f64, v + 0.2 * cell * j as f64])?;
+            acc += sample_bilinear(img, p[0], p[1])?;
+        }
+    }
+    Some(acc / 9.0)
+}
+
+impl FamilyDecoder {
+    /// Prepares `family`: its cells in the detected square's coordinates and its codes in four rotations.
+    pub fn new(family: Arc<Family>) -> Self {
+        let fam = &*family;
+        let mut data = Vec::with_capacity(fam.nbits);
+        let mut known = Vec::new();
+        for r in 0..fam.size {
+            for c in 0..fam.size {
+                let (u, v) = fam.cell_centre(r, c);
+                match fam.cell(r, c) {
+                    Cell::Black => known.push((u, v, false)),
+                    Cell::White => known.push((u, v, true)),
+                    Cell::Bit(b) => data.push((u, v, b)),
+                    Cell::Ignore => {}
+                }
+            }
+        }
+        let mut quiet = Vec::new();
+        if !fam.reversed && fam.quad_offset == 0 {
+            // The ring of cells just outside the black border: paper.
+            let n = fam.size as i64;
+            let q = fam.quad_cells as f64;
+            for i in -1..=n {
+                let mut ring = vec![(-1, i), (n, i)];
+                if (0..n).contains(&i) {
+                    ring.extend([(i, -1), (i, n)]);
+                }
+                for (r, c) in ring {
+                    quiet.push(((c as f64 + 0.5) / q, (r as f64 + 0.5) / q));
+                }
+            }
+        }
+        let mut table = Vec::with_capacity(4 * fam.ncodes());
+        for (id, &code) in fam.codes.iter().enumerate() {
+            let rots = [0, 1, 2, 3].map(|k| fam.rotated_code(code, k));
+            for k in 0..4 {
+                if rots[..k].contains(&rots[k]) {
+                    continue;
+                }
+                table.push((rots[k], id as u32, k as u8));
+            }
+        }
+        Self { family, table, data, known, quiet }
+    }
+
+    /// The maximum correction in force: `max_hamming` if >= 0, else the family's default (its
+    /// `max_correction`, at most `(min_hamming - 1) / 2`).
+    pub fn max_hamming(&self, params: &FamilyDecodeParams) -> u32 {
+        if params.max_hamming >= 0 {
+            params.max_hamming as u32
+        } else {
+            self.family.max_correction.min(self.family.min_hamming.saturating_sub(1) / 2)
+        }
+    }
+
+    /// A cheap test before refinement: the known black cells are darker than the known white ones (or
+    /// the quiet zone) by at least 0.8 `min_contrast`, on medians of one sample per cell.
+    pub fn quick_check(&self, img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
+        let Some(h) = square_to_quad(corners) else { return false };
+        let value = |u: f64, v: f64| apply(&h, [u, v]).and_then(|p| sample_bilinear(img, p[0], p[1]));
+        let mut black = Vec::with_capacity(self.known.len());
+        let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
+        for &(u, v, wh) in &self.known {
+            let Some(x) = value(u, v) else { return false };
+            if wh {
+                white.push(x);
+            } else {
+                black.push(x);
+            }
+        }
+        for &(u, v) in &self.quiet {
+            if let Some(x) = value(u, v) {
+                white.push(x);
+            }
+        }
+        if black.is_empty() || white.is_empty() {
+            return false;
+        }
+        median(&mut white) - median(&mut black) > 0.8 * min_contrast
+    }
+
+    /// Decodes the refined quad `corners` (clockwise on screen, any first corner); the error says why
+    /// it is not a marker of this family.
+    pub fn decode(
+        &self,
+        img: &ImageView,
+        corners: &[[f64; 2]; 4],
+        params: &FamilyDecodeParams,
+    ) -> Result<FamilyDecoded, &'static str> {
+        let fam = &*self.family;
+        let h = square_to_quad(corners).ok_or("degenerate quad")?;
+        let cell = 1.0 / fam.quad_cells as f64;
+        // Known cells and quiet zone.
+        let mut black = Vec::with_capacity(self.known.len());
+        let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
+        for &(u, v, wh) in &self.known {
+            let x = cell_mean(img, &h, u, v, cell).ok_or("marker cells outside the image")?;
+            if wh {
+                white.push((u, v, x));
+            } else {
+                black.push((u, v, x));
+            }
+        }
+        let nknown = white.len();
+        for &(u, v) in &self.quiet {
+            if let Some(x) = cell_mean(img, &h, u, v, cell) {
+                white.push((u, v, x));
+            }
+        }
+        if black.len() < 3 || white.len() < 3 {
+            return Err("too few cells of known colour in the image");
+        }
+        let bp = fit_plane(&black);
+        let wp = fit_plane(&white);
+        let (bu, bv) = mean_uv(&black);
+        let (wu, wv) = mean_uv(&white);
+        let contrast =
+            0.5 * (plane_at(&wp, bu, bv) - plane_at(&bp, bu, bv) + plane_at(&wp, wu, wv) - plane_at(&bp, wu, wv));
+        if !(contrast >= params.min_contrast) {
+            return Err("too little contrast");
+        }
+        // Structure: the layout's own known cells on the right side of the local threshold.
+        let mut wrong = 0usize;
+        let mut ss = 0.0;
+        for &(u, v, x) in &black {
+            let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
+            wrong += (x > 0.5 * (b + w)) as usize;
+            ss += (x - b) * (x - b);
+        }
+        for (k, &(u, v, x)) in white.iter().enumerate() {
+            let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
+            if k < nknown {
+                wrong += (x < 0.5 * (b + w)) as usize;
+            }
+            ss += (x - w) * (x - w);
+        }
+        let nk = black.len() + nknown;
+        if wrong as f64 > params.max_structure_errors * nk as f64 {
+            return Err("the border does not read as the family's");
+        }
+        let dof = (black.len() + white.len()).saturating_sub(6).max(1) as f64;
+        let sigma = (ss / dof).sqrt().max(params.min_noise * contrast).max(1.0);
+        let inv_var = 1.0 / (sigma * sigma);
+        // Data cells: hard bits, clipped LLRs, AprilTag's decision margin, the weakest cell.
+        let nb = fam.nbits;
+        let mut llr = [0.0f64; 64];
+        let mut hard = 0u64;
+        let (mut wsum, mut wn, mut bsum, mut bn) = (0.0, 0usize, 0.0, 0usize);
+        let mut weakest = f64::INFINITY;
+        for &(u, v, bit) in &self.data {
+            let x = cell_mean(img, &h, u, v, cell).ok_or("marker cells outside the image")?;
+            let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
+            let d = x - 0.5 * (b + w);
+            let l = ((w - b) * d * inv_var).clamp(-params.max_cell_llr, params.max_cell_llr);
+            llr[bit as usize] = l;
+            if d > 0.0 {
+                hard |= 1u64 << (nb - 1 - bit as usize);
+                wsum += d;
+                wn += 1;
+            } else {
+                bsum -= d;
+                bn += 1;
+            }
+            weakest = weakest.min(d.abs() / (w - b).max(1e-9));
+        }
+        let decision_margin = match (wn, bn) {
+            (0, 0) => 0.0,
+            (0, _) => bsum / bn as f64,
+            (_, 0) => wsum / wn as f64,
+            _ => (wsum / wn as f64).min(bsum / bn as f64),
+        };
+        let max_h = self.max_hamming(params);
+        let cut = fam.min_hamming.max(max_h + 1);
+        // Penalty of a hypothesis: sum of |LLR| over the bits where it disagrees with the hard reading.
+        let penalty = |mask: u64| -> f64 {
+            let mut m = mask;
+            let mut s = 0.0;
+            while m != 0 {
+                let i = m.trailing_zeros() as usize;
+                s += llr[nb - 1 - i].abs();
+                m &= m - 1;
+            }
+            s
+        };
+        let mut best: Option<(f64, usize, u32)> = None; // (penalty, table index, hamming)
+        let mut second = f64::INFINITY;
+        let mut min_hard = u32::MAX;
+        for (t, &(code, _, _)) in self.table.iter().enumerate() {
+            let mask = hard ^ code;
+            let d = mask.count_ones();
+            min_hard = min_hard.min(d);
+            if d > cut {
+                continue;
+            }
+            let p = penalty(mask);
+            match best {
+                Some((bp, _, _)) if p >= bp => second = second.min(p),
+                _ => {
+                    if let Some((bp, _, _)) = best {
+                        second = second.min(bp);
+                    }
+                    best = Some((p, t, d));
+                }
+            }
+        }
+        if min_hard > max_h {
+            return Err("no code within the maximum correction");
+        }
+        let (p1, t, d1) = best.ok_or("no code within the maximum correction")?;
+        if d1 > max_h {
+            return Err("the most likely code needs more than the maximum correction");
+        }
+        // Hypotheses farther than `cut` bits: at least the cut + 1 smallest |LLR|.
+        let mut mags: Vec<f64> = self.data.iter().map(|&(_, _, b)| llr[b as usize].abs()).collect();
+        mags.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap());
+        let bound: f64 = mags.iter().take(cut as usize + 1).sum();
+        let llr_margin = second.min(bound) - p1;
+        if !(llr_margin >= params.min_llr_margin) {
+            return Err("the runner-up code is too likely");
+        }
+        let (_, id, k) = self.table[t];
+        let k = k as usize;
+        let mut out = *corners;
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = corners[(j + k) % 4];
+        }
+        Ok(FamilyDecoded {
+            id,
+            rotation: k,
+            corners: out,
+            hamming: d1,
+            decision_margin,
+            llr_margin,
+            margin: (2.0 * weakest).min(1.0),
+        })
+    }
+}
+
+fn mean_uv(pts: &[(f64, f64, f64)]) -> (f64, f64) {
+    let n = pts.len().max(1) as f64;
+    (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n)
+}
+
+fn median(a: &mut [f64]) -> f64 {
+    a.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
+    a[a.len() / 2]
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use super::*;
+
+    /// Renders marker `id` of `fam` turned `rotation` quarter turns, its detected square mapped to the
+    /// image by `h`, 8x8 supersampled, black 30 / white 220, paper (220) around it.
+    pub fn render_marker(w: usize, hgt: usize, fam: &Family, id: usize, rotation: usize, h: &Matrix3<f64>) -> Vec<u8> {
+        let cells = fam.cells_of(id, rotation).unwrap();
+        let hi = h.try_inverse().unwrap();
+        let (n, q, off) = (fam.size as f64, fam.quad_cells as f64, fam.quad_offset as f64);
+        let ss = 8;
+        let mut out = vec![0u8; w * hgt];
+        for y in 0..hgt {
+            for x in 0..w {
+                let mut acc = 0.0;
+                for j in 0..ss {
+                    for i in 0..ss {
+                        let sx = x as f64 - 0.5 + (i as f64 + 0.5) / ss as f64;
+                        let sy = y as f64 - 0.5 + (j as f64 + 0.5) / ss as f64;
+                        let p = hi * Vector3::new(sx, sy, 1.0);
+                        let (c, r) = (p.x / p.z * q + off, p.y / p.z * q + off);
+                        let white = if (0.0..n).contains(&c) && (0.0..n).contains(&r) {
+                            cells[r as usize * fam.size + c as usize].unwrap_or(true)
+                        } else {
+                            true
+                        };
+                        acc += if white { 220.0 } else { 30.0 };
+                    }
+                }
+                out[y * w + x] = (acc / (ss * ss) as f64).round() as u8;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::render_marker;
+    use super::*;
+    use crate::family::lookup;
+
+    fn decoder(name: &str) -> FamilyDecoder {
+        FamilyDecoder::new(Arc::new(lookup(name).unwrap().clone()))
+    }
+
+    #[test]
+    fn decodes_ids_in_every_rotation_and_start() {
+        for name in ["tag36h11", "aruco_4x4_50", "tag16h5", "aruco_original", "tagstandard41h12", "tagcircle21h7"] {
+            let dec = decoder(name);
+            let fam = &dec.family;
+            // The detected square, slightly warped, with the whole layout and a cell of paper inside.
+            let s = 80.0 * fam.quad_cells as f64 / (fam.size + 2) as f64;
+            let base = [
+                [48.0 - s / 2.0, 47.0 - s / 2.0],
+                [49.0 + s / 2.0, 46.0 - s / 2.0],
+                [47.5 + s / 2.0, 48.0 + s / 2.0],
+                [47.0 - s / 2.0, 49.0 + s / 2.0],
+            ];
+            let h = square_to_quad(&base).unwrap();
+            let ids: Vec<usize> = (0..fam.ncodes()).step_by((fam.ncodes() / 7).max(1)).collect();
+            for &id in &ids {
+                for rot in 0..4 {
+                    let img = render_marker(96, 96, fam, id, rot, &h);
+                    let view = ImageView::gray(&img, 96, 96).unwrap();
+                    for start in 0..4 {
+                        let mut q = base;
+                        q.rotate_left(start);
+                        let d = dec.decode(&view, &q, &FamilyDecodeParams::default());
+                        if fam.symmetric.contains(&(id as u32)) {
+                            assert!(d.is_err(), "{name} symmetric id {id} has no orientation");
+                            continue;
+                        }
+                        let d = d.unwrap_or_else(|e| panic!("{name} id {id} rot {rot} start {start}: {e}"));
+                        assert_eq!(d.id as usize, id, "{name}");
+                        assert_eq!(d.hamming, 0);
+                        // The marker turned `rot` clockwise: its TL is at base corner `rot`.
+                        let mut want = base;
+                        want.rotate_left(rot);
+                        assert_eq!(d.corners, want, "{name} id {id} rot {rot} start {start}");
+                        assert!(d.llr_margin >= 8.0 && d.decision_margin > 50.0, "{d:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn corrects_flipped_cells_and_rejects_noise() {
+        let base = [[20.0, 18.0], [78.0, 22.0], [75.0, 80.0], [17.0, 75.0]];
+        let h = square_to_quad(&base).unwrap();
+        let dec = decoder("tag36h11");
+        let fam = dec.family.clone();
+        let mut img = render_marker(96, 96, &fam, 7, 0, &h);
+        // Paint two data cells the opposite colour (cells (2,2) and (4,5) of the layout).
+        for (r, c) in [(2usize, 2usize), (4, 5)] {
+            let (u, v) = fam.cell_centre(r, c);
+            let p = apply(&h, [u, v]).unwrap();
+            let val = img[p[1].round() as usize * 96 + p[0].round() as usize];
+            let new = if val > 128 { 30 } else { 220 };
+            for dy in -2i32..=2 {
+                for dx in -2i32..=2 {
+                    img[(p[1].round() as i32 + dy) as usize * 96 + (p[0].round() as i32 + dx) as usize] = new;
+                }
+            }
+        }
+        let view = ImageView::gray(&img, 96, 96).unwrap();
+        let d = dec.decode(&view, &base, &FamilyDecodeParams::default()).unwrap();
+        assert_eq!((d.id, d.hamming), (7, 2));
+        let strict = FamilyDecodeParams { max_hamming: 1, ..Default::default() };
+        assert!(dec.decode(&view, &base, &strict).is_err());
+        // Random cells inside a black border: never a marker.
+        let mut rng = crate::testutil::Rng(99);
+        let mut fp = 0;
+        for _ in 0..300 {
+            let mut img = render_marker(96, 96, &fam, 0, 0, &h);
+            for r in 2..8 {
+                for c in 2..8 {
+                    let (u, v) = fam.cell_centre(r, c);
+                    let p = apply(&h, [u, v]).unwrap();
+                    let val = (rng.uniform() * 255.0) as u8;
+                    for dy in -3i32..=3 {
+                        for dx in -3i32..=3 {
+                            img[(p[1].round() as i32 + dy) as usize * 96 + (p[0].round() as i32 + dx) as usize] = val;
+                        }
+                    }
+                }
+            }
+            let view = ImageView::gray(&img, 96, 96).unwrap();
+            fp += dec.decode(&view, &base, &FamilyDecodeParams::default()).is_ok() as usize;
+        }
+        assert_eq!(fp, 0);
+    }
+}
