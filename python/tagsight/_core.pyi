@@ -16,13 +16,14 @@ class DegenerateError(ValueError):
 
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
-# (id, corners (4, 2), homography (3, 3), margin, id_from_track)
-RawDetection = tuple[int, F64, F64, float, bool]
+# (id, corners (4, 2), homography (3, 3), margin, id_from_track, family, hamming, decision_margin, llr_margin)
+RawDetection = tuple[int, F64, F64, float, bool, str, int, float, float]
 # (R, t, reprojection_error, rvec, P)
 RawPose = tuple[F64, F64, Optional[float], F64, F64]
 
 class Detector:
-    def __init__(self, params: Optional[dict[str, Any]] = None) -> None: ...
+    def __init__(self, params: Optional[dict[str, Any]] = None, families: Optional[list[Any]] = None) -> None: ...
+    def families(self) -> list[str]: ...
     @staticmethod
     def param_docs() -> list[tuple[str, Any, str]]: ...
     def params(self) -> dict[str, Any]: ...

@@ -594,7 +594,8 @@ def _check_paths(input_path, output_path, kind: str, template, poses_path, plot_
     files.check_distinct(inputs, outputs)
 
 
-def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: bool = False, camera=None,
+def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = False, axes: bool = False,
+           camera=None,
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
            smooth: bool = True,
            fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
@@ -605,6 +606,7 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
     stats).
 
+    ``family``: the marker families to track (as for :class:`tagsight.Detector`; None = the course tag).
     ``camera``: K (3x3), (fx, fy, cx, cy) or None (guessed, see :func:`default_camera`; ``on_warning`` is
     then told, after the input has been opened). ``dist``: OpenCV's (k1, k2, p1, p2[, k3]), checked here.
     ``crf``: libx264 quality; None (default) encodes at CRF 23 capped at the input video's bit rate, so the
@@ -649,8 +651,11 @@ def run_ar(input_path, output_path, *, template=None, cube: bool = False, axes: 
     try:
         if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
             on_warning(CAMERA_GUESS_WARNING)
+        from .detect import Detector
+
         pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                          track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)})
+                          track=track, smooth=smooth, cube_style={"alpha": float(cube_alpha)},
+                          detector=Detector(family=family))
         sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
                          frames=frames_dir)
         poses = PosesWriter(poses_path) if poses_path else None
@@ -795,7 +800,8 @@ def _cmd_ar(args) -> int:
         extra.append(("--camera", args.camera))
     try:
         with cli.graceful() as stop:
-            summary = run_ar(args.input, args.output, template=args.template, cube=args.cube, axes=args.axes,
+            summary = run_ar(args.input, args.output, family=args.family, template=args.template, cube=args.cube,
+                             axes=args.axes,
                              camera=K, dist=dist, tag_size=args.tag_size, poses_path=args.poses,
                              plot_path=args.plot, track=not args.no_track, smooth=not args.no_smooth, fps=args.fps,
                              preset=args.preset, crf=args.crf, progress=None if not args.quiet else False,
@@ -844,6 +850,9 @@ def register_cli(subparsers) -> None:
                    help="cube opacity 0..1 (below 1 the template shows through); default 1")
     p.add_argument("--axes", action="store_true", help="draw the tag's x (red), y (green), z (blue) axes")
     add_camera_options(p, "without it K is guessed (f = 0.9*max(w,h)) and a warning is printed")
+    from .detect import add_family_option
+
+    add_family_option(p)
     p.add_argument("--poses", metavar="FILE",
                    help="write per-frame poses: JSON lines, or CSV if FILE ends in .csv (first line: a header "
                         "record with K, dist, tag size, input)")

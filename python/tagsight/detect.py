@@ -1,4 +1,8 @@
-"""Course AR-tag detection: `detect(image)` and the tunable `Detector`.
+"""Marker detection: `detect(image, family=...)` and the tunable `Detector`.
+
+The course AR tag by default; any built-in family (``tagsight.family.families()``: AprilTag's
+tag36h11 ..., OpenCV's ArUco dictionaries) or a user's dictionary with ``family=``, several at once as a
+list.
 
 The pipeline runs in the Rust core (one module per stage: threshold, segment, quad, refine, decode;
 see ``crates/tagsight/src/lib.rs``); this module is the Python face of it, plus the ``tagsight detect``
@@ -25,7 +29,7 @@ class Detection:
     """One detected tag.
 
     Attributes:
-        id: the tag's ID, 0..15.
+        id: the tag's ID (0..15 for the course tag).
         corners: (4, 2) float64, the outer corners of the black border, TL, TR, BR, BL of the upright
             tag, in pixels (origin at the centre of the top-left pixel).
         homography: (3, 3) float64 mapping the unit tag square ((0,0) = TL, (1,0) = TR, (1,1) = BR,
@@ -40,6 +44,13 @@ class Detection:
         id_from_track: True when the quad was found and read in this image, but its reading was too
             degraded to rule out other IDs on its own and its ID comes from the tag seen there in the
             previous frames (`VideoDetector`; `Detector.detect` with ``expect_id``).
+        family: the marker family's canonical name ("course", "tag36h11", "aruco_4x4_50", ...).
+        hamming: bits of the reading that disagree with the decoded code (always 0 for the course tag).
+        decision_margin: AprilTag's decision margin, in gray levels: the smaller of the mean distance of
+            the white-read data cells above the local threshold and of the black-read ones below it
+            (course tag: margin x 255).
+        llr_margin: log-likelihood ratio (nats) of the decoded code and rotation to the next most likely
+            one (a lower bound; infinite for the course tag, whose decoder does not compute it).
     """
 
     id: int
@@ -49,6 +60,10 @@ class Detection:
     pose: Optional[Any] = None
     id_from_track: bool = False
     bridged: bool = False
+    family: str = "course"
+    hamming: int = 0
+    decision_margin: float = float("nan")
+    llr_margin: float = float("inf")
 
     @property
     def center(self) -> np.ndarray:
@@ -65,6 +80,11 @@ class Detection:
         }
         if self.pose is not None:
             d["pose"] = self.pose.to_dict()
+        if self.family != "course":
+            d["family"] = self.family
+            d["hamming"] = int(self.hamming)
+            d["decision_margin"] = round(float(self.decision_margin), 2)
+            d["llr_margin"] = round(float(self.llr_margin), 2)
         if self.id_from_track:
             d["id_from_track"] = True
         if self.bridged:
@@ -75,7 +95,9 @@ class Detection:
         c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
         pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
         flags = "".join(f", {name}=True" for name in ("id_from_track", "bridged") if getattr(self, name))
-        return f"Detection(id={self.id}, corners={c}, margin={self.margin:.2f}{pose}{flags})"
+        fam = "" if self.family == "course" else f"family={self.family!r}, "
+        extra = "" if self.family == "course" else f", hamming={self.hamming}, llr_margin={self.llr_margin:.1f}"
+        return f"Detection({fam}id={self.id}, corners={c}, margin={self.margin:.2f}{extra}{pose}{flags})"
 
 
 def _as_image(image) -> np.ndarray:
@@ -93,7 +115,12 @@ def _as_image(image) -> np.ndarray:
 class Detector:
     """A configured detector. The defaults need no tuning.
 
-    ``Detector(**params)`` takes every parameter of the Rust core by name (the defaults are written
+    ``Detector(family=None, **params)``: ``family`` the marker families to read — a name (see
+    ``tagsight.family.families()``; OpenCV's names such as ``"DICT_4X4_50"`` work too), a
+    ``tagsight.family.Family`` (e.g. from ``load_dictionary``) or a list of them; None = the course tag.
+    An unknown name raises ValueError listing the known ones. ``Detector().families`` lists them.
+
+    ``params`` are every parameter of the Rust core by name (the defaults are written
     only there); ``Detector().params`` shows them all with their values, ``Detector.param_docs()`` what
     each does. The ones a user may want:
 
@@ -104,12 +131,18 @@ class Detector:
         refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
         threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
 
-    and per stage ``threshold_*``, ``quad_*``, ``refine_*``, ``decode_*`` (see `param_docs`). An unknown
+    and per stage ``threshold_*``, ``quad_*``, ``refine_*``, ``decode_*`` (course tag), ``family_*`` (the
+    other families: ``family_max_hamming``, ``family_min_llr_margin``, ...; see `param_docs`). An unknown
     name or a value out of range raises ValueError naming it.
     """
 
-    def __init__(self, **params):
-        self._core = _core.Detector(params)
+    def __init__(self, family=None, **params):
+        self._core = _core.Detector(params, _family_list(family))
+
+    @property
+    def families(self) -> list[str]:
+        """The canonical names of the families it reads."""
+        return list(self._core.families())
 
     @property
     def params(self) -> dict:
@@ -124,11 +157,13 @@ class Detector:
     def __repr__(self) -> str:
         defaults = {name: value for name, value, _ in _core.Detector.param_docs()}
         changed = {k: v for k, v in self.params.items() if defaults.get(k) != v}
-        return "Detector(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
+        fams = self.families
+        head = [] if fams == ["course"] else [f"family={fams[0] if len(fams) == 1 else fams!r}"]
+        return "Detector(" + ", ".join(head + [f"{k}={v!r}" for k, v in changed.items()]) + ")"
 
     def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None,
                expect_id: Optional[int] = None) -> list[Detection]:
-        """Finds every course AR tag in `image`.
+        """Finds every marker of the detector's families in `image`.
 
         Args:
             image: 2-D uint8 (gray) or HxWx3 uint8 (BGR, as OpenCV and tagsight's video reader give
@@ -137,13 +172,13 @@ class Detector:
                 carries its pose.
             tag_size: side of the tag's black square, in the units you want t in.
             dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) for the pose, optional.
-            expect_id: an ID known to be in the image, e.g. from tracking (the AR pipeline passes it
+            expect_id: a course-tag ID known to be in the image, e.g. from tracking (the AR pipeline passes it
                 when it searches near a track's prediction). Over-exposure plus blur can make a black
                 ID cell vanish, so such quads are normally rejected rather than risk a wrong ID; with
                 `expect_id` they are accepted as that ID when their reading does not contradict it.
                 Clean quads are read as usual, whatever their ID.
         Returns:
-            detections sorted by id (then by x).
+            detections sorted by family, then id, then x.
         """
         image = _as_image(image)
         expect_id = _expect(expect_id)
@@ -172,15 +207,42 @@ class Detector:
     @staticmethod
     def _wrap(raw, pose_args) -> list[Detection]:
         out = []
-        for tag_id, corners, H, margin, from_track in raw:
+        for tag_id, corners, H, margin, from_track, family, hamming, decision, llr in raw:
             pose = None
             if pose_args is not None:
                 from .geometry import estimate_pose
 
                 K, tag_size, dist = pose_args
                 pose = estimate_pose(corners, K, side=tag_size, dist=dist)
-            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track)))
+            out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), False,
+                                 str(family), int(hamming), float(decision), float(llr)))
         return out
+
+
+def _family_list(family) -> list:
+    """``family`` as a list of names / Family objects for the core (None: the course tag)."""
+    from .family import Family
+
+    if family is None:
+        return []
+    if isinstance(family, (str, Family)):
+        family = [family]
+    elif isinstance(family, (list, tuple)):
+        family = list(family)
+        if not family:
+            raise ValueError("family: an empty list; give a family name, a Family or a list of them")
+    else:
+        raise TypeError(f"family must be a name, a tagsight Family or a list of them, not {type(family).__name__}")
+    out = []
+    for f in family:
+        if isinstance(f, str) and "," in f:
+            out.extend(x for x in f.split(",") if x.strip())
+        else:
+            out.append(f)
+    for f in out:
+        if not isinstance(f, (str, Family)):
+            raise TypeError(f"family must be a name (str) or a tagsight Family, not {type(f).__name__}")
+    return out
 
 
 def _expect(expect_id) -> Optional[int]:
@@ -229,7 +291,7 @@ class VideoDetector:
 
     def reset(self) -> None:
         """Forgets the tags seen so far."""
-        # One entry per tag seen: [id, corners, velocity (px/frame, (2,)), frames since seen].
+        # One entry per tag seen: [(family, id), corners, velocity (px/frame, (2,)), frames since seen].
         self._seen: list[list] = []
 
     def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
@@ -246,14 +308,15 @@ class VideoDetector:
             size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
             centre = pred.mean(axis=0)
             dist_to = lambda d: np.linalg.norm(d.center - centre)  # noqa: E731
-            near = [d for d in found if d.id == tid and id(d) not in claimed and dist_to(d) < size]
+            near = [d for d in found if (d.family, d.id) == tid and id(d) not in claimed and dist_to(d) < size]
             if near:
                 d = min(near, key=dist_to)
             else:
                 # Not found by the full search: look near the prediction with the ID as the prior (a
                 # quad where another detection already is, is that one).
-                hits = [h for h in self.detector.detect_near(image, pred, expect_id=tid)
-                        if h.id == tid and dist_to(h) < size
+                prior = tid[1] if tid[0] == "course" else None
+                hits = [h for h in self.detector.detect_near(image, pred, expect_id=prior)
+                        if (h.family, h.id) == tid and dist_to(h) < size
                         and not any(np.linalg.norm(h.center - f.center) < 0.5 * size for f in found)]
                 if not hits:
                     continue
@@ -269,7 +332,7 @@ class VideoDetector:
         for d in found:
             if id(d) in claimed:
                 continue
-            same = [e for e in unmatched if e[0] == d.id]
+            same = [e for e in unmatched if e[0] == (d.family, d.id)]
             if len(same) == 1:
                 pending.append((same[0], d))
                 claimed.add(id(d))
@@ -284,8 +347,8 @@ class VideoDetector:
         self._seen = [e for e in self._seen if e[3] < self.memory]
         for d in found:
             if id(d) not in claimed:
-                self._seen.append([d.id, np.array(d.corners, dtype=np.float64), np.zeros(2), 0])
-        found.sort(key=lambda d: (d.id, float(d.center[0])))
+                self._seen.append([(d.family, d.id), np.array(d.corners, dtype=np.float64), np.zeros(2), 0])
+        found.sort(key=lambda d: (d.family, d.id, float(d.center[0])))
         return found
 
     @staticmethod
@@ -296,15 +359,24 @@ class VideoDetector:
         return dataclasses.replace(d, pose=pose)
 
 
-_default: Optional[Detector] = None
+_defaults: dict = {}
 
 
-def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
-    """Detects course AR tags with a default `Detector` (see `Detector.detect`)."""
-    global _default
-    if _default is None:
-        _default = Detector()
-    return _default.detect(image, camera=camera, tag_size=tag_size, dist=dist)
+def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None, family=None) -> list[Detection]:
+    """Detects markers with a default `Detector` (see `Detector.detect`): the course tag, or ``family``
+    (a name such as ``"tag36h11"`` or ``"DICT_4X4_50"``, a ``Family``, or a list of them)."""
+    from .family import Family
+
+    names = _family_list(family)
+    if any(isinstance(f, Family) for f in names):
+        return Detector(family=family).detect(image, camera=camera, tag_size=tag_size, dist=dist)
+    key = tuple(str(f).strip().lower() for f in names)
+    det = _defaults.get(key)
+    if det is None:
+        det = Detector(family=names or None)
+        if len(_defaults) < 32:
+            _defaults[key] = det
+    return det.detect(image, camera=camera, tag_size=tag_size, dist=dist)
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -322,7 +394,8 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
     for d in dets:
         corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
         mark = "~" if d.bridged else "*" if d.id_from_track else " "
-        line = f"  id {d.id:2d}{mark} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
+        fam = "" if d.family == "course" else f"{d.family} "
+        line = f"  {fam}id {d.id:2d}{mark} margin {d.margin:4.2f}  corners TL,TR,BR,BL {corners}"
         if d.pose is not None:
             t = ", ".join(f"{v:.3f}" for v in d.pose.t)
             line += f"  t ({t})  reproj {d.pose.reprojection_error:.3f} px"
@@ -342,7 +415,7 @@ def _cli_detect(args) -> int:
 
     K, dist = camera_option(args.camera)
     try:
-        detector = Detector(decimate=args.decimate)
+        detector = Detector(family=args.family, decimate=args.decimate)
     except ValueError as e:
         raise CliError(str(e)) from None
     out = sys.stdout
@@ -416,12 +489,20 @@ def _bridged_detection(record: dict, with_pose: bool) -> "Detection":
                      record["state"] == "bridged")
 
 
+def add_family_option(p) -> None:
+    """The ``--family NAME[,NAME...]`` option of ``tagsight detect`` and ``tagsight ar``."""
+    p.add_argument("--family", default=None, metavar="NAME[,NAME]",
+                   help="marker families to detect, comma-separated: course (default), tag36h11, tag25h9, tag16h5, "
+                   "tagCircle21h7, tagStandard41h12, tagStandard52h13, aruco_4x4_50 ... aruco_7x7_1000, "
+                   "aruco_original, aruco_mip_36h12 (OpenCV's names such as DICT_4X4_50 work too)")
+
+
 def register_cli(sub) -> None:
     p = sub.add_parser(
         "detect",
-        help="detect course AR tags in images or videos",
-        description="Detect course AR tags in image files or video files. Prints a table, or with --json one "
-        "JSON object per image or video frame.",
+        help="detect course AR tags (or AprilTag / ArUco markers) in images or videos",
+        description="Detect course AR tags, or the markers of --family, in image files or video files. Prints a "
+        "table, or with --json one JSON object per image or video frame.",
         epilog="Exit codes: 0 success, 2 bad usage or an input that could not be read (the other inputs are still "
                "processed), 130 interrupted (SIGINT), 143 terminated (SIGTERM).",
     )
@@ -432,6 +513,7 @@ def register_cli(sub) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line, per image or video frame")
     from .cli import number
 
+    add_family_option(p)
     p.add_argument("--decimate", type=number(1, 16, integer=True), default=2, metavar="N",
                    help="search at 1/N resolution, 1..16 (default 2; 1 finds the tiniest tags, slower)")
     video = p.add_mutually_exclusive_group()

@@ -1,13 +1,18 @@
-//! Bindings of the detector: `Detector(...)` with `detect(image) -> list[(id, corners, H, margin)]`.
+//! Bindings of the detector: `Detector(params, families)` with
+//! `detect(image) -> list[(id, corners, H, margin, id_from_track, family, hamming, decision_margin, llr_margin)]`.
 //! The Python wrapper (python/tagsight/detect.py) turns the tuples into `Detection` objects.
 
 use crate::convert::{detached, image_arg, ImageArg};
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
+use crate::family::FamilyRef;
+use std::sync::Arc;
 use tagsight::detect::{Detector, DetectorParams};
+use tagsight::family::Family;
 
 type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
-type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool);
+type RawDetection<'py> =
+    (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, String, u32, f64, f64);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
@@ -16,15 +21,28 @@ pub struct PyDetector {
 
 #[pymethods]
 impl PyDetector {
-    /// `Detector(params=None)`: `params` a dict of named parameters (see `Detector.param_docs()`); the
-    /// others keep the Rust defaults.
+    /// `Detector(params=None, families=None)`: `params` a dict of named parameters (see
+    /// `Detector.param_docs()`); the others keep the Rust defaults. `families`: the marker families to
+    /// read, names or `Family` objects (None or empty: the course tag).
     #[new]
-    #[pyo3(signature = (params=None))]
-    fn new(params: Option<&Bound<'_, pyo3::types::PyDict>>) -> PyResult<Self> {
+    #[pyo3(signature = (params=None, families=None))]
+    fn new(params: Option<&Bound<'_, pyo3::types::PyDict>>, families: Option<Vec<Bound<'_, PyAny>>>) -> PyResult<Self> {
         crate::convert::guard(|| {
             let p: DetectorParams = crate::convert::params_from_dict(params)?;
-            Detector::new(p).map(|inner| Self { inner }).map_err(crate::convert::to_py)
+            let mut fams: Vec<Arc<Family>> = Vec::new();
+            for f in families.unwrap_or_default() {
+                fams.push(match crate::family::family_arg(&f)? {
+                    FamilyRef::Builtin(b) => Arc::new(b.clone()),
+                    FamilyRef::Custom(c) => c,
+                });
+            }
+            Detector::with_families(p, &fams).map(|inner| Self { inner }).map_err(crate::convert::to_py)
         })
+    }
+
+    /// The canonical names of the families it reads.
+    fn families(&self) -> Vec<String> {
+        self.inner.family_names()
     }
 
     /// [(name, default, doc)] of every parameter, from the Rust definitions.
@@ -96,7 +114,7 @@ fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
     let h: Vec<Vec<f64>> =
         (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();
     let h = PyArray2::from_vec2(py, &h).expect("3x3");
-    (d.id, corners, h, d.margin, d.id_from_track)
+    (d.id, corners, h, d.margin, d.id_from_track, d.family.to_string(), d.hamming, d.decision_margin, d.llr_margin)
 }
 
 /// The upright 8x8 cell pattern of tag `id` (1 = white), for renderers and tests.
