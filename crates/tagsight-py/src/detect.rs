@@ -3,16 +3,15 @@
 //! The Python wrapper (python/tagsight/detect.py) turns the tuples into `Detection` objects.
 
 use crate::convert::{detached, image_arg, ImageArg};
+use crate::family::FamilyRef;
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
-use crate::family::FamilyRef;
 use std::sync::Arc;
 use tagsight::detect::{Detector, DetectorParams};
 use tagsight::family::Family;
 
 type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
-type RawDetection<'py> =
-    (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, String, u32, f64, f64);
+type RawDetection<'py> = (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, String, u32, f64, f64);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
