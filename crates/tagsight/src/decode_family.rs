@@ -54,6 +54,9 @@ crate::params! {
         min_contrast: f64 = 20.0,
         /// Largest fraction of the known cells (border, white ring) allowed to read the wrong colour.
         max_structure_errors: f64 = 0.15,
+        /// Sharpening of the cell values before they are read: each cell plus this times the sum of its
+        /// differences from its 4 neighbours (AprilTag 3's `decode_sharpening`, 0.25 there too).
+        sharpening: f64 = 0.25,
     }
 }
 
@@ -65,13 +68,15 @@ pub struct FamilyDecoder {
     /// (rotated code, id, rotation) of every distinct hypothesis: a code equal to one of its own
     /// rotations appears once.
     table: Vec<(u64, u32, u8)>,
-    /// (quad u, quad v, data bit) of every data cell.
-    data: Vec<(f64, f64, u16)>,
-    /// (quad u, quad v, white) of every cell of known colour in the layout.
-    known: Vec<(f64, f64, bool)>,
-    /// (quad u, quad v) of the quiet-zone cells (white by convention; only for families whose square is
-    /// the outer edge of a black border).
-    quiet: Vec<(f64, f64)>,
+    /// (quad u, quad v) of every cell of the layout grown by one cell each way, row-major.
+    grid: Vec<(f64, f64)>,
+    /// (quad u, quad v, data bit, grid index) of every data cell.
+    data: Vec<(f64, f64, u16, usize)>,
+    /// (quad u, quad v, white, grid index) of every cell of known colour in the layout.
+    known: Vec<(f64, f64, bool, usize)>,
+    /// (quad u, quad v, grid index) of the quiet-zone cells (white by convention; only for families whose
+    /// square is the outer edge of a black border).
+    quiet: Vec<(f64, f64, usize)>,
 }
 
 /// A marker read by [`FamilyDecoder::decode`].
@@ -144,29 +149,28 @@ impl FamilyDecoder {
         let fam = &*family;
         let mut data = Vec::with_capacity(fam.nbits);
         let mut known = Vec::new();
-        for r in 0..fam.size {
-            for c in 0..fam.size {
-                let (u, v) = fam.cell_centre(r, c);
-                match fam.cell(r, c) {
-                    Cell::Black => known.push((u, v, false)),
-                    Cell::White => known.push((u, v, true)),
-                    Cell::Bit(b) => data.push((u, v, b)),
-                    Cell::Ignore => {}
-                }
-            }
-        }
         let mut quiet = Vec::new();
-        if !fam.reversed && fam.quad_offset == 0 {
-            // The ring of cells just outside the black border: paper.
-            let n = fam.size as i64;
-            let q = fam.quad_cells as f64;
-            for i in -1..=n {
-                let mut ring = vec![(-1, i), (n, i)];
-                if (0..n).contains(&i) {
-                    ring.extend([(i, -1), (i, n)]);
+        let mut grid = Vec::new();
+        let n = fam.size;
+        let (q, off) = (fam.quad_cells as f64, fam.quad_offset as f64);
+        // The layout grown by a ring of cells: the quiet zone of ArUco-style markers, the neighbours of
+        // the outer cells for the sharpening.
+        for gr in 0..n + 2 {
+            for gc in 0..n + 2 {
+                let (u, v) = ((gc as f64 - 0.5 - off) / q, (gr as f64 - 0.5 - off) / q);
+                let gi = grid.len();
+                grid.push((u, v));
+                if gr == 0 || gc == 0 || gr == n + 1 || gc == n + 1 {
+                    if !fam.reversed && fam.quad_offset == 0 {
+                        quiet.push((u, v, gi));
+                    }
+                    continue;
                 }
-                for (r, c) in ring {
-                    quiet.push(((c as f64 + 0.5) / q, (r as f64 + 0.5) / q));
+                match fam.cell(gr - 1, gc - 1) {
+                    Cell::Black => known.push((u, v, false, gi)),
+                    Cell::White => known.push((u, v, true, gi)),
+                    Cell::Bit(b) => data.push((u, v, b, gi)),
+                    Cell::Ignore => {}
                 }
             }
         }
@@ -180,7 +184,7 @@ impl FamilyDecoder {
                 table.push((rots[k], id as u32, k as u8));
             }
         }
-        Self { family, table, data, known, quiet }
+        Self { family, table, grid, data, known, quiet }
     }
 
     /// The maximum correction in force: `max_hamming` if >= 0, else the family's default (its
@@ -193,6 +197,38 @@ impl FamilyDecoder {
         }
     }
 
+    /// The cell means of the grown grid (`None` outside the image), sharpened: each cell plus
+    /// `sharpening` times its difference from its 4-neighbours (AprilTag 3's `decode_sharpening`), which
+    /// undoes part of the blur that pulls a lone cell towards its neighbours' colour.
+    fn read_grid(&self, img: &ImageView, h: &Matrix3<f64>, cell: f64, sharpening: f64) -> Vec<Option<f64>> {
+        let raw: Vec<Option<f64>> = self.grid.iter().map(|&(u, v)| cell_mean(img, h, u, v, cell)).collect();
+        if sharpening == 0.0 {
+            return raw;
+        }
+        let m = self.family.size + 2;
+        let mut out = raw.clone();
+        for r in 0..m {
+            for c in 0..m {
+                let Some(x) = raw[r * m + c] else { continue };
+                let mut acc = 0.0;
+                let mut k = 0.0;
+                let nbrs = [(r.wrapping_sub(1), c), (r + 1, c), (r, c.wrapping_sub(1)), (r, c + 1)];
+                for (rr, cc) in nbrs {
+                    if rr < m && cc < m {
+                        if let Some(y) = raw[rr * m + cc] {
+                            acc += x - y;
+                            k += 1.0;
+                        }
+                    }
+                }
+                if k > 0.0 {
+                    out[r * m + c] = Some(x + sharpening * acc * 4.0 / k);
+                }
+            }
+        }
+        out
+    }
+
     /// A cheap test before refinement: the known black cells are darker than the known white ones (or
     /// the quiet zone) by at least 0.8 `min_contrast`, on medians of one sample per cell.
     pub fn quick_check(&self, img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
@@ -200,7 +236,7 @@ impl FamilyDecoder {
         let value = |u: f64, v: f64| apply(&h, [u, v]).and_then(|p| sample_bilinear(img, p[0], p[1]));
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
-        for &(u, v, wh) in &self.known {
+        for &(u, v, wh, _) in &self.known {
             let Some(x) = value(u, v) else { return false };
             if wh {
                 white.push(x);
@@ -208,7 +244,7 @@ impl FamilyDecoder {
                 black.push(x);
             }
         }
-        for &(u, v) in &self.quiet {
+        for &(u, v, _) in &self.quiet {
             if let Some(x) = value(u, v) {
                 white.push(x);
             }
@@ -230,11 +266,12 @@ impl FamilyDecoder {
         let fam = &*self.family;
         let h = square_to_quad(corners).ok_or("degenerate quad")?;
         let cell = 1.0 / fam.quad_cells as f64;
+        let g = self.read_grid(img, &h, cell, params.sharpening);
         // Known cells and quiet zone.
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
-        for &(u, v, wh) in &self.known {
-            let x = cell_mean(img, &h, u, v, cell).ok_or("marker cells outside the image")?;
+        for &(u, v, wh, gi) in &self.known {
+            let x = g[gi].ok_or("marker cells outside the image")?;
             if wh {
                 white.push((u, v, x));
             } else {
@@ -242,8 +279,8 @@ impl FamilyDecoder {
             }
         }
         let nknown = white.len();
-        for &(u, v) in &self.quiet {
-            if let Some(x) = cell_mean(img, &h, u, v, cell) {
+        for &(u, v, gi) in &self.quiet {
+            if let Some(x) = g[gi] {
                 white.push((u, v, x));
             }
         }
@@ -287,8 +324,8 @@ impl FamilyDecoder {
         let mut hard = 0u64;
         let (mut wsum, mut wn, mut bsum, mut bn) = (0.0, 0usize, 0.0, 0usize);
         let mut weakest = f64::INFINITY;
-        for &(u, v, bit) in &self.data {
-            let x = cell_mean(img, &h, u, v, cell).ok_or("marker cells outside the image")?;
+        for &(u, v, bit, gi) in &self.data {
+            let x = g[gi].ok_or("marker cells outside the image")?;
             let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
             let d = x - 0.5 * (b + w);
             let l = ((w - b) * d * inv_var).clamp(-params.max_cell_llr, params.max_cell_llr);
@@ -351,7 +388,7 @@ impl FamilyDecoder {
             return Err("the most likely code needs more than the maximum correction");
         }
         // Hypotheses farther than `cut` bits: at least the cut + 1 smallest |LLR|.
-        let mut mags: Vec<f64> = self.data.iter().map(|&(_, _, b)| llr[b as usize].abs()).collect();
+        let mut mags: Vec<f64> = self.data.iter().map(|&(_, _, b, _)| llr[b as usize].abs()).collect();
         mags.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap());
         let bound: f64 = mags.iter().take(cut as usize + 1).sum();
         let llr_margin = second.min(bound) - p1;
