@@ -26,8 +26,9 @@
 //!
 //! A quad is accepted when its contrast is at least `min_contrast`, at most `max_structure_errors` of
 //! the known cells read the wrong colour, the chosen code's hard-bit Hamming distance is at most the
-//! family's maximum correction (`max_hamming`, see [`FamilyDecodeParams`]) and the `llr_margin` is at
-//! least `min_llr_margin`.
+//! family's maximum correction (`max_hamming`, see [`FamilyDecodeParams`]), the evidence against the
+//! corrected bits is at most `max_correction_llr`, the data cells are on average within `max_misfit`
+//! of their code's levels and the `llr_margin` is at least `min_llr_margin`.
 
 use crate::family::{Cell, Family};
 use crate::homography::{apply, square_to_quad};
@@ -42,18 +43,32 @@ crate::params! {
         /// families, OpenCV's `maxCorrectionBits` for its dictionaries, each capped at
         /// `(min_hamming - 1) / 2` so that a correction is never ambiguous.
         max_hamming: i32 = -1,
-        /// Smallest log-likelihood ratio (nats) of the best code and rotation to the runner-up. 8 nats:
-        /// on the synthetic sets and the decoys of bench/bench_families.py no wrong ID or false positive
-        /// had a margin above 3, while true tags with one or two weak cells still clear it.
-        min_llr_margin: f64 = 8.0,
+        /// Smallest log-likelihood ratio (nats) of the best code and rotation to the runner-up: 15, one and
+        /// a half sure cells (`max_cell_llr`). Chosen on the decoys of tests/test_family_detect.py: at 10
+        /// (one sure cell) tag16h5 read OpenCV's 4x4 markers as its own with two corrections, and random
+        /// textures gave aruco_4x4_250 readings one cell from two codes.
+        min_llr_margin: f64 = 15.0,
         /// Clip of one cell's log-likelihood ratio (nats).
         max_cell_llr: f64 = 10.0,
+        /// Largest total |LLR| (nats) of the corrected bits: one sure cell (`max_cell_llr`) and a weak one,
+        /// or several weak ones (blur, noise). A clean marker of another family with the same grid lies
+        /// sure bits away from any code: at 25 (two sure cells) tag36h11 markers were read by
+        /// aruco_mip_36h12 (which corrects 5 bits) and OpenCV's 5x5 markers by tag25h9.
+        max_correction_llr: f64 = 15.0,
         /// Noise floor: the model's sigma is at least this fraction of the black-to-white contrast.
-        min_noise: f64 = 0.06,
+        min_noise: f64 = 0.15,
         /// Minimum white-minus-black contrast (gray levels) of the known cells.
         min_contrast: f64 = 20.0,
         /// Largest fraction of the known cells (border, white ring) allowed to read the wrong colour.
         max_structure_errors: f64 = 0.15,
+        /// Largest mean distance of the data cells from the level their code gives them (0 black .. 1
+        /// white, after sharpening; beyond the level counts as on it): a grid of another size (a 5x5 marker sampled as a 4x4 one) puts many
+        /// cells between two and reads half-tones that no code explains.
+        max_misfit: f64 = 0.25,
+        /// Largest fraction of the data cells whose 3x3 samples (over the central 40%) spread over more than
+        /// half the contrast, for cells of at least 4 px: a grid of another size puts cell edges inside
+        /// the sampled cells (tag36h11 seen as aruco_4x4_50 reads a third of its data cells on edges).
+        max_cell_spread: f64 = 0.3,
         /// Sharpening of the cell values before they are read: each cell plus this times the sum of its
         /// differences from its 4 neighbours (AprilTag 3's `decode_sharpening`, 0.25 there too).
         sharpening: f64 = 0.25,
@@ -130,17 +145,21 @@ fn plane_at(p: &[f64; 3], u: f64, v: f64) -> f64 {
     p[0] + p[1] * u + p[2] * v
 }
 
-/// Mean of 3x3 bilinear samples over the central 40% of the cell centred at quad coordinates (u, v),
-/// cells `cell` wide (quad units).
-fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Option<f64> {
+/// Mean and spread (max - min) of 3x3 bilinear samples over the central 40% of the cell centred at
+/// quad coordinates (u, v), cells `cell` wide (quad units).
+fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Option<(f64, f64)> {
     let mut acc = 0.0;
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for j in -1..=1 {
         for i in -1..=1 {
             let p = apply(h, [u + 0.2 * cell * i as f64, v + 0.2 * cell * j as f64])?;
-            acc += sample_bilinear(img, p[0], p[1])?;
+            let x = sample_bilinear(img, p[0], p[1])?;
+            acc += x;
+            lo = lo.min(x);
+            hi = hi.max(x);
         }
     }
-    Some(acc / 9.0)
+    Some((acc / 9.0, hi - lo))
 }
 
 impl FamilyDecoder {
@@ -200,10 +219,12 @@ impl FamilyDecoder {
     /// The cell means of the grown grid (`None` outside the image), sharpened: each cell plus
     /// `sharpening` times its difference from its 4-neighbours (AprilTag 3's `decode_sharpening`), which
     /// undoes part of the blur that pulls a lone cell towards its neighbours' colour.
-    fn read_grid(&self, img: &ImageView, h: &Matrix3<f64>, cell: f64, sharpening: f64) -> Vec<Option<f64>> {
-        let raw: Vec<Option<f64>> = self.grid.iter().map(|&(u, v)| cell_mean(img, h, u, v, cell)).collect();
+    fn read_grid(&self, img: &ImageView, h: &Matrix3<f64>, cell: f64, sharpening: f64) -> (Vec<Option<f64>>, Vec<f64>) {
+        let both: Vec<Option<(f64, f64)>> = self.grid.iter().map(|&(u, v)| cell_mean(img, h, u, v, cell)).collect();
+        let spread: Vec<f64> = both.iter().map(|b| b.map_or(0.0, |b| b.1)).collect();
+        let raw: Vec<Option<f64>> = both.iter().map(|b| b.map(|b| b.0)).collect();
         if sharpening == 0.0 {
-            return raw;
+            return (raw, spread);
         }
         let m = self.family.size + 2;
         let mut out = raw.clone();
@@ -226,7 +247,7 @@ impl FamilyDecoder {
                 }
             }
         }
-        out
+        (out, spread)
     }
 
     /// A cheap test before refinement: the known black cells are darker than the known white ones (or
@@ -266,7 +287,7 @@ impl FamilyDecoder {
         let fam = &*self.family;
         let h = square_to_quad(corners).ok_or("degenerate quad")?;
         let cell = 1.0 / fam.quad_cells as f64;
-        let g = self.read_grid(img, &h, cell, params.sharpening);
+        let (g, spread) = self.read_grid(img, &h, cell, params.sharpening);
         // Known cells and quiet zone.
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
@@ -321,6 +342,7 @@ impl FamilyDecoder {
         // Data cells: hard bits, clipped LLRs, AprilTag's decision margin, the weakest cell.
         let nb = fam.nbits;
         let mut llr = [0.0f64; 64];
+        let mut z = [0.0f64; 64];
         let mut hard = 0u64;
         let (mut wsum, mut wn, mut bsum, mut bn) = (0.0, 0usize, 0.0, 0usize);
         let mut weakest = f64::INFINITY;
@@ -330,6 +352,7 @@ impl FamilyDecoder {
             let d = x - 0.5 * (b + w);
             let l = ((w - b) * d * inv_var).clamp(-params.max_cell_llr, params.max_cell_llr);
             llr[bit as usize] = l;
+            z[bit as usize] = (x - b) / (w - b).max(1e-9);
             if d > 0.0 {
                 hard |= 1u64 << (nb - 1 - bit as usize);
                 wsum += d;
@@ -387,6 +410,9 @@ impl FamilyDecoder {
         if d1 > max_h {
             return Err("the most likely code needs more than the maximum correction");
         }
+        if p1 > params.max_correction_llr {
+            return Err("the corrected cells read clearly the other colour");
+        }
         // Hypotheses farther than `cut` bits: at least the cut + 1 smallest |LLR|.
         let mut mags: Vec<f64> = self.data.iter().map(|&(_, _, b, _)| llr[b as usize].abs()).collect();
         mags.sort_unstable_by(|a, b| a.partial_cmp(b).unwrap());
@@ -395,8 +421,27 @@ impl FamilyDecoder {
         if !(llr_margin >= params.min_llr_margin) {
             return Err("the runner-up code is too likely");
         }
-        let (_, id, k) = self.table[t];
+        let (code, id, k) = self.table[t];
         let k = k as usize;
+        let misfit = (0..nb).map(|i| (z[i].clamp(0.0, 1.0) - ((code >> (nb - 1 - i)) & 1) as f64).abs()).sum::<f64>()
+            / nb as f64;
+        if misfit > params.max_misfit {
+            return Err("the data cells fit neither level");
+        }
+        // Cells of at least 4 px: their central 40% is uniform on a marker of this grid, whatever the
+        // blur; smaller cells are not tested (blur alone makes their samples spread).
+        let side = (0..4)
+            .map(|i| {
+                ((corners[i][0] - corners[(i + 1) % 4][0]).powi(2) + (corners[i][1] - corners[(i + 1) % 4][1]).powi(2))
+                    .sqrt()
+            })
+            .fold(f64::INFINITY, f64::min);
+        if side / fam.quad_cells as f64 >= 4.0 {
+            let split = self.data.iter().filter(|d| spread[d.3] > 0.5 * contrast).count();
+            if split as f64 > params.max_cell_spread * nb as f64 {
+                return Err("cells split by edges: not this family's grid");
+            }
+        }
         let mut out = *corners;
         for (j, o) in out.iter_mut().enumerate() {
             *o = corners[(j + k) % 4];
