@@ -541,6 +541,14 @@ mod tests {
                             assert!(d.is_err(), "{name} symmetric id {id} has no orientation");
                             continue;
                         }
+                        // One bit from another hypothesis (ARUCO_ORIGINAL has 10 such IDs): a single
+                        // cell cannot give the margin required.
+                        let code = fam.codes[id];
+                        let near = dec.table.iter().any(|&(c, i, _)| i as usize != id && (c ^ code).count_ones() < 2);
+                        if near {
+                            assert!(d.is_err(), "{name} id {id}");
+                            continue;
+                        }
                         let d = d.unwrap_or_else(|e| panic!("{name} id {id} rot {rot} start {start}: {e}"));
                         assert_eq!(d.id as usize, id, "{name}");
                         assert_eq!(d.hamming, 0);
@@ -575,9 +583,13 @@ mod tests {
             }
         }
         let view = ImageView::gray(&img, 96, 96).unwrap();
-        let d = dec.decode(&view, &base, &FamilyDecodeParams::default()).unwrap();
+        // Two sure errors: more evidence against the code than the default budget (one sure cell and
+        // a weak one); read with a larger budget, not with a correction of 1 bit.
+        assert!(dec.decode(&view, &base, &FamilyDecodeParams::default()).is_err());
+        let lax = FamilyDecodeParams { max_correction_llr: 25.0, ..Default::default() };
+        let d = dec.decode(&view, &base, &lax).unwrap();
         assert_eq!((d.id, d.hamming), (7, 2));
-        let strict = FamilyDecodeParams { max_hamming: 1, ..Default::default() };
+        let strict = FamilyDecodeParams { max_hamming: 1, ..lax };
         assert!(dec.decode(&view, &base, &strict).is_err());
         // Random cells inside a black border: never a marker.
         let mut rng = crate::testutil::Rng(99);
