@@ -295,7 +295,8 @@ def test_apriltag_test_photos(photo):
     """AprilTag 3's own test photos (tag36h11, small tags): the tags it lists, read as it reads them
     (decimate 1 like its test). Recorded: how many we find with the right ID and corners within 0.5 px
     of AprilTag's after the origin shift (see docs/families.md for the numbers); asserted: no wrong ID,
-    and the corners of those found within 1 px."""
+    and the corners of those found within 1.5 px (AprilTag's own refine_edges=True output differs from
+    this refine_edges=False list by up to 2.3 px, median 0.47)."""
     img = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
     dets = tagsight.Detector(family="tag36h11", decimate=1).detect(img)
     truth = _apriltag_truth(photo.with_suffix(".txt"))
@@ -304,7 +305,7 @@ def test_apriltag_test_photos(photo):
         d, err = _nearest(dets, c)
         if err < 3:
             assert d.id == tag_id
-            assert err < 1.0, (photo.name, c.mean(0), err)
+            assert err < 1.5, (photo.name, c.mean(0), err)
             found += 1
     assert found >= 0.6 * len(truth), (found, len(truth))
 

@@ -338,7 +338,8 @@ impl Detector {
         let cells = candidates.iter().map(|f| f.family.quad_cells).chain(course.then_some(crate::tag::GRID)).max();
         let cells = cells.unwrap_or(crate::tag::GRID) as f64;
         let refined = if p.refine_edges {
-            let radius = p.refine.search_radius.max(fs + 1.0).min(1.5 * side / cells).max(1.0);
+            let reach = if course { 1.5 } else { 1.0 };
+            let radius = p.refine.search_radius.max(fs + 1.0).min(reach * side / cells).max(1.0);
             let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
             refine::refine(search, &c, &rp).ok_or("edge refinement failed")?
         } else {
