@@ -295,19 +295,20 @@ def test_apriltag_test_photos(photo):
     """AprilTag 3's own test photos (tag36h11, small tags): the tags it lists, read as it reads them
     (decimate 1 like its test). Recorded: how many we find with the right ID and corners within 0.5 px
     of AprilTag's after the origin shift (see docs/families.md for the numbers); asserted: no wrong ID,
-    and the corners of those found within 1.5 px (AprilTag's own refine_edges=True output differs from
-    this refine_edges=False list by up to 2.3 px, median 0.47)."""
+    at least 3/4 of the tags, their corners within 0.8 px in median and 2.5 px at most of AprilTag's:
+    its own refine_edges=True output differs from this refine_edges=False list by up to 2.3 px, median
+    0.47 px (bench/bench_families.py)."""
     img = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
     dets = tagsight.Detector(family="tag36h11", decimate=1).detect(img)
     truth = _apriltag_truth(photo.with_suffix(".txt"))
-    found = 0
+    found = []
     for tag_id, c in truth:
         d, err = _nearest(dets, c)
         if err < 3:
             assert d.id == tag_id
-            assert err < 1.5, (photo.name, c.mean(0), err)
-            found += 1
-    assert found >= 0.6 * len(truth), (found, len(truth))
+            found.append(err)
+    assert len(found) >= 0.75 * len(truth), (len(found), len(truth))
+    assert np.median(found) < 0.8 and max(found) < 2.5, found
 
 
 def _gold():
