@@ -66,9 +66,10 @@ def order_free_rms(found, truth):
     """RMS corner error with the corners of `found` in whichever cyclic order fits (each detector's own
     corner convention)."""
     best = np.inf
-    for k in range(4):
-        e = np.linalg.norm(np.roll(found, k, axis=0) - truth, axis=1)
-        best = min(best, float(np.sqrt(np.mean(e ** 2))))
+    for f in (found, found[::-1]):  # AprilTag's corners go counter-clockwise on screen
+        for k in range(4):
+            e = np.linalg.norm(np.roll(f, k, axis=0) - truth, axis=1)
+            best = min(best, float(np.sqrt(np.mean(e ** 2))))
     return best
 
 

@@ -258,7 +258,13 @@ impl FamilyDecoder {
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
         for &(u, v, wh, _) in &self.known {
-            let Some(x) = value(u, v) else { return false };
+            // A white cell (paper) may be cut by the image's edge; the black ones and the data may not.
+            let Some(x) = value(u, v) else {
+                if wh {
+                    continue;
+                }
+                return false;
+            };
             if wh {
                 white.push(x);
             } else {
@@ -292,7 +298,12 @@ impl FamilyDecoder {
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
         for &(u, v, wh, gi) in &self.known {
-            let x = g[gi].ok_or("marker cells outside the image")?;
+            let Some(x) = g[gi] else {
+                if wh {
+                    continue;
+                }
+                return Err("marker cells outside the image");
+            };
             if wh {
                 white.push((u, v, x));
             } else {
