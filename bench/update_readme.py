@@ -14,6 +14,7 @@ SECTIONS = [
     ("bench_geometry", "Geometry: homography and pose", "bench/bench_geometry.py"),
     ("bench_render", "Drawing: overlay and cube against OpenCV", "bench/bench_render.py"),
     ("bench_ar", "AR on video: the whole `tagsight ar` against a plain OpenCV pipeline; tracking", "bench/bench_ar.py"),
+    ("bench_families", "Marker families: tag36h11 against AprilTag 3 and OpenCV ArUco", "bench/bench_families.py"),
 ]
 
 
