@@ -333,3 +333,57 @@ def test_aruco_photos_gold(key):
         d, err = _nearest(dets, c)
         assert err < 1.5 and d.id == tag_id, (image, tag_id, err, d)
     assert len(dets) == len(_gold()[key]) or image.startswith("ch")  # ChArUco: markers past the gold list
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+def _cli(*args, cwd=None):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "tagsight", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_detect_family(tmp_path):
+    import json
+
+    img, truth = _sheet("tag36h11", [3, 4], 1, 6)
+    b, _ = _sheet("aruco_4x4_50", [9], 0, 6)
+    h = max(img.shape[0], b.shape[0])
+    pad = lambda m: np.pad(m, ((0, h - m.shape[0]), (0, 0)), constant_values=255)  # noqa: E731
+    path = tmp_path / "sheet.png"
+    cv2.imwrite(str(path), np.hstack([pad(img), pad(b)]))
+    r = _cli("detect", str(path), "--family", "tag36h11,DICT_4X4_50", "--json")
+    assert r.returncode == 0, r.stderr
+    dets = json.loads(r.stdout)["detections"]
+    assert sorted((d["family"], d["id"]) for d in dets) == [("aruco_4x4_50", 9), ("tag36h11", 3), ("tag36h11", 4)]
+    for d in dets:
+        if d["family"] == "tag36h11":
+            assert np.abs(np.array(d["corners"]) - truth[d["id"]]).max() < 0.05
+        assert d["hamming"] == 0 and d["llr_margin"] > 15 and d["decision_margin"] > 50
+    r = _cli("detect", str(path), "--family", "tag36h11")
+    assert r.returncode == 0 and "tag36h11 id  3" in r.stdout, r.stdout
+    r = _cli("detect", str(path), "--family", "tag99h1")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown marker family 'tag99h1'" in lines[0] and "tag36h11" in lines[0]
+    # The course tag by default: nothing here.
+    r = _cli("detect", str(path), "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["detections"] == []
+
+
+def test_cli_ar_family(tmp_path):
+    img, _ = _sheet("tag36h11", [7], 0, 12)
+    path = tmp_path / "in.png"
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    out = tmp_path / "out.png"
+    poses = tmp_path / "poses.jsonl"
+    r = _cli("ar", str(path), "-o", str(out), "--family", "tag36h11", "--cube", "--poses", str(poses), "-q")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    recs = [json.loads(line) for line in poses.read_text().splitlines()]
+    assert [t["id"] for rec in recs for t in rec["detections"]] == [7], recs[-1]
+    r = _cli("ar", str(path), "-o", str(tmp_path / "o2.png"), "--family", "nope", "-q")
+    assert r.returncode == 2 and "unknown marker family" in r.stderr

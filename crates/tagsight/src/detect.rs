@@ -367,14 +367,20 @@ impl Detector {
         }
         let mut best: Option<(crate::decode_family::FamilyDecoded, &FamilyDecoder)> = None;
         for f in candidates {
-            match f.decode(gray, &refined, &p.family) {
-                Ok(d) => {
-                    if best.as_ref().is_none_or(|(b, _)| d.llr_margin > b.llr_margin) {
-                        best = Some((d, f));
+            // The refined corners first; when they do not read (a tiny marker whose one-cell white ring
+            // borders other dark surfaces can pull an edge a pixel off), the quad as found.
+            let grids: &[[[f64; 2]; 4]] = if p.refine_edges { &[refined, c] } else { &[refined] };
+            for q in grids {
+                match f.decode(gray, q, &p.family) {
+                    Ok(d) => {
+                        if best.as_ref().is_none_or(|(b, _)| d.llr_margin > b.llr_margin) {
+                            best = Some((d, f));
+                        }
+                        break;
                     }
-                }
-                Err(e) => {
-                    first_err.get_or_insert(e);
+                    Err(e) => {
+                        first_err.get_or_insert(e);
+                    }
                 }
             }
         }
