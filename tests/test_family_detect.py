@@ -384,6 +384,6 @@ def test_cli_ar_family(tmp_path):
     import json
 
     recs = [json.loads(line) for line in poses.read_text().splitlines()]
-    assert [t["id"] for rec in recs for t in rec["detections"]] == [7], recs[-1]
+    assert [t["id"] for rec in recs for t in rec.get("detections", [])] == [7], recs[-1]
     r = _cli("ar", str(path), "-o", str(tmp_path / "o2.png"), "--family", "nope", "-q")
     assert r.returncode == 2 and "unknown marker family" in r.stderr
