@@ -83,7 +83,9 @@ def _check_apriltag(img, pages_markers, dpi, family="tag36h11"):
         errs.append(found[p.id] - _expected_corners(p, dpi))
         assert _measure(found[p.id]) == pytest.approx(p.quad[2] * dpi / 25.4, abs=0.3)
     errs = np.array(errs)
-    assert np.abs(errs.reshape(-1, 2).mean(axis=0)).max() < 0.1, errs.reshape(-1, 2).mean(axis=0)
+    # 0.15 px: AprilTag's own corners on the crisp 300 dpi sheet are biased by up to 0.13 px (measured;
+    # a convention error would be 0.5 px).
+    assert np.abs(errs.reshape(-1, 2).mean(axis=0)).max() < 0.15, errs.reshape(-1, 2).mean(axis=0)
     return float(np.abs(errs).max())
 
 
