@@ -69,6 +69,12 @@ crate::params! {
         /// half the contrast, for cells of at least 4 px: a grid of another size puts cell edges inside
         /// the sampled cells (tag36h11 seen as aruco_4x4_50 reads a third of its data cells on edges).
         max_cell_spread: f64 = 0.3,
+        /// Once the ID is known, measure the edges again only where the border is two cells thick (the cell
+        /// inside it has its colour), against the blurred inner edge of a one-cell border pulling the
+        /// outer edge's centroid (detector stage; see `FamilyDecoder::thick_border`). Off: on the tag36h11
+        /// synth sets it gave no gain (hard: corner RMS median 0.110 -> 0.127 px, hard_tilted 0.153 ->
+        /// 0.149, standard 0.0105 -> 0.013; exact on crisp blurred sheets either way).
+        thick_border_refine: bool = false,
         /// Sharpening of the cell values before they are read: each cell plus this times the sum of its
         /// differences from its 4 neighbours (AprilTag 3's `decode_sharpening`, 0.25 there too).
         sharpening: f64 = 0.25,
@@ -214,6 +220,46 @@ impl FamilyDecoder {
         } else {
             self.family.max_correction.min(self.family.min_hamming.saturating_sub(1) / 2)
         }
+    }
+
+    /// Where along the detected square's edges the cell just inside its outer ring has the ring's
+    /// colour (a black border two cells thick, or a reversed family's white ring with a white data cell
+    /// inside it), for marker `id` whose upright corners are `corners`: `keep(edge, point)` for
+    /// [`crate::refine::refine_where`] on those corners (edge 0 = top, TL to TR; 1 = right; 2 = bottom;
+    /// 3 = left). A point within 0.3 cell of a cell of the other colour is not kept. None for an
+    /// unknown ID or a degenerate quad.
+    pub fn thick_border(&self, id: u32, corners: &[[f64; 2]; 4]) -> Option<impl Fn(usize, [f64; 2]) -> bool> {
+        let fam = &*self.family;
+        let cells = fam.cells_of(id as usize, 0).ok()?;
+        let hinv = square_to_quad(corners)?.try_inverse()?;
+        let (n, o, q) = (fam.size, fam.quad_offset, fam.quad_cells);
+        Some(move |edge: usize, p: [f64; 2]| {
+            let Some([u, v]) = apply(&hinv, p) else { return false };
+            let t = match edge {
+                0 => u,
+                1 => v,
+                2 => 1.0 - u,
+                _ => 1.0 - v,
+            };
+            let qf = q as f64;
+            [-0.3, 0.0, 0.3].iter().all(|dt| {
+                let k = t * qf + dt;
+                // Near the corners the ring runs along the edge: only the middle cells count.
+                if !(1.0..qf - 1.0).contains(&k) {
+                    return false;
+                }
+                let k = k as usize;
+                // (ring cell, inner cell) at step k along the edge.
+                let (ring, inner) = match edge {
+                    0 => ((o, o + k), (o + 1, o + k)),
+                    1 => ((o + k, o + q - 1), (o + k, o + q - 2)),
+                    2 => ((o + q - 1, o + q - 1 - k), (o + q - 2, o + q - 1 - k)),
+                    _ => ((o + q - 1 - k, o), (o + q - 1 - k, o + 1)),
+                };
+                let ring = cells[ring.0 * n + ring.1];
+                ring.is_some() && ring == cells[inner.0 * n + inner.1]
+            })
+        })
     }
 
     /// The cell means of the grown grid (`None` outside the image), sharpened: each cell plus
@@ -571,6 +617,28 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn thick_border_mask_keeps_the_two_cell_parts() {
+        let base = [[20.3, 18.2], [78.1, 22.4], [75.6, 80.2], [17.2, 75.1]];
+        let h = square_to_quad(&base).unwrap();
+        let dec = decoder("tag36h11");
+        let fam = dec.family.clone();
+        let img = render_marker(96, 96, &fam, 13, 0, &h);
+        let view = ImageView::gray(&img, 96, 96).unwrap();
+        let keep = dec.thick_border(13, &base).unwrap();
+        // ID 13's cell (2, 3) is white, (2, 2) black: the top edge is kept above (2, 2), not above (2, 3).
+        let at = |r: usize, c: usize, dv: f64| {
+            let (u, v) = fam.cell_centre(r, c);
+            apply(&h, [u, v + dv]).unwrap()
+        };
+        let up = -1.5 / fam.quad_cells as f64;
+        assert!(keep(0, at(2, 2, up)) && !keep(0, at(2, 3, up)));
+        let c = crate::refine::refine_where(&view, &base, &crate::refine::RefineParams::default(), &keep).unwrap();
+        for i in 0..4 {
+            assert!((c[i][0] - base[i][0]).hypot(c[i][1] - base[i][1]) < 0.05, "corner {i}: {:?}", c[i]);
         }
     }
 

@@ -337,14 +337,11 @@ impl Detector {
         // cells (one-cell borders) or three (the course tag's) from the outer edge.
         let cells = candidates.iter().map(|f| f.family.quad_cells).chain(course.then_some(crate::tag::GRID)).max();
         let cells = cells.unwrap_or(crate::tag::GRID) as f64;
-        let refined = if p.refine_edges {
-            let reach = if course { 1.5 } else { 1.0 };
-            let radius = p.refine.search_radius.max(fs + 1.0).min(reach * side / cells).max(1.0);
-            let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
-            refine::refine(search, &c, &rp).ok_or("edge refinement failed")?
-        } else {
-            c
-        };
+        let reach = if course { 1.5 } else { 1.0 };
+        let radius = p.refine.search_radius.max(fs + 1.0).min(reach * side / cells).max(1.0);
+        let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
+        let refined =
+            if p.refine_edges { refine::refine(search, &c, &rp).ok_or("edge refinement failed")? } else { c };
         let mut first_err = None;
         if course {
             match decode::decode_expecting(gray, &refined, &p.decode, expect) {
@@ -384,7 +381,18 @@ impl Detector {
                 }
             }
         }
-        let (d, f) = best.ok_or(first_err.unwrap_or("no family reads it"))?;
+        let (mut d, f) = best.ok_or(first_err.unwrap_or("no family reads it"))?;
+        if p.refine_edges && p.family.thick_border_refine {
+            // The ID known, the edges again where the border is two cells thick (see `thick_border`).
+            if let Some(keep) = f.thick_border(d.id, &d.corners) {
+                if let Some(c2) = refine::refine_where(search, &d.corners, &rp, &keep) {
+                    let moved = (0..4).map(|i| (c2[i][0] - d.corners[i][0]).hypot(c2[i][1] - d.corners[i][1]));
+                    if moved.fold(0.0, f64::max) < 0.5 * side / cells {
+                        d.corners = c2;
+                    }
+                }
+            }
+        }
         let homography = crate::homography::square_to_quad(&d.corners).ok_or("degenerate quad")?;
         Ok(Detection {
             family: Arc::from(f.family.name.as_str()),

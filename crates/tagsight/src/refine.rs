@@ -174,6 +174,7 @@ fn fit_line(pts: &[(P2, f64)], n_hint: P2) -> Option<Line> {
 
 /// Measures one edge from corner `a` to corner `b` (the black side on the right of a→b when walking
 /// clockwise on screen, i.e. the outward normal is to the left in y-down coordinates).
+#[allow(clippy::too_many_arguments)]
 fn measure_edge(
     img: &ImageView,
     a: P2,
@@ -182,6 +183,7 @@ fn measure_edge(
     radius: f64,
     step: f64,
     params: &RefineParams,
+    keep: &dyn Fn(P2) -> bool,
 ) -> Option<(Line, f64)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
@@ -202,6 +204,9 @@ fn measure_edge(
     for i in 0..n_samples {
         let t = margin + (len - 2.0 * margin) * (i as f64 + 0.5) / n_samples as f64;
         let mut p = [a[0] + t * u[0], a[1] + t * u[1]];
+        if !keep(p) {
+            continue;
+        }
         if let Some(l) = line {
             // Project onto the current line estimate.
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
@@ -212,7 +217,8 @@ fn measure_edge(
             halves.push(half);
         }
     }
-    if pts.len() < 3 {
+    // A masked edge measured over too short a part of its length gives a poorly determined direction.
+    if pts.len() < 3 || pts.len() * 5 < n_samples * 2 {
         return None;
     }
     let mut l = fit_line(&pts, n)?;
@@ -234,6 +240,20 @@ fn measure_edge(
 /// Returns `None` when an edge cannot be measured (too short, off the image, no contrast) or the
 /// refined quad moved implausibly far from the coarse one.
 pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Option<[P2; 4]> {
+    refine_where(img, corners, params, &|_, _| true)
+}
+
+/// [`refine`] measuring each edge only where `keep(edge, point)` holds: edge `i` runs from corner `i`
+/// to corner `i + 1`, `point` is the sample's image position on the current edge estimate. A marker whose black border is one cell wide is measured where
+/// the cell inside the border is black too, so that the border's inner edge (blurred into the outer
+/// one on small markers) does not pull the outer edge's centroid. An edge left with fewer than 3
+/// samples is measured whole.
+pub fn refine_where(
+    img: &ImageView,
+    corners: &[P2; 4],
+    params: &RefineParams,
+    keep: &dyn Fn(usize, P2) -> bool,
+) -> Option<[P2; 4]> {
     let mut lines: [Option<Line>; 4] = [None; 4];
     let mut c = *corners;
     // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
@@ -243,7 +263,11 @@ pub fn refine(img: &ImageView, corners: &[P2; 4], params: &RefineParams) -> Opti
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
         for i in 0..4 {
-            let (l, half) = measure_edge(img, c[i], c[(i + 1) % 4], lines[i], radius[i], step, params)?;
+            let (a, b) = (c[i], c[(i + 1) % 4]);
+            let (l, half) = match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt)) {
+                Some(m) => m,
+                None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true)?,
+            };
             new_lines[i] = Some(l);
             radius[i] = (half + 1.5).clamp(1.5, params.search_radius.max(2.0) * 2.0);
         }
