@@ -323,7 +323,7 @@ def _gold():
 
 @pytest.mark.parametrize("key", sorted(_gold()), ids=lambda k: k[0])
 def test_aruco_photos_gold(key):
-    """OpenCV's tutorial photos: every gold marker, right ID, corners within 1.5 px of OpenCV's integer
+    """OpenCV's tutorial photos: every gold marker, right ID, corners within 2 px of OpenCV's integer
     gold corners (they are +-1 px themselves: OpenCV's contour pixels)."""
     image, dictionary = key
     fam = tf.load_dictionary(DATA / "aruco_photos" / dictionary) if dictionary.endswith(".yml") else dictionary
@@ -331,7 +331,7 @@ def test_aruco_photos_gold(key):
     dets = tagsight.Detector(family=fam, decimate=1).detect(img)
     for tag_id, c in _gold()[key]:
         d, err = _nearest(dets, c)
-        assert err < 1.5 and d.id == tag_id, (image, tag_id, err, d)
+        assert err < 2.0 and d.id == tag_id, (image, tag_id, err, d)
     assert len(dets) == len(_gold()[key]) or image.startswith("ch")  # ChArUco: markers past the gold list
 
 

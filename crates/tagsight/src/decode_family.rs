@@ -75,6 +75,13 @@ crate::params! {
         /// synth sets it gave no gain (hard: corner RMS median 0.110 -> 0.127 px, hard_tilted 0.153 ->
         /// 0.149, standard 0.0105 -> 0.013; exact on crisp blurred sheets either way).
         thick_border_refine: bool = false,
+        /// The search's threshold level (1/256 of the way from a neighbourhood's min to its max) when the
+        /// course tag is not among the families read (with it, `threshold_level_256`, 44%, applies).
+        /// 128 = AprilTag's midpoint: decimated by 2, the one-cell black border of a 22-26 px marker next
+        /// to white data cells averages to about the 44% level and breaks up; at 50% the search keeps 7 more
+        /// of the 30 ChArUco markers of aruco_photos, +3% recall on hard_tilted, 2 fewer of the 47
+        /// apriltag_test tags.
+        threshold_level_256: u32 = 128,
         /// Sharpening of the cell values before they are read: each cell plus this times the sum of its
         /// differences from its 4 neighbours (AprilTag 3's `decode_sharpening`, 0.25 there too).
         sharpening: f64 = 0.25,

@@ -122,6 +122,9 @@ impl Detector {
                 det.dark.push(FamilyDecoder::new(f.clone()));
             }
         }
+        if !(1..=255).contains(&det.params.family.threshold_level_256) {
+            return invalid("family threshold_level_256 must be 1..=255");
+        }
         if det.params.family.max_hamming < -1 {
             return invalid("family max_hamming must be -1 (the family's default) or at least 0");
         }
@@ -272,7 +275,14 @@ impl Detector {
             dec_buf = threshold::decimate(gray, f);
             dec_buf.view()
         };
-        let bin = threshold::threshold(&dec, &p.threshold);
+        // Without the course tag, the other families' threshold level (their one-cell borders fade into
+        // the paper at 44% when decimated; see `FamilyDecodeParams::threshold_level_256`).
+        let bin = if self.course {
+            threshold::threshold(&dec, &p.threshold)
+        } else {
+            let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
+            threshold::threshold(&dec, &tp)
+        };
         let min_side_dec = (p.min_tag_size / f as f64 - 1.0).max(3.0);
         let seg_params = SegmentParams {
             min_area: ((min_side_dec * min_side_dec) * 0.4).max(8.0) as usize,
