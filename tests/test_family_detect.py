@@ -295,7 +295,7 @@ def test_apriltag_test_photos(photo):
     """AprilTag 3's own test photos (tag36h11, small tags): the tags it lists, read as it reads them
     (decimate 1 like its test). Recorded: how many we find with the right ID and corners within 0.5 px
     of AprilTag's after the origin shift (see docs/families.md for the numbers); asserted: no wrong ID,
-    at least 70% of the tags (39 of the 47 in all), their corners within 0.8 px in median and 2.5 px at most of AprilTag's:
+    at least 70% of the tags (41 of the 47 in all), their corners within 0.8 px in median and 2.5 px at most of AprilTag's:
     its own refine_edges=True output differs from this refine_edges=False list by up to 2.3 px, median
     0.47 px (bench/bench_families.py)."""
     img = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
