@@ -418,15 +418,29 @@ impl Detector {
     }
 
     /// The pipeline's intermediate results, for debugging and visualisation: the binary image of the
-    /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome.
+    /// search stage, and each candidate quad (full-resolution coarse corners) with its outcome (the
+    /// light-square families' candidates, from the inverted image, after the others).
     pub fn debug(&self, img: &ImageView) -> (ImageBuf, Vec<Candidate>) {
         img.with_gray(|gray| {
             if gray.width < 8 || gray.height < 8 {
                 return (ImageBuf::new(0, 0, 1), Vec::new());
             }
-            let (bin, quads) = self.search(gray, false);
-            let out = quads.iter().map(|q| (*q, self.measure(gray, gray, q, false, None))).collect();
-            (bin, out)
+            let mut bin = None;
+            let mut out: Vec<Candidate> = Vec::new();
+            if self.course || !self.dark.is_empty() {
+                let (b, quads) = self.search(gray, false);
+                out.extend(quads.iter().map(|q| (*q, self.measure(gray, gray, q, false, None))));
+                bin = Some(b);
+            }
+            if !self.light.is_empty() {
+                // The light-square families: searched on the inverted image (its binary image is
+                // returned when no dark family is read).
+                let inv = invert(gray);
+                let (b, quads) = self.search(&inv.view(), false);
+                out.extend(quads.iter().map(|q| (*q, self.measure(gray, &inv.view(), q, true, None))));
+                bin.get_or_insert(b);
+            }
+            (bin.unwrap_or_else(|| ImageBuf::new(0, 0, 1)), out)
         })
     }
 }
