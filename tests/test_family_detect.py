@@ -387,3 +387,18 @@ def test_cli_ar_family(tmp_path):
     assert [t["id"] for rec in recs for t in rec.get("detections", [])] == [7], recs[-1]
     r = _cli("ar", str(path), "-o", str(tmp_path / "o2.png"), "--family", "nope", "-q")
     assert r.returncode == 2 and "unknown marker family" in r.stderr
+
+
+def test_cli_family_dictionary_file(tmp_path):
+    import json
+
+    img = DATA / "aruco_photos" / "gboriginal.jpg"
+    r = _cli("detect", str(img), "--family", str(DATA / "aruco_photos" / "tutorial_dict.yml"), "--json")
+    assert r.returncode == 0, r.stderr
+    assert sorted(d["id"] for d in json.loads(r.stdout)["detections"]) == list(range(35))
+    r = _cli("detect", str(img), "--family", str(tmp_path / "missing.yml"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "missing.yml" in r.stderr, r.stderr
+    bad = tmp_path / "bad.yml"
+    bad.write_text("%YAML:1.0\nnmarkers: 2\nmarkersize: 4\nmarker_0: \"0101\"\n")
+    r = _cli("detect", str(img), "--family", str(bad))
+    assert r.returncode == 2 and "bad.yml" in r.stderr, r.stderr

@@ -798,9 +798,15 @@ def _cmd_ar(args) -> int:
     extra = []
     if args.camera and os.path.exists(args.camera):
         extra.append(("--camera", args.camera))
+    for item in (args.family or "").split(","):
+        if item.strip().lower().endswith((".yml", ".yaml")) and os.path.exists(item.strip()):
+            extra.append(("--family", item.strip()))
     try:
         with cli.graceful() as stop:
-            summary = run_ar(args.input, args.output, family=args.family, template=args.template, cube=args.cube,
+            from .detect import family_option
+
+            summary = run_ar(args.input, args.output, family=family_option(args.family), template=args.template,
+                             cube=args.cube,
                              axes=args.axes,
                              camera=K, dist=dist, tag_size=args.tag_size, poses_path=args.poses,
                              plot_path=args.plot, track=not args.no_track, smooth=not args.no_smooth, fps=args.fps,

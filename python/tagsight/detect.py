@@ -415,9 +415,9 @@ def _cli_detect(args) -> int:
 
     K, dist = camera_option(args.camera)
     try:
-        detector = Detector(family=args.family, decimate=args.decimate)
-    except ValueError as e:
-        raise CliError(str(e)) from None
+        detector = Detector(family=family_option(args.family), decimate=args.decimate)
+    except (ValueError, OSError) as e:
+        raise CliError(describe_error(e)) from None
     out = sys.stdout
     bad = 0
     frames_done = 0
@@ -494,7 +494,28 @@ def add_family_option(p) -> None:
     p.add_argument("--family", default=None, metavar="NAME[,NAME]",
                    help="marker families to detect, comma-separated: course (default), tag36h11, tag25h9, tag16h5, "
                    "tagCircle21h7, tagStandard41h12, tagStandard52h13, aruco_4x4_50 ... aruco_7x7_1000, "
-                   "aruco_original, aruco_mip_36h12 (OpenCV's names such as DICT_4X4_50 work too)")
+                   "aruco_original, aruco_mip_36h12 (OpenCV's names such as DICT_4X4_50 work too), or a dictionary "
+                   "file written by OpenCV's writeDictionary (.yml/.yaml)")
+
+
+def family_option(value):
+    """``--family``'s value as the ``family`` argument of `Detector`: names, and dictionary files
+    (.yml/.yaml, read by `tagsight.family.load_dictionary`). None stays None (the course tag)."""
+    if value is None:
+        return None
+    out = []
+    for item in (x.strip() for x in str(value).split(",")):
+        if not item:
+            continue
+        if item.lower().endswith((".yml", ".yaml")):
+            from .family import load_dictionary
+
+            out.append(load_dictionary(item))
+        else:
+            out.append(item)
+    if not out:
+        raise ValueError("--family: no family given")
+    return out
 
 
 def register_cli(sub) -> None:
