@@ -19,6 +19,7 @@ SECTIONS = [
     ("bench_render", "Drawing: overlay and cube against OpenCV", "bench/bench_render.py"),
     ("bench_ar", "AR on video: the whole `tagsight ar` against a plain OpenCV pipeline; tracking", "bench/bench_ar.py"),
     ("bench_batch", "Batch: `tagsight batch` with 1 and 2 workers and on Ray", "bench/bench_batch.py"),
+    ("bench_families", "Marker families: tag36h11 against AprilTag 3 and OpenCV ArUco", "bench/bench_families.py"),
 ]
 
 

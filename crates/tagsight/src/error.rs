@@ -103,6 +103,8 @@ pub enum Reject {
     Bloomed,
     /// Blur could hide a black ID cell (the black orientation corners read too light).
     CornersLifted,
+    /// A marker family's decoder (see [`crate::decode_family`]) rejected it, for this reason.
+    Family(&'static str),
     /// The blacks are clipped and the tag is blurred: an ID cell could be hidden.
     CrushedBlacks,
 }
@@ -133,6 +135,7 @@ impl std::fmt::Display for Reject {
             Reject::NoWhiteReference => "no white reference",
             Reject::Bloomed => "white has bloomed too far into black to read the cells",
             Reject::CornersLifted => "blur could hide a black ID cell (the black corners read too light)",
+            Reject::Family(why) => why,
             Reject::CrushedBlacks => "the blacks are clipped and the tag is blurred: an ID cell could be hidden",
         })
     }
