@@ -327,8 +327,9 @@ class Detector:
                 pose = estimate_pose(corners, K, side=tag_size, dist=dist, corner_sigma=sigma)
             cands = _candidates(cand, int(tag_id)) if cand else []
             out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), False,
-                                 str(family), int(hamming), float(decision), float(llr), corner_sigma=sigma,
-                                 id_certain=len(cands) <= 1, id_candidates=None if len(cands) <= 1 else cands))
+                                 corner_sigma=sigma, id_certain=len(cands) <= 1,
+                                 id_candidates=None if len(cands) <= 1 else cands, family=str(family),
+                                 hamming=int(hamming), decision_margin=float(decision), llr_margin=float(llr)))
         return out
 
 
