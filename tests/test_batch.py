@@ -5,6 +5,7 @@ import json
 import os
 import pathlib
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -227,9 +228,13 @@ def test_sigkill_at_random_points_then_resume_gives_the_same_rows(data, referenc
     assert batch.load(tmp_path / "scratch").equals(reference[2])  # the CLI and the API agree
     rng = random.Random(1234)
     interrupted = 0
-    for k in range(5):
+    # Kill at random points of the run; the machine's load moves how long a run takes, so the kills go
+    # on (at most 12) until at least 3 of them interrupted a run in progress (and at least 5 were made).
+    for k in range(12):
+        if k >= 5 and interrupted >= 3:
+            break
         p = _popen(*args)
-        time.sleep(rng.uniform(0.1, 0.8) * full)
+        time.sleep(rng.uniform(0.05, 0.6) * full)
         finished = p.poll() is not None  # (poll reaps a finished run: then there is nothing to kill)
         if not finished:
             p.send_signal(signal.SIGKILL)
@@ -253,7 +258,10 @@ def test_sigkill_at_random_points_then_resume_gives_the_same_rows(data, referenc
             assert pq.read_table(f).replace_schema_metadata(None).equals(ref_files[info["input"]])
             done += 1
         interrupted += (done < 4 and not finished)
-    assert interrupted >= 2, "the kills all came too late to interrupt anything"
+        if done == 4 and k < 11:
+            # Everything was done before the kill: start over, so the next kills have a run to interrupt.
+            shutil.rmtree(out)
+    assert interrupted >= 3, "the kills all came too late to interrupt anything"
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
     assert batch.load(out).equals(reference[2])
