@@ -309,6 +309,11 @@ def test_a_dead_worker_fails_its_input_and_the_rest_goes_on(data, tmp_path):
     def killer():
         deadline = time.time() + 60
         while time.time() < deadline and not killed:
+            # Kill the worker once it is writing its first input (not while it starts up or waits idle:
+            # an idle worker's death costs no input, it is replaced).
+            if not list((tmp_path / "o").glob(".*.tmp")):
+                time.sleep(0.002)
+                continue
             for c in _children(os.getpid()):
                 if "spawn_main" in _cmdline(c):
                     os.kill(c, signal.SIGKILL)
