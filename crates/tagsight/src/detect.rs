@@ -490,7 +490,7 @@ impl Detector {
             // Too degraded to read alone (a black ID cell could be hidden): the IDs in use the reading is
             // compatible with are the candidates. One: that is the tag, certain. Several: the tag is
             // reported with the most likely (the reading as read: the most white bits), uncertain.
-            Err(e) if expect.is_none() => {
+            Err(e) if expect.is_none() && e.is_suspect() => {
                 let mut mask = 0u32;
                 let mut best: Option<decode::Decoded> = None;
                 for id in (0..16u32).filter(|&id| in_use(id)) {

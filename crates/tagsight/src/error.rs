@@ -109,6 +109,15 @@ pub enum Reject {
     CrushedBlacks,
 }
 
+impl Reject {
+    /// A reading rejected only because a black ID cell could be hidden (bloom, lifted corners, crushed
+    /// blacks, two tags fitting under a toe): the kinds a prior or the IDs in use can settle. Every other
+    /// reason rejects the quad whatever is expected.
+    pub fn is_suspect(&self) -> bool {
+        matches!(self, Reject::Bloomed | Reject::CornersLifted | Reject::CrushedBlacks | Reject::TwoTagsFit)
+    }
+}
+
 impl std::fmt::Display for Reject {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
