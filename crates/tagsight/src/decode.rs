@@ -70,8 +70,9 @@ pub struct Decoded {
     pub id_from_prior: bool,
 }
 
-/// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean).
-fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
+/// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean). The one
+/// home of this fit: the family decoder uses it too.
+pub(crate) fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
     let n = pts.len() as f64;
     let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) =
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);

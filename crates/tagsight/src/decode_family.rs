@@ -30,10 +30,11 @@
 //! corrected bits is at most `max_correction_llr`, the data cells are on average within `max_misfit`
 //! of their code's levels and the `llr_margin` is at least `min_llr_margin`.
 
+use crate::decode::fit_plane;
 use crate::family::{Cell, Family};
 use crate::homography::{apply, square_to_quad};
 use crate::image::{sample_bilinear, ImageView};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Matrix3;
 use std::sync::Arc;
 
 crate::params! {
@@ -127,31 +128,6 @@ pub struct FamilyDecoded {
     /// The weakest data cell's distance from the local threshold relative to the contrast, scaled to
     /// 0..1 (1 = every cell as black or white as the known cells), as the course decoder's margin.
     pub margin: f64,
-}
-
-/// Least-squares plane a + b u + c v through (u, v, value) triples (the mean when degenerate).
-fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
-    let n = pts.len() as f64;
-    let (mut su, mut sv, mut sz, mut suu, mut svv, mut suv, mut suz, mut svz) =
-        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for &(u, v, z) in pts {
-        su += u;
-        sv += v;
-        sz += z;
-        suu += u * u;
-        svv += v * v;
-        suv += u * v;
-        suz += u * z;
-        svz += v * z;
-    }
-    let a = Matrix3::new(n, su, sv, su, suu, suv, sv, suv, svv);
-    match (pts.len() >= 3).then(|| a.try_inverse()).flatten() {
-        Some(inv) => {
-            let x = inv * Vector3::new(sz, suz, svz);
-            [x[0], x[1], x[2]]
-        }
-        None => [sz / n.max(1.0), 0.0, 0.0],
-    }
 }
 
 fn plane_at(p: &[f64; 3], u: f64, v: f64) -> f64 {
@@ -535,6 +511,7 @@ fn median(a: &mut [f64]) -> f64 {
 #[cfg(test)]
 pub(crate) mod tests_support {
     use super::*;
+    use nalgebra::Vector3;
 
     /// Renders marker `id` of `fam` turned `rotation` quarter turns, its detected square mapped to the
     /// image by `h`, 8x8 supersampled, black 30 / white 220, paper (220) around it.
