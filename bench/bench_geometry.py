@@ -102,26 +102,32 @@ def random_quads(rng, B):
     return q
 
 
-def one_thread_time(src, dst) -> float:
-    """The same float64 batch on one rayon thread: a child process (rayon's pool size is fixed at start-up)."""
-    import subprocess
-    import tempfile
+def cpu_steal() -> tuple:
+    """(steal, total) jiffies of all CPUs from /proc/stat ((0, 1) where there is none): the time the
+    hypervisor gave this VM's virtual cores to others."""
+    try:
+        f = [int(v) for v in pathlib.Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+        return f[7], sum(f[:8])
+    except (OSError, ValueError, IndexError):
+        return 0, 1
 
-    with tempfile.TemporaryDirectory() as d:
-        np.save(f"{d}/src.npy", src)
-        np.save(f"{d}/dst.npy", dst)
-        code = ("import sys, time, numpy as np, tagsight as ts\n"
-                "src, dst = np.load(sys.argv[1]), np.load(sys.argv[2])\n"
-                "ts.homographies(src[:1000], dst[:1000])\n"
-                "best = 1e9\n"
-                "for _ in range(3):\n"
-                "    t0 = time.perf_counter(); ts.homographies(src, dst)\n"
-                "    best = min(best, time.perf_counter() - t0)\n"
-                "print(best)\n")
-        env = dict(os.environ, RAYON_NUM_THREADS="1")
-        r = subprocess.run([sys.executable, "-c", code, f"{d}/src.npy", f"{d}/dst.npy"], env=env,
-                           capture_output=True, text=True, check=True)
-    return float(r.stdout.split()[-1])
+
+def interleaved(f, rounds=25):
+    """Best and median seconds of ``f(1)`` (one thread) and ``f(0)`` (all cores), run alternately in one
+    process so both see the same machine; and the CPU steal (%) over the runs. On a shared VM the second
+    virtual core is often half taken (steal), so one-off timings of the two scatter by up to 2x; the
+    best of many alternating rounds is the machine's capacity, the median what a run meets."""
+    f(1), f(0)
+    t = {1: [], 0: []}
+    s0, a0 = cpu_steal()
+    for _ in range(rounds):
+        for n in (1, 0):
+            t0 = time.perf_counter()
+            f(n)
+            t[n].append(time.perf_counter() - t0)
+    s1, a1 = cpu_steal()
+    steal = 100.0 * (s1 - s0) / max(a1 - a0, 1)
+    return (min(t[1]), float(np.median(t[1]))), (min(t[0]), float(np.median(t[0]))), steal
 
 
 def bench_batch():
@@ -133,10 +139,10 @@ def bench_batch():
     ts.homographies(src[:1000], dst[:1000])  # warm the thread pool
 
     rows = []
-    t_ts = best_time(lambda: ts.homographies(src, dst))
-    t_ts1 = one_thread_time(src, dst)
+    (t_ts1, m_ts1), (t_ts, m_ts), steal = interleaved(lambda n: ts.homographies(src, dst, threads=n))
+    (t_raw1, _), (t_raw2, _), _ = interleaved(lambda n: ts.homographies(src, dst, normalize=False, threads=n), 8)
     t_ts32 = best_time(lambda: ts.homographies(src32, dst32))
-    t_raw = best_time(lambda: ts.homographies(src, dst, normalize=False))
+    t_raw = t_raw2
     t_np = best_time(lambda: numpy_dlt_4pt(src, dst), repeat=2)
     n_loop = min(B, int(20_000 * SCALE))
 
@@ -165,7 +171,7 @@ def bench_batch():
     e_gpt = max_err(np.stack([cv2.getPerspectiveTransform(src32[i], dst32[i]) for i in range(2000)]))
 
     for name, t, e in [
-        ("`tagsight.homographies` float64 (Rust, 2 threads)", t_ts, e_ts),
+        (f"`tagsight.homographies` float64 (Rust, {cores} threads)", t_ts, e_ts),
         ("`tagsight.homographies` float64, 1 thread", t_ts1, e_ts),
         ("`tagsight.homographies` float32 input", t_ts32, e_ts32),
         ("`tagsight.homographies(normalize=False)` (the handout's raw DLT)", t_raw, e_raw),
@@ -175,7 +181,11 @@ def bench_batch():
     ]:
         rows.append((name, t / B * 1e9, B / t / 1e6, t_cv / t, e))
 
-    emit(f"2-thread / 1-thread speed-up: **{t_ts1 / t_ts:.2f}x** (the second core's share; 2.00 is perfect).\n")
+    cores = os.cpu_count() or 1
+    emit(f"{cores}-thread / 1-thread speed-up: **{t_ts1 / t_ts:.2f}x** best of 25 alternating rounds "
+         f"({B / t_ts1 / 1e6:.2f} → {B / t_ts / 1e6:.2f} M/s; medians {B / m_ts1 / 1e6:.2f} → {B / m_ts / 1e6:.2f} M/s, "
+         f"{m_ts1 / m_ts:.2f}x), CPU steal {steal:.0f}% during the runs; raw DLT {t_raw1 / t_raw2:.2f}x. "
+         "2.00 is perfect; on a shared VM the steal takes it from the second core.\n")
     emit(f"### Batch homography: {B} four-point homographies (tag square → random 1080p quads)\n")
     emit("| method | ns / homography | million / s | speed-up vs cv2.findHomography loop | max corner error (px) |")
     emit("|---|---:|---:|---:|---:|")

@@ -210,6 +210,9 @@ def test_homographies_batch_matches_single_and_cv2():
     assert ts.homographies(np.zeros((0, 4, 2)), np.zeros((0, 4, 2))).shape == (0, 3, 3)
     # A non-contiguous view works.
     np.testing.assert_allclose(ts.homographies(src[::2], dst[::2]), Hs[::2], rtol=1e-12)
+    # Any thread count gives the same result, bit for bit (each item is computed alone).
+    for n in (1, 2, 3):
+        np.testing.assert_array_equal(ts.homographies(src, dst, threads=n), Hs)
 
 
 def test_homographies_errors_name_the_item():
@@ -228,6 +231,12 @@ def test_homographies_errors_name_the_item():
         ts.homographies(src[:, :3], dst[:, :3])
     with pytest.raises(ValueError, match="on_error must be"):
         ts.homographies(src, dst, on_error="ignore")
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="threads must be an integer >= 0"):
+            ts.homographies(src, dst, threads=bad)
+    for big in (100_000, 10**30):
+        with pytest.raises(ValueError, match=r"threads must be 0 \(all cores\) to \d+"):
+            ts.homographies(src, dst, threads=big)
 
 
 @pytest.mark.parametrize(

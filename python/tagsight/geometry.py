@@ -252,12 +252,17 @@ def homography(src, dst, normalize: bool = True, refine: bool = True) -> np.ndar
     return _core.homography(s, d, bool(normalize), bool(refine))
 
 
-def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error: str = "raise") -> np.ndarray:
+def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error: str = "raise",
+                 threads: int = 0) -> np.ndarray:
     """Many homographies at once, in parallel in Rust with the GIL released: (B, N, 2) → (B, 3, 3).
 
     float32 input is accepted as is (computation in float64). ``on_error="raise"`` raises
     DegenerateError naming the first degenerate item; ``"nan"`` fills its H with NaN instead.
+    ``threads``: 0 (default) uses all cores (rayon's pool, sized by ``RAYON_NUM_THREADS`` if set);
+    n > 0 runs on a pool of n threads, started on first use and kept.
     """
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 0:
+        raise ValueError(f"threads must be an integer >= 0, not {threads!r}")
     if on_error not in ("raise", "nan"):
         raise ValueError(f"on_error must be 'raise' or 'nan', not {on_error!r}")
 
@@ -275,7 +280,7 @@ def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error
         raise DegenerateError(f"src and dst shapes differ: {_shape(s)} vs {_shape(d)}")
     if s.dtype != d.dtype:
         s, d = s.astype(np.float64), d.astype(np.float64)
-    return _core.homographies(s, d, bool(normalize), bool(refine), 50, on_error == "nan")
+    return _core.homographies(s, d, bool(normalize), bool(refine), 50, on_error == "nan", min(int(threads), 1 << 32))
 
 
 # --------------------------------------------------------------------------------------------------

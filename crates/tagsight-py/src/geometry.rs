@@ -137,9 +137,11 @@ fn batch_points<'py>(name: &str, a: &Bound<'py, PyAny>) -> PyResult<(Points<'py>
     Err(pyo3::exceptions::PyTypeError::new_err(format!("{name} must be a float64 or float32 numpy array")))
 }
 
-/// homographies(src (B,N,2), dst (B,N,2), normalize, refine, max_iterations, nan_on_error) -> (B,3,3)
+/// homographies(src (B,N,2), dst (B,N,2), normalize, refine, max_iterations, nan_on_error, threads) -> (B,3,3);
+/// `threads` 0 = rayon's global pool (all cores), otherwise a kept pool of that size.
 #[pyfunction]
-#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50, nan_on_error=false))]
+#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50, nan_on_error=false, threads=0))]
+#[allow(clippy::too_many_arguments)]
 fn homographies<'py>(
     py: Python<'py>,
     src: &Bound<'py, PyAny>,
@@ -148,7 +150,9 @@ fn homographies<'py>(
     refine: bool,
     max_iterations: usize,
     nan_on_error: bool,
+    threads: usize,
 ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    tagsight::parallel::check_threads(threads).map_err(to_py)?;
     let (s, bs, ns) = batch_points("src", src)?;
     let (d, bd, nd) = batch_points("dst", dst)?;
     if (bs, ns) != (bd, nd) {
@@ -164,7 +168,9 @@ fn homographies<'py>(
         let mut rw = out.readwrite();
         let o = rw.as_slice_mut().map_err(|e| bad(format!("internal: output not contiguous ({e})")))?;
         let (sf, df) = (s.flat(), d.flat());
-        let first = detached(py, move || hg::estimate_homographies(sf, df, ns, &p, o))?;
+        let first = detached(py, move || {
+            tagsight::parallel::run_on(threads, move || hg::estimate_homographies(sf, df, ns, &p, o))?
+        })?;
         if let (Some((b, e)), false) = (first, nan_on_error) {
             return Err(to_py(Error::Degenerate(format!("homography {b} of the batch: {e}"))));
         }

@@ -185,24 +185,7 @@ impl Detector {
                 params.ids
             ));
         }
-        let max_threads = max_threads();
-        if params.threads > max_threads {
-            return invalid(format!(
-                "threads must be 0 (all cores) to {max_threads} (4x the {} cores, at least 64), not {}",
-                std::thread::available_parallelism().map_or(1, |n| n.get()),
-                params.threads
-            ));
-        }
-        let pool = if params.threads == 0 {
-            None
-        } else {
-            Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(params.threads)
-                    .build()
-                    .map_err(|e| crate::Error::Invalid(format!("cannot start {} threads: {e}", params.threads)))?,
-            )
-        };
+        let pool = if params.threads == 0 { None } else { Some(crate::parallel::new_pool(params.threads)?) };
         Ok(Self { params, pool, course: true, dark: Vec::new(), light: Vec::new() })
     }
 
@@ -542,11 +525,6 @@ impl Detector {
 
 /// A candidate quad of [`Detector::debug`] (full-resolution coarse corners) and its outcome.
 pub type Candidate = ([[f64; 2]; 4], std::result::Result<Detection, Reject>);
-
-/// The largest number of worker threads a [`Detector`] may start: 4x the cores, at least 64.
-fn max_threads() -> usize {
-    (4 * std::thread::available_parallelism().map_or(1, |n| n.get())).max(64)
-}
 
 /// A region of interest: pixels `x0..x1`, `y0..y1` (exclusive ends).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

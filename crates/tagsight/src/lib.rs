@@ -26,6 +26,7 @@
 
 pub mod error;
 pub mod image;
+pub mod parallel;
 pub mod params;
 
 pub mod camera;
