@@ -137,7 +137,7 @@ def test_poses_writer_csv_and_jsonl(tmp_path, seq):
     assert d["frame"] == 1 and d["time"] == pytest.approx(1 / 30, abs=1e-6)
     (det,) = d["detections"]
     assert set(det) >= {"id", "corners", "pose", "tracked"}
-    assert set(det["pose"]) == {"R", "t", "rvec", "reprojection_error"}
+    assert set(det["pose"]) == {"R", "t", "rvec", "reprojection_error", "ambiguous"}  # detected: sigma known
     assert json.loads(lines[3])["detections"] == []
     rows = list(csv.DictReader(open(tmp_path / "p.csv")))
     assert len(rows) == 4 and rows[3]["id"] == ""

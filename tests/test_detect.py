@@ -392,11 +392,13 @@ def test_video_detector_follows_a_fast_tag():
     K = tagsight.default_camera(640, 480)
     vd = tagsight.VideoDetector()
     for i in range(6):
-        img, _ = synth.render_scene(640, 480, K, [dict(id=9, R=np.eye(3), t=np.array([-3.0 + 1.2 * i, -0.5, 8.0]))],
-                                    background=120, seed=i)
+        img, truth = synth.render_scene(640, 480, K, [dict(id=9, R=np.eye(3), t=np.array([-3.0 + 1.2 * i, -0.5, 8.0]))],
+                                        background=120, seed=i)
+        if i == 5:  # the prediction made after frame 4: moved by the right velocity, f·1.2/8 = 86.4 px a frame
+            assert np.abs(pred - truth["tags"][0]["corners"]).max() < 1.0
         assert [d.id for d in vd.detect(img)] == [9]
-        assert len(vd._seen) == 1
-    assert abs(vd._seen[0][2][0] - 86.4) < 1.0 and abs(vd._seen[0][2][1]) < 1.0  # f·1.2/8 px a frame
+        (fam, tid, pred), = vd.tracks()
+        assert (fam, tid) == ("course", 9)
 
 
 def test_video_detector_never_carries_an_id_over_black_cells_it_sees():

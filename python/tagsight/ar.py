@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from . import _core
 from ._core import DegenerateError
-from .geometry import _dist, default_camera, positive_size, refine_pose, rotation_angle, square_homography
-from .track import Tracker, align_tag
+from .geometry import _dist, default_camera, positive_size
 
 __all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header",
            "TEMPLATE_CUBE_ALPHA"]
@@ -39,16 +39,20 @@ through the cube (an opaque cube standing on the tag hides it in every frame).""
 
 
 def pose_record(pose) -> dict | None:
-    """The poses-file form of a pose: R (3x3), t, rvec, reprojection_error (px)."""
+    """The poses-file form of a pose: R (3x3), t, rvec, reprojection_error (px), and when the corners'
+    noise is known ``ambiguous`` (see :attr:`tagsight.Pose.ambiguous`)."""
     if pose is None:
         return None
     err = getattr(pose, "reprojection_error", None)
-    return {
+    out = {
         "R": np.asarray(pose.R, dtype=float).round(9).tolist(),
         "t": np.asarray(pose.t, dtype=float).round(9).tolist(),
         "rvec": np.asarray(pose.rvec, dtype=float).round(9).tolist(),
         "reprojection_error": None if err is None or not math.isfinite(err) else round(float(err), 5),
     }
+    if getattr(pose, "log_likelihood_ratio", None) is not None:
+        out["ambiguous"] = bool(pose.ambiguous)
+    return out
 
 
 def _template_image(t, what: str) -> np.ndarray:
@@ -76,26 +80,30 @@ class ARPipeline:
         cube, axes, outline: what else to draw. ``outline=None`` draws the outline only when nothing else
             is drawn. The cube is opaque, or :data:`TEMPLATE_CUBE_ALPHA` translucent over a template,
             unless ``cube_style`` gives its ``alpha``.
-        track: tracking on (default): crop search, bridging, smoothing, temporally consistent poses.
-            Off: every frame is detected on its own and each pose is the lower-error solution.
-        smooth: with tracking, smooth the corners with the One-Euro filter (default True).
+        track: tracking on (default): one Rust video session (``tagsight::track::Session``) does the
+            crop search, bridging, smoothing and temporally consistent poses. Off: every frame is detected
+            on its own and each pose is the lower-error solution.
+        smooth: with tracking, smooth the corners with the One-Euro filter (default: the session's, on).
         detector: a :class:`tagsight.Detector` (default settings otherwise).
         max_bridge: frames a lost detection may be bridged by alignment in a row.
         min_score: the least normalised correlation an alignment needs to be accepted.
         full_every: with tracking, the full frame is searched at least every this many frames.
         smoothing: dict of One-Euro parameters (min_cutoff, beta, d_cutoff) for the corners.
+        session: dict of any other session parameters by name (:meth:`session_param_docs`).
+        None for any of these keeps the Rust default.
 
-    Each record is a dict: ``id``, ``corners`` (4x2 list), ``pose`` (:func:`pose_record` or None),
-    ``tracked`` (True when the corners are filtered or bridged rather than the raw detection), ``state``
-    ("detected" or "bridged"), ``margin`` (decoding confidence; None when bridged), and the live objects
+    Each record is a dict: ``family``, ``id``, ``corners`` (4x2 list), ``pose`` (:func:`pose_record` or
+    None), ``tracked`` (True when the corners are filtered or bridged rather than the raw detection),
+    ``state`` ("detected" or "bridged"), ``margin`` (decoding confidence; None when bridged),
+    ``id_from_track`` (an unsure reading settled by the track), and the live objects
     ``_pose`` (a Pose) and ``_homography`` for callers who want them (not written to files).
     """
 
     def __init__(self, camera=None, dist=None, tag_size: float = 1.0, template=None, cube: bool = True,
-                 axes: bool = False, outline: bool | None = None, track: bool = True, smooth: bool = True,
-                 detector=None,
-                 max_bridge: int = 10, min_score: float = 0.75, full_every: int = 15,
-                 smoothing: dict | None = None, cube_style: dict | None = None):
+                 axes: bool = False, outline: bool | None = None, track: bool = True, smooth: bool | None = None,
+                 detector=None, max_bridge: int | None = None, min_score: float | None = None,
+                 full_every: int | None = None, smoothing: dict | None = None, cube_style: dict | None = None,
+                 session: dict | None = None):
         from .detect import Detector
 
         self.tag_size = positive_size(tag_size, "tag_size")
@@ -114,24 +122,50 @@ class ARPipeline:
         self.outline = outline
         self.track = bool(track)
         self.detector = detector if detector is not None else Detector()
-        if not (0.0 < min_score <= 1.0):
-            raise ValueError(f"min_score must be in (0, 1], got {min_score}")
-        self.min_score = float(min_score)
-        self.full_every = max(1, int(full_every))
+        if not isinstance(self.detector, Detector):
+            raise TypeError(f"detector must be a tagsight.Detector, not {type(self.detector).__name__}")
         self.cube_style = dict(cube_style or {})
         if self.cube and "alpha" not in self.cube_style and (self.template is not None or self.templates):
             self.cube_style["alpha"] = TEMPLATE_CUBE_ALPHA
-        sm = dict(smoothing or {})
-        self.tracker = Tracker(max_bridge=max_bridge, smooth=bool(smooth), **sm)
-        self._keys: dict[int, tuple] = {}
-        self._last_pose: dict[int, Any] = {}
+        sp = dict(session or {})
+        for name, v in (("full_every", full_every), ("min_score", min_score), ("track_max_bridge", max_bridge),
+                        ("track_smooth", None if smooth is None else bool(smooth))):
+            if v is not None:
+                sp[name] = v
+        for k, v in (smoothing or {}).items():
+            sp[k if k.startswith("track_filter_") else f"track_filter_{k}"] = v
+        self._session = _core.Session(self.detector._core, sp, self.K, self.dist, self.tag_size)
+        self.session_params = dict(self._session.params())
         self._frame_no = 0
-        self._since_full = 0
         self._last_time: float | None = None
-        self.stats = {"frames": 0, "detected": 0, "bridged": 0, "crop_hits": 0, "full_searches": 0,
-                      "reoriented": 0, "pose_from_previous": 0}
-        # Seconds spent per stage, accumulated over the run (for benchmarks).
-        self.timings = {"detect": 0.0, "align": 0.0, "pose": 0.0, "overlay": 0.0, "cube": 0.0, "copy": 0.0}
+        self._stats = {"frames": 0, "detected": 0, "bridged": 0}
+        # Seconds spent per stage, accumulated over the run (for benchmarks); detect, align and pose are
+        # the session's.
+        self._timings = {"detect": 0.0, "pose": 0.0, "overlay": 0.0, "cube": 0.0, "copy": 0.0}
+
+    @staticmethod
+    def session_param_docs() -> dict:
+        """{name: (default, doc)} of the video session's parameters (from the Rust core)."""
+        return {n: (v, doc) for n, v, doc in _core.Session.param_docs()}
+
+    @property
+    def stats(self) -> dict:
+        """Counters: frames, detected, bridged, and the session's (crop_hits, full_searches, recovered,
+        id_from_track, pose_from_previous, no_pose)."""
+        if not self.track:
+            return dict(self._stats)
+        s = dict(self._session.stats())
+        return {k: v for k, v in s.items() if not k.startswith("t_")}
+
+    @property
+    def timings(self) -> dict:
+        """Seconds per stage over the run: detect, align, pose (in the session when tracking), overlay,
+        cube, copy."""
+        t = dict(self._timings)
+        if self.track:
+            s = self._session.stats()
+            t.update(detect=s["t_detect"], align=s["t_align"], pose=s["t_pose"])
+        return t
 
     @staticmethod
     def _camera_matrix(camera) -> np.ndarray:
@@ -141,73 +175,29 @@ class ARPipeline:
 
     def reset(self) -> None:
         """Forgets all tracks (e.g. after a cut in the video)."""
-        self.tracker.reset()
-        self._keys = {}
-        self._last_pose = {}
-        self._since_full = 0
+        self._session.reset()
         self._last_time = None
 
-    # -- detection ------------------------------------------------------------------------------------
+    # -- untracked detection and pose -------------------------------------------------------------------
 
     def _detect_full(self, frame):
-        self.stats["full_searches"] += 1
         t0 = _time.perf_counter()
-        # Certain IDs only: an unsure one (id_certain=False) could put another ID's template on the tag;
-        # the tracker's prior (the crop search with expect_id) reads such tags once their track exists.
+        # Certain IDs only: an unsure one (id_certain=False) could put another ID's template on the tag.
         out = [d for d in self.detector.detect(frame) if d.id_certain]
-        self.timings["detect"] += _time.perf_counter() - t0
+        self._timings["detect"] += _time.perf_counter() - t0
         return out
 
-    def _detect_crop(self, frame, quad: np.ndarray, tag_id: int | None = None):
-        """Detects on the crop around `quad` (grown by 40% of its size each way); corners in frame
-        coordinates. `tag_id`: the track's ID, the decoder's prior for readings too degraded to tell
-        it from IDs with hidden black cells."""
-        t0 = _time.perf_counter()
-        try:
-            return [d for d in self.detector.detect_near(frame, quad, expect_id=tag_id) if d.id_certain]
-        finally:
-            self.timings["detect"] += _time.perf_counter() - t0
-
-    # -- pose -----------------------------------------------------------------------------------------
-
-    def _pose(self, corners: np.ndarray, tag_id: int | None):
+    def _pose(self, d):
         from .geometry import estimate_pose
 
         t0 = _time.perf_counter()
         try:
-            pose = estimate_pose(corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
+            return estimate_pose(d.corners, self.K, side=self.tag_size, dist=self.dist, refine=True,
+                                 corner_sigma=d.corner_sigma)
         except DegenerateError:
-            # The corners give no pose (degenerate quad); the parameters were checked at construction.
-            self.stats["no_pose"] = self.stats.get("no_pose", 0) + 1
-            return None
+            return None  # the corners give no pose (degenerate quad); the parameters were checked
         finally:
-            self.timings["pose"] += _time.perf_counter() - t0
-        alt = getattr(pose, "alternative", None)
-        if tag_id is None:
-            return pose
-        cands = [pose] if alt is None else [pose, alt]
-        errs = [float("inf") if p.reprojection_error is None else float(p.reprojection_error) for p in cands]
-        prev = self._last_pose.get(tag_id) if self.tracker.rotation(tag_id) is not None else None
-        if prev is not None:
-            # Both solutions far from the track's branch: the solver's refinement can collapse onto one
-            # minimum (small, blurred tags). Refine from the previous pose too, so the branch the track is
-            # on stays available.
-            if min(rotation_angle(prev.R, p.R) for p in cands) > math.radians(25):
-                extra = self._refine_from(corners, prev)
-                if extra is not None:
-                    cands.append(extra)
-                    errs.append(float(extra.reprojection_error))
-                    self.stats["pose_from_previous"] += 1
-        i = self.tracker.choose_pose(tag_id, [p.R for p in cands], errs)
-        chosen = cands[i]
-        self._last_pose[tag_id] = chosen
-        return chosen
-
-    def _refine_from(self, corners, prev):
-        try:
-            return refine_pose(corners, self.K, prev, side=self.tag_size, dist=self.dist)
-        except ValueError:
-            return None
+            self._timings["pose"] += _time.perf_counter() - t0
 
     # -- drawing --------------------------------------------------------------------------------------
 
@@ -221,11 +211,11 @@ class ARPipeline:
             if tpl is not None:
                 render.overlay(out, r["_homography"], tpl, inplace=True)
             t1 = _time.perf_counter()
-            self.timings["overlay"] += t1 - t0
+            self._timings["overlay"] += t1 - t0
             pose = r["_pose"]
             if pose is not None and self.cube:
                 render.draw_cube(out, pose, self.K, self.tag_size, inplace=True, **self.cube_style)
-            self.timings["cube"] += _time.perf_counter() - t1
+            self._timings["cube"] += _time.perf_counter() - t1
             if pose is not None and self.axes:
                 render.draw_axes(out, pose, self.K, self.tag_size, inplace=True)
             outline = self.outline if self.outline is not None else (tpl is None and not self.cube and not self.axes)
@@ -248,15 +238,15 @@ class ARPipeline:
         h, w = frame.shape[:2]
         if self.K is None:
             self.K = default_camera(w, h)
-        self.stats["frames"] += 1
+            self._session.set_camera(self.K, self.dist, self.tag_size)
         records: list[dict] = []
 
         if not self.track:
+            self._stats["frames"] += 1
             for d in self._detect_full(frame):
-                c = np.asarray(d.corners, dtype=np.float64)
-                pose = self._pose(c, None)
-                records.append(self._record(d.id, c, d.homography, pose, False, "detected", d.margin))
-            self.stats["detected"] += len(records)
+                records.append(self._record(d.family, d.id, d.corners, d.homography, self._pose(d), False,
+                                            "detected", d.margin))
+            self._stats["detected"] += len(records)
         else:
             records = self._process_tracked(frame, t)
         self._frame_no += 1
@@ -267,120 +257,31 @@ class ARPipeline:
             out = frame
         else:
             out = frame.copy() if frame.ndim == 3 else np.repeat(frame[:, :, None], 3, axis=2)
-        self.timings["copy"] += _time.perf_counter() - t0
+        self._timings["copy"] += _time.perf_counter() - t0
         self._draw(out, records)
         return out, records
 
     def _process_tracked(self, frame, t):
-        live = self.tracker.ids()
-        found: dict[int, Any] = {}
-        extra: list = []
-        full = not live or self._since_full + 1 >= self.full_every
-        if not full:
-            for tid in live:
-                if tid in found:
-                    continue
-                pred = self.tracker.predict(tid, t)
-                for d in self._detect_crop(frame, pred, tid):
-                    if d.id == tid or d.id not in found:
-                        self._keep(found, d, pred if d.id == tid else None)
-                if tid in found:
-                    self.stats["crop_hits"] += 1
-            if any(tid not in found for tid in live):
-                full = True
-        if full:
-            self._since_full = 0
-            found_full: dict[int, Any] = {}
-            for d in self._detect_full(frame):
-                pred = self.tracker.predict(d.id, t) if d.id in self.tracker else None
-                self._keep(found_full, d, pred, extra)
-            # Full-frame results override crop results (they saw the crop's tags too).
-            for tid, d in found_full.items():
-                found[tid] = d
-        else:
-            self._since_full += 1
+        from .detect import Detector
+        from .geometry import Pose
 
         records = []
-        for tid, d in sorted(found.items()):
-            c = self.tracker.detected(tid, t, d.corners)
-            raw = self.tracker.raw(tid)  # the detection, in the track's corner order
-            if np.abs(raw - np.asarray(d.corners, dtype=np.float64)).max() > 1e-9:
-                self.stats["reoriented"] += 1
-            self._keys[tid] = self._key_crop(frame, raw)
-            H = square_homography(c)
-            pose = self._pose(c, tid)
-            tracked = bool(np.abs(c - raw).max() > 1e-9)
-            records.append(self._record(tid, c, H, pose, tracked, "detected", d.margin, d.id_from_track))
-            self.stats["detected"] += 1
-        for tid in live:
-            if tid in found:
-                continue
-            c = None
-            key = self._keys.get(tid)
-            if key is not None:
-                # Align the tag's appearance at its last detection (a clean, drift-free template) to this
-                # frame, starting from the constant-velocity prediction.
-                crop, kc = key
-                t0 = _time.perf_counter()
-                try:
-                    a = align_tag(crop, kc, frame, self.tracker.predict(tid, t))
-                except ValueError:
-                    a = None
-                self.timings["align"] += _time.perf_counter() - t0
-                if a is not None and a.score >= self.min_score and a.coverage >= 0.6:
-                    c = self.tracker.bridged(tid, t, a.corners)
-            if c is None:
-                self.tracker.missed(tid)
-                continue
-            H = square_homography(c)
-            pose = self._pose(c, tid)
-            records.append(self._record(tid, c, H, pose, True, "bridged", None))
-            self.stats["bridged"] += 1
-        self.tracker.prune()
-        for tid in list(self._keys):
-            if tid not in self.tracker:
-                del self._keys[tid]
-        for tid in list(self._last_pose):
-            if tid not in self.tracker:
-                del self._last_pose[tid]
-        # Tags sharing an ID with a tracked one: reported as they are (untracked).
-        for d in extra:
-            c = np.asarray(d.corners, dtype=np.float64)
-            records.append(self._record(d.id, c, d.homography, self._pose(c, None), False, "detected", d.margin))
+        for (family, tid, corners, raw, H, state, tracked, on_track, score), det, pose in self._session.step(frame, t):
+            d = None if det is None else Detector._wrap([det], None)[0]
+            if d is not None and not d.id_certain:
+                continue  # an unsure ID could put another ID's template on the tag
+            p = None
+            if pose is not None:
+                best, alt, llr = pose
+                p = Pose._from_core(best, self.K, None if alt is None else Pose._from_core(alt, self.K), llr)
+            records.append(self._record(family, tid, corners, H, p, tracked, state,
+                                        None if d is None else d.margin, d is not None and d.id_from_track))
         return records
 
-    @staticmethod
-    def _key_crop(frame: np.ndarray, corners: np.ndarray):
-        """A copy of the frame around the tag (the aligner's template source) and the corners in it."""
-        h, w = frame.shape[:2]
-        size = max(np.ptp(corners[:, 0]), np.ptp(corners[:, 1]))
-        pad = 0.45 * size + 16
-        x0 = int(max(0, math.floor(corners[:, 0].min() - pad)))
-        y0 = int(max(0, math.floor(corners[:, 1].min() - pad)))
-        x1 = int(min(w, math.ceil(corners[:, 0].max() + pad) + 1))
-        y1 = int(min(h, math.ceil(corners[:, 1].max() + pad) + 1))
-        return np.array(frame[y0:y1, x0:x1], copy=True), corners - (x0, y0)
-
-    @staticmethod
-    def _keep(found: dict, d, pred, extra: list | None = None) -> None:
-        """Keeps one detection per ID: the one nearest the prediction (or the most confident)."""
-        old = found.get(d.id)
-        if old is None:
-            found[d.id] = d
-            return
-        if pred is not None:
-            better = np.abs(d.corners - pred).max() < np.abs(old.corners - pred).max()
-        else:
-            better = d.margin > old.margin
-        if better:
-            found[d.id] = d
-            old, d = d, old
-        if extra is not None:
-            extra.append(d)
-
-    def _record(self, tid, corners, H, pose, tracked, state, margin, id_from_track=False) -> dict:
+    def _record(self, family, tid, corners, H, pose, tracked, state, margin, id_from_track=False) -> dict:
         return {
             "id_from_track": bool(id_from_track),
+            "family": str(family),
             "id": int(tid),
             "corners": np.asarray(corners, dtype=float).round(4).tolist(),
             "pose": pose_record(pose),

@@ -155,14 +155,6 @@ def ids_mask(ids) -> int:
     return mask
 
 
-def _could_be(d: "Detection", key: tuple) -> bool:
-    """Could detection `d` be the tag a track keyed `(family, id)` follows?"""
-    family, tag_id = key
-    if d.family != family:
-        return False
-    return d.id == tag_id if d.id_certain else tag_id in d.id_candidates
-
-
 def _candidates(mask: int, best: int) -> list:
     """The candidate IDs of a mask, most likely first: the reading as read (``best``), then by how few of
     its white cells must have been black ones lost to blur (most white cells first), then by ID."""
@@ -381,14 +373,18 @@ class VideoDetector:
     """Detection in the frames of one video, given in order.
 
     Each frame is searched whole, exactly as by `Detector.detect`. A tag seen in one of the last
-    `memory` frames but not found again is then searched for near where it should be (its last position
-    moved by its last velocity), with its ID as the decoder's prior (``expect_id``). That finds tags
+    `memory` frames but not found again is then searched for near where it should be (its track's
+    constant-velocity prediction), with its ID as the decoder's prior (``expect_id``). That finds tags
     whose reading is too degraded to rule out other IDs on its own (over-exposure plus blur can erase a
     black ID cell; see docs/detect.md): the quad is found and read in this frame, and its reading must
-    not contradict the ID (every ID cell read black is black in that ID). Such detections carry
-    ``id_from_track=True``. Nothing is interpolated: every detection is a quad found in its frame.
+    not contradict the ID. A reading whose ID is unsure takes the ID of the track it sits on when that ID
+    is among its candidates. Such detections carry ``id_from_track=True``. Nothing is interpolated or
+    smoothed: every detection is a quad found in its frame. With a camera, poses keep to one branch of the
+    planar ambiguity over the track.
 
-    Call `reset()` between videos, or after a cut.
+    This is the Rust video session (``tagsight::track::Session``, as under :class:`tagsight.ARPipeline`)
+    with a full search every frame, no bridging and no smoothing. Call `reset()` between videos, or after
+    a cut.
     """
 
     def __init__(self, detector: Optional[Detector] = None, memory: int = 10):
@@ -398,81 +394,48 @@ class VideoDetector:
         if not isinstance(self.detector, Detector):
             raise TypeError(f"detector must be a tagsight.Detector, not {type(self.detector).__name__}")
         self.memory = int(memory)
-        self.reset()
+        params = {"memory": self.memory, "full_every": 1, "track_max_bridge": 0, "track_smooth": False}
+        self._session = _core.Session(self.detector._core, params)
+        self._camera_key = None
+        self._frame = 0
 
     def reset(self) -> None:
         """Forgets the tags seen so far."""
-        # One entry per tag seen: [(family, id), corners, velocity (px/frame, (2,)), frames since seen].
-        self._seen: list[list] = []
+        self._session.reset()
+        self._frame = 0
+
+    def tracks(self) -> list:
+        """The tags followed: ``[(family, id, corners predicted for the next frame (4, 2))]``, one per tag
+        (two tags with one ID are two entries)."""
+        return [(f, int(i), np.asarray(q)) for f, i, q in self._session.predictions(self._frame / 30.0)]
 
     def detect(self, image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None) -> list[Detection]:
-        """The next frame's detections, sorted by id (then by x); arguments as for `Detector.detect`."""
-        dets = self.detector.detect(image, camera=camera, tag_size=tag_size, dist=dist)
-        found: list[Detection] = list(dets)
-        pending = []  # (memory entry, its detection in this frame)
-        claimed: set[int] = set()
-        # Most recently seen tags first; each takes the nearest unclaimed detection of its ID within
-        # one tag size of its prediction (two tags with one ID stay apart).
-        for entry in sorted(self._seen, key=lambda e: e[3]):
-            tid, corners, vel, age = entry
-            pred = corners + vel * (age + 1)
-            size = max(np.ptp(pred[:, 0]), np.ptp(pred[:, 1]), 1.0)
-            centre = pred.mean(axis=0)
-            dist_to = lambda d: np.linalg.norm(d.center - centre)  # noqa: E731
-            near = [d for d in found if _could_be(d, tid) and id(d) not in claimed and dist_to(d) < size]
-            if near:
-                d = min(near, key=dist_to)
-                if not d.id_certain:
-                    # The track's ID is among the reading's candidates: the prior settles it.
-                    i = found.index(d)
-                    d = found[i] = dataclasses.replace(d, id=tid[1], id_certain=True, id_candidates=None,
-                                                        id_from_track=True)
+        """The next frame's detections, sorted by family, id, then x; arguments as for `Detector.detect`."""
+        from .geometry import Pose
+
+        image = _as_image(image)
+        pose_args = _pose_args(camera, tag_size, dist)
+        key = None if pose_args is None else (pose_args[0].tobytes(), pose_args[1], pose_args[2])
+        if key != self._camera_key:
+            if pose_args is None:
+                self._session.set_camera(None)
             else:
-                # Not found by the full search: look near the prediction with the ID as the prior (a
-                # quad where another detection already is, is that one).
-                prior = tid[1] if tid[0] == "course" else None
-                hits = [h for h in self.detector.detect_near(image, pred, expect_id=prior)
-                        if (h.family, h.id) == tid and dist_to(h) < size
-                        and not any(np.linalg.norm(h.center - f.center) < 0.5 * size for f in found)]
-                if not hits:
-                    continue
-                d = min(hits, key=dist_to)
-                if camera is not None:
-                    d = self._with_pose(d, camera, tag_size, dist)
-                found.append(d)
-            claimed.add(id(d))
-            pending.append((entry, d))
-        # A tag that moved more than its size since it was seen shows up as an unclaimed detection: it
-        # takes over the one entry of its ID left unmatched (so it gets a velocity, and no stale twin).
-        unmatched = [e for e in self._seen if all(e is not m for m, _ in pending)]
-        for d in found:
-            if id(d) in claimed or not d.id_certain:
-                continue
-            same = [e for e in unmatched if e[0] == (d.family, d.id)]
-            if len(same) == 1:
-                pending.append((same[0], d))
-                claimed.add(id(d))
-                unmatched.remove(same[0])
-        # Update the memory: matched entries move; new tags enter; unseen ones age out.
-        for entry, d in pending:
-            c = np.array(d.corners, dtype=np.float64)  # a copy: the caller may change its detections
-            entry[2] = (c - entry[1]).mean(axis=0) / (entry[3] + 1)
-            entry[1], entry[3] = c, -1
-        for entry in self._seen:
-            entry[3] += 1
-        self._seen = [e for e in self._seen if e[3] < self.memory]
-        for d in found:
-            if id(d) not in claimed and d.id_certain:  # an unsure ID starts no track
-                self._seen.append([(d.family, d.id), np.array(d.corners, dtype=np.float64), np.zeros(2), 0])
+                K, size, dk = pose_args
+                self._session.set_camera(K, None if dk is None else list(dk), size)
+            self._camera_key = key
+        # The session's clock: frames at a nominal 30 fps (only the prediction uses it).
+        recs = self._session.step(image, self._frame / 30.0)
+        self._frame += 1
+        found = []
+        for _track, det, pose in recs:
+            d = Detector._wrap([det], None)[0]
+            if pose is not None:
+                K = pose_args[0]
+                best, alt, llr = pose
+                d = dataclasses.replace(d, pose=Pose._from_core(best, K, None if alt is None else Pose._from_core(alt, K), llr))
+            found.append(d)
         found.sort(key=lambda d: (d.family, d.id, float(d.center[0])))
         return found
-
-    @staticmethod
-    def _with_pose(d: Detection, camera, tag_size, dist) -> Detection:
-        from .geometry import camera_matrix, estimate_pose
-
-        pose = estimate_pose(d.corners, camera_matrix(camera), side=tag_size, dist=dist)
-        return dataclasses.replace(d, pose=pose)
 
 
 _defaults: dict = {}

@@ -20,28 +20,37 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["OneEuroFilter", "Alignment", "align_tag", "Tracker", "choose_pose"]
+__all__ = ["OneEuroFilter", "Alignment", "align_tag", "align_param_docs", "Tracker", "choose_pose"]
+
+
+def _docs(rows) -> dict:
+    return {name: (default, doc) for name, default, doc in rows}
 
 
 class OneEuroFilter:
     """One-Euro filter (Casiez et al. 2012) over an array of fixed shape.
 
-    ``min_cutoff`` (Hz) sets the smoothing at rest, ``beta`` how fast the cutoff rises with speed (per
-    unit/s), ``d_cutoff`` (Hz) the smoothing of the speed estimate. When the array's last axis has
-    length 2 or 3 and ``link_points`` is true (default), the rows are points: the cutoff follows the
-    mean point speed, so a quad moves as a whole.
+    Parameters (defaults from the Rust core; ``OneEuroFilter.param_docs()`` lists them): ``min_cutoff``
+    (Hz) sets the smoothing at rest, ``beta`` how fast the cutoff rises with speed (per unit/s),
+    ``d_cutoff`` (Hz) the smoothing of the speed estimate. When the array's last axis has length 2 or 3
+    and ``link_points`` is true (default), the rows are points: the cutoff follows the mean point speed,
+    so a quad moves as a whole.
     """
 
-    def __init__(self, min_cutoff: float = 3.0, beta: float = 2.0, d_cutoff: float = 2.0,
-                 link_points: bool = True):
-        self.min_cutoff = float(min_cutoff)
-        self.beta = float(beta)
-        self.d_cutoff = float(d_cutoff)
+    def __init__(self, link_points: bool = True, **params):
+        # Validate now rather than at the first sample; the Rust core holds the defaults.
+        self.params = dict(_core.OneEuro(params, 1).params())
+        self.min_cutoff = self.params["min_cutoff"]
+        self.beta = self.params["beta"]
+        self.d_cutoff = self.params["d_cutoff"]
         self.link_points = link_points
         self._f = None
         self._shape = None
-        # Validate now rather than at the first sample.
-        _core.OneEuro(self.min_cutoff, self.beta, self.d_cutoff, 1)
+
+    @staticmethod
+    def param_docs() -> dict:
+        """{name: (default, doc)} of every parameter."""
+        return _docs(_core.OneEuro.param_docs())
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Filters sample ``x`` taken at time ``t`` (seconds, non-decreasing); returns the filtered array."""
@@ -50,7 +59,7 @@ class OneEuroFilter:
             if a.size == 0:
                 raise ValueError("cannot filter an empty array")
             group = a.shape[-1] if (a.ndim >= 2 and a.shape[-1] in (2, 3) and self.link_points) else 1
-            self._f = _core.OneEuro(self.min_cutoff, self.beta, self.d_cutoff, a.size, group, group > 1)
+            self._f = _core.OneEuro(self.params, a.size, group, group > 1)
             self._shape = a.shape
         elif a.shape != self._shape:
             raise ValueError(f"filter was started on shape {self._shape}, got {a.shape}")
@@ -84,30 +93,40 @@ def _quad_list(q, name: str) -> list:
     return a.tolist()
 
 
-def align_tag(prev, prev_corners, next, init_corners=None, *, margin: float = 0.25,
-              template_size: int = 192, levels: int = 0, max_iters: int = 40, eps: float = 0.01) -> Alignment:
+def align_tag(prev, prev_corners, next, init_corners=None, **params) -> Alignment:
     """Aligns the tag at ``prev_corners`` in frame ``prev`` to frame ``next``.
 
     ``init_corners``: a guess in ``next`` (e.g. a constant-velocity prediction; default the previous
-    corners). Images: uint8 gray (H, W) or BGR (H, W, 3), same size. ``margin``: the template includes
-    this fraction of the tag side around it (the paper's white border). ``template_size``: samples per side
-    of the canonical template, at most. ``levels``: pyramid levels (0 = automatic).
+    corners). Images: uint8 gray (H, W) or BGR (H, W, 3); ``prev`` may be a crop around the tag.
+    Parameters (defaults from the Rust core, see :func:`align_param_docs`): ``margin`` (the template
+    includes this fraction of the tag side around it: the paper's white border), ``template_size``
+    (samples per side of the canonical template, at most), ``levels`` (pyramid levels, 0 = automatic),
+    ``max_iters``, ``eps``.
     Raises ``tagsight.DegenerateError`` when the tag region is degenerate, flat or off the frame.
     """
     pc = _quad_list(prev_corners, "prev_corners")
     ic = pc if init_corners is None else _quad_list(init_corners, "init_corners")
-    c, h, score, cov, it, conv = _core.align(prev, pc, next, ic, margin, template_size, levels, max_iters, eps)
+    c, h, score, cov, it, conv = _core.align(prev, pc, next, ic, params)
     return Alignment(np.asarray(c, dtype=np.float64), np.asarray(h, dtype=np.float64), float(score),
                      float(cov), int(it), bool(conv))
 
 
-def choose_pose(previous_R, rotations, errors, ambiguity_ratio: float = 3.0, ambiguity_px: float = 1.0) -> int:
+def align_param_docs() -> dict:
+    """{name: (default, doc)} of :func:`align_tag`'s parameters."""
+    return _docs(_core.align_param_docs())
+
+
+def choose_pose(previous_R, rotations, errors, **params) -> int:
     """Index of the pose to keep: among ``rotations`` whose reprojection error is at most
     ``max(ambiguity_ratio * best, best + ambiguity_px)``, the one closest (geodesic angle) to
-    ``previous_R``; the lowest error when ``previous_R`` is None."""
+    ``previous_R``; the lowest error when ``previous_R`` is None. ``params``: the :class:`Tracker`'s
+    (``ambiguity_ratio``, ``ambiguity_px``; defaults from the Rust core)."""
     prev = None if previous_R is None else np.asarray(previous_R, dtype=np.float64).tolist()
     rots = [np.asarray(r, dtype=np.float64).tolist() for r in rotations]
-    return int(_core.choose_pose(prev, rots, [float(e) for e in errors], ambiguity_ratio, ambiguity_px))
+    return int(_core.choose_pose(prev, rots, [float(e) for e in errors], params))
+
+
+_FILTER_ALIASES = {"min_cutoff": "filter_min_cutoff", "beta": "filter_beta", "d_cutoff": "filter_d_cutoff"}
 
 
 class Tracker:
@@ -116,17 +135,25 @@ class Tracker:
     Per frame: for each detected tag call :meth:`detected` (returns smoothed corners); for each live track
     not detected, try :func:`align_tag` from its :meth:`raw` corners and call :meth:`bridged` with the
     result (returns smoothed corners, or None once bridged ``max_bridge`` frames in a row) or
-    :meth:`missed`; finally :meth:`prune`. ``smooth=False`` passes corners through unfiltered.
-    ``jump``: a detection farther than this many tag sides from the prediction restarts the track.
+    :meth:`missed`; finally :meth:`prune`. Parameters by name, defaults from the Rust core
+    (:meth:`param_docs`): ``smooth=False`` passes corners through unfiltered; ``max_bridge``;
+    ``jump``: a detection farther than this many tag sides from the prediction restarts the track;
+    ``filter_min_cutoff`` etc. (or ``min_cutoff``, ``beta``, ``d_cutoff``): the One-Euro smoothing.
+    A lost track not yet pruned continues when detected again near its prediction.
+    :class:`tagsight.ARPipeline` and :class:`tagsight.VideoDetector` do all this in one Rust session.
     """
 
-    def __init__(self, min_cutoff: float = 3.0, beta: float = 2.0, d_cutoff: float = 2.0, smooth: bool = True,
-                 max_bridge: int = 10, ambiguity_ratio: float = 3.0, ambiguity_px: float = 1.0, jump: float = 0.5):
-        if int(max_bridge) < 0:
-            raise ValueError(f"max_bridge must be >= 0, got {max_bridge}")
-        self._t = _core.Tracker(float(min_cutoff), float(beta), float(d_cutoff), bool(smooth), int(max_bridge),
-                                float(ambiguity_ratio), float(ambiguity_px), float(jump))
-        self.max_bridge = int(max_bridge)
+    def __init__(self, **params):
+        p = {_FILTER_ALIASES.get(k, k): v for k, v in params.items()}
+        self._t = _core.Tracker(p)
+        self.params = dict(self._t.params())
+        self.max_bridge = int(self.params["max_bridge"])
+
+    @staticmethod
+    def param_docs() -> dict:
+        """{name: (default, doc)} of every parameter (``min_cutoff``, ``beta``, ``d_cutoff`` are accepted
+        for ``filter_min_cutoff``, ... )."""
+        return _docs(_core.Tracker.param_docs())
 
     def detected(self, tag_id: int, t: float, corners) -> np.ndarray:
         return np.asarray(self._t.detected(int(tag_id), float(t), _quad_list(corners, "corners")))

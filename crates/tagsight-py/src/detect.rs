@@ -13,12 +13,12 @@ use tagsight::family::Family;
 type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
 /// (id, corners, homography, margin, id_from_track, family, hamming, decision_margin, llr_margin,
 /// corner_sigma, id_candidates mask)
-type RawDetection<'py> =
+pub(crate) type RawDetection<'py> =
     (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, String, u32, f64, f64, Vec<f64>, u32);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
-    inner: Detector,
+    pub(crate) inner: Arc<Detector>,
 }
 
 #[pymethods]
@@ -38,7 +38,7 @@ impl PyDetector {
                     FamilyRef::Custom(c) => c,
                 });
             }
-            Detector::with_families(p, &fams).map(|inner| Self { inner }).map_err(crate::convert::to_py)
+            Detector::with_families(p, &fams).map(|d| Self { inner: Arc::new(d) }).map_err(crate::convert::to_py)
         })
     }
 
@@ -111,7 +111,7 @@ impl PyDetector {
     }
 }
 
-fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
+pub(crate) fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
     let corners = PyArray2::from_vec2(py, &d.corners.iter().map(|c| c.to_vec()).collect::<Vec<_>>()).expect("4x2");
     let h: Vec<Vec<f64>> =
         (0..3).map(|r| (0..3).map(|c| d.homography[(r, c)] / d.homography[(2, 2)]).collect()).collect();

@@ -56,11 +56,11 @@ fn distortion(dist: Option<Vec<f64>>) -> PyResult<Option<Distortion>> {
     }
 }
 
-fn camera_of(k: &PyReadonlyArrayDyn<'_, f64>, dist: Option<Vec<f64>>) -> PyResult<Camera> {
+pub(crate) fn camera_of(k: &PyReadonlyArrayDyn<'_, f64>, dist: Option<Vec<f64>>) -> PyResult<Camera> {
     Camera::new(mat3("K", k)?, distortion(dist)?).map_err(to_py)
 }
 
-fn out_mat3<'py>(py: Python<'py>, m: &Matrix3<f64>) -> Bound<'py, PyArray2<f64>> {
+pub(crate) fn out_mat3<'py>(py: Python<'py>, m: &Matrix3<f64>) -> Bound<'py, PyArray2<f64>> {
     let v: Vec<f64> = (0..3).flat_map(|r| (0..3).map(move |c| m[(r, c)])).collect();
     PyArray1::from_vec(py, v).reshape([3, 3]).expect("3x3")
 }
@@ -200,7 +200,7 @@ fn pose_from_homography<'py>(
 }
 
 /// (R, t, reprojection error, rvec, P = K[R|t])
-type RawPose<'py> = (
+pub(crate) type RawPose<'py> = (
     Bound<'py, PyArray2<f64>>,
     Bound<'py, PyArray1<f64>>,
     Option<f64>,
@@ -238,16 +238,19 @@ fn estimate_pose<'py>(
         (Some(s), Some(alt)) => Some(guard(|| ps::ambiguity_llr(&img, &obj, &cam, &est.best, alt, s).map_err(to_py))?),
         _ => None,
     };
-    let conv = |p: &ps::Pose| {
-        (
-            out_mat3(py, &p.r),
-            out_vec3(py, &p.t),
-            p.reprojection_error,
-            out_vec3(py, &cm::rvec_from_matrix(&p.r)),
-            out_mat34(py, &cm::projection_matrix(&cam.k, &p.r, &p.t)),
-        )
-    };
+    let conv = |p: &ps::Pose| pose_tuple(py, p, &cam.k);
     Ok((conv(&est.best), est.alternative.as_ref().map(conv), llr))
+}
+
+/// A pose as Python's `Pose._from_core` takes it: (R, t, reprojection error, rvec, P = K[R|t]).
+pub(crate) fn pose_tuple<'py>(py: Python<'py>, p: &ps::Pose, k: &Matrix3<f64>) -> RawPose<'py> {
+    (
+        out_mat3(py, &p.r),
+        out_vec3(py, &p.t),
+        p.reprojection_error,
+        out_vec3(py, &cm::rvec_from_matrix(&p.r)),
+        out_mat34(py, &cm::projection_matrix(k, &p.r, &p.t)),
+    )
 }
 
 /// refine_pose_from(image_points (N,2), object_points (N,2), K, R0, t0, dist=None, max_iterations=50)
@@ -270,13 +273,7 @@ fn refine_pose_from<'py>(
     let cam = camera_of(&k, dist)?;
     let start = ps::Pose { r: mat3("R0", &r0)?, t: vec3("t0", &t0)?, reprojection_error: None };
     let p = guard(|| ps::refine_pose_from(&img, &obj, &cam, &start, max_iterations).map_err(to_py))?;
-    Ok((
-        out_mat3(py, &p.r),
-        out_vec3(py, &p.t),
-        p.reprojection_error,
-        out_vec3(py, &cm::rvec_from_matrix(&p.r)),
-        out_mat34(py, &cm::projection_matrix(&cam.k, &p.r, &p.t)),
-    ))
+    Ok(pose_tuple(py, &p, &cam.k))
 }
 
 /// rotation_angle(A, B) -> the geodesic angle between two rotations, radians.

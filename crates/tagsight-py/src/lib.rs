@@ -10,6 +10,7 @@ mod detect;
 mod family;
 mod geometry;
 mod render;
+mod session;
 mod track;
 
 #[pymodule]

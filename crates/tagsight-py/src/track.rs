@@ -1,10 +1,11 @@
 //! Bindings of the tracking core (`tagsight::track`): the One-Euro filter, the bridging aligner and the
 //! per-tag tracker. The Python wrappers with the documented API are in python/tagsight/track.py.
 
-use crate::convert::{detached, guard, image_arg, to_py};
+use crate::convert::{detached, guard, image_arg, params_docs, params_from_dict, params_to_dict, to_py};
 use nalgebra::Matrix3;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 use tagsight::track::{self as core, AlignParams, OneEuroParams, Quad, TrackParams};
 
 type QuadV = [[f64; 2]; 4];
@@ -39,14 +40,26 @@ pub struct PyOneEuro {
 
 #[pymethods]
 impl PyOneEuro {
+    /// `OneEuro(params, dim, group=1, link=False)`: `params` a dict of named parameters (None: the defaults).
     #[new]
-    #[pyo3(signature = (min_cutoff, beta, d_cutoff, dim, group=1, link=false))]
-    fn new(min_cutoff: f64, beta: f64, d_cutoff: f64, dim: usize, group: usize, link: bool) -> PyResult<Self> {
+    #[pyo3(signature = (params, dim, group=1, link=false))]
+    fn new(params: Option<&Bound<'_, PyDict>>, dim: usize, group: usize, link: bool) -> PyResult<Self> {
         guard(|| {
-            let inner =
-                core::OneEuro::new(OneEuroParams { min_cutoff, beta, d_cutoff }, dim, group, link).map_err(to_py)?;
+            let p: OneEuroParams = params_from_dict(params)?;
+            let inner = core::OneEuro::new(p, dim, group, link).map_err(to_py)?;
             Ok(Self { inner })
         })
+    }
+
+    /// [(name, default, doc)] of every parameter, from the Rust definitions.
+    #[staticmethod]
+    fn param_docs(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+        params_docs::<OneEuroParams>(py)
+    }
+
+    /// Every parameter's value, as a dict {name: value}.
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        params_to_dict(py, &self.inner.params)
     }
 
     fn filter(&mut self, t: f64, x: Vec<f64>) -> PyResult<Vec<f64>> {
@@ -68,45 +81,46 @@ impl PyOneEuro {
     }
 }
 
-/// align(prev, prev_corners, next, init_corners, margin, template_size, levels, max_iters, eps)
+/// align(prev, prev_corners, next, init_corners, params=None)
 /// -> (corners, homography, score, coverage, iterations, converged). Images: uint8 gray or BGR.
 /// An alignment as Python gets it: (corners, H, score, coverage, iterations, converged).
 type RawAlignment = (QuadV, [[f64; 3]; 3], f64, f64, usize, bool);
 
 #[pyfunction]
-#[pyo3(signature = (prev, prev_corners, next, init_corners, margin=0.25, template_size=192, levels=0, max_iters=40, eps=0.01))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (prev, prev_corners, next, init_corners, params=None))]
 fn align(
     py: Python<'_>,
     prev: &Bound<'_, PyAny>,
     prev_corners: Vec<Vec<f64>>,
     next: &Bound<'_, PyAny>,
     init_corners: Vec<Vec<f64>>,
-    margin: f64,
-    template_size: usize,
-    levels: usize,
-    max_iters: usize,
-    eps: f64,
+    params: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<RawAlignment> {
+    let params: AlignParams = params_from_dict(params)?;
     let pc = quad_arg(prev_corners, "prev_corners")?;
     let ic = quad_arg(init_corners, "init_corners")?;
     let a = image_arg(prev)?;
     let b = image_arg(next)?;
     let (va, vb) = (a.view(), b.view());
-    let params = AlignParams { margin, template_size, levels, max_iters, eps };
     let r = detached(py, move || core::align(&va, &pc, &vb, &ic, &params))?;
     Ok((r.corners, mat3_out(&r.homography), r.score, r.coverage, r.iterations, r.converged))
 }
 
-/// choose_pose(previous, rotations, errors, ambiguity_ratio, ambiguity_px) -> index.
+/// [(name, default, doc)] of the aligner's parameters.
 #[pyfunction]
-#[pyo3(signature = (previous, rotations, errors, ambiguity_ratio=3.0, ambiguity_px=1.0))]
+fn align_param_docs(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+    params_docs::<AlignParams>(py)
+}
+
+/// choose_pose(previous, rotations, errors, params=None) -> index; `params`: the tracker's (only
+/// `ambiguity_ratio` and `ambiguity_px` matter here).
+#[pyfunction]
+#[pyo3(signature = (previous, rotations, errors, params=None))]
 fn choose_pose(
     previous: Option<Vec<Vec<f64>>>,
     rotations: Vec<Vec<Vec<f64>>>,
     errors: Vec<f64>,
-    ambiguity_ratio: f64,
-    ambiguity_px: f64,
+    params: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<usize> {
     guard(|| {
         if rotations.len() != errors.len() {
@@ -114,7 +128,7 @@ fn choose_pose(
         }
         let prev = previous.as_deref().map(mat3_arg).transpose()?;
         let cands = rotations.iter().zip(&errors).map(|(r, e)| Ok((mat3_arg(r)?, *e))).collect::<PyResult<Vec<_>>>()?;
-        let params = TrackParams { ambiguity_ratio, ambiguity_px, ..Default::default() };
+        let params: TrackParams = params_from_dict(params)?;
         params.validate().map_err(to_py)?;
         core::choose_pose(prev.as_ref(), &cands, &params).map_err(to_py)
     })
@@ -134,28 +148,24 @@ impl PyTracker {
 
 #[pymethods]
 impl PyTracker {
+    /// `Tracker(params=None)`: a dict of named parameters (see `param_docs()`); the others keep the
+    /// Rust defaults.
     #[new]
-    #[pyo3(signature = (min_cutoff=3.0, beta=2.0, d_cutoff=2.0, smooth=true, max_bridge=10, ambiguity_ratio=3.0, ambiguity_px=1.0, jump=0.5))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        min_cutoff: f64,
-        beta: f64,
-        d_cutoff: f64,
-        smooth: bool,
-        max_bridge: usize,
-        ambiguity_ratio: f64,
-        ambiguity_px: f64,
-        jump: f64,
-    ) -> PyResult<Self> {
-        let params = TrackParams {
-            filter: OneEuroParams { min_cutoff, beta, d_cutoff },
-            smooth,
-            max_bridge,
-            ambiguity_ratio,
-            ambiguity_px,
-            jump,
-        };
-        Ok(Self { inner: core::Tracker::new(params).map_err(to_py)? })
+    #[pyo3(signature = (params=None))]
+    fn new(params: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let p: TrackParams = params_from_dict(params)?;
+        Ok(Self { inner: core::Tracker::new(p).map_err(to_py)? })
+    }
+
+    /// [(name, default, doc)] of every parameter, from the Rust definitions.
+    #[staticmethod]
+    fn param_docs(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+        params_docs::<TrackParams>(py)
+    }
+
+    /// Every parameter's value, as a dict {name: value}.
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        params_to_dict(py, &self.inner.params)
     }
 
     fn detected(&mut self, id: u32, t: f64, corners: Vec<Vec<f64>>) -> PyResult<QuadV> {
@@ -236,6 +246,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyOneEuro>()?;
     m.add_class::<PyTracker>()?;
     m.add_function(wrap_pyfunction!(align, m)?)?;
+    m.add_function(wrap_pyfunction!(align_param_docs, m)?)?;
+    m.add_class::<crate::session::PySession>()?;
     m.add_function(wrap_pyfunction!(choose_pose, m)?)?;
     Ok(())
 }

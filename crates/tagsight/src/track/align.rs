@@ -7,25 +7,21 @@ use nalgebra::{SMatrix, SVector};
 // Bridging aligner
 // ------------------------------------------------------------------------------------------------
 
-/// Parameters of [`align`].
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AlignParams {
-    /// Margin around the tag square included in the template, as a fraction of the tag side
-    /// (the white paper around the black border carries the strongest edges).
-    pub margin: f64,
-    /// Samples per side of the canonical template at full resolution (at most).
-    pub template_size: usize,
-    /// Pyramid levels; 0 = automatic (coarsest level keeps the template at least ~24 px).
-    pub levels: usize,
-    /// Iterations per level (at most).
-    pub max_iters: usize,
-    /// Convergence: stop a level when no template corner moves more than this (level pixels).
-    pub eps: f64,
-}
-
-impl Default for AlignParams {
-    fn default() -> Self {
-        Self { margin: 0.25, template_size: 192, levels: 0, max_iters: 40, eps: 0.01 }
+crate::params! {
+    /// Parameters of [`align`].
+    #[derive(Copy)]
+    pub struct AlignParams {
+        /// Margin around the tag square included in the template, as a fraction of the tag side
+        /// (the white paper around the black border carries the strongest edges).
+        margin: f64 = 0.25,
+        /// Samples per side of the canonical template at full resolution (at most).
+        template_size: usize = 192,
+        /// Pyramid levels; 0 = automatic (coarsest level keeps the template at least ~24 px).
+        levels: usize = 0,
+        /// Iterations per level (at most).
+        max_iters: usize = 40,
+        /// Convergence: stop a level when no template corner moves more than this (level pixels).
+        eps: f64 = 0.01,
     }
 }
 

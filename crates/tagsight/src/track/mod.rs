@@ -31,9 +31,11 @@ pub type Quad = [[f64; 2]; 4];
 
 mod align;
 mod one_euro;
+mod session;
 mod tracker;
 pub use align::*;
 pub use one_euro::*;
+pub use session::*;
 pub use tracker::*;
 
 // ------------------------------------------------------------------------------------------------

@@ -6,23 +6,20 @@ use super::*;
 // One-Euro filter
 // ------------------------------------------------------------------------------------------------
 
-/// Parameters of the One-Euro filter. Units: the signal's (pixels for corners) and seconds.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct OneEuroParams {
-    /// Cutoff frequency (Hz) at zero speed: lower = less jitter, more lag when slow.
-    pub min_cutoff: f64,
-    /// Speed coefficient (Hz per unit/s): higher = less lag when fast.
-    pub beta: f64,
-    /// Cutoff (Hz) of the low-pass on the derivative.
-    pub d_cutoff: f64,
-}
-
-impl Default for OneEuroParams {
-    fn default() -> Self {
-        // Tuned on synthetic hand-held clips with exact truth and on Tag0.mp4: the detector is accurate to a
-        // few hundredths of a pixel, so a slow filter only adds lag (1.5 Hz / 0.5 gave 0.31 px median corner
-        // error on a moving camera against 0.008 px raw); 3 Hz / 2 gives 0.08 px and still cuts jitter.
-        Self { min_cutoff: 3.0, beta: 2.0, d_cutoff: 2.0 }
+crate::params! {
+    /// Parameters of the One-Euro filter. Units: the signal's (pixels for corners) and seconds.
+    /// Defaults tuned on synthetic hand-held clips with exact truth and on Tag0.mp4: the detector is
+    /// accurate to a few hundredths of a pixel, so a slow filter only adds lag (1.5 Hz / 0.5 gave 0.31 px
+    /// median corner error on a moving camera against 0.008 px raw); 3 Hz / 2 gives 0.08 px and still
+    /// cuts jitter.
+    #[derive(Copy)]
+    pub struct OneEuroParams {
+        /// Cutoff frequency (Hz) at zero speed: lower = less jitter, more lag when slow.
+        min_cutoff: f64 = 3.0,
+        /// Speed coefficient (Hz per unit/s): higher = less lag when fast.
+        beta: f64 = 2.0,
+        /// Cutoff (Hz) of the low-pass on the derivative.
+        d_cutoff: f64 = 2.0,
     }
 }
 

@@ -29,35 +29,25 @@ impl TrackState {
     }
 }
 
-/// Parameters of the [`Tracker`].
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct TrackParams {
-    /// Corner smoothing (pixels, seconds). Applied to detected and bridged corners alike.
-    pub filter: OneEuroParams,
-    /// Smooth corners at all (false: the raw corners are passed through).
-    pub smooth: bool,
-    /// Consecutive frames a tag may be bridged by the aligner before it is lost.
-    pub max_bridge: usize,
-    /// Pose choice: a solution is plausible when its reprojection error is at most
-    /// `max(ambiguity_ratio * best, best + ambiguity_px)`.
-    pub ambiguity_ratio: f64,
-    /// See `ambiguity_ratio`.
-    pub ambiguity_px: f64,
-    /// A detection farther than this many tag sides from the prediction restarts the track (the filter
-    /// would otherwise drag the corners across the image).
-    pub jump: f64,
-}
-
-impl Default for TrackParams {
-    fn default() -> Self {
-        Self {
-            filter: OneEuroParams::default(),
-            smooth: true,
-            max_bridge: 10,
-            ambiguity_ratio: 3.0,
-            ambiguity_px: 1.0,
-            jump: 0.5,
-        }
+crate::params! {
+    /// Parameters of the [`Tracker`].
+    #[derive(Copy)]
+    pub struct TrackParams {
+        /// Smooth corners at all (false: the raw corners are passed through).
+        smooth: bool = true,
+        /// Consecutive frames a tag may be bridged by the aligner before it is lost.
+        max_bridge: usize = 10,
+        /// Pose choice: a solution is plausible when its reprojection error is at most
+        /// `max(ambiguity_ratio * best, best + ambiguity_px)`.
+        ambiguity_ratio: f64 = 3.0,
+        /// See `ambiguity_ratio`.
+        ambiguity_px: f64 = 1.0,
+        /// A detection farther than this many tag sides from the prediction restarts the track (the
+        /// filter would otherwise drag the corners across the image).
+        jump: f64 = 0.5,
+        ;
+        /// Corner smoothing (pixels, seconds). Applied to detected and bridged corners alike.
+        nested filter: OneEuroParams,
     }
 }
 
@@ -166,13 +156,23 @@ impl TagTrack {
         Ok(self.corners)
     }
 
-    /// Restarts the track at a new position (after a jump or a loss).
+    /// Restarts the track at a new position (after a jump or a loss). The smoothing restarts; the
+    /// velocity is the jump's over its time when that is short (a fast tag keeps its speed; after a real
+    /// teleport the next frame's measurement brings it back), zero otherwise.
     fn restart(&mut self, t: f64, corners: &Quad) -> Result<()> {
         self.filter.reset();
         self.filter.filter(t, &flat(corners))?;
+        let dt = t - self.time;
+        self.velocity = [[0.0; 2]; 4];
+        if dt > 0.0 && dt <= 0.5 {
+            for i in 0..4 {
+                for k in 0..2 {
+                    self.velocity[i][k] = (corners[i][k] - self.raw[i][k]) / dt;
+                }
+            }
+        }
         self.raw = *corners;
         self.corners = *corners;
-        self.velocity = [[0.0; 2]; 4];
         self.time = t;
         self.age = 1;
         self.rotation = None;
@@ -278,7 +278,9 @@ impl Tracker {
             return invalid("detected corners must be finite");
         }
         match self.tracks.get_mut(&id) {
-            Some(tr) if tr.state != TrackState::Lost => {
+            // A lost track not yet pruned (a session remembers lost tracks for a while) continues where
+            // it is found near its prediction, its pose branch kept; elsewhere it restarts.
+            Some(tr) => {
                 let pred = tr.predict(t);
                 let size = quad_size(&tr.raw).max(1.0);
                 let off_by = |q: &Quad| {
@@ -313,7 +315,7 @@ impl Tracker {
                 tr.bridged = 0;
                 Ok(tr.corners)
             }
-            _ => {
+            None => {
                 let tr = TagTrack::new(id, t, corners, &params)?;
                 let c = tr.corners;
                 self.tracks.insert(id, tr);
@@ -344,6 +346,11 @@ impl Tracker {
         if let Some(tr) = self.tracks.get_mut(&id) {
             tr.state = TrackState::Lost;
         }
+    }
+
+    /// Drops the track of tag `id`.
+    pub fn forget(&mut self, id: u32) {
+        self.tracks.remove(&id);
     }
 
     /// Drops lost tracks.
