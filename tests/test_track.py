@@ -158,3 +158,36 @@ def test_choose_pose_function():
     assert choose_pose(_rot([0.28, 0, 0]), [a, b], [9.0, 0.4]) == 1
     with pytest.raises(ValueError):
         choose_pose(None, [], [])
+
+
+def test_smooth_poses_fills_short_gaps_and_keeps_close_to_the_truth():
+    # A hand-held clip; two frames' records removed: they come back as "interpolated" records whose pose
+    # is near the truth, the other frames' poses stay as accurate as the raw ones (no lag).
+    import math
+
+    import tagsight
+    from tagsight import synth
+    from tagsight.track import smooth_poses
+
+    seq = list(synth.handheld_sequence(30, 640, 480, seed=5))
+    K = np.asarray(seq[0][1]["K"])
+    pipe = tagsight.ARPipeline(camera=K, cube=False)
+    frames = [(tr["time"], pipe.process(f, tr["time"], draw=False)[1]) for f, tr in seq]
+    assert all(len(recs) == 1 for _, recs in frames)
+    frames[12] = (frames[12][0], [])
+    frames[13] = (frames[13][0], [])
+    out = smooth_poses(frames, K)
+    err = lambda R, i: math.degrees(tagsight.rotation_angle(R, np.asarray(seq[i][1]["tags"][0]["R"])))  # noqa: E731
+    for i in (12, 13):
+        (r,) = out[i][1]
+        assert r["state"] == "interpolated" and r["smoothed"] and err(r["_pose"].R, i) < 1.0
+        true_c = np.asarray(seq[i][1]["tags"][0]["corners"])
+        assert np.abs(np.asarray(r["corners"]) - true_c).max() < 3.0
+    raw = [err(recs[0]["_pose"].R, i) for i, (_, recs) in enumerate(frames) if recs]
+    sm = [err(recs[0]["_pose"].R, i) for i, (_, recs) in enumerate(out) if i not in (12, 13)]
+    assert np.median(sm) <= np.median(raw) + 0.05 and max(sm) < 1.0
+    assert frames[12][1] == []  # the input is not changed
+    with pytest.raises((TypeError, ValueError), match="pose_noise_px"):
+        smooth_poses(frames, K, pose_noise_px="a lot")
+    with pytest.raises(ValueError, match="unknown|no parameter|not a parameter"):
+        smooth_poses(frames, K, noise=1.0)

@@ -252,6 +252,13 @@ class ARPipeline:
         self._frame_no += 1
         if not records or not draw:
             return frame, records
+        return self.draw(frame, records, inplace=inplace), records
+
+    def draw(self, frame: np.ndarray, records: list, inplace: bool = False) -> np.ndarray:
+        """Draws ``records`` (of :meth:`process`, or smoothed by :func:`tagsight.track.smooth_poses`) on
+        a copy of ``frame`` (``inplace``: on the BGR frame itself); the frame itself when there are none."""
+        if not records:
+            return frame
         t0 = _time.perf_counter()
         if inplace and frame.ndim == 3 and frame.shape[2] == 3 and frame.flags.writeable:
             out = frame
@@ -259,7 +266,7 @@ class ARPipeline:
             out = frame.copy() if frame.ndim == 3 else np.repeat(frame[:, :, None], 3, axis=2)
         self._timings["copy"] += _time.perf_counter() - t0
         self._draw(out, records)
-        return out, records
+        return out
 
     def _process_tracked(self, frame, t):
         from .detect import Detector
@@ -479,6 +486,57 @@ def _check_paths(input_path, output_path, kind: str, template, poses_path, plot_
     files.check_distinct(inputs, outputs)
 
 
+class LagSmoother:
+    """Fixed-lag offline smoothing for a video file: frames are held back ``lag`` frames, and each is
+    emitted with its records smoothed over the last ``past`` and the next ``lag`` frames by
+    :func:`tagsight.track.smooth_poses` (the planar ambiguity decided over that window, poses smoothed
+    forward and backward, gaps of at most ``max_gap`` frames filled from both sides). Memory: ``lag``
+    frames. Why 6: a gap's pose is interpolated by the motion model, good over a few frames; on Tag0's
+    16-frame gap (frames 502-517) the interpolated cube visibly left the tag (one tag side off at frame
+    510), so longer gaps stay without a pose until the plane itself is followed."""
+
+    def __init__(self, K, tag_size: float = 1.0, dist=None, lag: int = 15, past: int = 30, max_gap: int = 6):
+        self.K, self.tag_size, self.dist = K, tag_size, dist
+        self.lag, self.past, self.max_gap = int(lag), int(past), int(max_gap)
+        self._frames: list = []  # (frame, time, records) of the window; the last `lag` not yet emitted
+        self._emitted = 0  # how many of the window's frames were emitted
+
+    def push(self, frame, time: float, records: list) -> list:
+        """Adds a processed frame; returns the ``[(frame, records)]`` now ready (oldest first)."""
+        from .track import _samples
+
+        self._frames.append((frame, float(time), records, _samples(records)))
+        out = []
+        while len(self._frames) - self._emitted > self.lag:
+            out.append(self._emit())
+        return out
+
+    def flush(self) -> list:
+        """The frames still held back, smoothed with what is known."""
+        out = []
+        while self._emitted < len(self._frames):
+            out.append(self._emit())
+        return out
+
+    def _emit(self):
+        from .track import smooth_poses
+
+        i = self._emitted
+        window = [(t, recs) for _, t, recs, _ in self._frames]
+        if self.K is not None and any(smp for *_, smp in self._frames):
+            recs = smooth_poses(window, self.K, tag_size=self.tag_size, dist=self.dist, only=(i,), max_gap=self.max_gap,
+                                samples=[smp for *_, smp in self._frames])[i][1]
+        else:
+            recs = self._frames[i][2]
+        frame = self._frames[i][0]
+        self._emitted += 1
+        if self._emitted > self.past:  # drop what is older than the past context
+            drop = self._emitted - self.past
+            del self._frames[:drop]
+            self._emitted -= drop
+        return frame, recs
+
+
 def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = False, axes: bool = False,
            camera=None,
            dist=None, tag_size: float = 1.0, poses_path=None, plot_path=None, track: bool = True,
@@ -486,7 +544,7 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
            fps: float | None = None, preset: str = "ultrafast", crf: int | None = None, progress: bool | None = None,
            on_warning=None, max_frames: int | None = None, threads: bool = True,
            cube_alpha: float | None = None, frames_dir: bool = False, stop=None, max_pixels: int | None = None,
-           extra_inputs=(), detector=None) -> dict:
+           extra_inputs=(), detector=None, causal: bool = False) -> dict:
     """Runs the AR pipeline over a video / image / folder and writes the result. Returns a summary dict
     (frames, frames_with_pose, detected, bridged, seconds, fps, truncated, interrupted, outputs, timings,
     stats).
@@ -504,6 +562,9 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
     frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
     files the run reads (e.g. the camera file), which no output may overwrite. ``detector``: a
     :class:`tagsight.Detector` (e.g. ``Detector(ids=[7])``), default settings otherwise.
+    ``causal``: poses from the past frames only (as live); by default, with tracking, each frame's poses
+    are smoothed with the 15 frames after it too (:class:`LagSmoother`; the ambiguity decided over the
+    track, gaps filled from both sides), so the output trails the input by 15 frames.
 
     Nothing is written before every input and output has been checked; the video and the poses file are
     created at the first frame. Raises ValueError / OSError (with the path) on bad input; a failed write
@@ -566,6 +627,30 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
     frames = None
     failure: BaseException | None = None
     sink_failed = False
+    lagger = LagSmoother(pipe.K, tag_size, pipe.dist) if (track and not causal and src.kind == "video") else None
+    processed = 0
+
+    def _emit(index, time, out, recs):
+        nonlocal n, with_pose, sink_failed
+        tc = _time.perf_counter()
+        if poses is not None:
+            if poses.header is None:
+                poses.header = _header()
+            poses.write(index, time, recs)  # before the video: a failed poses write leaves both equal
+        td = _time.perf_counter()
+        timings["poses_file"] += td - tc
+        try:
+            sink.write(out)
+        except WriteError:
+            sink_failed = True
+            raise
+        timings["encode"] += _time.perf_counter() - td
+        if history is not None:
+            history.append({"frame": index, "time": time,
+                            "detections": [{k: v for k, v in r.items() if not k.startswith("_")} for r in recs]})
+        n += 1
+        with_pose += any(r["pose"] is not None for r in recs)
+
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TruncatedVideoWarning)
@@ -578,33 +663,26 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
                 if fr is None:
                     break
                 # The decoder hands over a fresh array per frame: draw on it directly.
-                out, recs = pipe.process(fr.image, fr.time, inplace=True)
-                tc = _time.perf_counter()
-                if poses is not None:
-                    if poses.header is None:
-                        poses.header = _header()
-                    poses.write(fr.index, fr.time, recs)  # before the video: a failed poses write leaves both equal
-                td = _time.perf_counter()
-                timings["poses_file"] += td - tc
-                try:
-                    sink.write(out)
-                except WriteError:
-                    sink_failed = True
-                    raise
-                timings["encode"] += _time.perf_counter() - td
-                if history is not None:
-                    history.append({"frame": fr.index, "time": fr.time,
-                                    "detections": [{k: v for k, v in r.items() if not k.startswith("_")}
-                                                   for r in recs]})
-                n += 1
-                with_pose += any(r["pose"] is not None for r in recs)
+                if lagger is None:
+                    out, recs = pipe.process(fr.image, fr.time, inplace=True)
+                    _emit(fr.index, fr.time, out, recs)
+                else:
+                    _, recs = pipe.process(fr.image, fr.time, draw=False)
+                    if pipe.K is not None and lagger.K is None:
+                        lagger.K = pipe.K
+                    for (fi, ft, img), rs in lagger.push((fr.index, fr.time, fr.image), fr.time, recs):
+                        _emit(fi, ft, pipe.draw(img, rs, inplace=True), rs)
                 bar.update()
-                if max_frames is not None and n >= max_frames:
+                processed += 1
+                if max_frames is not None and processed >= max_frames:
                     break
                 if stop is not None:
                     interrupted = stop()
                     if interrupted:
                         break
+            if lagger is not None:  # the frames held back, smoothed with what is known
+                for (fi, ft, img), rs in lagger.flush():
+                    _emit(fi, ft, pipe.draw(img, rs, inplace=True), rs)
         for w in caught:
             if issubclass(w.category, TruncatedVideoWarning):
                 truncated = True
@@ -614,6 +692,10 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
                 warnings.warn(str(w.message), w.category, stacklevel=2)
     except BaseException as e:
         failure = e
+        if isinstance(e, KeyboardInterrupt) and lagger is not None and not sink_failed:
+            with contextlib.suppress(Exception, KeyboardInterrupt):  # keep the frames held back too
+                for (fi, ft, img), rs in lagger.flush():
+                    _emit(fi, ft, pipe.draw(img, rs, inplace=True), rs)
         raise
     finally:
         if threads and frames is not None:
@@ -718,7 +800,7 @@ def _cmd_ar(args) -> int:
                              plot_path=args.plot, track=not args.no_track, smooth=not args.no_smooth, fps=args.fps,
                              preset=args.preset, crf=args.crf, progress=None if not args.quiet else False,
                              on_warning=warn, cube_alpha=args.cube_alpha, frames_dir=args.frames, stop=stop,
-                             extra_inputs=extra, detector=detector)
+                             extra_inputs=extra, detector=detector, causal=args.causal)
     except WriteError as e:
         raise CliError(describe_error(e), code=cli.EXIT_FAILURE) from None
     except (ValueError, OSError) as e:
@@ -770,6 +852,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="plot the camera trajectory and detection status")
     p.add_argument("--no-track", action="store_true",
                    help="detect every frame independently (no bridging, smoothing or flip resolution)")
+    p.add_argument("--causal", action="store_true",
+                   help="poses from past frames only, as live (default on a video file: each frame's poses are "
+                        "also smoothed with the 15 frames after it, the output trailing by 15 frames)")
     p.add_argument("--no-smooth", action="store_true",
                    help="with tracking, do not smooth the corners (bridging and flip resolution stay on)")
     p.add_argument("--fps", type=number(MIN_FPS, MAX_FPS), default=None, metavar="F",

@@ -58,6 +58,7 @@ __all__ = [
     "write_dataset",
     "camera_path",
     "handheld_sequence",
+    "handheld_clip",
     "make_template_image",
     "random_sheet",
     "register_cli",
@@ -1081,6 +1082,75 @@ def handheld_sequence(n_frames: int = 120, width: int = 1280, height: int = 720,
             noise_sigma=noise_sigma, seed=rng,
         )
         truth.update(frame=i, time=i / fps)
+        yield frame, truth
+
+
+def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *, fps: float = 30.0, seed: int = 0,
+                  tags: int = 1, K=None, subframes: int = 3, shutter: float = 0.5, over_exposure=(1.3, 1.6),
+                  noise_sigma: float = 2.0, distance=(8.0, 28.0), max_view_deg: float = 55.0, shake: float = 1.5):
+    """Yields ``(frame, truth)`` of a hard hand-held clip like real course footage (issue 7's test clips):
+    a camera with smooth drift and a 2-5 Hz tremor (``shake``) over one or two course tags (IDs 15 and
+    7, 2.6 tag sides apart) printed on paper on a textured floor; tags of about 50-210 px at 1080p
+    (``distance`` in tag sides, views up to ``max_view_deg`` off the normal); **motion blur from the real
+    motion by temporal supersampling**: each frame is the mean of ``subframes`` renders at poses spread
+    over the ``shutter`` (fraction of the frame interval), each smeared over its share of the motion; the
+    paper **over-exposed** by a gain drifting through ``over_exposure`` (clipped at 255, after the blur,
+    as a sensor does); Gaussian noise. Encode it (e.g. ``tagsight.video.open_sink``) for H.264 artefacts.
+
+    ``truth`` is render_scene's for the pose at the middle of the exposure, plus ``frame``, ``time`` and
+    ``exposure_gain``; a tag is in view when ``inside`` (all four corners in the frame)."""
+    if tags not in (1, 2):
+        raise ValueError(f"tags must be 1 or 2, got {tags!r}")
+    if not isinstance(subframes, numbers.Integral) or not 1 <= subframes <= 16:
+        raise ValueError(f"subframes must be an integer 1..16, got {subframes!r}")
+    if not 0 < shutter <= 1:
+        raise ValueError(f"shutter must be in (0, 1], got {shutter!r}")
+    lo, hi = (float(v) for v in over_exposure)
+    if not 0.1 <= lo <= hi <= 16:
+        raise ValueError(f"over_exposure must be (low, high) gains with 0.1 <= low <= high <= 16, got {over_exposure!r}")
+    K = default_camera(width, height) if K is None else _check_K(K)
+    m = max(int(math.ceil(subframes / shutter)), subframes)  # path samples per frame interval
+    poses = camera_path(n_frames * m, fps * m, seed, distance=distance, max_view_deg=max_view_deg, shake=shake)
+    floor = (_floor_texture(int(seed)) * 0.45).astype(np.uint8)  # a dark floor, as in the course videos
+    rng = np.random.default_rng([int(seed), 2])
+    gains = lo + (hi - lo) * 0.5 * (1 + np.clip(_smooth(rng, n_frames, fps, 1.0, [0.07, 0.17]), -1, 1))
+    extent = 20.0
+    S = np.array([[2 * extent + 1, 0, -extent], [0, 2 * extent + 1, -extent], [0, 0, 1.0]])  # floor square → tag units
+    offsets = [np.zeros(3)] if tags == 1 else [np.zeros(3), np.array([2.6, 0.4, 0.0])]
+    ids = [15, 7][:tags]
+    centre = np.array([0.5, 0.5, 0.0])
+
+    def proj(R, t):
+        p = K @ (R @ centre + t)
+        return p[:2] / p[2]
+
+    sheet_gain = [_sheet_gain((0.9, 1.0), 0.6, rng) for _ in ids]
+    for i in range(n_frames):
+        acc = np.zeros((height, width, 3), np.float64)
+        truth = None
+        for j in range(subframes):
+            k = i * m + j
+            R, t = poses[k]
+            img = np.full((height, width, 3), 40, np.uint8)
+            try:
+                _render.overlay(img, tag_homography(K, R, t, 1.0) @ S, floor, inplace=True)
+            except ValueError:
+                _render.render_pattern(img, tag_homography(K, R, t, 1.0) @ S, floor, supersample=2, inplace=True)
+            # Each sub-render smeared over its share of the motion, so the sum is a continuous streak.
+            a, b = proj(*poses[max(k - 1, 0)]), proj(*poses[min(k + 1, len(poses) - 1)])
+            v = (b - a) / 2
+            length = float(min(np.linalg.norm(v), 40.0))
+            angle = math.degrees(math.atan2(v[1], v[0]))
+            specs = [dict(id=tid, R=R, t=t + R @ off, margin=0.6, black=25, white=225, gain=g)
+                     for tid, off, g in zip(ids, offsets, sheet_gain)]
+            frame, tr = render_scene(width, height, K, specs, background=img, supersample=2,
+                                     motion_blur=(length, angle) if length >= 1 else None, seed=rng)
+            acc += frame
+            if j == subframes // 2:
+                truth = tr
+        out = acc / subframes * gains[i] + rng.normal(0, noise_sigma, acc.shape)
+        frame = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        truth.update(frame=i, time=i / fps, exposure_gain=float(gains[i]))
         yield frame, truth
 
 

@@ -20,7 +20,8 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["OneEuroFilter", "Alignment", "align_tag", "align_param_docs", "Tracker", "choose_pose"]
+__all__ = ["OneEuroFilter", "Alignment", "align_tag", "align_param_docs", "Tracker", "choose_pose", "smooth_poses",
+           "smoother_param_docs"]
 
 
 def _docs(rows) -> dict:
@@ -209,3 +210,93 @@ class Tracker:
         """Index of the pose to keep for this track (see :func:`choose_pose`); remembered for the next frame."""
         rots = [np.asarray(r, dtype=np.float64).tolist() for r in rotations]
         return int(self._t.choose_pose(int(tag_id), rots, [float(e) for e in errors]))
+
+
+def smoother_param_docs() -> dict:
+    """{name: (default, doc)} of :func:`smooth_poses`'s parameters."""
+    return _docs(_core.smoother_param_docs())
+
+
+def _samples(recs) -> dict:
+    """{(family, id): (record index, candidates for smooth_track, tag size px)} of one frame's records
+    with a pose (IDs seen twice in the frame are left out)."""
+    keys = [(r.get("family", "course"), r["id"]) for r in recs]
+    out = {}
+    for j, (r, k) in enumerate(zip(recs, keys)):
+        p = r.get("_pose")
+        if p is None or keys.count(k) != 1:
+            continue
+        c = [(p.R.tolist(), p.t.tolist(), 0.0)]
+        if p.alternative is not None:
+            llr = p.log_likelihood_ratio
+            if llr is None:  # no corner noise (bridged): from the RMS errors at 0.3 px
+                e0, e1 = p.reprojection_error or 0.0, p.alternative.reprojection_error or 0.0
+                llr = 4 * (e1 ** 2 - e0 ** 2) / (2 * 0.3 ** 2)
+            c.append((p.alternative.R.tolist(), p.alternative.t.tolist(), -float(np.clip(llr, -20, 20))))
+        q = np.asarray(r["corners"], dtype=np.float64)
+        a, b = q[2] - q[0], q[3] - q[1]  # the diagonals: area = |a x b| / 2
+        out[k] = (j, c, float(np.sqrt(abs(a[0] * b[1] - a[1] * b[0]) / 2)))
+    return out
+
+
+def smooth_poses(frames, K, tag_size: float = 1.0, dist=None, max_gap: int = 10, only=None, samples=None,
+                 **params) -> list:
+    """The offline smoother (``tagsight::track::smooth_track``) over the records of a whole video.
+
+    ``frames``: ``[(time, records)]`` as :meth:`tagsight.ARPipeline.process` returns them frame by frame
+    (records with ``family``, ``id``, ``corners`` and ``_pose``). Each tag's frames form a track (split
+    where it is missing more than ``max_gap`` frames; frames where two tags share one ID are left as they
+    are). Per track: the branch of the planar ambiguity is chosen over the whole track (a Viterbi pass over
+    each frame's two solutions, weighed by the corners' log-likelihood ratio against the rotation change
+    between frames), then the poses are smoothed forward and backward (Kalman + RTS, no lag), outliers
+    dropped. Frames inside a gap get a pose from both sides: a record with ``state="interpolated"`` and
+    the tag's corners projected from it. Returns a new list of the same form; smoothed records have
+    ``smoothed=True``. ``only``: the frame indices whose records are wanted (the others are returned as
+    given; a fixed-lag user wants one); ``samples``: the frames' ``_samples`` when already computed.
+    Parameters by name (:func:`smoother_param_docs`)."""
+    from .ar import pose_record
+    from .geometry import Pose, _dist, project, square_homography, tag_object_points
+
+    K = np.asarray(K, dtype=np.float64)
+    dist = _dist(dist)
+    want = range(len(frames)) if only is None else only
+    out = [(float(t), [dict(r) for r in recs] if i in want else recs) for i, (t, recs) in enumerate(frames)]
+    per_frame = samples if samples is not None else [_samples(recs) for _, recs in frames]
+    tracks: dict = {}
+    for i, smp in enumerate(per_frame):
+        for k in smp:
+            tracks.setdefault(k, []).append(i)
+    obj = np.asarray(tag_object_points(tag_size), dtype=np.float64)  # (4, 3), z = 0
+    for key, items in tracks.items():
+        segs, cur = [], [items[0]]
+        for a, b in zip(items, items[1:]):
+            if b - a > max_gap + 1:
+                segs.append(cur)
+                cur = []
+            cur.append(b)
+        segs.append(cur)
+        for seg in segs:
+            if len(seg) < 3 or not any(seg[0] <= i <= seg[-1] for i in want):
+                continue
+            frames_i = list(range(seg[0], seg[-1] + 1))
+            times, cands, sizes = [], [], []
+            for i in frames_i:
+                times.append(out[i][0])
+                smp = per_frame[i].get(key)
+                cands.append([] if smp is None else smp[1])
+                sizes.append(smp[2] if smp is not None else (sizes[-1] if sizes else 50.0))
+            sm = _core.smooth_track(times, cands, [None] * len(times), sizes, params)
+            for i, (R, t) in zip(frames_i, sm):
+                if i not in want:
+                    continue
+                pose = Pose(np.asarray(R), np.asarray(t), K=K)
+                smp = per_frame[i].get(key)
+                if smp is not None:
+                    out[i][1][smp[0]].update(_pose=pose, pose=pose_record(pose), smoothed=True)
+                else:
+                    corners = project(obj, K, pose.R, pose.t, dist)
+                    out[i][1].append({"id_from_track": False, "family": key[0], "id": int(key[1]),
+                                      "corners": np.asarray(corners).round(4).tolist(), "pose": pose_record(pose),
+                                      "tracked": True, "state": "interpolated", "margin": None, "smoothed": True,
+                                      "_pose": pose, "_homography": square_homography(corners)})
+    return out

@@ -247,7 +247,52 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyTracker>()?;
     m.add_function(wrap_pyfunction!(align, m)?)?;
     m.add_function(wrap_pyfunction!(align_param_docs, m)?)?;
+    m.add_function(wrap_pyfunction!(smooth_track, m)?)?;
+    m.add_function(wrap_pyfunction!(smoother_param_docs, m)?)?;
     m.add_class::<crate::session::PySession>()?;
     m.add_function(wrap_pyfunction!(choose_pose, m)?)?;
     Ok(())
+}
+
+/// smooth_track(times, candidates, corner_sigma, size_px, params=None) -> [(R, t)]: the offline smoother
+/// (`tagsight::track::smooth_track`). `candidates[i]`: [(R (3x3 list), t (3 list), log-likelihood)].
+#[pyfunction]
+#[pyo3(signature = (times, candidates, corner_sigma, size_px, params=None))]
+#[allow(clippy::type_complexity)]
+fn smooth_track(
+    py: Python<'_>,
+    times: Vec<f64>,
+    candidates: Vec<Vec<(Vec<Vec<f64>>, Vec<f64>, f64)>>,
+    corner_sigma: Vec<Option<f64>>,
+    size_px: Vec<f64>,
+    params: Option<&Bound<'_, PyDict>>,
+) -> PyResult<Vec<([[f64; 3]; 3], [f64; 3])>> {
+    let p: core::SmootherParams = params_from_dict(params)?;
+    if candidates.len() != times.len() || corner_sigma.len() != times.len() || size_px.len() != times.len() {
+        return Err(PyValueError::new_err("times, candidates, corner_sigma and size_px must have one entry per frame"));
+    }
+    let mut samples = Vec::with_capacity(times.len());
+    for (i, t) in times.iter().enumerate() {
+        let mut c = Vec::new();
+        for (r, tv, ll) in &candidates[i] {
+            if tv.len() != 3 || !ll.is_finite() {
+                return Err(PyValueError::new_err("a candidate is (R 3x3, t (3,), finite log-likelihood)"));
+            }
+            let pose = tagsight::pose::Pose {
+                r: mat3_arg(r)?,
+                t: nalgebra::Vector3::new(tv[0], tv[1], tv[2]),
+                reprojection_error: None,
+            };
+            c.push((pose, *ll));
+        }
+        samples.push(core::TrackSample { t: *t, candidates: c, corner_sigma: corner_sigma[i], size_px: size_px[i] });
+    }
+    let out = detached(py, move || core::smooth_track(&samples, &p))?;
+    Ok(out.iter().map(|p| (mat3_out(&p.r), [p.t[0], p.t[1], p.t[2]])).collect())
+}
+
+/// [(name, default, doc)] of the smoother's parameters.
+#[pyfunction]
+fn smoother_param_docs(py: Python<'_>) -> PyResult<Vec<(String, Py<PyAny>, String)>> {
+    params_docs::<core::SmootherParams>(py)
 }

@@ -32,10 +32,12 @@ pub type Quad = [[f64; 2]; 4];
 mod align;
 mod one_euro;
 mod session;
+mod smoother;
 mod tracker;
 pub use align::*;
 pub use one_euro::*;
 pub use session::*;
+pub use smoother::*;
 pub use tracker::*;
 
 // ------------------------------------------------------------------------------------------------
