@@ -64,16 +64,17 @@ def test_aligner_recovers_a_known_homography():
         return p[:, :2] / p[:, 2:]
 
     c0, truth = proj(H0, plane_quad), proj(H1, plane_quad)
-    a = align_tag(f0, c0, f1, c0)
+    m = 0.25  # a margin the frames (and the crop below) hold; the default 1.5 tag sides reach past them
+    a = align_tag(f0, c0, f1, c0, margin=m)
     assert np.abs(a.corners - truth).max() < 0.1
     assert a.score > 0.95 and a.converged
     # A BGR frame works the same.
-    b = align_tag(cv2.cvtColor(f0, cv2.COLOR_GRAY2BGR), c0, cv2.cvtColor(f1, cv2.COLOR_GRAY2BGR), c0)
+    b = align_tag(cv2.cvtColor(f0, cv2.COLOR_GRAY2BGR), c0, cv2.cvtColor(f1, cv2.COLOR_GRAY2BGR), c0, margin=m)
     assert np.abs(b.corners - truth).max() < 0.1
     # Against an unrelated frame the score is low, so the pipeline rejects it.
     other = _texture(h, w, seed=99)
     try:
-        bad = align_tag(f0, c0, other, c0)
+        bad = align_tag(f0, c0, other, c0, margin=m)
         assert bad.score < 0.5
     except tagsight.DegenerateError:
         pass
@@ -81,7 +82,7 @@ def test_aligner_recovers_a_known_homography():
         align_tag(f0, c0[:3], f1)
     # The previous frame may be a crop around the tag (corners in its coordinates).
     crop = f0[90:300, 110:320]
-    c = align_tag(crop, c0 - (110, 90), f1, c0)
+    c = align_tag(crop, c0 - (110, 90), f1, c0, margin=m)
     assert np.abs(c.corners - truth).max() < 0.1
     with pytest.raises(ValueError):
         align_tag(f0, c0, f1, c0 + 1000)  # predicted far off the frame

@@ -7,7 +7,8 @@
 //!   one cutoff (from the point's speed, not per axis), and all points can share one cutoff (a quad then
 //!   moves as a whole and is not distorted by unequal smoothing of its corners).
 //! * [`align`] — the bridging aligner: the previous frame's appearance of the tag (the tag square plus a
-//!   margin of the paper around it, resampled to a canonical square) is aligned to the new frame by
+//!   margin of its plane around it — paper and floor, 1.5 tag sides by default — resampled to a canonical
+//!   square) is aligned to the new frame by
 //!   inverse-compositional Lucas–Kanade on an 8-dof homography, coarse to fine over a pyramid built on the
 //!   region of interest only, with zero-mean/unit-variance intensity normalisation (robust to exposure
 //!   changes). It returns the new corners and the normalised cross-correlation of the aligned patches as a
@@ -212,7 +213,9 @@ mod tests {
             }
         }
         let tag_c = tag.map(|p| [p[0] - 120.0, p[1] - 70.0]);
-        let a = align(&crop.view(), &tag_c, &next.view(), &tag, &AlignParams::default()).unwrap();
+        // A margin the crop holds (the default's 1.5 tag sides reach past it).
+        let p = AlignParams { margin: 0.25, ..Default::default() };
+        let a = align(&crop.view(), &tag_c, &next.view(), &tag, &p).unwrap();
         let err = (0..4)
             .map(|i| (a.corners[i][0] - truth[i][0]).abs().max((a.corners[i][1] - truth[i][1]).abs()))
             .fold(0.0, f64::max);

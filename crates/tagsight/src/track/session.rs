@@ -376,7 +376,9 @@ impl Session {
             let c = self.tracker.detected(k, t, &d.corners)?;
             let raw = self.tracker.track(k).map_or(d.corners, |tr| tr.raw);
             self.lost_for.remove(&k);
-            if let Some(roi) = crop_around(&raw, self.params.crop_grow, img.width, img.height) {
+            // The aligner's template reaches `align.margin` tag sides around the tag: the key crop holds it.
+            let key_grow = self.params.crop_grow.max(self.params.align.margin + 0.1);
+            if let Some(roi) = crop_around(&raw, key_grow, img.width, img.height) {
                 let crop = copy_roi(img, roi.x0, roi.y0, roi.x1, roi.y1);
                 let (ox, oy) = (roi.x0 as f64, roi.y0 as f64);
                 self.keys.insert(k, Key { crop, corners: raw.map(|p| [p[0] - ox, p[1] - oy]) });

@@ -35,8 +35,9 @@ crate::params! {
     pub struct TrackParams {
         /// Smooth corners at all (false: the raw corners are passed through).
         smooth: bool = true,
-        /// Consecutive frames a tag may be bridged by the aligner before it is lost.
-        max_bridge: usize = 10,
+        /// Consecutive frames a tag may be bridged by the aligner before it is lost (each bridged frame is
+        /// verified by the alignment's correlation; 30 = one second at 30 fps).
+        max_bridge: usize = 30,
         /// Pose choice: a solution is plausible when its reprojection error is at most
         /// `max(ambiguity_ratio * best, best + ambiguity_px)`.
         ambiguity_ratio: f64 = 3.0,
