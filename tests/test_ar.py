@@ -330,3 +330,21 @@ def test_interrupted_run_leaves_valid_output(tmp_path, clip, monkeypatch):
         ar.run_ar(inp, out, cube=True, camera=tagsight.default_camera(W, H), poses_path=poses, progress=False)
     assert len(list(video.open_source(out))) == 5
     assert [json.loads(x)["frame"] for x in poses.read_text().splitlines()[1:]] == [0, 1, 2, 3, 4]
+
+
+def test_a_track_is_not_carried_onto_empty_floor():
+    # The sheet is taken away from frame 4 on (the floor stays, and is most of the aligner's plane
+    # template): the track must end at once, not follow the floor.
+    K = tagsight.default_camera(640, 480)
+    bg = synth.make_background(640, 480, "noise", rng=np.random.default_rng(1))
+    R = synth._rotation_between(np.array([0.0, 0, 1]), np.array([0.15, -0.1, 1.0]))
+    pipe = ARPipeline(camera=K, cube=False)
+    states = []
+    for i in range(10):
+        t = np.array([-0.5 + 0.01 * i, -0.5, 6.0])
+        tags = [dict(id=15, R=R, t=t, margin=0.5)] if i < 4 else []
+        img, _ = synth.render_scene(640, 480, K, tags, background=bg, seed=i, noise_sigma=1.0)
+        _, recs = pipe.process(img, i / 30)
+        states.append(recs[0]["state"] if recs else None)
+    assert states[:4] == ["detected"] * 4
+    assert states[4:] == [None] * 6, states
