@@ -280,7 +280,7 @@ def homographies(src, dst, normalize: bool = True, refine: bool = True, on_error
         raise DegenerateError(f"src and dst shapes differ: {_shape(s)} vs {_shape(d)}")
     if s.dtype != d.dtype:
         s, d = s.astype(np.float64), d.astype(np.float64)
-    return _core.homographies(s, d, bool(normalize), bool(refine), 50, on_error == "nan", min(int(threads), 1 << 32))
+    return _core.homographies(s, d, bool(normalize), bool(refine), None, on_error == "nan", min(int(threads), 1 << 32))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -402,7 +402,7 @@ def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = 
     sigma = None
     if corner_sigma is not None:
         sigma = np.broadcast_to(np.asarray(corner_sigma, dtype=np.float64), (len(img),)).tolist()
-    best, alt, llr = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine), 50, sigma)
+    best, alt, llr = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine), None, sigma)
     alternative = None if alt is None else Pose._from_core(alt, Km)
     return Pose._from_core(best, Km, alternative, llr)
 
@@ -439,15 +439,17 @@ def hartley_normalize(points):
 
 
 def refine_pose(image_points, K, start, side: float = 1.0, dist=None, object_points=None,
-                max_iterations: int = 50) -> "Pose":
+                max_iterations: int | None = None) -> "Pose":
     """Levenberg–Marquardt refinement of a tag's pose from a given start (a `Pose`, e.g. the previous
-    frame's), through the distortion model: the local minimum of the reprojection error nearest the start."""
+    frame's), through the distortion model: the local minimum of the reprojection error nearest the start.
+    ``max_iterations``: None for the core's default (50)."""
     if not isinstance(start, Pose):
         raise TypeError(f"start must be a tagsight.Pose, not {type(start).__name__}")
     img = _points(image_points, "image_points")
     obj = _object_points(img, side, object_points)
     Km = camera_matrix(K)
-    raw = _core.refine_pose_from(img, obj, Km, start.R, start.t, _dist(dist), int(max_iterations))
+    raw = _core.refine_pose_from(img, obj, Km, start.R, start.t, _dist(dist),
+                                 None if max_iterations is None else int(max_iterations))
     return Pose._from_core(raw, Km)
 
 

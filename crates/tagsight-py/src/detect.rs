@@ -175,13 +175,14 @@ fn gray_and_quad<'py>(
 
 /// Debug/introspection: the stage-5 refinement of 4 corners (clockwise on screen) on a gray image.
 #[pyfunction]
-#[pyo3(signature = (image, corners, radius=2.5))]
+#[pyo3(signature = (image, corners, radius=None))]
 fn refine_corners<'py>(
     py: Python<'py>,
     image: &Bound<'py, PyAny>,
     corners: &Bound<'py, PyAny>,
-    radius: f64,
+    radius: Option<f64>,
 ) -> PyResult<Option<Bound<'py, PyArray2<f64>>>> {
+    let radius = radius.unwrap_or(tagsight::refine::RefineParams::default().search_radius);
     let (q, arg) = gray_and_quad(image, corners, "refine_corners")?;
     let view = arg.view();
     let params = tagsight::refine::RefineParams { search_radius: radius, ..Default::default() };

@@ -77,17 +77,18 @@ fn out_points<'py>(py: Python<'py>, pts: Vec<[f64; 2]>) -> Bound<'py, PyArray2<f
 
 /// homography(src (N,2), dst (N,2), normalize, refine, max_iterations) -> (3,3)
 #[pyfunction]
-#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50))]
+#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=None))]
 fn homography<'py>(
     py: Python<'py>,
     src: PyReadonlyArrayDyn<'py, f64>,
     dst: PyReadonlyArrayDyn<'py, f64>,
     normalize: bool,
     refine: bool,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let s = points2("src", &src)?;
     let d = points2("dst", &dst)?;
+    let max_iterations = max_iterations.unwrap_or(HomographyParams::default().max_iterations);
     let p = HomographyParams { normalize, refine, max_iterations };
     let h = detached(py, || hg::estimate_homography(&s, &d, &p))?;
     Ok(out_mat3(py, &h))
@@ -140,7 +141,7 @@ fn batch_points<'py>(name: &str, a: &Bound<'py, PyAny>) -> PyResult<(Points<'py>
 /// homographies(src (B,N,2), dst (B,N,2), normalize, refine, max_iterations, nan_on_error, threads) -> (B,3,3);
 /// `threads` 0 = rayon's global pool (all cores), otherwise a kept pool of that size.
 #[pyfunction]
-#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=50, nan_on_error=false, threads=0))]
+#[pyo3(signature = (src, dst, normalize=true, refine=true, max_iterations=None, nan_on_error=false, threads=0))]
 #[allow(clippy::too_many_arguments)]
 fn homographies<'py>(
     py: Python<'py>,
@@ -148,7 +149,7 @@ fn homographies<'py>(
     dst: &Bound<'py, PyAny>,
     normalize: bool,
     refine: bool,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
     nan_on_error: bool,
     threads: usize,
 ) -> PyResult<Bound<'py, PyArray3<f64>>> {
@@ -161,6 +162,7 @@ fn homographies<'py>(
     if ns < 4 {
         return Err(bad(format!("a homography needs at least 4 point pairs, got {ns}")));
     }
+    let max_iterations = max_iterations.unwrap_or(HomographyParams::default().max_iterations);
     let p = HomographyParams { normalize, refine, max_iterations };
     // The result is written in place into a fresh array that no Python code can see yet.
     let out = PyArray3::<f64>::zeros(py, [bs, 3, 3], false);
@@ -217,7 +219,7 @@ fn out_mat34<'py>(py: Python<'py>, p: &nalgebra::Matrix3x4<f64>) -> Bound<'py, P
 ///   -> ((R, t, err, rvec, P), (R, t, err, rvec, P) | None, llr | None); llr with `sigma` (per point, px):
 ///   the log-likelihood ratio of the best solution over the alternative.
 #[pyfunction]
-#[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=50, sigma=None))]
+#[pyo3(signature = (image_points, object_points, k, dist=None, refine=true, max_iterations=None, sigma=None))]
 #[allow(clippy::too_many_arguments)]
 fn estimate_pose<'py>(
     py: Python<'py>,
@@ -226,13 +228,13 @@ fn estimate_pose<'py>(
     k: PyReadonlyArrayDyn<'py, f64>,
     dist: Option<Vec<f64>>,
     refine: bool,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
     sigma: Option<Vec<f64>>,
 ) -> PyResult<(RawPose<'py>, Option<RawPose<'py>>, Option<f64>)> {
     let img = points2("image_points", &image_points)?;
     let obj = points2("object_points", &object_points)?;
     let cam = camera_of(&k, dist)?;
-    let params = PoseParams { refine, max_iterations };
+    let params = PoseParams { refine, max_iterations: max_iterations.unwrap_or(PoseParams::default().max_iterations) };
     let est = guard(|| ps::estimate_pose(&img, &obj, &cam, &params).map_err(to_py))?;
     let llr = match (&sigma, &est.alternative) {
         (Some(s), Some(alt)) => Some(guard(|| ps::ambiguity_llr(&img, &obj, &cam, &est.best, alt, s).map_err(to_py))?),
@@ -253,10 +255,10 @@ pub(crate) fn pose_tuple<'py>(py: Python<'py>, p: &ps::Pose, k: &Matrix3<f64>) -
     )
 }
 
-/// refine_pose_from(image_points (N,2), object_points (N,2), K, R0, t0, dist=None, max_iterations=50)
+/// refine_pose_from(image_points (N,2), object_points (N,2), K, R0, t0, dist=None, max_iterations=None)
 ///   -> (R, t, err, rvec, P): Levenberg–Marquardt from a given start (the one pose refinement).
 #[pyfunction]
-#[pyo3(signature = (image_points, object_points, k, r0, t0, dist=None, max_iterations=50))]
+#[pyo3(signature = (image_points, object_points, k, r0, t0, dist=None, max_iterations=None))]
 #[allow(clippy::too_many_arguments)]
 fn refine_pose_from<'py>(
     py: Python<'py>,
@@ -266,13 +268,14 @@ fn refine_pose_from<'py>(
     r0: PyReadonlyArrayDyn<'py, f64>,
     t0: PyReadonlyArrayDyn<'py, f64>,
     dist: Option<Vec<f64>>,
-    max_iterations: usize,
+    max_iterations: Option<usize>,
 ) -> PyResult<RawPose<'py>> {
     let img = points2("image_points", &image_points)?;
     let obj = points2("object_points", &object_points)?;
     let cam = camera_of(&k, dist)?;
     let start = ps::Pose { r: mat3("R0", &r0)?, t: vec3("t0", &t0)?, reprojection_error: None };
-    let p = guard(|| ps::refine_pose_from(&img, &obj, &cam, &start, max_iterations).map_err(to_py))?;
+    let iters = max_iterations.unwrap_or(PoseParams::default().max_iterations);
+    let p = guard(|| ps::refine_pose_from(&img, &obj, &cam, &start, iters).map_err(to_py))?;
     Ok(pose_tuple(py, &p, &cam.k))
 }
 

@@ -105,7 +105,7 @@ fn points(a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; 2]>> {
 
 /// Renders a cell pattern (2-D uint8, 0 = ink, 255 = white) through H on white paper, supersampled.
 #[pyfunction]
-#[pyo3(signature = (image, h, cells, margin=0.0, supersample=4, black=0.0, white=255.0, gain=(1.0, 0.0, 0.0)))]
+#[pyo3(signature = (image, h, cells, margin, supersample, black, white, gain))]
 #[allow(clippy::too_many_arguments)]
 fn render_pattern(
     py: Python<'_>,
@@ -130,7 +130,7 @@ fn render_pattern(
 
 /// Warps a template (uint8 (h, w) or (h, w, 1|3|4)) onto the tag square's image under H.
 #[pyfunction]
-#[pyo3(signature = (image, h, template, alpha=1.0))]
+#[pyo3(signature = (image, h, template, alpha))]
 fn overlay(
     py: Python<'_>,
     image: &Bound<'_, PyAny>,
@@ -148,7 +148,7 @@ fn overlay(
 
 /// Draws the cube standing on the tag from P = K[R|t].
 #[pyfunction]
-#[pyo3(signature = (image, p, side=1.0, face_color=(60, 180, 255), edge_color=(40, 40, 40), edge_width=2.0, faces=true, edges=true, face_alpha=1.0, ambient=0.35))]
+#[pyo3(signature = (image, p, side, face_color, edge_color, edge_width, faces, edges, face_alpha, ambient))]
 #[allow(clippy::too_many_arguments)]
 fn draw_cube(
     py: Python<'_>,
@@ -180,7 +180,7 @@ fn draw_cube(
 
 /// Draws the tag's x (red), y (green), z (blue) axes from P.
 #[pyfunction]
-#[pyo3(signature = (image, p, length=1.0, width=3.0, colors=[(0, 0, 255), (0, 255, 0), (255, 0, 0)]))]
+#[pyo3(signature = (image, p, length, width, colors))]
 fn draw_axes(
     py: Python<'_>,
     image: &Bound<'_, PyAny>,
@@ -199,7 +199,7 @@ fn draw_axes(
 
 /// Draws an antialiased polyline through points (N, 2).
 #[pyfunction]
-#[pyo3(signature = (image, points, closed=true, color=(0, 255, 0), width=2.0, alpha=1.0))]
+#[pyo3(signature = (image, points, closed, color, width, alpha))]
 fn draw_polyline(
     py: Python<'_>,
     image: &Bound<'_, PyAny>,
@@ -217,7 +217,7 @@ fn draw_polyline(
 
 /// Fills a convex polygon (N, 2), antialiased.
 #[pyfunction]
-#[pyo3(signature = (image, points, color=(0, 255, 0), alpha=1.0))]
+#[pyo3(signature = (image, points, color, alpha))]
 fn fill_convex_polygon(
     py: Python<'_>,
     image: &Bound<'_, PyAny>,
