@@ -60,6 +60,7 @@ __all__ = [
     "handheld_sequence",
     "make_template_image",
     "random_sheet",
+    "random_occluder",
     "register_cli",
 ]
 
@@ -527,7 +528,7 @@ def _tag_spec(tag, i) -> dict:
     return dict(
         id=tag.get("id"), cells=np.ascontiguousarray(cells.astype(np.uint8)), R=_check_R(tag["R"]),
         t=_mat(tag["t"], (3,), f"tags[{i}]['t']"), side=side, margin=margin, black=black, white=white,
-        gain=tag.get("gain"), kind=tag.get("kind"),
+        gain=tag.get("gain"), kind=tag.get("kind"), occluder=_check_occluder(tag.get("occluder"), i),
     )
 
 
@@ -622,6 +623,9 @@ def render_scene(
             _render.render_pattern(img, H, s["cells"], margin=s["margin"], supersample=int(supersample),
                                    black=s["black"], white=s["white"], gain=gain, inplace=True)
             corners = tag_corners(H)
+            occ = None
+            if s["occluder"] is not None:
+                occ = _draw_occluder(img, H, s["occluder"], rng)
             if is_decoy:
                 truth_decoys.append(dict(kind=s["kind"], corners=corners, homography=H))
             else:
@@ -631,7 +635,10 @@ def render_scene(
                     min_edge_px=float(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1).min()),
                     inside=bool(corners.min() >= 0 and corners[:, 0].max() <= width - 1 and corners[:, 1].max() <= height - 1),
                     tilt_deg=_tilt_deg(s["R"], s["t"], s["side"]), gain=gain,
+                    occluded=[False] * 4 if occ is None else occ["occluded"],
                 ))
+                if occ is not None:
+                    truth_tags[-1]["occluder"] = {k: occ[k] for k in ("shape", "color", "colour_kind", "polygon")}
     if gaussian_blur > 0:
         _render.gaussian_blur(img, float(gaussian_blur), inplace=True)
     if motion_blur is not None and mb_len >= 1:
@@ -665,6 +672,177 @@ def truth_to_json(truth):
 
 
 __all__.append("truth_to_json")
+
+
+# ----------------------------------------------------------------------------------------- occluders
+
+OCCLUDER_SHAPES = ("disc", "thumb")
+OCCLUDER_COLOURS = ("skin", "grey", "bright", "dark")
+
+
+def _check_occluder(occ, i):
+    """Validates a tag's ``occluder`` dict (see :func:`render_scene`); None passes through."""
+    if occ is None:
+        return None
+    if not isinstance(occ, dict):
+        raise TypeError(f"tags[{i}]['occluder'] must be a dict with 'shape', 'centre', 'radius', 'color'")
+    shape = occ.get("shape", "disc")
+    if shape not in OCCLUDER_SHAPES:
+        raise ValueError(f"tags[{i}]['occluder'] shape must be one of {', '.join(OCCLUDER_SHAPES)}, got {shape!r}")
+    try:
+        cu, cv = (float(v) for v in occ["centre"])
+        r = float(occ["radius"])
+        color = tuple(int(v) for v in occ.get("color", (128, 128, 128)))
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"tags[{i}]['occluder'] needs 'centre' (u, v), 'radius' (tag sides) and a BGR 'color'") from None
+    if not (math.isfinite(cu) and math.isfinite(cv) and 0 < r <= 2 and len(color) == 3
+            and all(0 <= c <= 255 for c in color)):
+        raise ValueError(f"tags[{i}]['occluder'] has a bad centre, radius (0, 2] or color")
+    length = float(occ.get("length", 0.0))
+    angle = float(occ.get("angle", 0.0))
+    if not (0 <= length <= 4 and math.isfinite(angle)):
+        raise ValueError(f"tags[{i}]['occluder'] length must be in [0, 4] tag sides")
+    return dict(shape=shape, centre=(cu, cv), radius=r, length=length, angle=angle, color=color,
+                texture=int(occ.get("texture", 0)), colour_kind=occ.get("colour_kind"))
+
+
+def _occluder_polygon(o, n: int = 48) -> np.ndarray:
+    """The occluder's outline in tag coordinates (N, 2), convex: a disc, or a thumb — a capsule whose
+    rounded tip is the disc at ``centre`` and whose body runs ``length`` tag sides in direction ``angle``."""
+    cu, cv = o["centre"]
+    r = o["radius"]
+    if o["shape"] == "disc" or o["length"] <= 0:
+        a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+        return np.stack([cu + r * np.cos(a), cv + r * np.sin(a)], axis=1)
+    ax = np.array([math.cos(o["angle"]), math.sin(o["angle"])])
+    nrm = np.array([-ax[1], ax[0]])
+    # The tip: the half circle facing away from the body; the body: straight sides, a flatter far end.
+    a = np.linspace(math.pi / 2, 3 * math.pi / 2, n // 2)
+    tip = np.array([cu, cv]) + r * (np.cos(a)[:, None] * ax + np.sin(a)[:, None] * nrm)
+    far = np.array([cu, cv]) + o["length"] * ax
+    b = np.linspace(-math.pi / 2, math.pi / 2, n // 4)
+    end = far + 1.1 * r * (0.35 * np.cos(b)[:, None] * ax + np.sin(b)[:, None] * nrm)
+    return np.concatenate([tip, end])
+
+
+def _clip_unit_square(poly: np.ndarray) -> np.ndarray:
+    """The part of a convex polygon inside the unit square (Sutherland-Hodgman); may be empty."""
+    pts = [tuple(p) for p in poly]
+    for axis, keep_low, bound in ((0, False, 0.0), (0, True, 1.0), (1, False, 0.0), (1, True, 1.0)):
+        out = []
+        inside = (lambda p: p[axis] <= bound) if keep_low else (lambda p: p[axis] >= bound)
+        for j in range(len(pts)):
+            a, b = pts[j - 1], pts[j]
+            ia, ib = inside(a), inside(b)
+            if ia != ib:
+                t = (bound - a[axis]) / (b[axis] - a[axis])
+                out.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])))
+            if ib:
+                out.append(b)
+        pts = out
+        if not pts:
+            break
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+
+
+def _inside_convex(poly: np.ndarray, p) -> bool:
+    d = np.roll(poly, -1, axis=0) - poly
+    c = d[:, 0] * (p[1] - poly[:, 1]) - d[:, 1] * (p[0] - poly[:, 0])
+    return bool(np.all(c >= 0) or np.all(c <= 0))
+
+
+def _draw_occluder(img, H, o, rng) -> dict:
+    """Draws occluder ``o`` (tag coordinates) through H, shaded and textured; returns its truth: the
+    outline in the image and which of the corners TL, TR, BR, BL it covers."""
+    poly = _occluder_polygon(o)
+    img_poly = apply_homography(H, poly)
+    base = np.array(o["color"], dtype=np.float64)
+    _render.fill_polygon(img, img_poly, tuple(int(v) for v in base), inplace=True)
+    trng = np.random.default_rng([o["texture"], 7])
+    # Shading: the body lighter towards the middle (a rounded object lit from above).
+    cen = poly.mean(axis=0)
+    for k, f in enumerate((0.75, 0.5)):
+        shade = np.clip(base * (1.0 + 0.08 * (k + 1)) + 6, 0, 255)
+        _render.fill_polygon(img, apply_homography(H, cen + f * (poly - cen)), tuple(int(v) for v in shade),
+                             alpha=0.5, inplace=True)
+    # Texture: small blotches of darker and lighter tone inside the outline.
+    r = o["radius"]
+    for _ in range(int(trng.integers(8, 16))):
+        a = trng.uniform(0, 2 * math.pi)
+        rad = r * trng.uniform(0.08, 0.22)
+        centre = cen + (0.85 * trng.uniform(0, 1)) * (poly[int(trng.integers(0, len(poly)))] - cen)
+        ang = np.linspace(0, 2 * math.pi, 12, endpoint=False)
+        blob = centre + rad * np.stack([np.cos(ang + a), 0.6 * np.sin(ang + a)], axis=1)
+        tone = np.clip(base * trng.uniform(0.8, 1.2) + trng.uniform(-20, 20), 0, 255)
+        _render.fill_polygon(img, apply_homography(H, blob), tuple(int(v) for v in tone),
+                             alpha=float(trng.uniform(0.3, 0.7)), inplace=True)
+    occluded = [_inside_convex(poly, c) for c in _UNIT_SQUARE]
+    return dict(shape=o["shape"], color=list(o["color"]), colour_kind=o["colour_kind"], polygon=img_poly,
+                occluded=occluded)
+
+
+def _corner_frame(k: int, p):
+    """Tag coordinates of a point given in corner k's frame (corner k at the origin, u along the side
+    leaving it clockwise, v along the other side, both inwards): the unit square turned k quarter turns."""
+    u, v = p
+    return [(u, v), (1 - v, u), (1 - u, 1 - v), (v, 1 - u)][k]
+
+
+def _occluder_colour(rng) -> tuple:
+    kind = str(rng.choice(OCCLUDER_COLOURS, p=[0.4, 0.2, 0.2, 0.2]))
+    if kind == "skin":
+        r = rng.uniform(170, 240)
+        return kind, (int(r * rng.uniform(0.5, 0.7)), int(r * rng.uniform(0.7, 0.85)), int(r))
+    lo, hi = {"grey": (80, 170), "bright": (215, 255), "dark": (10, 60)}[kind]
+    g = rng.uniform(lo, hi)
+    return kind, tuple(int(np.clip(g + rng.uniform(-8, 8), 0, 255)) for _ in range(3))
+
+
+def random_occluder(rng, max_depth_cells: float = 1.5, max_side_fraction: float = 1 / 3, max_tries: int = 500):
+    """A random occluder for a tag (an ``occluder`` dict for :func:`render_scene`): a disc (a coin) or a
+    thumb (a capsule coming in from outside), skin, grey, bright or dark, textured. It covers, in tag
+    coordinates, either one corner — the covered part of the tag within ``max_depth_cells`` cells of both
+    sides meeting there — or a stretch of one side up to ``max_side_fraction`` of its length, at most
+    ``max_depth_cells`` deep (the stretch may include a corner). At least 0.4 cell deep either way."""
+    c = 1.0 / 8
+    dmax = max_depth_cells * c
+    for tries in range(max_tries):
+        # The depth aimed at, uniform in [0.6 cell, max]: without it most covers would be shallow.
+        target = rng.uniform(min(0.6 * c, dmax), dmax) if tries < max_tries - 50 else dmax
+        k = int(rng.integers(0, 4))
+        side_mode = rng.random() < 0.4
+        shape = "thumb" if rng.random() < 0.5 else "disc"
+        radius = float(rng.uniform(0.7, 1.5) * c if shape == "thumb" else rng.uniform(0.8, 2.2) * c)
+        if side_mode:
+            # Local frame: the side is v = 0, u in [0, 1]; the centre outside it (v < ~0).
+            u0 = rng.uniform(-0.05, 1.05)
+            local = (u0, float(rng.uniform(-radius, 0.3 * radius)))
+            out_dir = math.pi * 1.5 + rng.uniform(-0.5, 0.5)  # away from the tag (-v)
+        else:
+            local = tuple(float(v) for v in rng.uniform(-radius, 0.35 * radius, size=2))
+            out_dir = math.pi * 1.25 + rng.uniform(-0.6, 0.6)  # away along the diagonal
+        cu, cv = _corner_frame(k, local)
+        # Directions turn with the frame: local u axis of corner k is tag (1,0) turned k quarter turns.
+        angle = out_dir + k * math.pi / 2
+        kind, colour = _occluder_colour(rng)
+        o = dict(shape=shape, centre=(cu, cv), radius=radius, length=float(rng.uniform(2, 6) * c) if shape == "thumb" else 0.0,
+                 angle=float(angle), color=colour, texture=int(rng.integers(0, 2**31)))
+        clipped = _clip_unit_square(_occluder_polygon(_check_occluder(o, 0)))
+        if len(clipped) < 3:
+            continue
+        loc = np.array([_corner_frame((4 - k) % 4, p) for p in clipped])  # back to the local frame
+        umin, umax = loc[:, 0].min(), loc[:, 0].max()
+        vmax = loc[:, 1].max()
+        if side_mode:
+            ok = target - 0.25 * c <= vmax <= target and umax - umin <= max_side_fraction and umax - umin >= c
+        else:
+            ok = (umin <= 1e-9 and loc[:, 1].min() <= 1e-9 and min(umax, vmax) >= 0.4 * c
+                  and target - 0.25 * c <= max(umax, vmax) <= target
+                  and _inside_convex(_occluder_polygon(_check_occluder(o, 0)), _UNIT_SQUARE[k]))
+        if ok:
+            o["colour_kind"] = kind
+            return o
+    raise RuntimeError("could not draw an occluder")  # pragma: no cover
 
 
 # ------------------------------------------------------------------------------------------- presets
@@ -790,6 +968,14 @@ def _p_cut(rng, w, h):
     return _base(rng, w, h, [random_sheet(rng, K, w, h, (60, 400), 60, inside=False)])
 
 
+def _p_occluded(rng, w, h):
+    # One occluder per tag over a corner or part of a side (paper held by a thumb, a coin on it).
+    K = default_camera(w, h)
+    sheet = random_sheet(rng, K, w, h, (50, 300), 55)
+    sheet["occluder"] = random_occluder(rng)
+    return _base(rng, w, h, [sheet], lighting=(float(rng.uniform(0.8, 1.0)), 1.0))
+
+
 def _decoy_sheet(rng, K, w, h, side_px, tilt):
     kinds = list(DECOY_KINDS)
     try:
@@ -829,6 +1015,9 @@ PRESETS = {
                (1920, 1080), _p_multi),
         Preset("cut", "1 tag, 60-400 px, tilt <= 60 deg, cut by the image border (centre inside, a corner outside)",
                (1280, 720), _p_cut),
+        Preset("occluded", "1 tag, 50-300 px, tilt <= 55 deg, light blur and noise, one textured occluder (a disc "
+               "or a thumb; skin, grey, bright or dark) over a corner (<= 1.5 cells deep) or up to a third of a side",
+               (1280, 720), _p_occluded),
         Preset("decoys", "no course tag: 2-5 decoys (blank frames, invalid cells, checkers, text, "
                "AprilTag/ArUco) on photos full of markers and textures", (1280, 720), _p_decoys),
     ]
