@@ -17,8 +17,9 @@ class DegenerateError(ValueError):
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
 # (id, corners (4, 2), homography (3, 3), margin, id_from_track, family, hamming, decision_margin, llr_margin,
-#  corner_sigma, id_candidates mask)
-RawDetection = tuple[int, F64, F64, float, bool, str, int, float, float, list[float], int]
+#  corner_sigma, id_candidates mask, (occluded, occluded_corners TL, TR, BR, BL))
+RawDetection = tuple[int, F64, F64, float, bool, str, int, float, float, list[float], int,
+                     tuple[bool, tuple[bool, bool, bool, bool]]]
 # (R, t, reprojection_error, rvec, P)
 RawPose = tuple[F64, F64, Optional[float], F64, F64]
 

@@ -57,6 +57,12 @@ class Detection:
             (course tag: margin x 255).
         llr_margin: log-likelihood ratio (nats) of the decoded code and rotation to the next most likely
             one (a lower bound; infinite for the course tag, whose decoder does not compute it).
+        occluded: True when part of the black border was covered (a thumb or a coin on a corner or a
+            side): the tag was found from the lines fitted to the visible parts of its sides, a covered
+            corner as the intersection of its two sides' lines, and the cells under the cover were read
+            as unknown (course tag).
+        occluded_corners: which corners (TL, TR, BR, BL, like ``corners``) were covered, 4 bools (all
+            False for a tag seen whole, and when the cover reaches no corner).
     """
 
     id: int
@@ -73,6 +79,8 @@ class Detection:
     hamming: int = 0
     decision_margin: float = float("nan")
     llr_margin: float = float("inf")
+    occluded: bool = False
+    occluded_corners: tuple = (False, False, False, False)
 
     @property
     def center(self) -> np.ndarray:
@@ -101,12 +109,15 @@ class Detection:
             d["id_from_track"] = True
         if self.bridged:
             d["bridged"] = True
+        if self.occluded:
+            d["occluded"] = True
+            d["occluded_corners"] = [bool(v) for v in self.occluded_corners]
         return d
 
     def __repr__(self) -> str:
         c = np.array2string(self.corners, precision=2, separator=", ").replace("\n", "")
         pose = "" if self.pose is None else f", t={np.round(self.pose.t, 3).tolist()}"
-        flags = "".join(f", {name}=True" for name in ("id_from_track", "bridged") if getattr(self, name))
+        flags = "".join(f", {name}=True" for name in ("id_from_track", "bridged", "occluded") if getattr(self, name))
         fam = "" if self.family == "course" else f"family={self.family!r}, "
         extra = "" if self.family == "course" else f", hamming={self.hamming}, llr_margin={self.llr_margin:.1f}"
         if not self.id_certain:
@@ -317,7 +328,7 @@ class Detector:
     @staticmethod
     def _wrap(raw, pose_args) -> list[Detection]:
         out = []
-        for tag_id, corners, H, margin, from_track, family, hamming, decision, llr, sigma, cand in raw:
+        for tag_id, corners, H, margin, from_track, family, hamming, decision, llr, sigma, cand, occ in raw:
             pose = None
             sigma = np.asarray(sigma, dtype=np.float64)
             if pose_args is not None:
@@ -329,7 +340,8 @@ class Detector:
             out.append(Detection(int(tag_id), corners, H, float(margin), pose, bool(from_track), False,
                                  corner_sigma=sigma, id_certain=len(cands) <= 1,
                                  id_candidates=None if len(cands) <= 1 else cands, family=str(family),
-                                 hamming=int(hamming), decision_margin=float(decision), llr_margin=float(llr)))
+                                 hamming=int(hamming), decision_margin=float(decision), llr_margin=float(llr),
+                                 occluded=bool(occ[0]), occluded_corners=tuple(bool(v) for v in occ[1])))
         return out
 
 

@@ -12,9 +12,21 @@ use tagsight::family::Family;
 
 type DebugOut<'py> = (Bound<'py, PyArray2<u8>>, Vec<(Bound<'py, PyArray2<f64>>, Py<PyAny>)>);
 /// (id, corners, homography, margin, id_from_track, family, hamming, decision_margin, llr_margin,
-/// corner_sigma, id_candidates mask)
-type RawDetection<'py> =
-    (u32, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, f64, bool, String, u32, f64, f64, Vec<f64>, u32);
+/// corner_sigma, id_candidates mask, (occluded, occluded_corners))
+type RawDetection<'py> = (
+    u32,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    f64,
+    bool,
+    String,
+    u32,
+    f64,
+    f64,
+    Vec<f64>,
+    u32,
+    (bool, [bool; 4]),
+);
 
 #[pyclass(name = "Detector", module = "tagsight._core", frozen)]
 pub struct PyDetector {
@@ -128,6 +140,7 @@ fn raw(py: Python<'_>, d: tagsight::detect::Detection) -> RawDetection<'_> {
         d.llr_margin,
         d.corner_sigma.to_vec(),
         d.id_candidates,
+        (d.occluded, d.occluded_corners),
     )
 }
 

@@ -70,6 +70,60 @@ pub struct Decoded {
     pub id_from_prior: bool,
 }
 
+/// Cells under an occluder (see [`crate::quad`]'s occluded borders): unknown, so excluded from the
+/// level fits, the model fit and every score rather than counted as evidence. Bit `(r + 1) * 10 + (c + 1)`
+/// is cell (r, c) for r, c in -1..=8: the tag's 8x8 cells and the ring of paper one cell outside it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Unknown(pub u128);
+
+impl Unknown {
+    /// Every cell known.
+    pub const NONE: Unknown = Unknown(0);
+
+    /// Whether cell (r, c) (-1..=8 each) is unknown.
+    #[inline]
+    pub fn has(&self, r: i32, c: i32) -> bool {
+        (-1..=8).contains(&r) && (-1..=8).contains(&c) && self.0 >> ((r + 1) * 10 + (c + 1)) & 1 == 1
+    }
+
+    /// Marks cell (r, c) unknown.
+    pub fn set(&mut self, r: i32, c: i32) {
+        if (-1..=8).contains(&r) && (-1..=8).contains(&c) {
+            self.0 |= 1u128 << ((r + 1) * 10 + (c + 1));
+        }
+    }
+
+    /// The cells under the hidden stretches of the quad's sides (side i from corner i to corner i + 1 of
+    /// the quad as given to the decoder, stretch `[t0, t1]` in fractions of the side, grown by `grow`):
+    /// the paper cell outside and the two border cells inside along each stretch (an occluder at most
+    /// 1.5 cells deep covers no more).
+    pub fn from_hidden(hidden: &[Option<[f64; 2]>; 4], grow: f64) -> Unknown {
+        let mut u = Unknown::NONE;
+        let g = GRID as f64;
+        for (side, h) in hidden.iter().enumerate() {
+            let Some([t0, t1]) = *h else { continue };
+            let (t0, t1) = (t0 - grow, t1 + grow);
+            for j in -1..=8i32 {
+                // Cell j along the side spans t in [j/8, (j+1)/8] measured from the side's first corner.
+                let (a, b) = (j as f64 / g, (j + 1) as f64 / g);
+                if b <= t0 || a >= t1 {
+                    continue;
+                }
+                for depth in -1..=1i32 {
+                    let (r, c) = match side {
+                        0 => (depth, j),
+                        1 => (j, 7 - depth),
+                        2 => (7 - depth, 7 - j),
+                        _ => (7 - j, depth),
+                    };
+                    u.set(r, c);
+                }
+            }
+        }
+        u
+    }
+}
+
 /// Least-squares plane a + b u + c v through (u, v, value) triples (falls back to the mean). The one
 /// home of this fit: the family decoder uses it too.
 pub(crate) fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
@@ -215,14 +269,18 @@ pub(crate) fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast
 
 /// The plain reading: a threshold in the gap between the known-black border cells and the
 /// known-white ring cells, every orientation and ID cell at least `min_margin` from it.
-fn threshold_decode(z: &[[f64; GRID]; GRID], params: &DecodeParams) -> Result<(u32, usize, f64), Reject> {
+fn threshold_decode(
+    z: &[[f64; GRID]; GRID],
+    params: &DecodeParams,
+    unknown: &Unknown,
+) -> Result<(u32, usize, f64), Reject> {
     // The threshold sits in the gap between the known-black (border) and known-white (ring) cells.
     // Blur and bloom lift the border cells next to white ones, so the gap's midpoint, not the
     // black/white midpoint, is the threshold; the gap must be wide.
     let mut max_black = f64::NEG_INFINITY;
     for (r, row) in z.iter().enumerate() {
         for (c, &zc) in row.iter().enumerate() {
-            if tag::is_border(r, c) {
+            if tag::is_border(r, c) && !unknown.has(r as i32, c as i32) {
                 max_black = max_black.max(zc);
             }
         }
@@ -326,20 +384,44 @@ type Reading = Result<(u32, usize, f64), Reject>;
 /// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
 /// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
 /// below `max_residual`·b) and is clearly better than the runner-up.
-fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, max_ratio: f64) -> (Option<(u32, usize)>, Reading) {
+fn model_decode(
+    z: &[[f64; GRID]; GRID],
+    max_residual: f64,
+    max_ratio: f64,
+    unknown: &Unknown,
+) -> (Option<(u32, usize)>, Reading) {
     use nalgebra::SVector;
-    let zz: f64 = z.iter().flatten().map(|v| v * v).sum();
+    // Unknown cells (under an occluder) are left out of the fit: weight 0.
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let masked = unknown.0 != 0;
+    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
     let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
     let mut second = f64::INFINITY;
     for (hi, hyp) in hypotheses().iter().enumerate() {
         let mut atb = SVector::<f64, 5>::zeros();
+        let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
         for (i, f) in hyp.feats.iter().enumerate() {
+            if !known(i) {
+                continue;
+            }
             let zi = z[i / GRID][i % GRID];
             for j in 0..5 {
                 atb[j] += f[j] * zi;
             }
+            if masked {
+                let fv = SVector::<f64, 5>::from(*f);
+                ata += fv * fv.transpose();
+            }
         }
-        let th = hyp.inv * atb;
+        let inv = if masked {
+            match ata.try_inverse() {
+                Some(m) => m,
+                None => continue,
+            }
+        } else {
+            hyp.inv
+        };
+        let th = inv * atb;
         // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
         let sse = (zz - atb.dot(&th)).max(0.0);
         match best {
@@ -356,7 +438,7 @@ fn model_decode(z: &[[f64; GRID]; GRID], max_residual: f64, max_ratio: f64) -> (
     let hyp = &hypotheses()[hi];
     let (id, k, b) = (hyp.id, hyp.k, th[1]);
     let mut worst: f64 = 0.0;
-    for (i, f) in hyp.feats.iter().enumerate() {
+    for (i, f) in hyp.feats.iter().enumerate().filter(|(i, _)| known(*i)) {
         let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
         worst = worst.max((z[i / GRID][i % GRID] - pred).abs());
     }
@@ -404,6 +486,18 @@ pub(crate) fn decode_expecting(
     params: &DecodeParams,
     expect: Option<u32>,
 ) -> Result<Decoded, Reject> {
+    decode_masked(img, corners, params, expect, &Unknown::NONE)
+}
+
+/// [`decode_expecting`] with the cells under an occluder unknown ([`Unknown`], cells as seen through
+/// `corners` in the order given): left out of the level fits, the model and every check.
+pub(crate) fn decode_masked(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+    expect: Option<u32>,
+    unknown: &Unknown,
+) -> Result<Decoded, Reject> {
     let h = square_to_quad(corners).ok_or(Reject::DegenerateQuad)?;
     let est = estimate_bloom(img, &h);
     // Past `max_bloom` the reading is suspect: it stands only if the hidden-cell bound clears it.
@@ -413,7 +507,7 @@ pub(crate) fn decode_expecting(
     let mut first_err = None;
     let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
     for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        match decode_on_grid(img, &h, bloom, corners, params, expect, bloomed) {
+        match decode_on_grid(img, &h, bloom, corners, params, expect, bloomed, unknown) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -423,6 +517,7 @@ pub(crate) fn decode_expecting(
     Err(first_err.unwrap_or(Reject::CellsOutsideImage))
 }
 
+#[allow(clippy::too_many_arguments)]
 fn decode_on_grid(
     img: &ImageView,
     h: &Matrix3<f64>,
@@ -431,6 +526,7 @@ fn decode_on_grid(
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
+    unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
     let cells = read_cells(img, h, bloom).ok_or(Reject::CellsOutsideImage)?;
     // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
@@ -450,7 +546,7 @@ fn decode_on_grid(
     // untouched by the tag's own pattern, so it stays white when blur greys the 1-cell-wide white ring
     // of a tiny tag), then, where there is no clean paper there (a thin margin, the image border),
     // the tag's own white ring.
-    let paper = read_paper(img, h, bloom);
+    let paper = read_paper(img, h, bloom, unknown);
     let mut first_err = None;
     for white_ref in [WhiteRef::Paper, WhiteRef::Ring] {
         let samples = match white_ref {
@@ -466,7 +562,7 @@ fn decode_on_grid(
                 })
                 .collect(),
         };
-        match read_with(&cells, &samples, corners, params, expect, bloomed) {
+        match read_with(&cells, &samples, corners, params, expect, bloomed, unknown) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -490,12 +586,12 @@ fn cell_centre(r: f64, c: f64) -> (f64, f64) {
 
 /// The 36 cells of paper one cell outside the tag (same sampling as [`read_cells`]); `None` when any
 /// is outside the image.
-fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<(f64, f64, f64)>> {
+fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], unknown: &Unknown) -> Option<Vec<(f64, f64, f64)>> {
     let n = GRID as i32;
     let mut out = Vec::with_capacity(36);
     for r in -1..=n {
         for c in -1..=n {
-            if r == -1 || c == -1 || r == n || c == n {
+            if (r == -1 || c == -1 || r == n || c == n) && !unknown.has(r, c) {
                 let (u, v) = cell_centre(r as f64, c as f64);
                 out.push((u, v, cell_mean(img, h, bloom, r, c)?));
             }
@@ -523,15 +619,29 @@ fn read_paper(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<Vec<
 /// `y` must be normalised from a level at or below the true black: a black level lifted by β
 /// (normalised) would lower the bound by about 3β, so [`read_with`] passes cells normalised from the
 /// darkest border cell, not from the fitted black plane.
+#[cfg(test)]
 pub(crate) fn hidden_cell_bound(y: &[[f64; GRID]; GRID]) -> f64 {
-    one_sided_lifts(y).iter().sum()
+    hidden_cell_bound_known(y, &Unknown::NONE)
+}
+
+/// [`hidden_cell_bound`] from the known cells only (see [`one_sided_lifts`]).
+fn hidden_cell_bound_known(y: &[[f64; GRID]; GRID], unknown: &Unknown) -> f64 {
+    one_sided_lifts(y, unknown).iter().sum()
 }
 
 /// The lifts the border shows on each side, named by where the white is: [east, west, south, north]
 /// (the border cells left of, right of, above and below the middle ring cells; the larger of each pair).
-fn one_sided_lifts(y: &[[f64; GRID]; GRID]) -> [f64; 4] {
-    let side = |a: (usize, usize), b: (usize, usize)| y[a.0][a.1].max(y[b.0][b.1]).max(0.0);
-    [side((3, 1), (4, 1)), side((3, 6), (4, 6)), side((1, 3), (1, 4)), side((6, 3), (6, 4))]
+/// Unknown cells (under an occluder) are left out; a side with both cells unknown takes the largest
+/// lift of the other sides.
+fn one_sided_lifts(y: &[[f64; GRID]; GRID], unknown: &Unknown) -> [f64; 4] {
+    let val = |a: (usize, usize)| (!unknown.has(a.0 as i32, a.1 as i32)).then(|| y[a.0][a.1]);
+    let side = |a: (usize, usize), b: (usize, usize)| match (val(a), val(b)) {
+        (None, None) => None,
+        (x, z) => Some(x.unwrap_or(f64::NEG_INFINITY).max(z.unwrap_or(f64::NEG_INFINITY)).max(0.0)),
+    };
+    let s = [side((3, 1), (4, 1)), side((3, 6), (4, 6)), side((1, 3), (1, 4)), side((6, 3), (6, 4))];
+    let fallback = s.iter().flatten().copied().fold(0.0f64, f64::max);
+    s.map(|v| v.unwrap_or(fallback))
 }
 
 /// Whether the tone response looks convex at the dark end (a toe), which the hidden-cell bound may not
@@ -539,8 +649,13 @@ fn one_sided_lifts(y: &[[f64; GRID]; GRID]) -> [f64; 4] {
 /// so under blur and a concave response its lift is at most the sum of the two one-sided lifts the
 /// border shows (the border cells beside the ring, as in [`hidden_cell_bound`]). A corner lifted more
 /// than that, by `tol`, means small lifts were squeezed (a toe) relative to larger ones.
+#[cfg(test)]
 pub(crate) fn response_has_toe(y: &[[f64; GRID]; GRID], tol: f64) -> bool {
-    let [east, west, south, north] = one_sided_lifts(y);
+    response_has_toe_known(y, tol, &Unknown::NONE)
+}
+
+fn response_has_toe_known(y: &[[f64; GRID]; GRID], tol: f64, unknown: &Unknown) -> bool {
+    let [east, west, south, north] = one_sided_lifts(y, unknown);
     // Orientation corners (image order TL, TR, BR, BL) and the two directions their white lies in.
     let sums = [east + south, west + south, west + north, east + north];
     let corners = [y[2][2], y[2][5], y[5][5], y[5][2]];
@@ -560,6 +675,7 @@ fn suspect(expect: Option<u32>, degraded: &mut bool, why: Reject) -> Result<(), 
 
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
+#[allow(clippy::too_many_arguments)]
 fn read_with(
     cells: &[[f64; GRID]; GRID],
     white_samples: &[(f64, f64, f64)],
@@ -567,11 +683,13 @@ fn read_with(
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
+    unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
+    let known = |r: usize, c: usize| !unknown.has(r as i32, c as i32);
     let mut border = Vec::with_capacity(48);
     for r in 0..GRID {
         for c in 0..GRID {
-            if tag::is_border(r, c) {
+            if tag::is_border(r, c) && known(r, c) {
                 let (u, v) = cell_centre(r as f64, c as f64);
                 border.push((u, v, cells[r][c]));
             }
@@ -582,7 +700,10 @@ fn read_with(
     let floor = border.iter().map(|b| b.2).fold(f64::INFINITY, f64::min);
     // The hidden-cell bound's white is the brightest cell when that is above the fitted white (blur
     // greys the paper beside the border; a cell above "white" would make the gap look wider than it is).
-    let top = cells.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+    let top = (0..GRID * GRID)
+        .filter(|&i| known(i / GRID, i % GRID))
+        .map(|i| cells[i / GRID][i % GRID])
+        .fold(f64::NEG_INFINITY, f64::max);
     // Normalised cell values: 0 at the local black level, 1 at the local white level; `y`, the same
     // from the darkest border cell (the crushed-blacks check); `yb`, as `y` but with the brightest cell
     // as white where that is above the fitted white (the hidden-cell bound and the toe test).
@@ -606,18 +727,18 @@ fn read_with(
     // them reads it cleanly and the other's best guess is the same tag; any disagreement rejects it.
     // (Blur lifts black cells among white ones past a fixed threshold — the model sees through it;
     // bloom and saturation in real footage are not linear — the threshold reading copes.)
-    let (guess, model) = model_decode(&z, params.max_residual, params.max_ratio);
+    let (guess, model) = model_decode(&z, params.max_residual, params.max_ratio, unknown);
     // Every ID cell that reads white (tag `id` seen at rotation `k`) is brighter than any black cell
     // could read here, by `min_hidden_gap`.
-    let bound = hidden_cell_bound(&yb);
-    let toe = response_has_toe(&yb, params.max_toe);
+    let bound = hidden_cell_bound_known(&yb, unknown);
+    let toe = response_has_toe_known(&yb, params.max_toe, unknown);
     let clears_hidden = |id: u32, k: usize| {
         !toe && (0..4).all(|b| {
             let (ri, ci) = ID_CELLS[(b + k) % 4];
             (id >> b) & 1 == 0 || yb[ri][ci] >= bound + params.min_hidden_gap
         })
     };
-    let plain = threshold_decode(&z, params);
+    let plain = threshold_decode(&z, params, unknown);
     let mut degraded = false; // suspect, with a prior to decide the ID
     let (id, k, margin) = match (plain, model) {
         (Ok((sid, sk, sm)), Ok((mid, mk, mm))) => {
@@ -665,7 +786,7 @@ fn read_with(
     if floor <= 2.0 && at_floor >= 4 {
         let half_way = |v: f64| v > 0.08 && v < 0.85;
         let border_lift = (0..GRID * GRID)
-            .filter(|&i| tag::is_border(i / GRID, i % GRID))
+            .filter(|&i| tag::is_border(i / GRID, i % GRID) && known(i / GRID, i % GRID))
             .map(|i| y[i / GRID][i % GRID])
             .fold(f64::NEG_INFINITY, f64::max);
         let ring_dip = RING_CELLS.iter().map(|&(r, c)| y[r][c]).fold(f64::INFINITY, f64::min);

@@ -91,6 +91,14 @@ pub struct Detection {
     /// families, whose codes correct errors instead (see `hamming`, `llr_margin`). See
     /// [`Detection::id_certain`].
     pub id_candidates: u32,
+    /// Part of the black border was covered (a thumb, a coin on it): the tag was found from the lines
+    /// fitted to the visible parts of its sides (see [`crate::quad`]), and the cells under the cover
+    /// were read as unknown.
+    pub occluded: bool,
+    /// Corners TL, TR, BR, BL (of the upright tag, like `corners`) that were covered: not seen, each
+    /// the intersection of the lines of its two sides. All false for a tag seen whole (and for one whose
+    /// cover reaches no corner).
+    pub occluded_corners: [bool; 4],
 }
 
 impl Detection {
@@ -280,7 +288,7 @@ impl Detector {
         &self,
         gray: &ImageView,
         search: &ImageView,
-        quads: &[[[f64; 2]; 4]],
+        quads: &[quad::Quad],
         light: bool,
         parallel: bool,
         expect: Option<u32>,
@@ -293,7 +301,7 @@ impl Detector {
     }
 
     /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
-    fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<[[f64; 2]; 4]>) {
+    fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<quad::Quad>) {
         let p = &self.params;
         let f = p.decimate;
         let dec_buf;
@@ -338,7 +346,7 @@ impl Detector {
                     p[0] += dx / d * push;
                     p[1] += dy / d * push;
                 }
-                c
+                quad::Quad { corners: c, ..q.clone() }
             })
             .collect();
         (bin, full)
@@ -351,13 +359,13 @@ impl Detector {
         &self,
         gray: &ImageView,
         search: &ImageView,
-        c: &[[f64; 2]; 4],
+        quad: &quad::Quad,
         light: bool,
         expect: Option<u32>,
     ) -> std::result::Result<Detection, Reject> {
         let p = &self.params;
         let fs = p.decimate as f64;
-        let c = *c;
+        let c = quad.corners;
         let side = (0..4)
             .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
             .fold(f64::INFINITY, f64::min);
@@ -380,7 +388,20 @@ impl Detector {
         let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
         // The border as a ruler (clipping bias undone) only where its geometry is the course tag's.
         let ruler = (course && fams.is_empty()).then_some(&refine::BorderRuler::COURSE);
-        let refined = if p.refine_edges {
+        // An occluded border is measured only where it was seen: the hidden stretches of its sides, grown
+        // by half a cell each way, give no edge samples.
+        let grow = 0.5 / cells;
+        let hidden = quad.hidden;
+        let visible = |i: usize, pt: [f64; 2]| -> bool {
+            let Some(h) = hidden[i] else { return true };
+            let (a, b) = (c[i], c[(i + 1) % 4]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let t = ((pt[0] - a[0]) * dx + (pt[1] - a[1]) * dy) / (dx * dx + dy * dy).max(1e-9);
+            t < h[0] - grow || t > h[1] + grow
+        };
+        let refined = if p.refine_edges && quad.is_occluded() {
+            refine::refine_with(search, &c, &rp, ruler, &visible).ok_or(Reject::RefineFailed)?
+        } else if p.refine_edges {
             refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
@@ -389,11 +410,13 @@ impl Detector {
         let (refined, sigma) = (refined.corners, refined.sigma);
         let mut first_err = None;
         if course {
-            match self.read_course(gray, &refined, expect) {
+            let unknown = decode::Unknown::from_hidden(&quad.hidden, 0.5 / crate::tag::GRID as f64);
+            match self.read_course(gray, &refined, expect, &unknown) {
                 Ok((d, candidates)) => {
                     let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
                     let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
+                    let occluded_corners = std::array::from_fn(|j| quad.occluded[(j + d.rotation) % 4]);
                     return Ok(Detection {
                         family: Arc::from(COURSE),
                         id: d.id,
@@ -406,6 +429,8 @@ impl Detector {
                         llr_margin: f64::INFINITY,
                         corner_sigma,
                         id_candidates: candidates,
+                        occluded: quad.is_occluded(),
+                        occluded_corners,
                     });
                 }
                 Err(e) => first_err = Some(e),
@@ -467,6 +492,8 @@ impl Detector {
             llr_margin: d.llr_margin,
             corner_sigma,
             id_candidates: 0,
+            occluded: false,
+            occluded_corners: [false; 4],
         })
     }
 
@@ -477,11 +504,12 @@ impl Detector {
         gray: &ImageView,
         refined: &[[f64; 2]; 4],
         expect: Option<u32>,
+        unknown: &decode::Unknown,
     ) -> std::result::Result<(decode::Decoded, u32), Reject> {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
         let expect = expect.filter(|&e| e < 16 && in_use(e));
-        match decode::decode_expecting(gray, refined, &p.decode, expect) {
+        match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => {
                 let m = 1u32 << d.id;
                 Ok((d, m))
@@ -494,7 +522,7 @@ impl Detector {
                 let mut mask = 0u32;
                 let mut best: Option<decode::Decoded> = None;
                 for id in (0..16u32).filter(|&id| in_use(id)) {
-                    if let Ok(d) = decode::decode_expecting(gray, refined, &p.decode, Some(id)) {
+                    if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
                         if d.id == id {
                             mask |= 1 << id;
                             if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {
@@ -524,7 +552,7 @@ impl Detector {
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
                 let (b, quads) = self.search(gray, false);
-                out.extend(quads.iter().map(|q| (*q, self.measure(gray, gray, q, false, None))));
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, None))));
                 bin = Some(b);
             }
             if !self.light.is_empty() {
@@ -532,7 +560,7 @@ impl Detector {
                 // returned when no dark family is read).
                 let inv = invert(gray);
                 let (b, quads) = self.search(&inv.view(), false);
-                out.extend(quads.iter().map(|q| (*q, self.measure(gray, &inv.view(), q, true, None))));
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, None))));
                 bin.get_or_insert(b);
             }
             (bin.unwrap_or_else(|| ImageBuf::new(0, 0, 1)), out)

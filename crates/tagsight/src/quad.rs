@@ -5,6 +5,15 @@
 //! The corners come out in the coordinates of the (decimated) binary image, at boundary pixel
 //! centres — about half a pixel inside the true edge; the refine stage moves them onto the edges of
 //! the full-resolution image.
+//!
+//! **Occluded borders.** A tag whose border is partly covered (a thumb on a corner, a coin on a side)
+//! has a contour with a notch (a light occluder) or a bulge (a dark one), so the quad inscribed in its
+//! hull has a corner in the wrong place, or none fits. When the boundary does not hug the quad, the
+//! contour is simplified into straight runs (Douglas–Peucker), collinear runs are grouped into lines,
+//! and the four lines that explain most of the contour are the border's sides
+//! ([`fit_occluded`]): each side's line is fitted to the visible part of it only, and a hidden corner
+//! is the intersection of the lines of its two sides. The quad says which stretch of each side was
+//! not seen ([`Quad::hidden`]) and which corners ([`Quad::occluded`]).
 
 use crate::image::ImageBuf;
 use crate::segment::Component;
@@ -23,6 +32,11 @@ crate::params! {
         max_rms_rel: f64 = 0.03,
         /// Minimum interior angle (degrees): rejects slivers.
         min_angle_deg: f64 = 15.0,
+        /// Try components whose boundary strays from their hull quad as occluded tags (see the module doc).
+        occluded: bool = true,
+        /// Smallest side (binary-image pixels) of a quad tried as occluded: below it a notch cannot be
+        /// told from pixelation.
+        occluded_min_side: f64 = 16.0,
     }
 }
 
@@ -32,6 +46,23 @@ crate::params! {
 pub struct Quad {
     /// The corners, binary-image pixels.
     pub corners: [[f64; 2]; 4],
+    /// Per side (side i from corner i to corner i + 1): the stretch not seen on the contour, as
+    /// fractions `[t0, t1]` of the side from corner i; `None` where the whole side was seen.
+    pub hidden: [Option<[f64; 2]>; 4],
+    /// Corners not seen (covered): found only as the intersection of their two sides' lines.
+    pub occluded: [bool; 4],
+}
+
+impl Quad {
+    /// A quad seen whole.
+    pub fn clean(corners: [[f64; 2]; 4]) -> Quad {
+        Quad { corners, hidden: [None; 4], occluded: [false; 4] }
+    }
+
+    /// Whether any part of the border was not seen.
+    pub fn is_occluded(&self) -> bool {
+        self.hidden.iter().any(|h| h.is_some())
+    }
 }
 
 const DIRS: [(i32, i32); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)];
@@ -168,7 +199,9 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     qx * qx + qy * qy
 }
 
-/// Fits a quad to one component, or `None` when the component is not quadrilateral.
+/// Fits a quad to one component, or `None` when the component is not quadrilateral. A component whose
+/// boundary strays from its hull quad (a notch or a bulge on the border) is tried as an occluded tag
+/// ([`fit_occluded`]) when `params.occluded` is set.
 pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
@@ -176,8 +209,23 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
         return None;
     }
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
-    let hull = convex_hull(&pts);
-    let idx = max_area_quad(&hull)?;
+    let (fast, strays) = fit_hull_quad(&pts, params);
+    if !strays || !params.occluded {
+        return fast;
+    }
+    // The boundary strays: an occluded border is tried; the hull quad stands unless that finds a hidden
+    // stretch (so tags seen whole keep exactly the corners they always had).
+    match fit_occluded(&pts, params) {
+        Some(q) if q.is_occluded() => Some(q),
+        _ => fast,
+    }
+}
+
+/// The hull quad and its checks; also whether the boundary strays from it (a stretch of boundary
+/// pixels far from every side, worth trying as an occluded border).
+fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) {
+    let hull = convex_hull(pts);
+    let Some(idx) = max_area_quad(&hull) else { return (None, false) };
     let mut q = [hull[idx[0]], hull[idx[1]], hull[idx[2]], hull[idx[3]]];
     let hull_area = polygon_area(&hull).abs();
     let mut qa = polygon_area(&q);
@@ -188,16 +236,20 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     // Pixelation and blur round the corners of small blobs by a roughly constant area, so small
     // quads fill less of their hull: the bar drops with size (never below 0.6).
     let min_fill = (params.min_fill - 2.5 / hull_area.max(1.0).sqrt()).max(0.6);
-    if hull_area <= 0.0 || qa / hull_area < min_fill {
-        return None;
+    if hull_area <= 0.0 || qa < 0.5 * hull_area {
+        return (None, false);
     }
+    // Worth trying as occluded: big enough, and the quad fills at least half the hull (a bulge from a
+    // dark occluder lowers the fill).
+    let big = qa >= params.occluded_min_side.powi(2);
+    let mut ok = qa / hull_area >= min_fill;
     let mut perim = 0.0;
     for i in 0..4 {
         let a = q[i];
         let b = q[(i + 1) % 4];
         let side = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
         if side < params.min_side {
-            return None;
+            return (None, false);
         }
         perim += side;
         // Interior angle at b.
@@ -206,23 +258,333 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
         let (vx, vy) = (c[0] - b[0], c[1] - b[1]);
         let cosang = (ux * vx + uy * vy) / ((ux * ux + uy * uy).sqrt() * (vx * vx + vy * vy).sqrt());
         if cosang.acos().to_degrees() < params.min_angle_deg {
-            return None;
+            return (None, false);
         }
     }
     // Boundary pixels must hug the quad.
     let mut sse = 0.0;
+    let far2 = (2.0 + 0.02 * perim / 4.0).powi(2);
+    let mut n_far = 0usize;
     for &p in pts.iter() {
         let mut m = f64::INFINITY;
         for i in 0..4 {
             m = m.min(point_segment_dist2(p, q[i], q[(i + 1) % 4]));
         }
         sse += m;
+        n_far += (m > far2) as usize;
     }
     let rms = (sse / pts.len() as f64).sqrt();
-    if rms > params.max_rms_abs + params.max_rms_rel * perim / 4.0 {
+    ok &= rms <= params.max_rms_abs + params.max_rms_rel * perim / 4.0;
+    let strays = big && n_far * 50 > pts.len();
+    (ok.then_some(Quad::clean(q)), strays)
+}
+
+/// Douglas–Peucker simplification of the closed contour `pts`: the indices of the kept vertices, in order.
+fn simplify_closed(pts: &[[f64; 2]], eps: f64) -> Vec<usize> {
+    let n = pts.len();
+    // Split at the first point and the point farthest from it.
+    let far = (0..n)
+        .max_by(|&a, &b| {
+            let da = (pts[a][0] - pts[0][0]).powi(2) + (pts[a][1] - pts[0][1]).powi(2);
+            let db = (pts[b][0] - pts[0][0]).powi(2) + (pts[b][1] - pts[0][1]).powi(2);
+            da.total_cmp(&db)
+        })
+        .unwrap_or(0);
+    if far == 0 {
+        return vec![0];
+    }
+    let mut keep = vec![false; n];
+    keep[0] = true;
+    keep[far] = true;
+    let at = |i: usize| pts[i % n];
+    let mut stack = vec![(0usize, far), (far, n)];
+    while let Some((a, b)) = stack.pop() {
+        if b <= a + 1 {
+            continue;
+        }
+        let (pa, pb) = (at(a), at(b));
+        let (dx, dy) = (pb[0] - pa[0], pb[1] - pa[1]);
+        let len = (dx * dx + dy * dy).sqrt().max(1e-9);
+        let (mut best, mut bi) = (0.0, a);
+        for i in a + 1..b {
+            let p = at(i);
+            let d = ((p[0] - pa[0]) * dy - (p[1] - pa[1]) * dx).abs() / len;
+            if d > best {
+                best = d;
+                bi = i;
+            }
+        }
+        if best > eps {
+            keep[bi % n] = true;
+            stack.push((a, bi));
+            stack.push((bi, b));
+        }
+    }
+    (0..n).filter(|&i| keep[i]).collect()
+}
+
+/// A line n·p = c (n unit) fitted by total least squares to points.
+#[derive(Clone, Copy, Debug)]
+struct Line2 {
+    n: [f64; 2],
+    c: f64,
+}
+
+fn tls_line(pts: &mut dyn Iterator<Item = [f64; 2]>) -> Option<Line2> {
+    let (mut s, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for p in pts {
+        s += 1.0;
+        sx += p[0];
+        sy += p[1];
+        sxx += p[0] * p[0];
+        sxy += p[0] * p[1];
+        syy += p[1] * p[1];
+    }
+    if s < 2.0 {
         return None;
     }
-    Some(Quad { corners: q })
+    let (mx, my) = (sx / s, sy / s);
+    let (cxx, cxy, cyy) = (sxx / s - mx * mx, sxy / s - mx * my, syy / s - my * my);
+    // The direction: the principal axis of the scatter; the normal is perpendicular to it.
+    let theta = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
+    let n = [-theta.sin(), theta.cos()];
+    Some(Line2 { n, c: n[0] * mx + n[1] * my })
+}
+
+fn meet(a: &Line2, b: &Line2) -> Option<[f64; 2]> {
+    let det = a.n[0] * b.n[1] - a.n[1] * b.n[0];
+    if det.abs() < 0.05 {
+        return None; // closer than about 3 degrees to parallel
+    }
+    Some([(a.c * b.n[1] - b.c * a.n[1]) / det, (a.n[0] * b.c - b.n[0] * a.c) / det])
+}
+
+/// Bins along a side for its visibility (which stretches of the side the contour follows).
+const VIS_BINS: usize = 48;
+
+/// The occlusion-robust fit: the four lines that explain most of the contour (see the module doc), or
+/// `None` when no four lines make a plausible quad. The result's corners are intersections of lines
+/// fitted to the visible parts of the sides.
+pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
+    let n = pts.len();
+    let perim_px = n as f64;
+    let eps = (0.012 * perim_px).max(1.2);
+    let verts = simplify_closed(pts, eps);
+    let m = verts.len();
+    if !(4..=64).contains(&m) {
+        return None;
+    }
+    // Runs: contour index ranges [a, b] (b may pass n: wraps) between consecutive vertices.
+    let runs: Vec<(usize, usize)> =
+        (0..m).map(|j| (verts[j], if j + 1 < m { verts[j + 1] } else { verts[0] + n })).collect();
+    let at = |i: usize| pts[i % n];
+    let run_len = |r: &(usize, usize)| {
+        let (a, b) = (at(r.0), at(r.1));
+        ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
+    };
+    // Group collinear runs (the two pieces of a side with a notch between them) by their lines.
+    let mut order: Vec<usize> = (0..m).collect();
+    order.sort_by(|&a, &b| run_len(&runs[b]).total_cmp(&run_len(&runs[a])));
+    let min_run = (0.08 * perim_px / 4.0).max(3.0);
+    let mut groups: Vec<(Line2, Vec<usize>, f64)> = Vec::new(); // line of the longest run, runs, total length
+    for &j in &order {
+        let len = run_len(&runs[j]);
+        if len < min_run {
+            break;
+        }
+        let (a, b) = (at(runs[j].0), at(runs[j].1));
+        let dir = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
+        let joined = groups.iter_mut().find(|(l, _, _)| {
+            let along = -l.n[1] * dir[0] + l.n[0] * dir[1]; // same direction of travel
+            along > 0.985
+                && (l.n[0] * a[0] + l.n[1] * a[1] - l.c).abs() < 2.0 * eps
+                && (l.n[0] * b[0] + l.n[1] * b[1] - l.c).abs() < 2.0 * eps
+        });
+        match joined {
+            Some(g) => {
+                g.1.push(j);
+                g.2 += len;
+            }
+            None => {
+                // Normal to the left of travel, as tls_line's orientation is arbitrary: fixed below.
+                let n_ = [dir[1], -dir[0]];
+                groups.push((Line2 { n: n_, c: n_[0] * a[0] + n_[1] * a[1] }, vec![j], len));
+            }
+        }
+    }
+    if groups.len() < 4 {
+        return None;
+    }
+    groups.truncate(6);
+    // Each group's line from all its runs' points; its position on the contour (for the cyclic order).
+    let fitted: Vec<(Line2, usize)> = groups
+        .iter()
+        .filter_map(|(l0, rs, _)| {
+            let mut it = rs.iter().flat_map(|&j| (runs[j].0..=runs[j].1).map(at));
+            let mut l = tls_line(&mut it)?;
+            if l.n[0] * l0.n[0] + l.n[1] * l0.n[1] < 0.0 {
+                l = Line2 { n: [-l.n[0], -l.n[1]], c: -l.c };
+            }
+            let longest = rs[0];
+            Some((l, (runs[longest].0 + runs[longest].1) / 2 % n))
+        })
+        .collect();
+    if fitted.len() < 4 {
+        return None;
+    }
+    let tol = (0.6 * eps).max(1.5);
+    let mut best: Option<(usize, [Line2; 4])> = None;
+    let k = fitted.len();
+    for a in 0..k {
+        for b in a + 1..k {
+            for c in b + 1..k {
+                for d in c + 1..k {
+                    let mut sel = [a, b, c, d];
+                    sel.sort_by_key(|&g| fitted[g].1);
+                    let lines = sel.map(|g| fitted[g].0);
+                    let Some(q) = corners_of(&lines) else { continue };
+                    if !plausible(&q, params) {
+                        continue;
+                    }
+                    let inl = pts.iter().filter(|&&p| near_sides(&q, p, tol)).count();
+                    if best.as_ref().is_none_or(|(bi, _)| inl > *bi) {
+                        best = Some((inl, lines));
+                    }
+                }
+            }
+        }
+    }
+    let (_, mut lines) = best?;
+    // Refit each side to the contour points nearest it (within tol), twice; then its visibility.
+    let mut q = corners_of(&lines)?;
+    for _ in 0..2 {
+        let mut new = lines;
+        for (i, l) in new.iter_mut().enumerate() {
+            let (a, b) = (q[i], q[(i + 1) % 4]);
+            let mut it =
+                pts.iter().copied().filter(|&p| nearest_side(&q, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
+            if let Some(f) = tls_line(&mut it) {
+                *l = if f.n[0] * lines[i].n[0] + f.n[1] * lines[i].n[1] < 0.0 {
+                    Line2 { n: [-f.n[0], -f.n[1]], c: -f.c }
+                } else {
+                    f
+                };
+            }
+        }
+        lines = new;
+        q = corners_of(&lines)?;
+        if !plausible(&q, params) {
+            return None;
+        }
+    }
+    let mut seen = [[false; VIS_BINS]; 4];
+    let mut inliers = 0usize;
+    for &p in pts {
+        let i = nearest_side(&q, p);
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        if point_segment_dist2(p, a, b) > tol * tol {
+            continue;
+        }
+        inliers += 1;
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let t = ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / (dx * dx + dy * dy);
+        seen[i][((t * VIS_BINS as f64) as usize).min(VIS_BINS - 1)] = true;
+    }
+    let mut perim = 0.0;
+    let sides: [f64; 4] = std::array::from_fn(|i| {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
+    });
+    for s in sides {
+        perim += s;
+    }
+    // The stretches of each side the contour does not follow. Rounded corners (pixels, blur) leave about
+    // two pixels at each end unseen, which is not occlusion.
+    let mut hidden = [None; 4];
+    let mut hidden_len = 0.0;
+    for i in 0..4 {
+        let ends = ((2.5 / sides[i]) * VIS_BINS as f64).ceil() as usize;
+        let min_gap = ((2.5f64 / sides[i]).max(0.06) * VIS_BINS as f64).ceil() as usize;
+        let (mut lo, mut hi) = (VIS_BINS, 0usize);
+        let mut run = 0usize;
+        let mut seen_count = 0usize;
+        for (bi, &sb) in seen[i].iter().enumerate() {
+            if sb {
+                seen_count += 1;
+                run = 0;
+                continue;
+            }
+            run += 1;
+            // A gap counts when it is long, or when it reaches a corner and is longer than the rounding.
+            let start = bi + 1 - run;
+            let at_end = start == 0 || bi == VIS_BINS - 1;
+            if run >= min_gap || (at_end && run > ends && (bi == VIS_BINS - 1 || seen[i][bi + 1])) {
+                lo = lo.min(start);
+                hi = hi.max(bi + 1);
+            }
+        }
+        if seen_count * 2 < VIS_BINS {
+            return None; // a side mostly unseen: not a tag this fit can vouch for
+        }
+        if lo < hi {
+            hidden[i] = Some([lo as f64 / VIS_BINS as f64, hi as f64 / VIS_BINS as f64]);
+            hidden_len += (hi - lo) as f64 / VIS_BINS as f64 * sides[i];
+        }
+    }
+    if (inliers as f64) < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
+        return None;
+    }
+    // A corner is occluded when a hidden stretch reaches it on either of its sides.
+    let occluded: [bool; 4] = std::array::from_fn(|i| {
+        let into = hidden[(i + 3) % 4].is_some_and(|h| h[1] >= 1.0 - 1e-9);
+        let out = hidden[i].is_some_and(|h| h[0] <= 1e-9);
+        into || out
+    });
+    Some(Quad { corners: q, hidden, occluded })
+}
+
+fn corners_of(lines: &[Line2; 4]) -> Option<[[f64; 2]; 4]> {
+    let mut q = [[0.0; 2]; 4];
+    for i in 0..4 {
+        q[i] = meet(&lines[(i + 3) % 4], &lines[i])?;
+    }
+    Some(q)
+}
+
+/// Convex, clockwise on screen, sides and angles within the quad stage's bounds.
+fn plausible(q: &[[f64; 2]; 4], params: &QuadParams) -> bool {
+    if !(polygon_area(q) > 0.0) {
+        return false;
+    }
+    for i in 0..4 {
+        let (a, b, c) = (q[i], q[(i + 1) % 4], q[(i + 2) % 4]);
+        if cross(a, b, c) <= 0.0 {
+            return false;
+        }
+        let side = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        if side < params.min_side.max(params.occluded_min_side) {
+            return false;
+        }
+        let (ux, uy) = (a[0] - b[0], a[1] - b[1]);
+        let (vx, vy) = (c[0] - b[0], c[1] - b[1]);
+        let cosang = (ux * vx + uy * vy) / ((ux * ux + uy * uy).sqrt() * (vx * vx + vy * vy).sqrt());
+        if cosang.acos().to_degrees() < params.min_angle_deg {
+            return false;
+        }
+    }
+    true
+}
+
+fn nearest_side(q: &[[f64; 2]; 4], p: [f64; 2]) -> usize {
+    (0..4)
+        .min_by(|&a, &b| {
+            point_segment_dist2(p, q[a], q[(a + 1) % 4]).total_cmp(&point_segment_dist2(p, q[b], q[(b + 1) % 4]))
+        })
+        .unwrap_or(0)
+}
+
+fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
+    (0..4).any(|i| point_segment_dist2(p, q[i], q[(i + 1) % 4]) <= tol * tol)
 }
 
 /// Stage entry point: fits quads to all components (in parallel when `parallel`).
