@@ -8,8 +8,7 @@
 //!
 //! **Occluded borders.** A tag whose border is partly covered (a thumb on a corner, a coin on a side)
 //! has a contour with a notch (a light occluder) or a bulge (a dark one), so the quad inscribed in its
-//! hull has a corner in the wrong place, or none fits. When the boundary does not hug the quad, the
-//! contour is simplified into straight runs (Douglas–Peucker), collinear runs are grouped into lines,
+//! hull has a corner in the wrong place, or none fits. On every component big enough, the contour is simplified into straight runs (Douglas–Peucker), collinear runs are grouped into lines,
 //! and the four lines that explain most of the contour are the border's sides
 //! ([`fit_occluded`]): each side's line is fitted to the visible part of it only, and a hidden corner
 //! is the intersection of the lines of its two sides. The quad says which stretch of each side was
@@ -32,7 +31,7 @@ crate::params! {
         max_rms_rel: f64 = 0.03,
         /// Minimum interior angle (degrees): rejects slivers.
         min_angle_deg: f64 = 15.0,
-        /// Try components whose boundary strays from their hull quad as occluded tags (see the module doc).
+        /// Also try every component big enough as an occluded tag (see the module doc).
         occluded: bool = true,
         /// Smallest side (binary-image pixels) of a quad tried as occluded: below it a notch cannot be
         /// told from pixelation.
@@ -199,9 +198,9 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     qx * qx + qy * qy
 }
 
-/// Fits a quad to one component, or `None` when the component is not quadrilateral. A component whose
-/// boundary strays from its hull quad (a notch or a bulge on the border) is tried as an occluded tag
-/// ([`fit_occluded`]) when `params.occluded` is set.
+/// Fits a quad to one component, or `None` when the component is not quadrilateral. A component big
+/// enough is also tried as an occluded tag ([`fit_occluded`]) when `params.occluded` is set; that fit
+/// wins only when it finds a hidden stretch of the border.
 pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
@@ -209,20 +208,20 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
         return None;
     }
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
-    let (fast, strays) = fit_hull_quad(&pts, params);
-    if !strays || !params.occluded {
+    let (fast, try_occluded) = fit_hull_quad(&pts, params);
+    if !try_occluded || !params.occluded {
         return fast;
     }
-    // The boundary strays: an occluded border is tried; the hull quad stands unless that finds a hidden
-    // stretch (so tags seen whole keep exactly the corners they always had).
+    // The hull quad stands unless the occluded fit finds a hidden stretch (so tags seen whole keep
+    // exactly the corners they always had).
     match fit_occluded(&pts, params) {
         Some(q) if q.is_occluded() => Some(q),
         _ => fast,
     }
 }
 
-/// The hull quad and its checks; also whether the boundary strays from it (a stretch of boundary
-/// pixels far from every side, worth trying as an occluded border).
+/// The hull quad and its checks; also whether the component is worth trying as an occluded border
+/// (big enough: [`QuadParams::occluded_min_side`]).
 fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) {
     let hull = convex_hull(pts);
     let Some(idx) = max_area_quad(&hull) else { return (None, false) };
@@ -236,12 +235,15 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
     // Pixelation and blur round the corners of small blobs by a roughly constant area, so small
     // quads fill less of their hull: the bar drops with size (never below 0.6).
     let min_fill = (params.min_fill - 2.5 / hull_area.max(1.0).sqrt()).max(0.6);
-    if hull_area <= 0.0 || qa < 0.5 * hull_area {
+    if hull_area <= 0.0 {
         return (None, false);
     }
-    // Worth trying as occluded: big enough, and the quad fills at least half the hull (a bulge from a
-    // dark occluder lowers the fill).
+    // Worth trying as occluded when big enough: a dark occluder merges with the border (and with dark
+    // things beyond the paper), so the hull quad's fill says nothing then.
     let big = qa >= params.occluded_min_side.powi(2);
+    if qa < 0.5 * hull_area {
+        return (None, big);
+    }
     let mut ok = qa / hull_area >= min_fill;
     let mut perim = 0.0;
     for i in 0..4 {
@@ -249,7 +251,7 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
         let b = q[(i + 1) % 4];
         let side = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
         if side < params.min_side {
-            return (None, false);
+            return (None, big);
         }
         perim += side;
         // Interior angle at b.
@@ -258,25 +260,23 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
         let (vx, vy) = (c[0] - b[0], c[1] - b[1]);
         let cosang = (ux * vx + uy * vy) / ((ux * ux + uy * uy).sqrt() * (vx * vx + vy * vy).sqrt());
         if cosang.acos().to_degrees() < params.min_angle_deg {
-            return (None, false);
+            return (None, big);
         }
     }
     // Boundary pixels must hug the quad.
     let mut sse = 0.0;
-    let far2 = (2.0 + 0.02 * perim / 4.0).powi(2);
-    let mut n_far = 0usize;
     for &p in pts.iter() {
         let mut m = f64::INFINITY;
         for i in 0..4 {
             m = m.min(point_segment_dist2(p, q[i], q[(i + 1) % 4]));
         }
         sse += m;
-        n_far += (m > far2) as usize;
     }
     let rms = (sse / pts.len() as f64).sqrt();
     ok &= rms <= params.max_rms_abs + params.max_rms_rel * perim / 4.0;
-    let strays = big && n_far * 50 > pts.len();
-    (ok.then_some(Quad::clean(q)), strays)
+    // Every quad big enough is tried as occluded too: a notch at a corner can sit right under the hull
+    // quad's corner, so distance from it does not show the notch.
+    (ok.then_some(Quad::clean(q)), big)
 }
 
 /// Douglas–Peucker simplification of the closed contour `pts`: the indices of the kept vertices, in order.
@@ -477,6 +477,12 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             return None;
         }
     }
+    let sides: [f64; 4] = std::array::from_fn(|i| {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
+    });
+    // Bins of about 1.5 px (boundary pixels are about 1 px apart along a side).
+    let nbins: [usize; 4] = sides.map(|l| ((l / 1.5) as usize).clamp(8, VIS_BINS));
     let mut seen = [[false; VIS_BINS]; 4];
     let mut inliers = 0usize;
     for &p in pts {
@@ -488,13 +494,9 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         inliers += 1;
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let t = ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / (dx * dx + dy * dy);
-        seen[i][((t * VIS_BINS as f64) as usize).min(VIS_BINS - 1)] = true;
+        seen[i][((t.max(0.0) * nbins[i] as f64) as usize).min(nbins[i] - 1)] = true;
     }
     let mut perim = 0.0;
-    let sides: [f64; 4] = std::array::from_fn(|i| {
-        let (a, b) = (q[i], q[(i + 1) % 4]);
-        ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
-    });
     for s in sides {
         perim += s;
     }
@@ -503,12 +505,13 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
     let mut hidden = [None; 4];
     let mut hidden_len = 0.0;
     for i in 0..4 {
-        let ends = ((2.5 / sides[i]) * VIS_BINS as f64).ceil() as usize;
-        let min_gap = ((2.5f64 / sides[i]).max(0.06) * VIS_BINS as f64).ceil() as usize;
-        let (mut lo, mut hi) = (VIS_BINS, 0usize);
+        let nb = nbins[i];
+        let ends = ((2.5 / sides[i]) * nb as f64).ceil() as usize;
+        let min_gap = ((2.5f64 / sides[i]).max(0.06) * nb as f64).ceil() as usize;
+        let (mut lo, mut hi) = (nb, 0usize);
         let mut run = 0usize;
         let mut seen_count = 0usize;
-        for (bi, &sb) in seen[i].iter().enumerate() {
+        for (bi, &sb) in seen[i][..nb].iter().enumerate() {
             if sb {
                 seen_count += 1;
                 run = 0;
@@ -517,18 +520,18 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             run += 1;
             // A gap counts when it is long, or when it reaches a corner and is longer than the rounding.
             let start = bi + 1 - run;
-            let at_end = start == 0 || bi == VIS_BINS - 1;
-            if run >= min_gap || (at_end && run > ends && (bi == VIS_BINS - 1 || seen[i][bi + 1])) {
+            let at_end = start == 0 || bi == nb - 1;
+            if run >= min_gap || (at_end && run > ends && (bi == nb - 1 || seen[i][bi + 1])) {
                 lo = lo.min(start);
                 hi = hi.max(bi + 1);
             }
         }
-        if seen_count * 2 < VIS_BINS {
+        if seen_count * 2 < nb {
             return None; // a side mostly unseen: not a tag this fit can vouch for
         }
         if lo < hi {
-            hidden[i] = Some([lo as f64 / VIS_BINS as f64, hi as f64 / VIS_BINS as f64]);
-            hidden_len += (hi - lo) as f64 / VIS_BINS as f64 * sides[i];
+            hidden[i] = Some([lo as f64 / nb as f64, hi as f64 / nb as f64]);
+            hidden_len += (hi - lo) as f64 / nb as f64 * sides[i];
         }
     }
     if (inliers as f64) < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
@@ -657,5 +660,54 @@ mod tests {
         }
         let comps = segment(&disc, &SegmentParams::default());
         assert!(fit_quad(&disc, &comps[0], &QuadParams::default()).is_none());
+    }
+    #[test]
+    fn hidden_corner_is_where_the_visible_sides_meet() {
+        // A tilted square whose corner 2 is covered by a light disc (a notch in the black blob): the hull
+        // quad misses that corner; the occluded fit finds it from the two sides' visible parts.
+        let poly = [[20.0, 14.0], [84.0, 22.0], [76.0, 86.0], [12.0, 78.0]];
+        let mut b = filled_polygon(100, 100, &poly);
+        let (cx, cy, r) = (poly[2][0] + 3.0, poly[2][1] + 3.0, 12.0);
+        for y in 0..100 {
+            for x in 0..100 {
+                if (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2) < r * r {
+                    b.set(x, y, WHITE);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        assert_eq!(comps.len(), 1);
+        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        assert!(q.is_occluded(), "{q:?}");
+        let k = (0..4)
+            .min_by(|&i, &j| {
+                let d = |c: [f64; 2]| (c[0] - poly[2][0]).hypot(c[1] - poly[2][1]);
+                d(q.corners[i]).total_cmp(&d(q.corners[j]))
+            })
+            .unwrap();
+        assert!(q.occluded[k], "the covered corner is flagged: {q:?}");
+        assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
+        for p in poly.iter() {
+            // Boundary pixel centres: within about a pixel of the true corners, the hidden one included.
+            let d = q.corners.iter().map(|c| (c[0] - p[0]).hypot(c[1] - p[1])).fold(f64::MAX, f64::min);
+            assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
+        }
+        // Without the occluded fit, the hull quad puts that corner well off.
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() });
+        if let Some(p) = plain {
+            let d = p.corners.iter().map(|c| (c[0] - poly[2][0]).hypot(c[1] - poly[2][1])).fold(f64::MAX, f64::min);
+            assert!(d > 3.0, "the hull quad found it too ({d}): the test is too easy");
+        }
+    }
+
+    #[test]
+    fn clean_quads_are_not_occluded() {
+        let poly = [[10.0, 8.0], [60.0, 14.0], [54.0, 62.0], [6.0, 56.0]];
+        let b = filled_polygon(70, 70, &poly);
+        let comps = segment(&b, &SegmentParams::default());
+        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        assert!(!q.is_occluded(), "{q:?}");
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() }).unwrap();
+        assert_eq!(q, plain);
     }
 }
