@@ -279,8 +279,9 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
     (ok.then_some(Quad::clean(q)), big)
 }
 
-/// Douglas–Peucker simplification of the closed contour `pts`: the indices of the kept vertices, in order.
-fn simplify_closed(pts: &[[f64; 2]], eps: f64) -> Vec<usize> {
+/// Douglas–Peucker simplification of the closed contour `pts`: the indices of the kept vertices, in
+/// order; `None` past `max_verts` vertices (not a polygon of a few sides: given up early).
+fn simplify_closed(pts: &[[f64; 2]], eps: f64, max_verts: usize) -> Option<Vec<usize>> {
     let n = pts.len();
     // Split at the first point and the point farthest from it.
     let far = (0..n)
@@ -291,8 +292,9 @@ fn simplify_closed(pts: &[[f64; 2]], eps: f64) -> Vec<usize> {
         })
         .unwrap_or(0);
     if far == 0 {
-        return vec![0];
+        return Some(vec![0]);
     }
+    let mut count = 2usize;
     let mut keep = vec![false; n];
     keep[0] = true;
     keep[far] = true;
@@ -316,11 +318,15 @@ fn simplify_closed(pts: &[[f64; 2]], eps: f64) -> Vec<usize> {
         }
         if best > eps {
             keep[bi % n] = true;
+            count += 1;
+            if count > max_verts {
+                return None;
+            }
             stack.push((a, bi));
             stack.push((bi, b));
         }
     }
-    (0..n).filter(|&i| keep[i]).collect()
+    Some((0..n).filter(|&i| keep[i]).collect())
 }
 
 /// A line n·p = c (n unit) fitted by total least squares to points.
@@ -369,9 +375,9 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
     let n = pts.len();
     let perim_px = n as f64;
     let eps = (0.012 * perim_px).max(1.2);
-    let verts = simplify_closed(pts, eps);
+    let verts = simplify_closed(pts, eps, 32)?;
     let m = verts.len();
-    if !(4..=64).contains(&m) {
+    if m < 4 {
         return None;
     }
     // Runs: contour index ranges [a, b] (b may pass n: wraps) between consecutive vertices.
@@ -532,6 +538,21 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         if lo < hi {
             hidden[i] = Some([lo as f64 / nb as f64, hi as f64 / nb as f64]);
             hidden_len += (hi - lo) as f64 / nb as f64 * sides[i];
+        }
+    }
+    // A corner the contour does not come near is cut off (a shallow cover right on it leaves the sides
+    // almost whole): its two sides are hidden at least that far from it.
+    let min_side = sides.iter().copied().fold(f64::INFINITY, f64::min);
+    let cut = (0.025 * min_side).max(2.5);
+    for j in 0..4 {
+        let d = pts.iter().map(|p| (p[0] - q[j][0]).hypot(p[1] - q[j][1])).fold(f64::INFINITY, f64::min);
+        if d > cut {
+            let (prev, next) = ((j + 3) % 4, j);
+            let tp = 1.0 - d / sides[prev];
+            hidden[prev] = Some(hidden[prev].map_or([tp, 1.0], |h| [h[0].min(tp), 1.0]));
+            let tn = d / sides[next];
+            hidden[next] = Some(hidden[next].map_or([0.0, tn], |h| [0.0, h[1].max(tn)]));
+            hidden_len += d;
         }
     }
     if (inliers as f64) < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
