@@ -400,7 +400,7 @@ impl Detector {
             t < h[0] - grow || t > h[1] + grow
         };
         let refined = if p.refine_edges && quad.is_occluded() {
-            refine::refine_with(search, &c, &rp, ruler, &visible).ok_or(Reject::RefineFailed)?
+            refine::refine_visible(search, &c, &rp, ruler, &visible).ok_or(Reject::RefineFailed)?
         } else if p.refine_edges {
             refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
         } else {

@@ -377,7 +377,8 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
     let eps = (0.012 * perim_px).max(1.2);
     let verts = simplify_closed(pts, eps, 32)?;
     let m = verts.len();
-    if m < 4 {
+    // Four vertices: a quad seen whole (the hull quad has it).
+    if m <= 4 {
         return None;
     }
     // Runs: contour index ranges [a, b] (b may pass n: wraps) between consecutive vertices.
@@ -487,17 +488,15 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         let (a, b) = (q[i], q[(i + 1) % 4]);
         ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
     });
-    // Bins of about 1.5 px (boundary pixels are about 1 px apart along a side).
-    let nbins: [usize; 4] = sides.map(|l| ((l / 1.5) as usize).clamp(8, VIS_BINS));
+    // Bins of about 2 px (boundary pixels are 1 to 1.4 px apart along a side).
+    let nbins: [usize; 4] = sides.map(|l| ((l / 2.0) as usize).clamp(8, VIS_BINS));
     let mut seen = [[false; VIS_BINS]; 4];
-    let mut inliers = 0usize;
     for &p in pts {
         let i = nearest_side(&q, p);
         let (a, b) = (q[i], q[(i + 1) % 4]);
         if point_segment_dist2(p, a, b) > tol * tol {
             continue;
         }
-        inliers += 1;
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let t = ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / (dx * dx + dy * dy);
         seen[i][((t.max(0.0) * nbins[i] as f64) as usize).min(nbins[i] - 1)] = true;
@@ -510,6 +509,9 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
     // two pixels at each end unseen, which is not occlusion.
     let mut hidden = [None; 4];
     let mut hidden_len = 0.0;
+    // The length of the sides the contour follows (boundary pixels are 1 to 1.4 px apart along a side,
+    // so their count is no measure of it).
+    let mut seen_len = 0.0;
     for i in 0..4 {
         let nb = nbins[i];
         let ends = ((2.5 / sides[i]) * nb as f64).ceil() as usize;
@@ -532,6 +534,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
                 hi = hi.max(bi + 1);
             }
         }
+        seen_len += seen_count as f64 / nb as f64 * sides[i];
         if seen_count * 2 < nb {
             return None; // a side mostly unseen: not a tag this fit can vouch for
         }
@@ -555,7 +558,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             hidden_len += d;
         }
     }
-    if (inliers as f64) < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
+    if seen_len < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
         return None;
     }
     // A corner is occluded when a hidden stretch reaches it on either of its sides.

@@ -70,6 +70,12 @@ pub(crate) fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64)
 }
 
 fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64)> {
+    edge_run_ends(img, p, n, radius, step).map(|(o, m, h, _)| (o, m, h))
+}
+
+/// [`edge_run`], also returning the profile's two ends (the value at `-radius`, on the black side, and at
+/// `+radius`, on the white side): what the edge is between.
+fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64, [f64; 2])> {
     const MAX: usize = 160;
     let k = ((radius / step).ceil() as i32).min((MAX as i32 - 1) / 2);
     let mut vals = [0.0f64; MAX];
@@ -139,7 +145,7 @@ fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f6
     let den = vals[r] - vals[l];
     let num = pos(r) * vals[r] - pos(l) * vals[l] - integral;
     let half = 0.5 * (hi - lo + 1) as f64 * step;
-    (den > 0.0).then(|| (num / den, den, half))
+    (den > 0.0).then(|| (num / den, den, half, [vals[0], vals[nv - 1]]))
 }
 
 /// Robust TLS line through weighted points; normal oriented like `n_hint`.
@@ -200,6 +206,7 @@ fn measure_edge(
     step: f64,
     params: &RefineParams,
     keep: &dyn Fn(P2) -> bool,
+    profile: &mut Profile,
 ) -> Option<(Line, f64, EdgeNoise)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
@@ -228,7 +235,10 @@ fn measure_edge(
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
             p = [p[0] - d * l.n[0], p[1] - d * l.n[1]];
         }
-        if let Some((off, mass, half)) = edge_run(img, p, n, radius, step) {
+        if let Some((off, mass, half, ends)) = edge_run_ends(img, p, n, radius, step) {
+            if !profile.admits(ends) {
+                continue;
+            }
             pts.push(([p[0] + off * n[0], p[1] + off * n[1]], mass));
             halves.push(half);
         }
@@ -251,6 +261,50 @@ fn measure_edge(
     halves.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
     let used = if kept.len() >= 3 && kept.len() < pts.len() { &kept } else { &pts };
     Some((l, halves[halves.len() / 2], EdgeNoise::of(&l, used)))
+}
+
+/// The profile check of [`refine_visible`]: an edge sample counts only when its profile runs from about
+/// the tag's black to about its paper's white (under an occluder it runs from the occluder to the
+/// occluder, or from the occluder to one of them). `levels` (black, white) are learnt from the first
+/// pass's samples (their medians: most of the border is seen); `ends` collects them.
+#[derive(Clone, Debug, Default)]
+struct Profile {
+    on: bool,
+    levels: Option<[f64; 2]>,
+    ends: Vec<[f64; 2]>,
+}
+
+impl Profile {
+    fn admits(&mut self, ends: [f64; 2]) -> bool {
+        if !self.on {
+            return true;
+        }
+        match self.levels {
+            None => {
+                self.ends.push(ends);
+                true
+            }
+            Some([b, w]) => {
+                // Within 35% of the contrast of each level.
+                let tol = 0.35 * (w - b);
+                w - b > 0.0 && ends[0] <= b + tol && ends[1] >= w - tol
+            }
+        }
+    }
+
+    /// Learns the levels from the samples collected so far.
+    fn learn(&mut self) {
+        if !self.on || self.levels.is_some() || self.ends.len() < 8 {
+            return;
+        }
+        let med = |k: usize, e: &mut Vec<[f64; 2]>| {
+            e.sort_by(|a, b| a[k].total_cmp(&b[k]));
+            e[e.len() / 2][k]
+        };
+        let b = med(0, &mut self.ends);
+        let w = med(1, &mut self.ends);
+        self.levels = Some([b, w]);
+    }
 }
 
 /// How well one edge line is known, from the scatter of its edge points about it: the residual variance
@@ -370,6 +424,33 @@ pub fn refine_with(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
 ) -> Option<Refined> {
+    refine_full(img, corners, params, border, keep, false)
+}
+
+/// [`refine_with`] for a partly covered border (see [`crate::quad`]): edges measured where `keep` holds
+/// (the stretches the contour showed), and of those only the samples whose profile runs from the tag's
+/// black to its paper's white (levels learnt from the first pass), so a cover the contour did not show
+/// gives no edge points either. At least 3 passes.
+pub fn refine_visible(
+    img: &ImageView,
+    corners: &[P2; 4],
+    params: &RefineParams,
+    border: Option<&BorderRuler>,
+    keep: &dyn Fn(usize, P2) -> bool,
+) -> Option<Refined> {
+    let p = RefineParams { iterations: params.iterations.max(3), ..params.clone() };
+    refine_full(img, corners, &p, border, keep, true)
+}
+
+fn refine_full(
+    img: &ImageView,
+    corners: &[P2; 4],
+    params: &RefineParams,
+    border: Option<&BorderRuler>,
+    keep: &dyn Fn(usize, P2) -> bool,
+    check_profile: bool,
+) -> Option<Refined> {
+    let mut profile = Profile { on: check_profile, ..Default::default() };
     let mut lines: [Option<Line>; 4] = [None; 4];
     let mut noise = [EdgeNoise::default(); 4];
     let mut c = *corners;
@@ -382,10 +463,11 @@ pub fn refine_with(
         let mut new_lines = [None; 4];
         for i in 0..4 {
             let (a, b) = (c[i], c[(i + 1) % 4]);
-            let (l, half, nz) = match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt)) {
-                Some(m) => m,
-                None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true)?,
-            };
+            let (l, half, nz) =
+                match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt), &mut profile) {
+                    Some(m) => m,
+                    None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile)?,
+                };
             halves[i] = half;
             noise[i] = nz;
             new_lines[i] = Some(l);
@@ -398,6 +480,7 @@ pub fn refine_with(
         }
         lines = new_lines;
         c = nc;
+        profile.learn();
     }
     if let (true, Some(b)) = (params.ruler, border) {
         if let Some(rc) = ruler(img, &lines, &halves, params, b) {
