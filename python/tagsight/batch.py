@@ -58,6 +58,7 @@ COLUMNS = [
     ("time", "float64", "presentation time in seconds (videos; null for images)"),
     ("id", "int32", "tag ID; null on a frame's \"none\" row"),
     ("id_certain", "bool", "False when the reading alone could not rule out other IDs"),
+    ("occluded", "bool", "part of the black border was covered (corners from the visible parts of its sides)"),
     ("family", "string", "tag family"),
     ("state", "string", "\"detected\", \"from_track\" (ID from the video prior), \"bridged\", or \"none\" (no tag)"),
     ("margin", "float64", "decoding confidence 0..1"),
@@ -303,6 +304,7 @@ def _rows_for_frame(source: str, frame: int, time_s: Optional[float], dets: list
         else:
             state = "detected"
         row = dict(base, id=int(d.id), id_certain=bool(getattr(d, "id_certain", True)),
+                   occluded=bool(getattr(d, "occluded", False)),
                    family=str(getattr(d, "family", None) or "course"), state=state, margin=float(d.margin))
         c = np.asarray(d.corners, dtype=np.float64)
         for i in range(4):

@@ -527,6 +527,8 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
         note += "  (~ bridged: not detected here, followed from its last detection)"
     if any(not d.id_certain for d in dets):
         note += "  (? ID unsure: blur or clipping could hide black cells; the candidates follow)"
+    if any(d.occluded for d in dets):
+        note += "  (occluded: part of the border covered; a hidden corner is where its sides' lines meet)"
     print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}{note}", file=out)
     for d in dets:
         corners = "  ".join(f"({x:8.2f},{y:8.2f})" for x, y in d.corners)
@@ -540,6 +542,9 @@ def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
                 line += "  (pose ambiguous)"
         if not d.id_certain:
             line += f"  candidates {','.join(map(str, d.id_candidates))}"
+        if d.occluded:
+            hidden = [n for n, o in zip(("TL", "TR", "BR", "BL"), d.occluded_corners) if o]
+            line += f"  occluded ({' '.join(hidden)} hidden)" if hidden else "  occluded (a side)"
         print(line, file=out)
 
 

@@ -374,7 +374,8 @@ const VIS_BINS: usize = 48;
 pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
     let n = pts.len();
     let perim_px = n as f64;
-    let eps = (0.012 * perim_px).max(1.2);
+    // Not past 3 px: a shallow cover on a corner of a big tag cuts it by only a few pixels.
+    let eps = (0.012 * perim_px).clamp(1.2, 3.0);
     let verts = simplify_closed(pts, eps, 32)?;
     let m = verts.len();
     // Four vertices: a quad seen whole (the hull quad has it).
