@@ -29,7 +29,8 @@ from tagsight.evaluate import evaluate, summary  # noqa: E402
 from tagsight.peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
-N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100, "decoys": 60}
+N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100,
+     "occluded": 60, "decoys": 60}
 SPEED_N = 40
 
 
@@ -112,7 +113,8 @@ def main() -> None:
                                     cv2.aruco.DetectorParameters())
     april = apriltag_detector(families="tag36h11", nthreads=1, quad_decimate=2.0, refine_edges=True)
     ours = tagsight.Detector(threads=1)
-    for preset in ("standard", "hard"):
+    # occluded: a thumb or a coin over a corner or part of a side (the 36h11 rendering has the same cover).
+    for preset in ("standard", "hard", "occluded"):
         course = [(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), t) for im, t in synth.make_dataset(preset, SPEED_N, seed=200)]
         apr = [(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), t)
                for im, t in synth.make_dataset(preset, SPEED_N, seed=200, marker="tag36h11")]

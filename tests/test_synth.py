@@ -168,6 +168,7 @@ PROMISES = {
     "multi": dict(px=(40, 300), tilt=60, n=3, size=(1920, 1080)),
     "decoys": dict(px=None, tilt=None, n=0, size=(1280, 720)),
     "cut": dict(px=(60, 400), tilt=60, n=1, size=(1280, 720)),
+    "occluded": dict(px=(50, 300), tilt=55, n=1, size=(1280, 720)),
 }
 
 

@@ -14,8 +14,9 @@ Entry points:
 * :func:`render_scene` — one frame from explicit tags / poses / degradations;
 * :func:`random_tag_pose` — a pose with a given projected size and tilt, fully inside the image;
 * :data:`PRESETS`, :func:`make_dataset`, :func:`write_dataset` — the named sets of issue 3
-  (``standard``, ``hard``, ``motion``, ``lighting``, ``multi``, ``decoys``) and ``cut`` (tags cut by
-  the image border);
+  (``standard``, ``hard``, ``motion``, ``lighting``, ``multi``, ``decoys``), ``cut`` (tags cut by
+  the image border) and ``occluded`` (a thumb or a coin over a corner or part of a side of each tag;
+  :func:`random_occluder`);
 * :func:`camera_path`, :func:`handheld_sequence` — a hand-held camera moving over a tag on a textured
   floor (the demo's input); :func:`make_template_image` — the demo's template;
 * ``tagsight synth`` — the command line (:func:`register_cli`).
@@ -553,7 +554,9 @@ def render_scene(
     the pattern is drawn and the id only recorded), ``R``
     (3x3), ``t`` (3,), optional ``side`` (1.0), ``margin`` (white paper around the black square, in
     tag sides; 0.25), ``black``/``white`` (ink and paper levels; 20/235), ``gain`` ((g0, gu, gv):
-    lighting over the sheet in tag coordinates). ``decoys``: more patterns drawn the same way, that are
+    lighting over the sheet in tag coordinates), ``occluder`` (drawn over the tag right after it, in tag
+    coordinates: ``shape`` "disc" or "thumb", ``centre`` (u, v), ``radius``, for a thumb ``length`` and
+    ``angle`` (radians) of its body, ``color`` BGR, ``texture`` a seed; see :func:`random_occluder`). ``decoys``: more patterns drawn the same way, that are
     not course tags: dicts like tags (with ``pattern`` and an optional ``kind``), or kind names (see
     :func:`decoy_pattern`) placed at random poses. Sheets are drawn in order (decoys first), later
     ones over earlier ones; the caller keeps them apart if it needs to.
@@ -568,7 +571,9 @@ def render_scene(
     ``truth``: ``width``, ``height``, ``K``; ``tags``: per tag ``id``, ``corners`` (4x2, TL, TR, BR, BL,
     exact), ``homography`` (unit square → image), ``R``, ``t``, ``side``, ``margin``, ``side_px``
     (sqrt of the quad's area), ``min_edge_px`` (its shortest edge), ``inside`` (all four corners in the
-    image), ``tilt_deg``, ``gain``; ``decoys``: ``kind`` and ``corners``; and the
+    image), ``tilt_deg``, ``gain``, ``occluded`` (4 bools: which corners TL, TR, BR, BL lie under the
+    tag's occluder) and, with an occluder, ``occluder`` (``shape``, ``color``, ``colour_kind``,
+    ``polygon``: its outline in the image); ``decoys``: ``kind`` and ``corners``; and the
     degradation parameters. Numbers are numpy arrays; :func:`truth_to_json` makes it JSON-ready."""
     if not (isinstance(width, numbers.Integral) and isinstance(height, numbers.Integral)) or isinstance(width, bool):
         raise TypeError(f"width and height must be integers, got {width!r}, {height!r}")
