@@ -470,16 +470,19 @@ impl Detector {
         let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
         // The family decoder returns the corners upright; the refined sigmas follow them where they
         // moved to (nearest refined corner).
-        let corner_sigma = std::array::from_fn(|j| {
-            let near = (0..4)
+        let near = |j: usize| {
+            (0..4)
                 .min_by(|&a, &b| {
                     let da = (refined[a][0] - d.corners[j][0]).hypot(refined[a][1] - d.corners[j][1]);
                     let db = (refined[b][0] - d.corners[j][0]).hypot(refined[b][1] - d.corners[j][1]);
                     da.total_cmp(&db)
                 })
-                .unwrap_or(j);
-            sigma[near]
-        });
+                .unwrap_or(j)
+        };
+        let corner_sigma = std::array::from_fn(|j| sigma[near(j)]);
+        // The covered corners follow the same way (the family decoder's cells under the cover are still
+        // read as evidence: see docs/detect.md).
+        let occluded_corners = std::array::from_fn(|j| quad.occluded[near(j)]);
         Ok(Detection {
             family: Arc::from(f.family.name.as_str()),
             id: d.id,
@@ -492,8 +495,8 @@ impl Detector {
             llr_margin: d.llr_margin,
             corner_sigma,
             id_candidates: 0,
-            occluded: false,
-            occluded_corners: [false; 4],
+            occluded: quad.is_occluded(),
+            occluded_corners,
         })
     }
 
