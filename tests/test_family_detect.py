@@ -371,6 +371,28 @@ def test_cli_detect_family(tmp_path):
     # The course tag by default: nothing here.
     r = _cli("detect", str(path), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["detections"] == []
+    # The IDs in use, per family: each family reads those of its IDs.
+    r = _cli("detect", str(path), "--family", "tag36h11,DICT_4X4_50", "--ids", "4,9", "--json")
+    assert r.returncode == 0, r.stderr
+    assert sorted((d["family"], d["id"]) for d in json.loads(r.stdout)["detections"]) == [
+        ("aruco_4x4_50", 9), ("tag36h11", 4)]
+    r = _cli("detect", str(path), "--family", "DICT_4X4_50", "--ids", "60-70")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "none of them is an ID of aruco_4x4_50 (0..49)" in lines[0]
+
+
+def test_ids_in_use_for_families():
+    img, _ = _sheet("tag36h11", [3, 4], 1, 6)
+    assert sorted(d.id for d in tagsight.detect(img, family="tag36h11")) == [3, 4]
+    assert [d.id for d in tagsight.detect(img, family="tag36h11", ids=[4, 500])] == [4]
+    assert [d.id for d in tagsight.Detector(family="tag36h11", ids="0-3").detect(img)] == [3]
+    assert tagsight.Detector(family=["course", "tag36h11"], ids=[3, 100]).params["ids"] == [3]
+    for bad, msg in (([], "empty"), ([1000], "none of them is an ID of tag36h11"), ("x", "not an ID"),
+                     ([-1], "not an ID")):
+        with pytest.raises(ValueError, match=msg):
+            tagsight.Detector(family="tag36h11", ids=bad)
+    with pytest.raises(ValueError, match="not a course tag ID"):
+        tagsight.Detector(ids=[16])
 
 
 def test_cli_ar_family(tmp_path):

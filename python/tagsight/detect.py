@@ -137,9 +137,11 @@ def _as_image(image) -> np.ndarray:
     return image
 
 
-def ids_mask(ids) -> int:
-    """The IDs in use (an iterable of ints 0..15, or a string like "7,15" or "0-3,9") as the core's bit mask.
-    Raises ValueError on an empty, malformed or out-of-range set."""
+def parse_ids(ids, upper: int | None = None) -> list:
+    """The IDs in use — an iterable of ints, or a string like "7,15" or "0-3,9" — as a sorted list without
+    repeats. ``upper``: the largest ID allowed (None: any non-negative ID; a family's range is checked by
+    the core). Raises ValueError on an empty, malformed or out-of-range set."""
+    rng = "0..15" if upper == 15 else "an integer >= 0" if upper is None else f"0..{upper}"
     if isinstance(ids, str):
         items = []
         for part in ids.split(","):
@@ -148,21 +150,32 @@ def ids_mask(ids) -> int:
             try:
                 items += list(range(int(lo), int(hi) + 1)) if sep else [int(part)]
             except ValueError:
-                raise ValueError(f"ids: {part!r} is not an ID (0..15) or a range like 0-3") from None
+                raise ValueError(f"ids: {part!r} is not an ID ({rng}) or a range like 0-3") from None
             if sep and int(hi) < int(lo):
                 raise ValueError(f"ids: the range {part!r} is empty")
+            if len(items) > 1_000_000:
+                raise ValueError("ids: more than a million IDs")
         ids = items
     try:
         ids = list(ids)
     except TypeError:
-        raise ValueError(f"ids must be a list of IDs 0..15, not {type(ids).__name__}") from None
+        raise ValueError(f"ids must be a list of IDs, not {type(ids).__name__}") from None
     if not ids:
         raise ValueError("ids: the set of IDs in use is empty")
-    mask = 0
     for i in ids:
-        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) <= 15:
-            raise ValueError(f"ids: {i!r} is not a course tag ID (an integer 0..15)")
-        mask |= 1 << int(i)
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or int(i) < 0 or (
+                upper is not None and int(i) > upper) or int(i) >= 1 << 32:
+            what = "a course tag ID (an integer 0..15)" if upper == 15 else f"an ID ({rng})"
+            raise ValueError(f"ids: {i!r} is not {what}")
+    return sorted({int(i) for i in ids})
+
+
+def ids_mask(ids) -> int:
+    """The course tag's IDs in use (an iterable of ints 0..15, or a string like "7,15" or "0-3,9") as the
+    core's bit mask. Raises ValueError on an empty, malformed or out-of-range set."""
+    mask = 0
+    for i in parse_ids(ids, upper=15):
+        mask |= 1 << i
     return mask
 
 
@@ -195,8 +208,9 @@ class Detector:
         min_tag_size: smallest tag side reported, in pixels.
         refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
         threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
-        ids: the IDs in use (an iterable of 0..15, default all): only these are hypotheses, as choosing
-            an ArUco dictionary. A clean reading of another ID is dropped; a quad too degraded to read on
+        ids: the IDs in use (an iterable of IDs or a string like "0-3,9"; default all): only these are
+            hypotheses, as choosing an ArUco dictionary. For the course tag 0..15; with ``family``, each
+            family reads those of its IDs (an error when a family has none). A clean reading of another ID is dropped; a quad too degraded to read on
             its own (blur and clipping can hide a black ID cell) is reported as the one ID in use its
             reading is compatible with, when exactly one is — so with one ID in use, every compatible
             reading is that ID.
@@ -207,9 +221,14 @@ class Detector:
     """
 
     def __init__(self, family=None, **params):
+        fams = _family_list(family)
+        family_ids = None
         if "ids" in params:
-            params["ids"] = ids_mask(params["ids"])
-        self._core = _core.Detector(params, _family_list(family))
+            if fams:  # other families: a list, each family reads those that are its IDs (checked in Rust)
+                family_ids = parse_ids(params.pop("ids"))
+            else:
+                params["ids"] = ids_mask(params["ids"])
+        self._core = _core.Detector(params, fams, family_ids)
 
     @property
     def families(self) -> list[str]:
@@ -462,7 +481,7 @@ def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None, fam
 
     names = _family_list(family)
     if ids is not None:
-        names = list(names) + [("ids", ids_mask(ids))]
+        names = list(names) + [("ids", tuple(parse_ids(ids)))]
     if any(isinstance(f, Family) for f in names):
         return Detector(family=family, **({} if ids is None else {"ids": ids})).detect(
             image, camera=camera, tag_size=tag_size, dist=dist)
@@ -518,8 +537,9 @@ def add_detector_options(p) -> None:
     p.add_argument("--decimate", type=number(1, 16, integer=True), default=None, metavar="N",
                    help="search at 1/N resolution, 1..16 (default 2; 1 finds the tiniest tags, slower)")
     p.add_argument("--ids", default=None, metavar="LIST",
-                   help="the tag IDs in use, e.g. 7,15 or 0-3,9 (default all 16): other IDs are not reported, and "
-                   "a degraded tag compatible with exactly one of them is read as that one")
+                   help="the tag IDs in use, e.g. 7,15 or 0-3,9 (default all): other IDs are not reported; for the "
+                   "course tag (0..15) a degraded tag compatible with exactly one of them is read as that one; "
+                   "with --family, each family reads those of its IDs")
 
 
 def detector_options(args) -> dict:
@@ -530,7 +550,8 @@ def detector_options(args) -> dict:
         out["decimate"] = args.decimate
     if getattr(args, "ids", None) is not None:
         try:
-            out["ids"] = [i for i in range(16) if ids_mask(args.ids) >> i & 1]
+            course = not getattr(args, "family", None)
+            out["ids"] = parse_ids(args.ids, upper=15 if course else None)
         except ValueError as e:
             raise ValueError(f"--{e}") from None
     return out

@@ -39,8 +39,12 @@ impl PyDetector {
     /// `Detector.param_docs()`); the others keep the Rust defaults. `families`: the marker families to
     /// read, names or `Family` objects (None or empty: the course tag).
     #[new]
-    #[pyo3(signature = (params=None, families=None))]
-    fn new(params: Option<&Bound<'_, pyo3::types::PyDict>>, families: Option<Vec<Bound<'_, PyAny>>>) -> PyResult<Self> {
+    #[pyo3(signature = (params=None, families=None, ids=None))]
+    fn new(
+        params: Option<&Bound<'_, pyo3::types::PyDict>>,
+        families: Option<Vec<Bound<'_, PyAny>>>,
+        ids: Option<Vec<u32>>,
+    ) -> PyResult<Self> {
         crate::convert::guard(|| {
             let p: DetectorParams = crate::convert::params_from_dict(params)?;
             let mut fams: Vec<Arc<Family>> = Vec::new();
@@ -50,7 +54,9 @@ impl PyDetector {
                     FamilyRef::Custom(c) => c,
                 });
             }
-            Detector::with_families(p, &fams).map(|d| Self { inner: Arc::new(d) }).map_err(crate::convert::to_py)
+            Detector::with_families_and_ids(p, &fams, ids.as_deref())
+                .map(|d| Self { inner: Arc::new(d) })
+                .map_err(crate::convert::to_py)
         })
     }
 

@@ -195,6 +195,15 @@ impl FamilyDecoder {
         Self { family, table, grid, data, known, quiet }
     }
 
+    /// Keeps only the codes of `ids` as hypotheses (the IDs in use, as choosing a smaller dictionary:
+    /// the maximum-likelihood choice among fewer codes corrects more, and other IDs are never reported).
+    /// Returns how many of `ids` are IDs of this family.
+    pub fn restrict(&mut self, ids: &[u32]) -> usize {
+        let n = self.family.ncodes() as u32;
+        self.table.retain(|(_, id, _)| ids.contains(id));
+        ids.iter().filter(|&&i| i < n).count()
+    }
+
     /// The maximum correction in force: `max_hamming` if >= 0, else the family's default (its
     /// `max_correction`, at most `(min_hamming - 1) / 2`).
     pub fn max_hamming(&self, params: &FamilyDecodeParams) -> u32 {

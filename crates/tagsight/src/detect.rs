@@ -132,6 +132,17 @@ impl Detector {
     /// [`new`](Self::new) reading the given families (empty = the course tag only); the built-in
     /// course family selects the course decoder. Two families of the same name are an error.
     pub fn with_families(params: DetectorParams, families: &[Arc<Family>]) -> Result<Self> {
+        Self::with_families_and_ids(params, families, None)
+    }
+
+    /// [`with_families`](Self::with_families) with the IDs in use (None: all): each family reads only
+    /// those of `ids` that are its IDs (the course tag: those of 0..15, replacing `params.ids`). An error
+    /// when a family has none of them, naming the family and its ID range.
+    pub fn with_families_and_ids(
+        params: DetectorParams,
+        families: &[Arc<Family>],
+        ids: Option<&[u32]>,
+    ) -> Result<Self> {
         let mut det = Self::checked(params)?;
         let mut seen: Vec<&str> = Vec::new();
         for f in families {
@@ -150,6 +161,27 @@ impl Detector {
                 det.light.push(FamilyDecoder::new(f.clone()));
             } else {
                 det.dark.push(FamilyDecoder::new(f.clone()));
+            }
+        }
+        if let Some(ids) = ids {
+            if ids.is_empty() {
+                return invalid("ids: the set of IDs in use is empty");
+            }
+            if det.course {
+                let mask = ids.iter().filter(|&&i| i < 16).fold(0u32, |m, &i| m | 1 << i);
+                if mask == 0 {
+                    return invalid("ids: none of them is a course tag ID (0..15)");
+                }
+                det.params.ids = mask;
+            }
+            for d in det.dark.iter_mut().chain(det.light.iter_mut()) {
+                if d.restrict(ids) == 0 {
+                    return invalid(format!(
+                        "ids: none of them is an ID of {} (0..{})",
+                        d.family.name,
+                        d.family.ncodes().saturating_sub(1)
+                    ));
+                }
             }
         }
         if !(1..=255).contains(&det.params.family.threshold_level_256) {
