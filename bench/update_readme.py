@@ -18,6 +18,8 @@ SECTIONS = [
     ("bench_geometry", "Geometry: homography and pose", "bench/bench_geometry.py"),
     ("bench_render", "Drawing: overlay and cube against OpenCV", "bench/bench_render.py"),
     ("bench_ar", "AR on video: the whole `tagsight ar` against a plain OpenCV pipeline; tracking", "bench/bench_ar.py"),
+    ("bench_session", "The video session on hand-held clips with truth: poses, errors, jitter, causal and offline",
+     "bench/bench_session.py"),
     ("bench_batch", "Batch: `tagsight batch` with 1 and 2 workers and on Ray", "bench/bench_batch.py"),
     ("bench_families", "Marker families: tag36h11 against AprilTag 3 and OpenCV ArUco", "bench/bench_families.py"),
 ]
