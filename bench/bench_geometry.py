@@ -139,6 +139,7 @@ def bench_batch():
     ts.homographies(src[:1000], dst[:1000])  # warm the thread pool
 
     rows = []
+    cores = os.cpu_count() or 1
     (t_ts1, m_ts1), (t_ts, m_ts), steal = interleaved(lambda n: ts.homographies(src, dst, threads=n))
     (t_raw1, _), (t_raw2, _), _ = interleaved(lambda n: ts.homographies(src, dst, normalize=False, threads=n), 8)
     t_ts32 = best_time(lambda: ts.homographies(src32, dst32))
@@ -181,7 +182,6 @@ def bench_batch():
     ]:
         rows.append((name, t / B * 1e9, B / t / 1e6, t_cv / t, e))
 
-    cores = os.cpu_count() or 1
     emit(f"{cores}-thread / 1-thread speed-up: **{t_ts1 / t_ts:.2f}x** best of 25 alternating rounds "
          f"({B / t_ts1 / 1e6:.2f} → {B / t_ts / 1e6:.2f} M/s; medians {B / m_ts1 / 1e6:.2f} → {B / m_ts / 1e6:.2f} M/s, "
          f"{m_ts1 / m_ts:.2f}x), CPU steal {steal:.0f}% during the runs; raw DLT {t_raw1 / t_raw2:.2f}x. "
