@@ -348,3 +348,30 @@ def test_a_track_is_not_carried_onto_empty_floor():
         states.append(recs[0]["state"] if recs else None)
     assert states[:4] == ["detected"] * 4
     assert states[4:] == [None] * 6, states
+
+
+def test_cli_follows_the_plane_back_to_the_frames_before_a_tag_is_read(tmp_path, seq):
+    # The tag cannot be read in the first 4 frames (a bar across it): offline, the frames before its first
+    # reading get poses by following its plane backwards from there; --causal (live) cannot.
+    p = tmp_path / "late.mp4"
+    with video.open_sink(p, fps=30, crf=10, fragmented=False) as s:
+        for i, (f, tr) in enumerate(seq):
+            s.write(_occlude(f, tr["tags"][0]["corners"]) if i < 4 else f)
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"K": np.asarray(seq[0][1]["K"]).tolist()}))
+    for causal in (False, True):
+        poses = tmp_path / f"p{causal}.jsonl"
+        r = _run("ar", p, "-o", tmp_path / f"o{causal}.mp4", "--camera", cam, "--poses", poses, "-q",
+                 *(["--causal"] if causal else []))
+        assert r.returncode == 0, r.stderr
+        frames = [json.loads(x) for x in poses.read_text().splitlines()[1:]]
+        assert len(frames) == N
+        for i in range(4):
+            dets = frames[i]["detections"]
+            if causal:
+                assert dets == []
+                continue
+            (d,) = dets
+            assert d["state"] == "bridged"
+            assert np.abs(np.asarray(d["corners"]) - seq[i][1]["tags"][0]["corners"]).max() < 1.5
+            assert _angle(d["pose"]["R"], seq[i][1]["tags"][0]["R"]) < 2.0

@@ -493,19 +493,30 @@ class LagSmoother:
     forward and backward, gaps of at most ``max_gap`` frames filled from both sides). Memory: ``lag``
     frames. Why 6: a gap's pose is interpolated by the motion model, good over a few frames; on Tag0's
     16-frame gap (frames 502-517) the interpolated cube visibly left the tag (one tag side off at frame
-    510), so longer gaps stay without a pose until the plane itself is followed."""
+    510), so longer gaps stay without a pose until the plane itself is followed.
 
-    def __init__(self, K, tag_size: float = 1.0, dist=None, lag: int = 15, past: int = 30, max_gap: int = 6):
+    **The plane followed backwards.** When a tag is first read in a frame (its track has no record in
+    the frames held back), its plane is aligned from that frame back through the held frames not yet
+    emitted (the aligner of the session, each step verified by its correlation ≥ ``min_score``): the frames
+    before a tag is first read (grazing views, a blur streak) get ``state="bridged"`` records from the
+    frame after them."""
+
+    def __init__(self, K, tag_size: float = 1.0, dist=None, lag: int = 15, past: int = 30, max_gap: int = 6,
+                 min_score: float = 0.75, min_coverage: float = 0.6):
         self.K, self.tag_size, self.dist = K, tag_size, dist
         self.lag, self.past, self.max_gap = int(lag), int(past), int(max_gap)
-        self._frames: list = []  # (frame, time, records) of the window; the last `lag` not yet emitted
+        self.min_score, self.min_coverage = float(min_score), float(min_coverage)
+        self._frames: list = []  # (frame, time, records, samples, image) of the window
         self._emitted = 0  # how many of the window's frames were emitted
 
-    def push(self, frame, time: float, records: list) -> list:
-        """Adds a processed frame; returns the ``[(frame, records)]`` now ready (oldest first)."""
+    def push(self, frame, time: float, records: list, image=None) -> list:
+        """Adds a processed frame (``image``: its pixels, for following a new tag's plane backwards);
+        returns the ``[(frame, records)]`` now ready (oldest first)."""
         from .track import _samples
 
-        self._frames.append((frame, float(time), records, _samples(records)))
+        if image is not None and self.K is not None:
+            self._follow_back(records, image)
+        self._frames.append((frame, float(time), records, _samples(records), image))
         out = []
         while len(self._frames) - self._emitted > self.lag:
             out.append(self._emit())
@@ -522,19 +533,55 @@ class LagSmoother:
         from .track import smooth_poses
 
         i = self._emitted
-        window = [(t, recs) for _, t, recs, _ in self._frames]
-        if self.K is not None and any(smp for *_, smp in self._frames):
+        window = [(t, recs) for _, t, recs, _, _ in self._frames]
+        if self.K is not None and any(f[3] for f in self._frames):
             recs = smooth_poses(window, self.K, tag_size=self.tag_size, dist=self.dist, only=(i,), max_gap=self.max_gap,
-                                samples=[smp for *_, smp in self._frames])[i][1]
+                                samples=[f[3] for f in self._frames])[i][1]
         else:
             recs = self._frames[i][2]
         frame = self._frames[i][0]
+        self._frames[i] = self._frames[i][:4] + (None,)  # its pixels are drawn on from here: not a template
         self._emitted += 1
         if self._emitted > self.past:  # drop what is older than the past context
             drop = self._emitted - self.past
             del self._frames[:drop]
             self._emitted -= drop
         return frame, recs
+
+
+    def _follow_back(self, records, image) -> None:
+        from .geometry import estimate_pose, square_homography
+        from .track import _samples, align_tag
+
+        held = range(len(self._frames) - 1, self._emitted - 1, -1)  # newest first, not yet emitted
+        for r in records:
+            key = (r.get("family", "course"), r["id"])
+            if r.get("state") != "detected" or r.get("_pose") is None:
+                continue
+            if any(key == (q.get("family", "course"), q["id"]) for f in self._frames for q in f[2]):
+                continue  # not a new track
+            corners = np.asarray(r["corners"], dtype=np.float64)
+            prev = corners
+            for j in held:
+                _, _, recs, _, img = self._frames[j]
+                if img is None:
+                    break
+                try:
+                    a = align_tag(image, corners, img, prev)
+                except ValueError:
+                    break
+                if a.score < self.min_score or a.coverage < self.min_coverage:
+                    break
+                try:
+                    pose = estimate_pose(a.corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
+                except ValueError:
+                    break
+                recs.append({"id_from_track": False, "family": key[0], "id": int(key[1]),
+                             "corners": a.corners.round(4).tolist(), "pose": pose_record(pose), "tracked": True,
+                             "state": "bridged", "margin": None, "_pose": pose,
+                             "_homography": square_homography(a.corners)})
+                self._frames[j] = self._frames[j][:3] + (_samples(recs), img)
+                prev = a.corners
 
 
 def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = False, axes: bool = False,
@@ -627,7 +674,9 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
     frames = None
     failure: BaseException | None = None
     sink_failed = False
-    lagger = LagSmoother(pipe.K, tag_size, pipe.dist) if (track and not causal and src.kind == "video") else None
+    lagger = (LagSmoother(pipe.K, tag_size, pipe.dist, min_score=pipe.session_params["min_score"],
+                          min_coverage=pipe.session_params["min_coverage"])
+              if (track and not causal and src.kind == "video") else None)
     processed = 0
 
     def _emit(index, time, out, recs):
@@ -670,7 +719,7 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
                     _, recs = pipe.process(fr.image, fr.time, draw=False)
                     if pipe.K is not None and lagger.K is None:
                         lagger.K = pipe.K
-                    for (fi, ft, img), rs in lagger.push((fr.index, fr.time, fr.image), fr.time, recs):
+                    for (fi, ft, img), rs in lagger.push((fr.index, fr.time, fr.image), fr.time, recs, fr.image):
                         _emit(fi, ft, pipe.draw(img, rs, inplace=True), rs)
                 bar.update()
                 processed += 1
