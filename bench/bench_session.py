@@ -118,11 +118,12 @@ def main() -> int:
         for label, kw in (("causal: corners (One-Euro)", {}), ("causal: none", {"smooth": False})):
             frames, fps = run(mp4, truths, **kw)
             rows = [(label, score(frames, truths), f"{fps:.1f}")]
-            if not kw:
+            if kw:  # what `tagsight ar` does on a file: raw corners, then the poses smoothed offline
                 t0 = time.perf_counter()
                 smoothed = tagsight.track.smooth_poses(frames, K)
                 ms = (time.perf_counter() - t0) / len(frames) * 1e3
-                rows.append(("offline: + `smooth_poses`", score(smoothed, truths), f"+{ms:.2f} ms/frame"))
+                rows.append(("offline (`tagsight ar` on a file): raw corners + `smooth_poses`", score(smoothed, truths),
+                             f"+{ms:.2f} ms/frame"))
             for lab, r, speed in rows:
                 emit(f"| {name} | {lab} | {r['with_pose']}/{r['in_view']} ({100 * r['with_pose'] / r['in_view']:.1f}%) | "
                      f"{r['med']:.2f}° | {r['p95']:.2f}° | {r['off5']} | {r['jit95']:.2f}° | {speed} |")

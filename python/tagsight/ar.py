@@ -609,7 +609,8 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
     frame size cap (:func:`tagsight.files.max_pixels`). ``extra_inputs``: (label, path) pairs of other
     files the run reads (e.g. the camera file), which no output may overwrite. ``detector``: a
     :class:`tagsight.Detector` (e.g. ``Detector(ids=[7])``), default settings otherwise.
-    ``causal``: poses from the past frames only (as live); by default, with tracking, each frame's poses
+    ``causal``: poses from the past frames only (as live), the corners smoothed by the One-Euro filter
+    (``smooth``); by default, on a video with tracking, the corners are left raw and each frame's poses
     are smoothed with the 15 frames after it too (:class:`LagSmoother`; the ambiguity decided over the
     track, gaps filled from both sides), so the output trails the input by 15 frames.
 
@@ -648,7 +649,11 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
         from .detect import Detector
 
         pipe = ARPipeline(camera=K, dist=dist, tag_size=tag_size, template=tpl, cube=cube, axes=axes,
-                          track=track, smooth=smooth, detector=detector if detector is not None else
+                          # Offline the poses are smoothed, so the corners are not: smoothing both lags (on
+                          # the hand-held clips of bench_session, pose smoothing on raw corners: rotation p95
+                          # 0.38 / 0.43 deg, on One-Euro corners 0.36 / 0.47).
+                          track=track, smooth=smooth and (causal or src.kind != "video"),
+                          detector=detector if detector is not None else
                           (Detector(family=family) if family is not None else None),
                           cube_style=None if cube_alpha is None else {"alpha": float(cube_alpha)})
         sink = open_sink(output_path, fps=src.fps, preset=preset, crf=crf, max_bitrate=src.bit_rate,
@@ -905,7 +910,8 @@ def register_cli(subparsers) -> None:
                    help="poses from past frames only, as live (default on a video file: each frame's poses are "
                         "also smoothed with the 15 frames after it, the output trailing by 15 frames)")
     p.add_argument("--no-smooth", action="store_true",
-                   help="with tracking, do not smooth the corners (bridging and flip resolution stay on)")
+                   help="with tracking, do not smooth the corners (--causal or images; offline on a video they "
+                        "are left raw anyway and the poses are smoothed)")
     p.add_argument("--fps", type=number(MIN_FPS, MAX_FPS), default=None, metavar="F",
                    help=f"frame rate for image/folder inputs, {MIN_FPS:g}..{MAX_FPS:g} (default 30)")
     p.add_argument("--preset", default="ultrafast", choices=X264_PRESETS, metavar="P",
