@@ -826,33 +826,15 @@ pub(crate) mod tests_support {
     pub fn render_tag(w: usize, hgt: usize, id: u32, h: &Matrix3<f64>) -> Vec<u8> {
         let pat = tag::pattern(id).unwrap();
         let hi = h.try_inverse().unwrap();
-        let ss = 8;
-        let mut out = vec![0u8; w * hgt];
-        for y in 0..hgt {
-            for x in 0..w {
-                let mut acc = 0.0;
-                for j in 0..ss {
-                    for i in 0..ss {
-                        let sx = x as f64 - 0.5 + (i as f64 + 0.5) / ss as f64;
-                        let sy = y as f64 - 0.5 + (j as f64 + 0.5) / ss as f64;
-                        let p = hi * Vector3::new(sx, sy, 1.0);
-                        let (u, v) = (p.x / p.z, p.y / p.z);
-                        let val = if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) {
-                            if pat[(v * 8.0) as usize][(u * 8.0) as usize] {
-                                220.0
-                            } else {
-                                30.0
-                            }
-                        } else {
-                            220.0
-                        };
-                        acc += val;
-                    }
-                }
-                out[y * w + x] = (acc / (ss * ss) as f64).round() as u8;
+        crate::testutil::supersample(w, hgt, 8, |sx, sy| {
+            let p = hi * Vector3::new(sx, sy, 1.0);
+            let (u, v) = (p.x / p.z, p.y / p.z);
+            if (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v) && !pat[(v * 8.0) as usize][(u * 8.0) as usize] {
+                30.0
+            } else {
+                220.0
             }
-        }
-        out
+        })
     }
 }
 

@@ -528,29 +528,20 @@ pub(crate) mod tests_support {
         let cells = fam.cells_of(id, rotation).unwrap();
         let hi = h.try_inverse().unwrap();
         let (n, q, off) = (fam.size as f64, fam.quad_cells as f64, fam.quad_offset as f64);
-        let ss = 8;
-        let mut out = vec![0u8; w * hgt];
-        for y in 0..hgt {
-            for x in 0..w {
-                let mut acc = 0.0;
-                for j in 0..ss {
-                    for i in 0..ss {
-                        let sx = x as f64 - 0.5 + (i as f64 + 0.5) / ss as f64;
-                        let sy = y as f64 - 0.5 + (j as f64 + 0.5) / ss as f64;
-                        let p = hi * Vector3::new(sx, sy, 1.0);
-                        let (c, r) = (p.x / p.z * q + off, p.y / p.z * q + off);
-                        let white = if (0.0..n).contains(&c) && (0.0..n).contains(&r) {
-                            cells[r as usize * fam.size + c as usize].unwrap_or(true)
-                        } else {
-                            true
-                        };
-                        acc += if white { 220.0 } else { 30.0 };
-                    }
-                }
-                out[y * w + x] = (acc / (ss * ss) as f64).round() as u8;
+        crate::testutil::supersample(w, hgt, 8, |sx, sy| {
+            let p = hi * Vector3::new(sx, sy, 1.0);
+            let (c, r) = (p.x / p.z * q + off, p.y / p.z * q + off);
+            let white = if (0.0..n).contains(&c) && (0.0..n).contains(&r) {
+                cells[r as usize * fam.size + c as usize].unwrap_or(true)
+            } else {
+                true
+            };
+            if white {
+                220.0
+            } else {
+                30.0
             }
-        }
-        out
+        })
     }
 }
 

@@ -641,23 +641,7 @@ mod tests {
                 (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0.0
             })
         };
-        let ss = 16;
-        let mut out = vec![0u8; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                let mut cov = 0;
-                for j in 0..ss {
-                    for i in 0..ss {
-                        let sx = x as f64 - 0.5 + (i as f64 + 0.5) / ss as f64;
-                        let sy = y as f64 - 0.5 + (j as f64 + 0.5) / ss as f64;
-                        cov += inside(sx, sy) as u32;
-                    }
-                }
-                let f = cov as f64 / (ss * ss) as f64;
-                out[y * w + x] = (230.0 - 210.0 * f).round() as u8;
-            }
-        }
-        out
+        crate::testutil::supersample(w, h, 16, |x, y| if inside(x, y) { 20.0 } else { 230.0 })
     }
 
     #[test]

@@ -60,6 +60,20 @@ pub fn quad_size(q: &Quad) -> f64 {
         / 4.0
 }
 
+/// The quad's centre (mean of its corners).
+fn centre(q: &Quad) -> [f64; 2] {
+    [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0]
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// The largest distance between corresponding corners of two quads.
+fn max_corner_dist(a: &Quad, b: &Quad) -> f64 {
+    (0..4).map(|i| dist(a[i], b[i])).fold(0.0, f64::max)
+}
+
 /// Is the quad convex with a consistent winding (the image of a square seen from the front)?
 fn quad_convex(q: &Quad) -> bool {
     let mut sign = 0.0;

@@ -124,8 +124,8 @@ pub struct Record {
     pub pose: Option<ChosenPose>,
     /// Bridged: the alignment's normalised cross-correlation.
     pub score: Option<f64>,
-    /// Whether the record belongs to a track (false: a tag of unsure ID, or a second tag with a tracked
-    /// tag's ID, reported as detected).
+    /// Whether the record belongs to a track (false: a tag whose ID is unsure and that sits on no track
+    /// with one of its candidate IDs, reported as detected).
     pub on_track: bool,
 }
 
@@ -182,18 +182,6 @@ pub struct Session {
     last_time: Option<f64>,
     /// Counters since the session began (not reset by [`Session::reset`]).
     pub stats: SessionStats,
-}
-
-fn centre(q: &Quad) -> [f64; 2] {
-    [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0]
-}
-
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
-}
-
-fn max_corner_dist(a: &Quad, b: &Quad) -> f64 {
-    (0..4).map(|i| dist(a[i], b[i])).fold(0.0, f64::max)
 }
 
 /// A copy of the pixels of `img` inside `roi`.
@@ -465,7 +453,7 @@ impl Session {
             self.last_pose.remove(&k);
         }
 
-        // 4. Untracked tags: unsure IDs, and second tags with a tracked tag's ID.
+        // 4. Untracked tags: unsure IDs on no track of theirs.
         records.sort_by(|a, b| (&*a.family, a.id).cmp(&(&*b.family, b.id)));
         for d in extra {
             let sigma = d.corner_sigma;

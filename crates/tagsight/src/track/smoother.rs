@@ -101,7 +101,6 @@ fn rts(t: &[f64], z: &[Option<f64>], r: &[f64], q: &[f64]) -> (Vec<f64>, Vec<Opt
     // Backward (RTS): x_s = x + C (x_s,next − x_pred,next), C = P Fᵀ P_pred,next⁻¹.
     let mut out = vec![0.0; n];
     let mut xn = xs[n - 1];
-    let mut pn = ps[n - 1];
     out[n - 1] = xn[0];
     for i in (0..n - 1).rev() {
         let dt = (t[i + 1] - t[i]).max(1e-6);
@@ -113,7 +112,6 @@ fn rts(t: &[f64], z: &[Option<f64>], r: &[f64], q: &[f64]) -> (Vec<f64>, Vec<Opt
         if det.abs() < 1e-300 {
             out[i] = xs[i][0];
             xn = xs[i];
-            pn = ps[i];
             continue;
         }
         let inv = [[pf[1][1] / det, -pf[0][1] / det], [-pf[1][0] / det, pf[0][0] / det]];
@@ -123,10 +121,8 @@ fn rts(t: &[f64], z: &[Option<f64>], r: &[f64], q: &[f64]) -> (Vec<f64>, Vec<Opt
         ];
         let dx = [xn[0] - xp[i + 1][0], xn[1] - xp[i + 1][1]];
         let x = [xs[i][0] + c[0][0] * dx[0] + c[0][1] * dx[1], xs[i][1] + c[1][0] * dx[0] + c[1][1] * dx[1]];
-        let _ = &pn; // covariance of the smoothed state is not needed downstream
         out[i] = x[0];
         xn = x;
-        pn = p;
     }
     (out, innov)
 }

@@ -284,11 +284,7 @@ impl Tracker {
             Some(tr) => {
                 let pred = tr.predict(t);
                 let size = quad_size(&tr.raw).max(1.0);
-                let off_by = |q: &Quad| {
-                    (0..4)
-                        .map(|i| ((pred[i][0] - q[i][0]).powi(2) + (pred[i][1] - q[i][1]).powi(2)).sqrt())
-                        .fold(0.0, f64::max)
-                };
+                let off_by = |q: &Quad| max_corner_dist(&pred, q);
                 // The same quad with its corners in the track's order: a blurred orientation cell can make
                 // the decoder read the tag turned by 90°; where the track is sure (the quad sits where it
                 // is predicted, only its labels turned), the track's orientation wins.
