@@ -244,7 +244,7 @@ class ARPipeline:
         if not self.track:
             self._stats["frames"] += 1
             for d in self._detect_full(frame):
-                records.append(self._record(d.family, d.id, d.corners, d.homography, self._pose(d), False,
+                records.append(make_record(d.family, d.id, d.corners, d.homography, self._pose(d), False,
                                             "detected", d.margin))
             self._stats["detected"] += len(records)
         else:
@@ -277,27 +277,32 @@ class ARPipeline:
             d = None if det is None else Detector._wrap([det], None)[0]
             if d is not None and not d.id_certain:
                 continue  # an unsure ID could put another ID's template on the tag
-            p = None
-            if pose is not None:
-                best, alt, llr = pose
-                p = Pose._from_core(best, self.K, None if alt is None else Pose._from_core(alt, self.K), llr)
-            records.append(self._record(family, tid, corners, H, p, tracked, state,
+            p = None if pose is None else Pose._from_core_estimate(pose, self.K)
+            records.append(make_record(family, tid, corners, H, p, tracked, state,
                                         None if d is None else d.margin, d is not None and d.id_from_track))
         return records
 
-    def _record(self, family, tid, corners, H, pose, tracked, state, margin, id_from_track=False) -> dict:
-        return {
-            "id_from_track": bool(id_from_track),
-            "family": str(family),
-            "id": int(tid),
-            "corners": np.asarray(corners, dtype=float).round(4).tolist(),
-            "pose": pose_record(pose),
-            "tracked": bool(tracked),
-            "state": state,
-            "margin": None if margin is None else round(float(margin), 4),
-            "_pose": pose,
-            "_homography": np.asarray(H, dtype=np.float64),
-        }
+
+def make_record(family, tid, corners, H, pose, tracked, state, margin=None, id_from_track=False, **extra) -> dict:
+    """One AR record (see :class:`ARPipeline`): ``H`` None is the homography of ``corners``; ``extra``
+    keys (e.g. ``smoothed``) are added after the standard ones."""
+    if H is None:
+        from .geometry import square_homography
+
+        H = square_homography(corners)
+    return {
+        "id_from_track": bool(id_from_track),
+        "family": str(family),
+        "id": int(tid),
+        "corners": np.asarray(corners, dtype=float).round(4).tolist(),
+        "pose": pose_record(pose),
+        "tracked": bool(tracked),
+        "state": state,
+        "margin": None if margin is None else round(float(margin), 4),
+        **extra,
+        "_pose": pose,
+        "_homography": np.asarray(H, dtype=np.float64),
+    }
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -550,7 +555,7 @@ class LagSmoother:
 
 
     def _follow_back(self, records, image) -> None:
-        from .geometry import estimate_pose, square_homography
+        from .geometry import estimate_pose
         from .track import _samples, align_tag
 
         held = range(len(self._frames) - 1, self._emitted - 1, -1)  # newest first, not yet emitted
@@ -576,10 +581,7 @@ class LagSmoother:
                     pose = estimate_pose(a.corners, self.K, side=self.tag_size, dist=self.dist, refine=True)
                 except ValueError:
                     break
-                recs.append({"id_from_track": False, "family": key[0], "id": int(key[1]),
-                             "corners": a.corners.round(4).tolist(), "pose": pose_record(pose), "tracked": True,
-                             "state": "bridged", "margin": None, "_pose": pose,
-                             "_homography": square_homography(a.corners)})
+                recs.append(make_record(key[0], key[1], a.corners, None, pose, True, "bridged"))
                 self._frames[j] = self._frames[j][:3] + (_samples(recs), img)
                 prev = a.corners
 

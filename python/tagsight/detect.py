@@ -461,9 +461,7 @@ class VideoDetector:
         for _track, det, pose in recs:
             d = Detector._wrap([det], None)[0]
             if pose is not None:
-                K = pose_args[0]
-                best, alt, llr = pose
-                d = dataclasses.replace(d, pose=Pose._from_core(best, K, None if alt is None else Pose._from_core(alt, K), llr))
+                d = dataclasses.replace(d, pose=Pose._from_core_estimate(pose, pose_args[0]))
             found.append(d)
         found.sort(key=lambda d: (d.family, d.id, float(d.center[0])))
         return found

@@ -184,6 +184,12 @@ class Pose:
             object.__setattr__(self, name, v)
         return self
 
+    @classmethod
+    def _from_core_estimate(cls, estimate, K) -> "Pose":
+        """The Pose of the core's (best, alternative | None, llr | None), the alternative attached."""
+        best, alt, llr = estimate
+        return cls._from_core(best, K, None if alt is None else cls._from_core(alt, K), llr)
+
     @property
     def ambiguous(self) -> bool:
         """The corners' noise explains the difference between this pose and its alternative (see the class
@@ -402,9 +408,7 @@ def estimate_pose(image_points, K, side: float = 1.0, dist=None, refine: bool = 
     sigma = None
     if corner_sigma is not None:
         sigma = np.broadcast_to(np.asarray(corner_sigma, dtype=np.float64), (len(img),)).tolist()
-    best, alt, llr = _core.estimate_pose(img, obj, Km, _dist(dist), bool(refine), None, sigma)
-    alternative = None if alt is None else Pose._from_core(alt, Km)
-    return Pose._from_core(best, Km, alternative, llr)
+    return Pose._from_core_estimate(_core.estimate_pose(img, obj, Km, _dist(dist), bool(refine), None, sigma), Km)
 
 
 def rotation_angle(A, B) -> float:

@@ -254,8 +254,8 @@ def smooth_poses(frames, K, tag_size: float = 1.0, dist=None, max_gap: int = 10,
     ``smoothed=True``. ``only``: the frame indices whose records are wanted (the others are returned as
     given; a fixed-lag user wants one); ``samples``: the frames' ``_samples`` when already computed.
     Parameters by name (:func:`smoother_param_docs`)."""
-    from .ar import pose_record
-    from .geometry import Pose, _dist, project, square_homography, tag_object_points
+    from .ar import make_record, pose_record
+    from .geometry import Pose, _dist, project, tag_object_points
 
     K = np.asarray(K, dtype=np.float64)
     dist = _dist(dist)
@@ -295,8 +295,6 @@ def smooth_poses(frames, K, tag_size: float = 1.0, dist=None, max_gap: int = 10,
                     out[i][1][smp[0]].update(_pose=pose, pose=pose_record(pose), smoothed=True)
                 else:
                     corners = project(obj, K, pose.R, pose.t, dist)
-                    out[i][1].append({"id_from_track": False, "family": key[0], "id": int(key[1]),
-                                      "corners": np.asarray(corners).round(4).tolist(), "pose": pose_record(pose),
-                                      "tracked": True, "state": "interpolated", "margin": None, "smoothed": True,
-                                      "_pose": pose, "_homography": square_homography(corners)})
+                    out[i][1].append(make_record(key[0], key[1], corners, None, pose, True, "interpolated",
+                                                 smoothed=True))
     return out
