@@ -375,3 +375,37 @@ def test_cli_follows_the_plane_back_to_the_frames_before_a_tag_is_read(tmp_path,
             assert d["state"] == "bridged"
             assert np.abs(np.asarray(d["corners"]) - seq[i][1]["tags"][0]["corners"]).max() < 1.5
             assert _angle(d["pose"]["R"], seq[i][1]["tags"][0]["R"]) < 2.0
+
+
+def test_pipeline_on_yuv_frames_matches_bgr_frames_and_draws_only_its_region(clip, seq):
+    """`tagsight ar` keeps a video's frames as YUV (video.YuvImage): the luma is searched and only the
+    region drawn on is converted. Same tags, same poses and the same picture as from BGR frames."""
+    p, _ = clip
+    K = seq[0][1]["K"]
+    tpl = synth.make_template_image(64)
+    with video.open_source(p, yuv=True) as s:
+        yuv = [f.image for f in s]
+    with video.open_source(p) as s:
+        bgr = [f.image for f in s]
+    assert isinstance(yuv[0], video.YuvImage) and isinstance(bgr[0], np.ndarray)
+    a, b = ARPipeline(camera=K, template=tpl, cube=True), ARPipeline(camera=K, template=tpl, cube=True)
+    for i, (fy, fb, (_, truth)) in enumerate(zip(yuv, bgr, seq)):
+        before = fy.data.copy()
+        out_y, ry = a.process(fy, truth["time"])
+        out_b, rb = b.process(fb, truth["time"])
+        assert [r["id"] for r in ry] == [r["id"] for r in rb] == [15]
+        # The luma and swscale's BGR differ by its rounding (a level): corners agree to a few hundredths.
+        assert np.abs(np.asarray(ry[0]["corners"]) - np.asarray(rb[0]["corners"])).max() < 0.1
+        assert _angle(ry[0]["pose"]["R"], rb[0]["pose"]["R"]) < 0.5
+        assert isinstance(out_y, video.YuvImage) and out_y is not fy
+        assert np.array_equal(fy.data, before)  # not drawn in place unless asked
+        pic = out_y.bgr().astype(int)
+        assert np.abs(pic - out_b).mean() < 2.0  # the same picture (swscale's rounding apart)
+        # Only the box around the tag and its cube was converted and drawn: the rest is the decoder's.
+        x0, y0, x1, y1 = a._draw_box(ry, W, H)
+        changed = np.argwhere(out_y.y != fy.y)
+        assert changed.size and changed[:, 0].min() >= y0 and changed[:, 0].max() < y1
+        assert changed[:, 1].min() >= x0 and changed[:, 1].max() < x1
+        diff = np.abs(out_b.astype(int) - fb)  # everything the BGR drawing changed lies in the box too
+        ys, xs = np.nonzero(diff.max(2) > 0)
+        assert ys.min() >= y0 and ys.max() < y1 and xs.min() >= x0 and xs.max() < x1

@@ -155,3 +155,98 @@ def test_unfinished_fragmented_mp4_is_playable(tmp_path):
     assert len(got) >= 60  # at least the first 2-second fragment
     assert np.abs(got[30].image.astype(int) - frames[30].astype(int)).mean() < 6
     assert len(list(video.open_source(p))) == 150
+
+
+# --------------------------------------------------------------------- frames kept as YUV (YuvImage)
+
+
+def _yuv_video(tmp_path, name="yuv.mp4", n=6, w=160, h=120, **kw):
+    p = tmp_path / name
+    with video.open_sink(p, fps=30, crf=12, **kw) as sink:
+        for f in _frames(n, h, w):
+            sink.write(f)
+    return p
+
+
+def test_yuv_source_matches_swscale_and_passes_through_losslessly(tmp_path):
+    import av
+
+    p = _yuv_video(tmp_path)
+    with av.open(str(p)) as c:
+        ref = [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
+    with video.open_source(p, yuv=True) as src:
+        frames = list(src)
+    assert all(isinstance(f.image, video.YuvImage) for f in frames)
+    for f, r in zip(frames, ref):
+        # Our BT.601 conversion against FFmpeg's swscale (the oracle): swscale rounds down (a flat Y of 50
+        # is 39 there, 39.59 by the standard, 40 here) and interpolates chroma, so a level or two apart.
+        d = np.abs(f.image.bgr().astype(int) - r)
+        assert d.mean() < 2.0 and np.percentile(d, 99) <= 6
+        # gray: the luma stretched to full range, what a BT.601 weighting of the BGR gives (up to rounding,
+        # and where colours past the gamut clip in BGR: the block's saturated edges)
+        b = f.image.bgr().astype(float)
+        g = np.abs(f.image.gray - (0.114 * b[..., 0] + 0.587 * b[..., 1] + 0.299 * b[..., 2]))
+        assert g.mean() < 0.5 and np.percentile(g, 95) <= 1.0
+    # Written as they are (lossless x264: crf 0) and read back: the same bytes.
+    q = tmp_path / "again.mp4"
+    with video.open_sink(q, fps=30, crf=0) as sink:
+        for f in frames:
+            sink.write(f.image)
+    with video.open_source(q, yuv=True) as src:
+        again = list(src)
+    assert len(again) == len(frames)
+    for a, b in zip(again, frames):
+        assert np.array_equal(a.image.data, b.image.data)
+
+
+def test_yuv_region_round_trip_changes_only_the_region(tmp_path):
+    p = _yuv_video(tmp_path)
+    with video.open_source(p, yuv=True) as src:
+        img = next(iter(src)).image
+    before = img.data.copy()
+    box = (20, 30, 84, 90)
+    roi = img.bgr(box)
+    assert roi.shape == (60, 64, 3)
+    assert np.array_equal(roi, img.bgr()[30:90, 20:84])
+    img.put_bgr(box, roi)  # untouched pixels come back within one level
+    assert np.abs(img.data.astype(int) - before).max() <= 1
+    roi[:] = (0, 0, 255)
+    img.put_bgr(box, roi)
+    full = img.bgr()
+    assert np.abs(full[30:90, 20:84].astype(int) - (0, 0, 255)).max() <= 3
+    y = img.y.astype(int) - before[:120].astype(int)
+    y[30:90, 20:84] = 0
+    assert not y.any()  # nothing outside the box moved
+    with pytest.raises(ValueError, match="even"):
+        img.put_bgr((1, 0, 9, 8), np.zeros((8, 8, 3), np.uint8))
+
+
+def test_bt709_video_keeps_its_colours_and_says_so(tmp_path):
+    import av
+
+    w, h = 160, 120
+    bgr = _frames(1, h, w)[0]
+    from tagsight import _core
+
+    i420 = _core.bgr_to_yuv420(bgr, "bt709", False)
+    frame = video.YuvImage(i420, w, h, "bt709", False)
+    p = tmp_path / "hd.mp4"
+    with video.open_sink(p, fps=30, crf=0) as sink:
+        sink.write(frame)
+    with av.open(str(p)) as c:
+        assert c.streams.video[0].codec_context.colorspace == 1  # BT.709 in the stream's metadata
+    with video.open_source(p, yuv=True) as src:
+        back = next(iter(src)).image
+    assert back.matrix == "bt709"
+    assert np.array_equal(back.data, frame.data)
+    assert np.abs(back.bgr().astype(int) - bgr).mean() < 1.5
+    # Read as BT.601 the colours would be off: the matrix matters.
+    wrong = _core.yuv420_to_bgr(back.y, back.u, back.v, "bt601", False)
+    assert np.abs(wrong.astype(int) - bgr).mean() > 2 * np.abs(back.bgr().astype(int) - bgr).mean()
+
+
+def test_odd_sized_video_frames_stay_bgr(tmp_path):
+    p = _yuv_video(tmp_path, w=161, h=97)
+    with video.open_source(p, yuv=True) as src:
+        f = next(iter(src))
+    assert isinstance(f.image, np.ndarray) and f.image.shape == (97, 161, 3)

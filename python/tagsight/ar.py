@@ -29,6 +29,7 @@ import numpy as np
 from . import _core
 from ._core import DegenerateError
 from .geometry import _dist, default_camera, positive_size
+from .video import YuvImage
 
 __all__ = ["ARPipeline", "PosesWriter", "default_camera", "run_ar", "pose_record", "poses_header",
            "TEMPLATE_CUBE_ALPHA"]
@@ -201,26 +202,63 @@ class ARPipeline:
 
     # -- drawing --------------------------------------------------------------------------------------
 
-    def _draw(self, out: np.ndarray, records: list[dict]) -> None:
+    def _draw(self, out: np.ndarray, records: list[dict], offset=(0, 0)) -> None:
+        """Draws on ``out``, the region of the frame whose top-left pixel is ``offset`` (x, y)."""
         from . import render
 
+        T = np.array([[1.0, 0, -offset[0]], [0, 1, -offset[1]], [0, 0, 1]])
+        K = T @ self.K if self.K is not None else None
         for r in records:
             tid = r["id"]
             tpl = self.templates.get(tid, self.template)
             t0 = _time.perf_counter()
             if tpl is not None:
-                render.overlay(out, r["_homography"], tpl, inplace=True)
+                render.overlay(out, T @ np.asarray(r["_homography"]), tpl, inplace=True)
             t1 = _time.perf_counter()
             self._timings["overlay"] += t1 - t0
             pose = r["_pose"]
             if pose is not None and self.cube:
-                render.draw_cube(out, pose, self.K, self.tag_size, inplace=True, **self.cube_style)
+                render.draw_cube(out, pose, K, self.tag_size, inplace=True, **self.cube_style)
             self._timings["cube"] += _time.perf_counter() - t1
             if pose is not None and self.axes:
-                render.draw_axes(out, pose, self.K, self.tag_size, inplace=True)
+                render.draw_axes(out, pose, K, self.tag_size, inplace=True)
             outline = self.outline if self.outline is not None else (tpl is None and not self.cube and not self.axes)
             if outline:
-                render.draw_outline(out, np.asarray(r["corners"]), inplace=True)
+                render.draw_outline(out, np.asarray(r["corners"]) - np.asarray(offset, dtype=np.float64), inplace=True)
+
+    def _draw_box(self, records: list[dict], w: int, h: int):
+        """The region (x0, y0, x1, y1), even coordinates, that drawing ``records`` can touch: the tag quads
+        and the projected cube / axes, padded for line widths and antialiasing; the whole frame when a
+        drawn point is behind the camera (its projection is unbounded)."""
+        pts = []
+        s = self.tag_size
+        corners3 = np.array([[x, y, z] for x in (0, s) for y in (0, s) for z in (-s, 0, s)], dtype=np.float64)
+        for r in records:
+            pts.append(np.asarray(r["corners"], dtype=np.float64).reshape(-1, 2))
+            H = r.get("_homography")
+            if H is not None and self.templates.get(r["id"], self.template) is not None:
+                q = np.asarray(H, dtype=np.float64) @ np.array([[0, 1, 1, 0], [0, 0, 1, 1], [1, 1, 1, 1.0]])
+                if not np.all(q[2] > 1e-12):
+                    return (0, 0, w, h)
+                pts.append((q[:2] / q[2]).T)
+            pose = r.get("_pose")
+            if pose is not None and (self.cube or self.axes) and self.K is not None:
+                cam = corners3 @ np.asarray(pose.R, dtype=np.float64).T + np.asarray(pose.t, dtype=np.float64).reshape(3)
+                if not np.all(cam[:, 2] > 1e-9):
+                    return (0, 0, w, h)
+                q = cam @ self.K.T
+                pts.append(q[:, :2] / q[:, 2:3])
+        p = np.concatenate(pts)
+        if not np.all(np.isfinite(p)):
+            return (0, 0, w, h)
+        pad = 4 + 2 * float(self.cube_style.get("thickness", 3.0))
+        x0 = int(np.clip(np.floor(p[:, 0].min() - pad), 0, w)) & ~1
+        y0 = int(np.clip(np.floor(p[:, 1].min() - pad), 0, h)) & ~1
+        x1 = min(w, int(np.clip(np.ceil(p[:, 0].max() + pad), 0, w)) + 1) & ~1
+        y1 = min(h, int(np.clip(np.ceil(p[:, 1].max() + pad), 0, h)) + 1) & ~1
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return (x0, y0, x1, y1)
 
     # -- the frame step -------------------------------------------------------------------------------
 
@@ -228,9 +266,11 @@ class ARPipeline:
         """Processes one BGR (or gray) uint8 frame taken at ``time`` seconds (default: the monotonic clock,
         for live sources). Returns ``(out, records)``: ``out`` is a drawn copy of the frame (``inplace``:
         the BGR frame itself, drawn on — saves a copy when the caller owns the frame), or the frame itself
-        when no tag is seen (passed through unchanged)."""
-        if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim not in (2, 3):
-            raise ValueError("frame must be a uint8 numpy array, HxW or HxWx3")
+        when no tag is seen (passed through unchanged). A :class:`tagsight.video.YuvImage` (a decoded video
+        frame) works too: its luma is searched, and only the region drawn on is converted to BGR and back."""
+        yuv = isinstance(frame, YuvImage)
+        if not yuv and (not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim not in (2, 3)):
+            raise ValueError("frame must be a uint8 numpy array, HxW or HxWx3 (or a tagsight.video.YuvImage)")
         t = float(_time.monotonic() if time is None else time)
         if self._last_time is not None and t < self._last_time:
             self.reset()  # time went backwards (a new clip): start afresh
@@ -241,14 +281,15 @@ class ARPipeline:
             self._session.set_camera(self.K, self.dist, self.tag_size)
         records: list[dict] = []
 
+        pixels = frame.gray if yuv else frame
         if not self.track:
             self._stats["frames"] += 1
-            for d in self._detect_full(frame):
+            for d in self._detect_full(pixels):
                 records.append(make_record(d.family, d.id, d.corners, d.homography, self._pose(d), False,
                                             "detected", d.margin))
             self._stats["detected"] += len(records)
         else:
-            records = self._process_tracked(frame, t)
+            records = self._process_tracked(pixels, t)
         self._frame_no += 1
         if not records or not draw:
             return frame, records
@@ -259,6 +300,19 @@ class ARPipeline:
         a copy of ``frame`` (``inplace``: on the BGR frame itself); the frame itself when there are none."""
         if not records:
             return frame
+        if isinstance(frame, YuvImage):
+            box = self._draw_box(records, frame.width, frame.height)
+            if box is None:
+                return frame
+            t0 = _time.perf_counter()
+            out = frame if inplace else frame.copy()
+            roi = out.bgr(box)
+            self._timings["copy"] += _time.perf_counter() - t0
+            self._draw(roi, records, box[:2])
+            t0 = _time.perf_counter()
+            out.put_bgr(box, roi)
+            self._timings["copy"] += _time.perf_counter() - t0
+            return out
         t0 = _time.perf_counter()
         if inplace and frame.ndim == 3 and frame.shape[2] == 3 and frame.flags.writeable:
             out = frame
@@ -644,7 +698,8 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
     _check_paths(input_path, output_path, kind, template, poses_path, plot_path, extra_inputs)
 
     tpl = _template_image(template, "template") if template is not None else None
-    src = open_source(input_path, fps=fps, threads=threads, max_pixels=max_pixels)
+    # A video's frames stay YUV from decoder to encoder (YuvImage): only the drawn region is converted.
+    src = open_source(input_path, fps=fps, threads=threads, max_pixels=max_pixels, yuv=True)
     try:
         if K is None and on_warning is not None and (cube or axes or poses_path or plot_path):
             on_warning(CAMERA_GUESS_WARNING)
@@ -726,7 +781,8 @@ def run_ar(input_path, output_path, *, family=None, template=None, cube: bool = 
                     _, recs = pipe.process(fr.image, fr.time, draw=False)
                     if pipe.K is not None and lagger.K is None:
                         lagger.K = pipe.K
-                    for (fi, ft, img), rs in lagger.push((fr.index, fr.time, fr.image), fr.time, recs, fr.image):
+                    pixels = fr.image.gray if isinstance(fr.image, YuvImage) else fr.image
+                    for (fi, ft, img), rs in lagger.push((fr.index, fr.time, fr.image), fr.time, recs, pixels):
                         _emit(fi, ft, pipe.draw(img, rs, inplace=True), rs)
                 bar.update()
                 processed += 1

@@ -70,8 +70,111 @@ class Frame:
     """0-based position in the source."""
     time: float
     """Presentation time in seconds (from the container's timestamps; index / fps otherwise)."""
-    image: np.ndarray
-    """HxWx3 uint8 BGR."""
+    image: "np.ndarray | YuvImage"
+    """HxWx3 uint8 BGR (a :class:`YuvImage` from sources opened with ``yuv=True``)."""
+
+
+class YuvImage:
+    """A decoded video frame kept as the decoder gave it: 8-bit YUV 4:2:0, one contiguous I420 buffer
+    (Y, then U, then V), with its colour matrix and range.
+
+    ``tagsight ar`` keeps frames like this from decoder to encoder: the detector reads :attr:`gray` (the
+    luma, no colour conversion), and drawing converts only the region it draws on to BGR and back
+    (:meth:`bgr` / :meth:`put_bgr`, in Rust: ``tagsight::color``), so most pixels are never converted
+    — a 1080p frame costs about 8 ms of CPU less than a BGR round trip through FFmpeg's swscale.
+    """
+
+    __slots__ = ("data", "width", "height", "matrix", "full_range", "_gray")
+
+    def __init__(self, data: np.ndarray, width: int, height: int, matrix: str = "bt601", full_range: bool = False):
+        w, h = int(width), int(height)
+        if w % 2 or h % 2:
+            raise ValueError(f"a YuvImage needs even sizes, got {w}x{h}")
+        if not isinstance(data, np.ndarray) or data.dtype != np.uint8 or data.size != w * h * 3 // 2:
+            raise ValueError(f"a {w}x{h} I420 frame is a uint8 array of {w * h * 3 // 2} bytes")
+        if matrix not in ("bt601", "bt709"):
+            raise ValueError(f"matrix must be 'bt601' or 'bt709', got {matrix!r}")
+        self.data = np.ascontiguousarray(data).reshape(h * 3 // 2, w)
+        self.width, self.height, self.matrix, self.full_range = w, h, matrix, bool(full_range)
+        self._gray = None
+
+    @property
+    def shape(self) -> tuple:
+        """(height, width, 3): the shape of the BGR image it stands for."""
+        return (self.height, self.width, 3)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.data[: self.height]
+
+    def _chroma(self, k: int) -> np.ndarray:
+        h, w = self.height, self.width
+        n = (h // 2) * (w // 2)
+        return self.data.reshape(-1)[h * w + k * n: h * w + (k + 1) * n].reshape(h // 2, w // 2)
+
+    @property
+    def u(self) -> np.ndarray:
+        return self._chroma(0)
+
+    @property
+    def v(self) -> np.ndarray:
+        return self._chroma(1)
+
+    @property
+    def gray(self) -> np.ndarray:
+        """The frame in gray, 0..255 (the luma; limited-range luma stretched to full range)."""
+        if self._gray is None:
+            from . import _core
+
+            self._gray = self.y if self.full_range else _core.luma_to_gray(self.y)
+        return self._gray
+
+    def bgr(self, box=None) -> np.ndarray:
+        """The frame (or the region ``box`` = (x0, y0, x1, y1), even coordinates) in BGR, a new array."""
+        from . import _core
+
+        x0, y0, x1, y1 = (0, 0, self.width, self.height) if box is None else box
+        return _core.yuv420_to_bgr(self.y[y0:y1, x0:x1], self.u[y0 // 2:y1 // 2, x0 // 2:x1 // 2],
+                                   self.v[y0 // 2:y1 // 2, x0 // 2:x1 // 2], self.matrix, self.full_range)
+
+    def put_bgr(self, box, image: np.ndarray) -> None:
+        """Writes the BGR ``image`` into the region ``box`` = (x0, y0, x1, y1) (even coordinates, the
+        image's size), converted back to YUV (chroma: the 2x2 mean)."""
+        from . import _core
+
+        x0, y0, x1, y1 = box
+        w, h = x1 - x0, y1 - y0
+        if x0 % 2 or y0 % 2 or w % 2 or h % 2 or image.shape[:2] != (h, w):
+            raise ValueError(f"box {box} must have even corners and the image's size {image.shape[:2]}")
+        i420 = _core.bgr_to_yuv420(image, self.matrix, self.full_range)
+        n = (h // 2) * (w // 2)
+        self.y[y0:y1, x0:x1] = i420[: w * h].reshape(h, w)
+        self.u[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = i420[w * h: w * h + n].reshape(h // 2, w // 2)
+        self.v[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = i420[w * h + n:].reshape(h // 2, w // 2)
+        self._gray = None
+
+    def copy(self) -> "YuvImage":
+        return YuvImage(self.data.copy(), self.width, self.height, self.matrix, self.full_range)
+
+    def __repr__(self) -> str:
+        return f"YuvImage({self.width}x{self.height}, {self.matrix}, {'full' if self.full_range else 'limited'} range)"
+
+
+def yuv_image(frame) -> "YuvImage | None":
+    """The :class:`YuvImage` of a decoded PyAV frame, or None when it is not 8-bit 4:2:0 of even size
+    (those go through swscale to BGR)."""
+    f = frame
+    fmt = f.format.name
+    if fmt not in ("yuv420p", "yuvj420p") or f.width % 2 or f.height % 2:
+        return None
+    # AVColorSpace: 1 = BT.709; 5, 6 = BT.601; 2 = unspecified (FFmpeg's swscale takes BT.601, so do we).
+    cs = getattr(f, "colorspace", 2)
+    if cs not in (1, 2, 5, 6):
+        return None
+    # AVColorRange: 2 = full ("JPEG"); the yuvj formats are full range by definition.
+    full = fmt == "yuvj420p" or getattr(f, "color_range", 0) == 2
+    return YuvImage(f.to_ndarray(format=fmt).reshape(-1), f.width, f.height,
+                    "bt709" if cs == 1 else "bt601", full)
 
 
 def _pillow_bomb_message(p: str, e: Exception, cap: int) -> str:
@@ -207,9 +310,10 @@ def _sniff_refused(head: bytes) -> str | None:
 class _VideoSource(FrameSource):
     kind = "video"
 
-    def __init__(self, path, threads: bool = True, max_pixels: int | None = None):
+    def __init__(self, path, threads: bool = True, max_pixels: int | None = None, yuv: bool = False):
         import av
 
+        self.yuv = bool(yuv)
         p = os.fspath(path)
         cap = _files.max_pixels(max_pixels)
         # Opened by us (a regular file only) and handed to FFmpeg as a file object: the path is never read as
@@ -284,7 +388,9 @@ class _VideoSource(FrameSource):
                     t = f.time - t0
                 else:
                     t = i / self.fps
-                img = f.to_ndarray(format="bgr24")
+                img = yuv_image(f) if self.yuv else None
+                if img is None:
+                    img = f.to_ndarray(format="bgr24")
                 self.frames_read = i + 1
                 yield Frame(i, float(t), img)
                 i += 1
@@ -378,13 +484,16 @@ def check_fps(fps, what: str = "fps") -> float:
     return v
 
 
-def open_source(path, fps: float | None = None, threads: bool = True, max_pixels: int | None = None) -> FrameSource:
+def open_source(path, fps: float | None = None, threads: bool = True, max_pixels: int | None = None,
+                yuv: bool = False) -> FrameSource:
     """Opens a video file, an image file or a folder of images (sorted by file name) as frames.
 
     ``fps`` sets the frame rate of image inputs (default 30; a video's own rate is kept).
     ``max_pixels`` caps the frame size (default :func:`tagsight.files.max_pixels`), checked from the header.
     Only regular files are opened, and videos only in container formats that hold their own media
     (:data:`VIDEO_DEMUXERS`; playlists, concat lists and devices are refused).
+    ``yuv``: a video's 8-bit 4:2:0 frames come as :class:`YuvImage` (the decoder's pixels, unconverted;
+    other pixel formats and images still come as BGR arrays).
     Raises FileNotFoundError / ValueError with the path when the input cannot be read.
     """
     p = pathlib.Path(os.fspath(path))
@@ -397,7 +506,7 @@ def open_source(path, fps: float | None = None, threads: bool = True, max_pixels
         return _ImageListSource(p, files, fps or 30.0, "folder", max_pixels)
     if p.suffix.lower() in IMAGE_EXTENSIONS:
         return _ImageListSource(p, [p], fps or 30.0, "image", max_pixels)
-    return _VideoSource(p, threads=threads, max_pixels=max_pixels)
+    return _VideoSource(p, threads=threads, max_pixels=max_pixels, yuv=yuv)
 
 
 class FrameSink(_Closeable):
@@ -536,6 +645,7 @@ class _VideoSink(FrameSink):
         self._stream = None
         self._size = None
         self._pix_fmt = None
+        self._colour = ("bt601", False)
 
     def encoder_options(self) -> dict:
         """The libx264 options used: the preset, and CRF 23 (or ``crf``); with ``max_bitrate`` (and no
@@ -563,7 +673,7 @@ class _VideoSink(FrameSink):
         if self._file is not None and self._file.error is not None:
             self._fail(self._file.error)
 
-    def _open(self, w: int, h: int) -> None:
+    def _open(self, w: int, h: int, colour=("bt601", False)) -> None:
         import av
         from fractions import Fraction
 
@@ -598,8 +708,12 @@ class _VideoSink(FrameSink):
         if codec == "libx264":
             st.options = self.encoder_options()
         st.codec_context.gop_size = max(1, int(round(2 * self.fps)))
-        # Say what the pixels are (BT.601, limited range), so players do not guess BT.709 for HD sizes.
-        for attr, val in (("colorspace", 6), ("color_range", 1), ("color_primaries", 6), ("color_trc", 6)):
+        # Say what the pixels are (BT.601 limited range unless the input's own frames say otherwise), so
+        # players do not guess BT.709 for HD sizes.
+        self._colour = colour if self._pix_fmt == "yuv420p" else ("bt601", False)
+        cs = 1 if self._colour[0] == "bt709" else 6
+        for attr, val in (("colorspace", cs), ("color_range", 2 if self._colour[1] else 1), ("color_primaries", cs),
+                          ("color_trc", cs)):
             try:
                 setattr(st.codec_context, attr, val)
             except (AttributeError, TypeError, ValueError):
@@ -610,17 +724,34 @@ class _VideoSink(FrameSink):
         self._stream = st
         self._size = (w, h)
 
-    def write(self, image: np.ndarray) -> None:
+    def write(self, image) -> None:
         import av
 
         if self.broken:
             raise _files.WriteError(errno.EIO, f"{self.path}: the video could not be written earlier; "
                                                f"{self.frames_written} frames were accepted")
-        a = _check_frame(image, self._size)
+        yuv = image if isinstance(image, YuvImage) else None
+        if yuv is None:
+            a = _check_frame(image, self._size)
+            w, h = a.shape[1], a.shape[0]
+        else:
+            w, h = yuv.width, yuv.height
+            if self._size is not None and (w, h) != self._size:
+                raise ValueError(f"frame size {w}x{h} differs from the video's {self._size[0]}x{self._size[1]}")
         if self._container is None:
-            self._open(a.shape[1], a.shape[0])
-        # Zero-copy view of the frame, converted by swscale (BT.601, what the metadata below says).
-        vf = av.VideoFrame.from_numpy_buffer(np.ascontiguousarray(a), format="bgr24").reformat(format=self._pix_fmt)
+            self._open(w, h, (yuv.matrix, yuv.full_range) if yuv is not None else ("bt601", False))
+        if yuv is not None and self._pix_fmt == "yuv420p" and (yuv.matrix, yuv.full_range) == self._colour:
+            vf = av.VideoFrame.from_numpy_buffer(yuv.data, format="yuv420p")  # the decoder's pixels, as they are
+        else:
+            a = yuv.bgr() if yuv is not None else np.ascontiguousarray(a)
+            if self._pix_fmt == "yuv420p" and self._colour != ("bt601", False):
+                from . import _core
+
+                vf = av.VideoFrame.from_numpy_buffer(
+                    _core.bgr_to_yuv420(a, *self._colour).reshape(h * 3 // 2, w), format="yuv420p")
+            else:
+                # Zero-copy view of the frame, converted by swscale (BT.601 limited, what the metadata says).
+                vf = av.VideoFrame.from_numpy_buffer(a, format="bgr24").reformat(format=self._pix_fmt)
         vf.pts = self.frames_written
         vf.time_base = self._tb
         try:
@@ -688,8 +819,8 @@ class _ImageSink(FrameSink):
             return os.path.join(folder, base % i)
         return os.path.join(p, f"frame_{i:06d}.png")
 
-    def write(self, image: np.ndarray) -> None:
-        a = _check_frame(image)
+    def write(self, image) -> None:
+        a = _check_frame(image.bgr() if isinstance(image, YuvImage) else image)
         if self.single:
             if self.frames_written:
                 raise ValueError(f"{self.path}: an image output holds one frame; use an .mp4, a folder of frames "

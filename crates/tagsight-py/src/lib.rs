@@ -12,6 +12,7 @@ mod geometry;
 mod render;
 mod session;
 mod track;
+mod video;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -21,6 +22,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     render::register(m)?;
     track::register(m)?;
     family::register(m)?;
+    video::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -30,6 +30,7 @@ pub mod parallel;
 pub mod params;
 
 pub mod camera;
+pub mod color;
 pub mod homography;
 
 pub mod family;

@@ -84,37 +84,54 @@ impl Level {
     }
 }
 
-/// Gray pyramid of the region [x0, x1) x [y0, y1) of `img` (clamped to the image).
-fn roi_pyramid(img: &ImageView, bbox: [f64; 4], levels: usize) -> Option<Vec<Level>> {
+/// Gray pyramid of the region [x0, x1) x [y0, y1) of `img` (clamped to the image), from level `first`
+/// (each of its pixels the mean of a 2^first x 2^first block, the same as halving `first` times) to
+/// `levels - 1`; element k of the result is level `first + k`. Levels finer than the finest one the
+/// template samples are never built: on a 200 px tag with its 1.5-side margin that is 15x fewer pixels
+/// than starting from full resolution.
+fn roi_pyramid(img: &ImageView, bbox: [f64; 4], levels: usize, first: usize) -> Option<Vec<Level>> {
+    let f = 1usize << first;
     let x0 = bbox[0].floor().max(0.0) as usize;
     let y0 = bbox[1].floor().max(0.0) as usize;
     let x1 = (bbox[2].ceil().max(0.0) as usize + 1).min(img.width);
     let y1 = (bbox[3].ceil().max(0.0) as usize + 1).min(img.height);
-    if x1 < x0 + 4 || y1 < y0 + 4 {
+    if x1 < x0 + 4 * f || y1 < y0 + 4 * f {
         return None;
     }
-    let (w, h) = (x1 - x0, y1 - y0);
+    let (w, h) = ((x1 - x0) / f, (y1 - y0) / f);
     let mut data = vec![0f32; w * h];
     let c = img.channels;
+    let norm = 1.0 / (f * f) as f32;
+    let mut acc = vec![0f32; w];
     for y in 0..h {
-        let row = img.row(y0 + y);
-        let dst = &mut data[y * w..(y + 1) * w];
-        if c < 3 {
-            for (x, d) in dst.iter_mut().enumerate() {
-                *d = row[(x0 + x) * c] as f32;
-            }
-        } else {
-            for (x, d) in dst.iter_mut().enumerate() {
-                let p = &row[(x0 + x) * c..];
-                *d = 0.114 * p[0] as f32 + 0.587 * p[1] as f32 + 0.299 * p[2] as f32;
+        acc.fill(0.0);
+        for yy in 0..f {
+            let row = &img.row(y0 + y * f + yy)[x0 * c..(x0 + w * f) * c];
+            if c < 3 {
+                for (a, blk) in acc.iter_mut().zip(row.chunks_exact(f * c)) {
+                    *a += blk.iter().step_by(c).map(|v| *v as u32).sum::<u32>() as f32;
+                }
+            } else {
+                for (a, blk) in acc.iter_mut().zip(row.chunks_exact(f * c)) {
+                    *a += blk
+                        .chunks_exact(c)
+                        .map(|p| 0.114 * p[0] as f32 + 0.587 * p[1] as f32 + 0.299 * p[2] as f32)
+                        .sum::<f32>();
+                }
             }
         }
+        for (d, a) in data[y * w..(y + 1) * w].iter_mut().zip(&acc) {
+            *d = a * norm;
+        }
     }
-    // A [1 2 1]/4 binomial blur (separable): bilinear interpolation of sharp (anti-aliased) edges is
-    // phase-dependent, which biases the alignment towards the pixel grid; a slight prefilter removes it.
-    let data = blur121(&data, w, h);
-    let mut out = vec![Level { data, w, h, x0: x0 as f64, y0: y0 as f64, s: 1.0 }];
-    for _ in 1..levels {
+    // Bilinear interpolation of sharp (anti-aliased) edges is phase-dependent, which biases the
+    // alignment towards the pixel grid; a slight prefilter removes it: a [1 2 1]/4 binomial blur
+    // (separable) at full resolution, the block mean itself at coarser levels (blurring those too made
+    // the corners 12% worse on a hand-held clip with truth: 0.055 px median instead of 0.049).
+    let data = if first == 0 { blur121(&data, w, h) } else { data };
+    let s = 1.0 / f as f64;
+    let mut out = vec![Level { data, w, h, x0: x0 as f64, y0: y0 as f64, s }];
+    for _ in first + 1..levels {
         let prev = out.last().unwrap();
         let (nw, nh) = (prev.w / 2, prev.h / 2);
         if nw < 4 || nh < 4 {
@@ -327,15 +344,16 @@ pub fn align(
     // The search region in the new frame: the predicted patch grown by a quarter of its extent.
     let bb_next = bbox_of(&h_init, lo, hi, pad + 0.25 * extent).ok_or_else(bad)?;
     let too_small = || crate::error::Error::Degenerate("tag region lies outside the frame".into());
-    let pyr_prev = roi_pyramid(prev, bb_prev, levels).ok_or_else(too_small)?;
-    let pyr_next = roi_pyramid(next, bb_next, levels).ok_or_else(too_small)?;
-    let levels = pyr_prev.len().min(pyr_next.len());
     // The finest level used: the one where the template samples the image about once per pixel (finer
     // levels would make the template skip pixels and alias on sharp edges).
     let mut finest = 0;
     while finest + 1 < levels && extent / f64::powi(2.0, finest as i32) > 1.25 * p.template_size as f64 {
         finest += 1;
     }
+    let pyr_prev = roi_pyramid(prev, bb_prev, levels, finest).ok_or_else(too_small)?;
+    let pyr_next = roi_pyramid(next, bb_next, levels, finest).ok_or_else(too_small)?;
+    // Indexed by level from here: element 0 of a pyramid is level `finest`.
+    let levels = finest + pyr_prev.len().min(pyr_next.len());
 
     // The warp being estimated: unit tag square → full-res new image.
     let mut h_cur = h_init;
@@ -343,7 +361,7 @@ pub fn align(
     let mut converged = false;
     let mut final_tpl: Option<Template> = None;
     for l in (finest..levels).rev() {
-        let (lp, ln) = (&pyr_prev[l], &pyr_next[l]);
+        let (lp, ln) = (&pyr_prev[l - finest], &pyr_next[l - finest]);
         let n = ((extent * lp.s).round() as usize).clamp(16, p.template_size);
         let w_tpl = lp.full_to_level() * h_prev * cu;
         let Some(tpl) = build_template(lp, &w_tpl, n) else {
@@ -374,6 +392,13 @@ pub fn align(
                 ])
             })
             .collect();
+        // The inverse-compositional Hessian is the template's own: summed once over all samples, less
+        // the few that fall outside the new frame in an iteration (same result as summing the valid
+        // ones, a fraction of the work: an 8x8 outer product per sample was most of an iteration).
+        let mut hess_all = SMatrix::<f64, 8, 8>::zeros();
+        for s in &sd {
+            hess_all.ger(1.0, s, s, 1.0);
+        }
         let to_level = ln.full_to_level();
         converged = false;
         for _ in 0..p.max_iters {
@@ -383,12 +408,23 @@ pub fn align(
             if cnt < tpl.c.len() / 3 || cnt < 16 {
                 break;
             }
-            let mut hess = SMatrix::<f64, 8, 8>::zeros();
+            let mut hess = hess_all;
             let mut b = SVector::<f64, 8>::zeros();
+            let outside = tpl.c.len() - cnt;
             for ((s, t), w) in sd.iter().zip(&tpl.t).zip(&warped) {
                 if w.is_finite() {
-                    hess.ger(1.0, s, s, 1.0);
                     b.axpy(w - t, s, 1.0);
+                } else if 2 * outside <= cnt {
+                    hess.ger(-1.0, s, s, 1.0);
+                }
+            }
+            if 2 * outside > cnt {
+                // Mostly outside: sum the valid samples instead (subtracting most of the sum loses digits).
+                hess.fill(0.0);
+                for (s, w) in sd.iter().zip(&warped) {
+                    if w.is_finite() {
+                        hess.ger(1.0, s, s, 1.0);
+                    }
                 }
             }
             let Some(chol) = hess.cholesky() else { break };
@@ -421,8 +457,8 @@ pub fn align(
         }
     }
     let tpl = final_tpl.ok_or_else(too_small)?;
-    let w_new = pyr_next[finest].full_to_level() * h_cur * cu;
-    let (warped, cnt) = warp_samples(&pyr_next[finest], &w_new, &tpl);
+    let w_new = pyr_next[0].full_to_level() * h_cur * cu;
+    let (warped, cnt) = warp_samples(&pyr_next[0], &w_new, &tpl);
     let (score, _) = ncc(&tpl, &warped);
     let corners = quad_of(&h_cur).filter(quad_ok).ok_or_else(bad)?;
     let score = if quad_convex(&corners) { score } else { -1.0 };
