@@ -148,13 +148,23 @@ def whole_cli(path, cam_json, template_png, max_frames):
                         break
                     s.write(fr.image)
             args[4] = short
-        t0 = time.perf_counter()
-        r = subprocess.run(args, capture_output=True, text=True, env=env, cwd=str(ROOT))
-        dt = time.perf_counter() - t0
-        if r.returncode != 0:
-            raise RuntimeError(f"tagsight ar failed: {r.stderr.strip()}")
+        import resource
+
+        best = None
+        for _ in range(2):  # the better of two runs: a shared machine's other jobs only ever slow one down
+            ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            r = subprocess.run(args, capture_output=True, text=True, env=env, cwd=str(ROOT))
+            dt = time.perf_counter() - t0
+            ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if r.returncode != 0:
+                raise RuntimeError(f"tagsight ar failed: {r.stderr.strip()}")
+            cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+            if best is None or dt < best[0]:
+                best = (dt, cpu)
         n = sum(1 for _ in open(os.path.join(d, "p.jsonl")))
-    return {"frames": n, "seconds": dt, "fps": n / dt}
+    dt, cpu = best
+    return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms": 1e3 * cpu / n}
 
 
 # ------------------------------------------------------------------------------------------ quality
@@ -288,19 +298,23 @@ def main() -> int:
     n = ours["frames"]
     emit(f"### Speed: `tagsight ar` on Tag0.mp4 (1920x1080, {n} frames, template + cube + poses file)\n")
     emit(f"Whole command, wall clock, including start-up, decode and encode: **{whole['fps']:.1f} fps** "
-         f"({whole['seconds']:.1f} s for {whole['frames']} frames; decode and encode in background threads).\n")
+         f"({whole['seconds']:.1f} s for {whole['frames']} frames, the better of two runs; decode and encode in "
+         f"background threads). CPU time: {whole['cpu_ms']:.1f} ms per frame over all threads (FFmpeg's "
+         f"decoder and x264's encoder included), so two free cores could run it at most at "
+         f"{2000 / whole['cpu_ms']:.0f} fps.\n")
     emit("Per stage (ms per frame, pipelines run sequentially for the breakdown):\n")
     emit("| stage | tagsight | plain OpenCV | what OpenCV does there |")
     emit("|---|---:|---:|---|")
     to, tc = ours["timings"], cv["timings"]
     nc = cv["frames"]
     rows = [
-        ("decode (to BGR)", to["decode"], tc["decode"], "cv2.VideoCapture.read"),
+        ("decode", to["decode"], tc["decode"], "cv2.VideoCapture.read (to BGR); ours keeps YUV 4:2:0 and the luma"),
         ("detect", to["detect"] + to["align"], tc["detect"], "our detector on the full frame (no tracking)"),
         ("pose", to["pose"], tc["pose"], "cv2.solvePnP IPPE_SQUARE"),
         ("overlay", to["overlay"], tc["overlay"], "cv2.warpPerspective + AA mask composite"),
         ("cube", to["cube"], tc["cube"], "cv2.projectPoints + fillConvexPoly/polylines AA"),
-        ("encode (H.264)", to["encode"], tc["encode"], "PyAV libx264 ultrafast (same)"),
+        ("draw: YUV <-> BGR of the drawn region", to["copy"], 0.0, "(draws on the BGR frame)"),
+        ("encode (H.264)", to["encode"], tc["encode"], "PyAV libx264 ultrafast (same), from BGR via swscale"),
     ]
     for name, a, b, what in rows:
         emit(f"| {name} | {1e3 * a / n:.2f} | {1e3 * b / nc:.2f} | {what} |")
