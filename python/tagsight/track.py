@@ -285,7 +285,7 @@ def smooth_poses(frames, K, tag_size: float = 1.0, dist=None, max_gap: int = 10,
                 smp = per_frame[i].get(key)
                 cands.append([] if smp is None else smp[1])
                 sizes.append(smp[2] if smp is not None else (sizes[-1] if sizes else 50.0))
-            sm = _core.smooth_track(times, cands, [None] * len(times), sizes, params)
+            sm = _core.smooth_track(times, cands, [None] * len(times), K, dist, float(tag_size), params)
             for i, (R, t) in zip(frames_i, sm):
                 if i not in want:
                     continue

@@ -3,6 +3,7 @@
 
 use crate::convert::{detached, guard, image_arg, params_docs, params_from_dict, params_to_dict, to_py};
 use nalgebra::Matrix3;
+use numpy::PyReadonlyArrayDyn;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -254,22 +255,29 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     Ok(())
 }
 
-/// smooth_track(times, candidates, corner_sigma, size_px, params=None) -> [(R, t)]: the offline smoother
-/// (`tagsight::track::smooth_track`). `candidates[i]`: [(R (3x3 list), t (3 list), log-likelihood)].
+/// smooth_track(times, candidates, corner_sigma, K, dist, side, params=None) -> [(R, t)]: the offline
+/// smoother (`tagsight::track::smooth_track`). `candidates[i]`: [(R (3x3 list), t (3 list),
+/// log-likelihood)]; K, dist: the camera; side: the tag's side (the pose's units).
 #[pyfunction]
-#[pyo3(signature = (times, candidates, corner_sigma, size_px, params=None))]
-#[allow(clippy::type_complexity)]
+#[pyo3(signature = (times, candidates, corner_sigma, k, dist, side, params=None))]
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn smooth_track(
     py: Python<'_>,
     times: Vec<f64>,
     candidates: Vec<Vec<(Vec<Vec<f64>>, Vec<f64>, f64)>>,
     corner_sigma: Vec<Option<f64>>,
-    size_px: Vec<f64>,
+    k: PyReadonlyArrayDyn<'_, f64>,
+    dist: Option<Vec<f64>>,
+    side: f64,
     params: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<Vec<([[f64; 3]; 3], [f64; 3])>> {
     let p: core::SmootherParams = params_from_dict(params)?;
-    if candidates.len() != times.len() || corner_sigma.len() != times.len() || size_px.len() != times.len() {
-        return Err(PyValueError::new_err("times, candidates, corner_sigma and size_px must have one entry per frame"));
+    let cam = crate::geometry::camera_of(&k, dist)?;
+    if !(side.is_finite() && side > 0.0) {
+        return Err(PyValueError::new_err(format!("side must be a positive number, got {side}")));
+    }
+    if candidates.len() != times.len() || corner_sigma.len() != times.len() {
+        return Err(PyValueError::new_err("times, candidates and corner_sigma must have one entry per frame"));
     }
     let mut samples = Vec::with_capacity(times.len());
     for (i, t) in times.iter().enumerate() {
@@ -285,9 +293,9 @@ fn smooth_track(
             };
             c.push((pose, *ll));
         }
-        samples.push(core::TrackSample { t: *t, candidates: c, corner_sigma: corner_sigma[i], size_px: size_px[i] });
+        samples.push(core::TrackSample { t: *t, candidates: c, corner_sigma: corner_sigma[i] });
     }
-    let out = detached(py, move || core::smooth_track(&samples, &p))?;
+    let out = detached(py, move || core::smooth_track(&samples, &cam, side, &p))?;
     Ok(out.iter().map(|p| (mat3_out(&p.r), [p.t[0], p.t[1], p.t[2]])).collect())
 }
 

@@ -194,6 +194,46 @@ fn reproj_cost(cam: &Camera, r: &Matrix3<f64>, t: &Vector3<f64>, img: &[[f64; 2]
 
 type PoseState = (Matrix3<f64>, Vector3<f64>);
 
+/// The projection of the object point `o` (on z = 0) under the pose (R, t) and its Jacobian with respect
+/// to the local update R ← exp([δω]×) R, t ← t + δt (δω in the camera frame), in that order.
+fn project_with_pose_jacobian(
+    cam: &Camera,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    o: &[f64; 2],
+) -> Option<([f64; 2], SMatrix<f64, 2, 6>)> {
+    let rp = r * Vector3::new(o[0], o[1], 0.0);
+    let (q, jx) = cam.project_camera_point_with_jacobian(&(rp + t))?;
+    // d Xc / d δω = −[R p]×, d Xc / d δt = I.
+    let jw = jx * (-skew(&rp));
+    let mut j = SMatrix::<f64, 2, 6>::zeros();
+    j.fixed_view_mut::<2, 3>(0, 0).copy_from(&jw);
+    j.fixed_view_mut::<2, 3>(0, 3).copy_from(&jx);
+    Some((q, j))
+}
+
+/// The covariance of a pose fitted to the object points `obj` (on z = 0) whose images carry independent
+/// noise of `sigma_px` per coordinate: σ² (JᵀJ)⁻¹, J the Jacobian of the projections with respect to the
+/// local update R ← exp([δω]×) R, t ← t + δt (rows and columns: δω in the camera frame, then δt). The
+/// first-order (Cramér–Rao) bound the refinement reaches; it is anisotropic — a tag is located far better
+/// in its image plane than in depth or in its out-of-plane tilt. None when a point is behind the camera
+/// or the points do not fix the pose.
+pub fn pose_covariance(
+    cam: &Camera,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    obj: &[[f64; 2]],
+    sigma_px: f64,
+) -> Option<SMatrix<f64, 6, 6>> {
+    let mut jtj = SMatrix::<f64, 6, 6>::zeros();
+    for o in obj {
+        let (_, j) = project_with_pose_jacobian(cam, r, t, o)?;
+        jtj += j.transpose() * j;
+    }
+    let inv = jtj.try_inverse()?;
+    inv.iter().all(|v| v.is_finite()).then(|| inv * (sigma_px * sigma_px))
+}
+
 /// LM over (R, t) with the local update R ← exp([δω]×) R, t ← t + δt.
 fn refine_pose(cam: &Camera, start: PoseState, img: &[[f64; 2]], obj: &[[f64; 2]], iters: usize) -> PoseState {
     let lin = |s: &PoseState| -> Option<(f64, SMatrix<f64, 6, 6>, SVector<f64, 6>)> {
@@ -202,16 +242,9 @@ fn refine_pose(cam: &Camera, start: PoseState, img: &[[f64; 2]], obj: &[[f64; 2]
         let mut jtr = SVector::<f64, 6>::zeros();
         let mut c = 0.0;
         for (p, o) in img.iter().zip(obj) {
-            let rp = r * Vector3::new(o[0], o[1], 0.0);
-            let xc = rp + t;
-            let (q, jx) = cam.project_camera_point_with_jacobian(&xc)?;
+            let (q, j) = project_with_pose_jacobian(cam, r, t, o)?;
             let e = Vector2::new(q[0] - p[0], q[1] - p[1]);
             c += e.norm_squared();
-            // d Xc / d δω = −[R p]×, d Xc / d δt = I.
-            let jw = jx * (-skew(&rp));
-            let mut j = SMatrix::<f64, 2, 6>::zeros();
-            j.fixed_view_mut::<2, 3>(0, 0).copy_from(&jw);
-            j.fixed_view_mut::<2, 3>(0, 3).copy_from(&jx);
             jtj += j.transpose() * j;
             jtr += j.transpose() * e;
         }
@@ -559,6 +592,43 @@ mod tests {
         let fx = pose_from_homography(&h, &k_skew()).unwrap();
         assert!((fx.r.transpose() * fx.r - Matrix3::identity()).abs().max() < 1e-12);
         assert!((fx.r.determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pose_covariance_matches_the_scatter_of_refitted_poses() {
+        // A small tilted tag (about 60 px): its four corners with 0.2 px of noise, refitted 2000 times; the
+        // scatter of the rotation (as the left update exp([δω]×) from the truth) and the translation is
+        // what pose_covariance predicts, anisotropy included.
+        let cam = Camera::new(k_skew(), None).unwrap();
+        let r = rodrigues(&Vector3::new(0.6, -0.3, 0.2));
+        let t = Vector3::new(0.3, -0.2, 12.0);
+        let obj = tag_object_points(1.0);
+        let clean = project_all(&cam, &r, &t, &obj);
+        let sigma = 0.2;
+        let cov = pose_covariance(&cam, &r, &t, &obj, sigma).unwrap();
+        let mut rng = Rng(11);
+        let n = 2000;
+        let mut scatter = SMatrix::<f64, 6, 6>::zeros();
+        for _ in 0..n {
+            let img: Vec<[f64; 2]> =
+                clean.iter().map(|p| [p[0] + sigma * rng.normal(), p[1] + sigma * rng.normal()]).collect();
+            let est = refine_pose_from(&img, &obj, &cam, &Pose { r, t, reprojection_error: None }, 50).unwrap();
+            let d = est.r * r.transpose(); // exp([δω]×)
+            let w = nalgebra::Rotation3::from_matrix_unchecked(d).scaled_axis();
+            let e = SVector::<f64, 6>::from([w[0], w[1], w[2], est.t[0] - t[0], est.t[1] - t[1], est.t[2] - t[2]]);
+            scatter += e * e.transpose() / n as f64;
+        }
+        for i in 0..6 {
+            let ratio = scatter[(i, i)] / cov[(i, i)];
+            assert!((0.85..1.15).contains(&ratio), "component {i}: scatter/predicted = {ratio}");
+        }
+        // Anisotropic: the out-of-plane tilt and the depth are far less certain than the in-plane angle.
+        let rot = cov.fixed_view::<3, 3>(0, 0).into_owned();
+        let n_axis = r * Vector3::z(); // the tag's normal in the camera frame
+        let in_plane = (n_axis.transpose() * rot * n_axis)[0];
+        let eig = rot.symmetric_eigenvalues();
+        assert!(eig.max() > 3.0 * in_plane, "tilt variance {} vs in-plane {in_plane}", eig.max());
+        assert!(cov[(5, 5)] > 10.0 * cov[(3, 3)]);
     }
 
     #[test]

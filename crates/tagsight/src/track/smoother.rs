@@ -8,16 +8,18 @@
 //!    the wrong branch is corrected from the frames after — the planar ambiguity decided over the track.
 //! 2. **Forward–backward smoothing.** On the chosen sequence, a constant-velocity Kalman filter run
 //!    forward and a Rauch–Tung–Striebel pass backward, on the rotation (a sign-continuous unit quaternion,
-//!    renormalised) and the translation, with each frame's measurement noise from its corners (σ of the
-//!    corners over the tag's size) and the motion's acceleration as process noise. A frame whose innovation
+//!    renormalised) and the translation, with each frame's measurement noise the covariance of its pose
+//!    given its corners' noise (`pose::pose_covariance`: a small or tilted tag's pose is uncertain out of
+//!    its plane far more than in it) and the motion's acceleration as process noise. A frame whose innovation
 //!    is past `outlier_sigma` is dropped from the second pass (a bridged frame that slipped, a misread
 //!    corner) and gets the smoothed pose of its neighbours.
 //!
 //! The smoother has no lag: each pose uses the frames on both sides of it.
 
 use super::*;
-use crate::pose::Pose;
-use nalgebra::{UnitQuaternion, Vector3, Vector4};
+use crate::camera::{skew, Camera};
+use crate::pose::{pose_covariance, Pose};
+use nalgebra::{SMatrix, UnitQuaternion, Vector3, Vector4};
 
 crate::params! {
     /// Parameters of [`smooth_track`].
@@ -31,11 +33,12 @@ crate::params! {
         rot_accel: f64 = 20.0,
         /// Process noise of the translation: the acceleration at one σ, relative to the distance (1/s²).
         trans_accel: f64 = 4.0,
-        /// The corner noise (px) a frame's pose noise is computed from where it is larger than the frame's
-        /// own (σ_rot = 2 · noise / tag size): larger than the corners' σ of the edge fits (0.03–0.1 px)
-        /// because a pose from four corners is determined worse out of the tag's plane than in it. Chosen on
-        /// the hand-held clip seed 1 of bench/bench_session.py (0.1 / 0.2 / 0.4 / 0.8 / 1.6: jitter p95
-        /// 0.39 / 0.34 / 0.28 / 0.30 / 0.60°; 0.8 and up lag), checked on seed 2.
+        /// The corner noise (px, per coordinate) a frame's pose covariance is computed from, where it is
+        /// larger than the frame's own: larger than the corners' σ of the edge fits (0.01–0.1 px) because
+        /// a detector's corners also carry biases that move with the view (blur, clipping), which the
+        /// smoother must not take for motion. Chosen on the hand-held clip seed 1 of bench/bench_session.py
+        /// (0.05 / 0.1 / 0.2 / 0.4 / 0.8 px: rotation error p95 0.39 / 0.32 / 0.29 / 0.27 / 0.27°, jitter
+        /// p95 0.33 / 0.27 / 0.19 / 0.14 / 0.14°), checked on seed 2 (p95 0.26°, raw 0.32°; jitter 0.31°).
         pose_noise_px: f64 = 0.4,
         /// How many σ of the innovation make a frame an outlier (dropped from the second pass).
         outlier_sigma: f64 = 4.0,
@@ -51,8 +54,6 @@ pub struct TrackSample {
     pub candidates: Vec<(Pose, f64)>,
     /// The corners' noise (px; None: unknown).
     pub corner_sigma: Option<f64>,
-    /// The tag's size in the image (px), for the measurement noise.
-    pub size_px: f64,
 }
 
 /// A scalar constant-velocity Kalman filter + RTS smoother over measurements `z` (None: no measurement)
@@ -130,7 +131,7 @@ fn rts(t: &[f64], z: &[Option<f64>], r: &[f64], q: &[f64]) -> (Vec<f64>, Vec<Opt
 /// Smooths one track (see the module documentation). `samples` in time order; a frame with no candidate
 /// gets the pose interpolated by the smoother from its neighbours. Returns one pose per sample, or an error
 /// when no sample has a pose or the times are not increasing.
-pub fn smooth_track(samples: &[TrackSample], p: &SmootherParams) -> Result<Vec<Pose>> {
+pub fn smooth_track(samples: &[TrackSample], camera: &Camera, side: f64, p: &SmootherParams) -> Result<Vec<Pose>> {
     let n = samples.len();
     if n == 0 || samples.iter().all(|s| s.candidates.is_empty()) {
         return invalid("smooth_track: no pose to smooth");
@@ -199,17 +200,26 @@ pub fn smooth_track(samples: &[TrackSample], p: &SmootherParams) -> Result<Vec<P
             })
         })
         .collect();
+    // Measurement noise: each frame's pose covariance from its corners (σ² (JᵀJ)⁻¹ at the chosen pose,
+    // `pose::pose_covariance`), taken to the quaternion's components: a left update exp([δω]×) moves
+    // q = (w, u) by δq = ½ (0, δω) ⊗ q = ½ [−uᵀ; w I − [u]×] δω. Per component its variance (the
+    // diagonal; each component is smoothed on its own), and the translation's likewise.
+    let obj = crate::pose::tag_object_points(side);
+    let mut var_q = vec![Vector4::repeat(f64::INFINITY); n];
+    let mut var_t = vec![Vector3::repeat(f64::INFINITY); n];
+    for i in 0..n {
+        let (Some(c), Some(q)) = (chosen[i], quats[i]) else { continue };
+        let sc = samples[i].corner_sigma.unwrap_or(p.pose_noise_px).max(p.pose_noise_px);
+        let Some(cov) = pose_covariance(camera, &c.r, &c.t, &obj, sc) else { continue };
+        let (w, u) = (q[0], Vector3::new(q[1], q[2], q[3]));
+        let mut m = SMatrix::<f64, 4, 3>::zeros();
+        m.fixed_view_mut::<1, 3>(0, 0).copy_from(&(-0.5 * u.transpose()));
+        m.fixed_view_mut::<3, 3>(1, 0).copy_from(&(0.5 * (Matrix3::identity() * w - skew(&u))));
+        let cq = m * cov.fixed_view::<3, 3>(0, 0) * m.transpose();
+        var_q[i] = Vector4::new(cq[(0, 0)], cq[(1, 1)], cq[(2, 2)], cq[(3, 3)]);
+        var_t[i] = Vector3::new(cov[(3, 3)], cov[(4, 4)], cov[(5, 5)]);
+    }
     let dist_ref = chosen.iter().flatten().map(|p| p.t.norm()).sum::<f64>() / chosen.iter().flatten().count() as f64;
-    // Measurement variances: σ_rot ≈ 2 σ_corner / size (rad), a quaternion component half of it; the
-    // translation's σ ≈ |t| σ_rot.
-    let var_rot: Vec<f64> = samples
-        .iter()
-        .map(|s| {
-            let sc = s.corner_sigma.unwrap_or(p.pose_noise_px).max(p.pose_noise_px);
-            let sr = 2.0 * sc / s.size_px.max(4.0);
-            (0.5 * sr).powi(2)
-        })
-        .collect();
     // The quaternion's components curve even at a constant angular velocity ω (|q̈| = ω²/4), so the
     // rotation's process noise is the acceleration's plus that curvature, from the measured rotation speed
     // (the largest of the steps into and out of the frame).
@@ -235,7 +245,8 @@ pub fn smooth_track(samples: &[TrackSample], p: &SmootherParams) -> Result<Vec<P
         let mut outlier = vec![false; n];
         for k in 0..4 {
             let z: Vec<Option<f64>> = (0..n).map(|i| if keep[i] { quats[i].map(|q| q[k]) } else { None }).collect();
-            let (s, inn) = rts(&t, &z, &var_rot, &q_rot);
+            let r: Vec<f64> = var_q.iter().map(|v| v[k]).collect();
+            let (s, inn) = rts(&t, &z, &r, &q_rot);
             for i in 0..n {
                 out_q[i][k] = s[i];
                 if inn[i].is_some_and(|v| v.abs() > p.outlier_sigma) {
@@ -245,7 +256,7 @@ pub fn smooth_track(samples: &[TrackSample], p: &SmootherParams) -> Result<Vec<P
         }
         for k in 0..3 {
             let z: Vec<Option<f64>> = (0..n).map(|i| if keep[i] { chosen[i].map(|c| c.t[k]) } else { None }).collect();
-            let r: Vec<f64> = (0..n).map(|i| var_rot[i] * 4.0 * dist_ref * dist_ref).collect();
+            let r: Vec<f64> = var_t.iter().map(|v| v[k]).collect();
             let (s, inn) = rts(&t, &z, &r, &q_trans);
             for i in 0..n {
                 out_t[i][k] = s[i];
@@ -302,10 +313,11 @@ mod tests {
                 if i == 30 {
                     c.clear(); // a gap
                 }
-                TrackSample { t: i as f64 / 30.0, candidates: c, corner_sigma: Some(0.2), size_px: 60.0 }
+                TrackSample { t: i as f64 / 30.0, candidates: c, corner_sigma: Some(0.2) }
             })
             .collect();
-        let out = smooth_track(&samples, &SmootherParams::default()).unwrap();
+        let cam = Camera::new(Matrix3::new(600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0), None).unwrap();
+        let out = smooth_track(&samples, &cam, 1.0, &SmootherParams::default()).unwrap();
         let raw_err: f64 = (0..n)
             .filter(|&i| i != 30)
             .map(|i| rotation_angle(&samples[i].candidates[0].0.r, &truth[i].r))
@@ -316,6 +328,6 @@ mod tests {
             assert!(rotation_angle(&out[i].r, &truth[i].r) < 0.01, "frame {i}: on the wrong branch or off");
         }
         assert!(sm_err < 0.7 * raw_err, "smoothed {sm_err} vs raw {raw_err}");
-        assert!(smooth_track(&[], &SmootherParams::default()).is_err());
+        assert!(smooth_track(&[], &cam, 1.0, &SmootherParams::default()).is_err());
     }
 }
