@@ -546,11 +546,12 @@ def _check_paths(input_path, output_path, kind: str, template, poses_path, plot_
 
 
 class LagSmoother:
-    """Fixed-lag offline smoothing for a video file: frames are held back ``lag`` frames, and each is
-    emitted with its records smoothed over the last ``past`` and the next ``lag`` frames by
-    :func:`tagsight.track.smooth_poses` (the planar ambiguity decided over that window, poses smoothed
-    forward and backward, gaps of at most ``max_gap`` frames filled from both sides). Memory: ``lag``
-    frames. Why 6: a gap's pose is interpolated by the motion model, good over a few frames; on Tag0's
+    """Fixed-lag offline smoothing for a video file: frames are held back until ``lag`` frames follow
+    them, and emitted ``batch`` at a time with their records smoothed over the last ``past`` and the
+    next ``lag`` (or more) frames by :func:`tagsight.track.smooth_poses` (the planar ambiguity decided over
+    that window, poses smoothed forward and backward, gaps of at most ``max_gap`` frames filled from both
+    sides); one smoothing per batch (with ``batch=5`` it costs a fifth of smoothing for every frame).
+    Memory: ``lag + batch`` frames. Why ``max_gap`` 6: a gap's pose is interpolated by the motion model, good over a few frames; on Tag0's
     16-frame gap (frames 502-517) the interpolated cube visibly left the tag (one tag side off at frame
     510), so longer gaps stay without a pose until the plane itself is followed.
 
@@ -561,9 +562,10 @@ class LagSmoother:
     frame after them."""
 
     def __init__(self, K, tag_size: float = 1.0, dist=None, lag: int = 15, past: int = 30, max_gap: int = 6,
-                 min_score: float = 0.75, min_coverage: float = 0.6):
+                 min_score: float = 0.75, min_coverage: float = 0.6, batch: int = 5):
         self.K, self.tag_size, self.dist = K, tag_size, dist
         self.lag, self.past, self.max_gap = int(lag), int(past), int(max_gap)
+        self.batch = max(1, int(batch))
         self.min_score, self.min_coverage = float(min_score), float(min_coverage)
         self._frames: list = []  # (frame, time, records, samples, image) of the window
         self._emitted = 0  # how many of the window's frames were emitted
@@ -576,36 +578,40 @@ class LagSmoother:
         if image is not None and self.K is not None:
             self._follow_back(records, image)
         self._frames.append((frame, float(time), records, _samples(records), image))
-        out = []
-        while len(self._frames) - self._emitted > self.lag:
-            out.append(self._emit())
-        return out
+        # Emitted in batches of `batch` frames, each with at least `lag` frames after it: one smoothing
+        # of the window per batch instead of one per frame.
+        if len(self._frames) - self._emitted >= self.lag + self.batch:
+            return self._emit(self.batch)
+        return []
 
     def flush(self) -> list:
         """The frames still held back, smoothed with what is known."""
-        out = []
-        while self._emitted < len(self._frames):
-            out.append(self._emit())
-        return out
+        return self._emit(len(self._frames) - self._emitted)
 
-    def _emit(self):
+    def _emit(self, count: int) -> list:
         from .track import smooth_poses
 
-        i = self._emitted
+        i0 = self._emitted
+        idx = range(i0, i0 + count)
+        if count <= 0:
+            return []
         window = [(t, recs) for _, t, recs, _, _ in self._frames]
         if self.K is not None and any(f[3] for f in self._frames):
-            recs = smooth_poses(window, self.K, tag_size=self.tag_size, dist=self.dist, only=(i,), max_gap=self.max_gap,
-                                samples=[f[3] for f in self._frames])[i][1]
+            sm = smooth_poses(window, self.K, tag_size=self.tag_size, dist=self.dist, only=idx, max_gap=self.max_gap,
+                              samples=[f[3] for f in self._frames])
+            recs = [sm[i][1] for i in idx]
         else:
-            recs = self._frames[i][2]
-        frame = self._frames[i][0]
-        self._frames[i] = self._frames[i][:4] + (None,)  # its pixels are drawn on from here: not a template
-        self._emitted += 1
+            recs = [self._frames[i][2] for i in idx]
+        out = []
+        for i, rs in zip(idx, recs):
+            out.append((self._frames[i][0], rs))
+            self._frames[i] = self._frames[i][:4] + (None,)  # its pixels are drawn on from here: not a template
+        self._emitted += count
         if self._emitted > self.past:  # drop what is older than the past context
             drop = self._emitted - self.past
             del self._frames[:drop]
             self._emitted -= drop
-        return frame, recs
+        return out
 
 
     def _follow_back(self, records, image) -> None:
