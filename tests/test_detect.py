@@ -735,3 +735,31 @@ def test_debug_shows_each_candidate_and_why_it_was_rejected(tmp_path):
                 [str(p), "--debug", str(p)]):
         r = _cli("detect", *bad)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, (bad, r.stderr)
+
+
+def test_a_tag_touching_the_picture_edge_is_said_so(tmp_path):
+    """The reference marker on its own (its black border is the picture's edge) is not read — a tag needs
+    paper around it — and "no tags" says why, with the ID it reads as on paper; --debug too. A tag cut by
+    the edge shows in --debug as a quad touching the image border."""
+    ref = DATA / "course_artag" / "ref_marker.png"
+    r = _cli("detect", str(ref))
+    assert r.returncode == 0 and "no tags (a tag touches the picture's edge" in r.stdout and "ID 15" in r.stdout
+    r = _cli("detect", str(ref), "--debug", str(tmp_path / "d.png"))
+    assert r.returncode == 0 and "ID 15" in r.stdout, r.stdout
+    # An ordinary scene without a tag gets no such note.
+    empty = tmp_path / "empty.png"
+    from tagsight.video import write_image
+
+    write_image(empty, np.full((120, 160, 3), 200, np.uint8))
+    r = _cli("detect", str(empty))
+    assert r.returncode == 0 and r.stdout.strip().endswith("no tags"), r.stdout
+    # Cut by the border (synth preset "cut": a corner outside the frame): the search skips it, debug says so.
+    P = synth.PRESETS["cut"]
+    rng = np.random.default_rng(1)
+    said = 0
+    for _ in range(8):
+        img, truth = synth.render_scene(**P.make(rng, *P.size))
+        assert tagsight.detect(img) == [] or all(d.id == truth["tags"][0]["id"] for d in tagsight.detect(img))
+        said += any(o == "touches the image border (a tag needs light paper around it)"
+                    for _, o in tagsight.Detector().debug(img))
+    assert said >= 6

@@ -497,10 +497,30 @@ def detect(image: np.ndarray, camera=None, tag_size: float = 1.0, dist=None, fam
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def _print_table(source: str, frame: Optional[int], dets: list, out) -> None:
+def no_tags_hint(image, detector) -> str:
+    """What "no tags" adds for an image in which ``detector`` found none: when a tag touches the picture's
+    edge (a tag that fills the picture, like the reference marker cropped at its border), the same image
+    with light paper added around it (a white frame a tenth of its size) is searched, and a tag found
+    there is named — the search skips dark blobs that touch the edge, because a tag needs paper around it
+    on every side. "" otherwise."""
+    a = np.asarray(image)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3) or min(a.shape[:2]) < 8:
+        return ""
+    pad = max(8, max(a.shape[:2]) // 10)
+    framed = np.pad(a, ((pad, pad), (pad, pad)) + ((0, 0),) * (a.ndim - 2), constant_values=255)
+    found = detector.detect(framed)
+    if not found:
+        return ""
+    ids = ", ".join(str(d.id) for d in found)
+    return (f" (a tag touches the picture's edge: with light paper around it, it reads as ID {ids}; a tag needs "
+            "paper around it on every side)")
+
+
+def _print_table(source: str, frame: Optional[int], dets: list, out, image=None, detector=None) -> None:
     where = source if frame is None else f"{source} frame {frame}"
     if not dets:
-        print(f"{where}: no tags", file=out)
+        hint = no_tags_hint(image, detector) if image is not None and detector is not None and frame is None else ""
+        print(f"{where}: no tags{hint}", file=out)
         return
     note = "  (* ID from the track: the reading alone could not rule out other IDs)" if any(d.id_from_track for d in dets) else ""
     if any(d.bridged for d in dets):
@@ -576,7 +596,8 @@ def _cli_debug(args, detector) -> int:
     for corners, outcome in cands:
         where = f"({corners[:, 0].mean():.0f}, {corners[:, 1].mean():.0f})"
         print(f"candidate at {where}: " + (f"id {outcome}" if isinstance(outcome, int) else f"rejected: {outcome}"))
-    print(f"{len(cands)} candidates; wrote {args.debug}")
+    n_ok = sum(isinstance(o, int) for _, o in cands)
+    print(f"{len(cands)} candidates" + ("" if n_ok else no_tags_hint(img, detector)) + f"; wrote {args.debug}")
     return 0
 
 
@@ -640,7 +661,8 @@ def _cli_detect(args) -> int:
                         rec["detections"] = [d.to_dict() for d in dets]
                         out.write(json.dumps(rec) + "\n")
                     else:
-                        _print_table(path, frame.index if is_video else None, dets, out)
+                        _print_table(path, frame.index if is_video else None, dets, out,
+                                     None if is_video else frame.image, detector)
                     out.flush()
                     frames_done += 1
                     if stop():

@@ -317,6 +317,12 @@ impl Detector {
 
     /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
     fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<quad::Quad>) {
+        self.search_with(gray, parallel, false)
+    }
+
+    /// [`Self::search`]; with `at_border`, only the quads of the dark components that touch the image
+    /// border (which the search itself drops), for [`Self::debug`].
+    fn search_with(&self, gray: &ImageView, parallel: bool, at_border: bool) -> (ImageBuf, Vec<quad::Quad>) {
         let p = &self.params;
         let f = p.decimate;
         let dec_buf;
@@ -338,9 +344,13 @@ impl Detector {
         let seg_params = SegmentParams {
             min_area: ((min_side_dec * min_side_dec) * 0.4).max(8.0) as usize,
             min_extent: (min_side_dec * 0.6).max(3.0) as usize,
-            drop_border: true,
+            drop_border: !at_border,
         };
-        let comps = segment::segment(&bin, &seg_params);
+        let mut comps = segment::segment(&bin, &seg_params);
+        if at_border {
+            let (w, h) = (bin.width, bin.height);
+            comps.retain(|c| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h);
+        }
         // The quad stage's own bound (decimated pixels) or the one min_tag_size implies, whichever is larger.
         let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side), ..p.quad.clone() };
         let quads = quad::fit_quads(&bin, &comps, &qp, parallel);
@@ -580,6 +590,12 @@ impl Detector {
                 let (b, quads) = self.search(&inv.view(), false);
                 out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, None))));
                 bin.get_or_insert(b);
+            }
+            // The quads the search skips because their blob touches the image border: said, so that a
+            // user whose tag fills the picture (or is cut by its edge) learns why it is not found.
+            if self.course || !self.dark.is_empty() {
+                let (_, quads) = self.search_with(gray, false, true);
+                out.extend(quads.iter().map(|q| (q.corners, Err(Reject::TouchesBorder))));
             }
             (bin.unwrap_or_else(|| ImageBuf::new(0, 0, 1)), out)
         })

@@ -65,6 +65,9 @@ pub enum Reject {
     DegenerateQuad,
     /// Two tags (ID and rotation) fit the cells about equally well.
     TwoTagsFit,
+    /// A dark quad touching the image border: a tag there may be cut by it, and has no paper around it
+    /// to measure its edges against ([`crate::detect::Detector::debug`] only; the search skips them).
+    TouchesBorder,
     /// Too little contrast between the border and the ring.
     TooLittleContrast,
     /// The threshold reading and the model reading disagree.
@@ -125,6 +128,7 @@ impl std::fmt::Display for Reject {
             Reject::RingCellNotWhite => "a ring cell is not white",
             Reject::DegenerateQuad => "degenerate quad",
             Reject::TwoTagsFit => "two tags fit the cells about equally well",
+            Reject::TouchesBorder => "touches the image border (a tag needs light paper around it)",
             Reject::TooLittleContrast => "too little contrast",
             Reject::ReadingsDisagree => "threshold and model readings disagree",
             Reject::BadExpectedId => "the expected ID is not a tag ID (0..15)",
