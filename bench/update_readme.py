@@ -22,6 +22,7 @@ SECTIONS = [
      "bench/bench_session.py"),
     ("bench_batch", "Batch: `tagsight batch` with 1 and 2 workers and on Ray", "bench/bench_batch.py"),
     ("bench_families", "Marker families: tag36h11 against AprilTag 3 and OpenCV ArUco", "bench/bench_families.py"),
+    ("bench_stress", "Decoding under stress: certain, unsure or not reported", "bench/bench_stress.py"),
 ]
 
 
