@@ -17,6 +17,10 @@
 use crate::image::ImageBuf;
 use crate::segment::Component;
 use crate::threshold::BLACK;
+pub(crate) static DIAG: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+macro_rules! dbg_ {
+    ($($t:tt)*) => { if DIAG.load(std::sync::atomic::Ordering::Relaxed) { eprintln!($($t)*); } };
+}
 crate::params! {
     /// Parameters of the quad stage.
     pub struct QuadParams {
@@ -201,23 +205,137 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Fits a quad to one component, or `None` when the component is not quadrilateral. A component big
 /// enough is also tried as an occluded tag ([`fit_occluded`]) when `params.occluded` is set; that fit
 /// wins only when it finds a hidden stretch of the border.
-pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
+pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 2] {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
     if boundary.len() < 8 {
-        return None;
+        return [None, None];
     }
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
     let (fast, try_occluded) = fit_hull_quad(&pts, params);
     if !try_occluded || !params.occluded {
-        return fast;
+        return [fast, None];
     }
     // The hull quad stands unless the occluded fit finds a hidden stretch (so tags seen whole keep
     // exactly the corners they always had).
-    match fit_occluded(&pts, params) {
-        Some(q) if q.is_occluded() => Some(q),
-        _ => fast,
+    if let Some(q) = fit_occluded(&pts, params).filter(Quad::is_occluded) {
+        return [Some(q), None];
     }
+    // The component may also be the inner edge of a border whose own outer contour was lost.
+    [fast, fit_from_inner(binary, &pts, params)]
+}
+
+/// The outer border of a tag found from its inner edge: `pts` taken as the contour of the black line
+/// along the border's inner edge (the course tag's border is two cells of its eight, so that line is a
+/// component of its own wherever the border is wide enough to be flat inside), the binary image is
+/// searched outwards from each of its sides for the border's outer edge, and a line is fitted robustly
+/// to the edge points found. This finds tags whose outer contour merged with a dark cover and, through
+/// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
+/// never the inner edge). Only a quad with a hidden stretch is returned: a border seen whole has its own
+/// component.
+fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
+    let (qi, tol) = border_lines(pts, params)?;
+    let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
+    let s = side_in.iter().sum::<f64>() / 4.0;
+    let (w, h) = (binary.width as i32, binary.height as i32);
+    let black = |p: [f64; 2]| {
+        let (x, y) = (p[0].round() as i32, p[1].round() as i32);
+        x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK
+    };
+    let mut lines = [Line2 { n: [0.0; 2], c: 0.0 }; 4];
+    let mut edge_pts: Vec<[f64; 2]> = Vec::new();
+    for i in 0..4 {
+        let (a, b) = (qi[i], qi[(i + 1) % 4]);
+        let l = side_in[i];
+        let u = [(b[0] - a[0]) / l, (b[1] - a[1]) / l];
+        let out = [u[1], -u[0]]; // outward: the quad is clockwise on screen
+        // The outer edge is two cells (half the inner side) out; the line's own width and perspective
+        // move it by less than a cell. Rays cover the outer side's whole length (it is about twice the
+        // inner one), about one per pixel.
+        let (d0, d1) = (0.2 * s, 0.85 * s);
+        let mut found: Vec<[f64; 2]> = Vec::new();
+        let steps = (2.2 * l).ceil() as usize;
+        for k in 0..=steps {
+            let t = -0.6 + 2.2 * k as f64 / steps as f64;
+            let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let mut d = d0;
+            let mut prev: Option<[f64; 2]> = None;
+            while d <= d1 {
+                let p = [o[0] + d * out[0], o[1] + d * out[1]];
+                let is_black = black(p);
+                if !is_black {
+                    if let Some(pb) = prev {
+                        found.push([pb[0].round(), pb[1].round()]);
+                        break;
+                    }
+                }
+                prev = is_black.then_some(p);
+                d += 0.5;
+            }
+        }
+        let line = robust_line(&found, tol)?;
+        // Normal pointing outwards, as the inner side's.
+        lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
+            Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
+        } else {
+            line
+        };
+        edge_pts.extend(found.into_iter().filter(|p| (lines[i].n[0] * p[0] + lines[i].n[1] * p[1] - lines[i].c).abs() <= tol));
+    }
+    let q = corners_of(&lines)?;
+    if !plausible(&q, params) {
+        return None;
+    }
+    // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
+    // one's area (less the width of the inner line, which the contour lies outside of).
+    let ratio = polygon_area(&q) / polygon_area(&qi);
+    dbg_!("inner seed {qi:?} outer {q:?} ratio {ratio}");
+    if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
+        return None;
+    }
+    visibility(&q, &edge_pts, tol).filter(Quad::is_occluded)
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (b[0] - a[0]).hypot(b[1] - a[1])
+}
+
+/// A line through most of `pts` (at least 40% of them within `tol`), by consensus over pairs of points
+/// then total least squares on its inliers, twice; `None` when no line holds that many.
+fn robust_line(pts: &[[f64; 2]], tol: f64) -> Option<Line2> {
+    let n = pts.len();
+    if n < 8 {
+        return None;
+    }
+    let count = |l: &Line2| pts.iter().filter(|p| (l.n[0] * p[0] + l.n[1] * p[1] - l.c).abs() <= tol).count();
+    let mut best: Option<(usize, Line2)> = None;
+    let tries = 32.min(n);
+    for k in 0..tries {
+        let i = k * n / tries;
+        for j in [(i + n / 3) % n, (i + n / 2) % n] {
+            let (a, b) = (pts[i], pts[j]);
+            let l = dist(a, b);
+            if l < 1.0 {
+                continue;
+            }
+            let nrm = [-(b[1] - a[1]) / l, (b[0] - a[0]) / l];
+            let line = Line2 { n: nrm, c: nrm[0] * a[0] + nrm[1] * a[1] };
+            let c = count(&line);
+            if best.as_ref().is_none_or(|(bc, _)| c > *bc) {
+                best = Some((c, line));
+            }
+        }
+    }
+    let (c, mut line) = best?;
+    if c * 5 < n * 2 {
+        return None;
+    }
+    for _ in 0..2 {
+        let l0 = line;
+        let mut it = pts.iter().copied().filter(|p| (l0.n[0] * p[0] + l0.n[1] * p[1] - l0.c).abs() <= tol);
+        line = tls_line(&mut it)?;
+    }
+    Some(line)
 }
 
 /// The hull quad and its checks; also whether the component is worth trying as an occluded border
@@ -372,11 +490,19 @@ const VIS_BINS: usize = 48;
 /// `None` when no four lines make a plausible quad. The result's corners are intersections of lines
 /// fitted to the visible parts of the sides.
 pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
+    let (q, tol) = border_lines(pts, params)?;
+    visibility(&q, pts, tol)
+}
+
+/// The four lines that explain most of the contour `pts`, each refitted to the contour points on it: the
+/// quad they make and the distance (px) within which a contour point counts as on a side.
+fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4], f64)> {
     let n = pts.len();
     let perim_px = n as f64;
     // Not past 3 px: a shallow cover on a corner of a big tag cuts it by only a few pixels.
     let eps = (0.012 * perim_px).clamp(1.2, 3.0);
-    let verts = simplify_closed(pts, eps, 32)?;
+    let Some(verts) = simplify_closed(pts, eps, 32) else { dbg_!("too many verts eps {eps}"); return None };
+    dbg_!("verts {} eps {eps}: {:?}", verts.len(), verts.iter().map(|&i| pts[i]).collect::<Vec<_>>());
     let m = verts.len();
     // Four vertices: a quad seen whole (the hull quad has it).
     if m <= 4 {
@@ -420,6 +546,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             }
         }
     }
+    dbg_!("groups {:?}", groups.iter().map(|g| (g.1.len(), g.2)).collect::<Vec<_>>());
     if groups.len() < 4 {
         return None;
     }
@@ -462,6 +589,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             }
         }
     }
+    dbg_!("best {:?}", best.as_ref().map(|b| (b.0, corners_of(&b.1))));
     let (_, mut lines) = best?;
     // Refit each side to the contour points nearest it (within tol), twice; then its visibility.
     let mut q = corners_of(&lines)?;
@@ -482,9 +610,18 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         lines = new;
         q = corners_of(&lines)?;
         if !plausible(&q, params) {
+            dbg_!("refit implausible {q:?}");
             return None;
         }
     }
+    Some((q, tol))
+}
+
+/// Which stretches of the sides of `q` the points `pts` (a contour, or edge points found along the sides)
+/// follow within `tol`: the quad with its hidden stretches and covered corners, or `None` when too little
+/// of the border is seen to vouch for it (see the module doc).
+fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
+    let q = *q;
     let sides: [f64; 4] = std::array::from_fn(|i| {
         let (a, b) = (q[i], q[(i + 1) % 4]);
         ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
@@ -537,6 +674,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         }
         seen_len += seen_count as f64 / nb as f64 * sides[i];
         if seen_count * 2 < nb {
+            dbg_!("side {i} mostly unseen {seen_count}/{nb}");
             return None; // a side mostly unseen: not a tag this fit can vouch for
         }
         if lo < hi {
@@ -560,6 +698,7 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
         }
     }
     if seen_len < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
+        dbg_!("seen {seen_len} hidden {hidden_len} perim {perim} q {q:?}");
         return None;
     }
     // A corner is occluded when a hidden stretch reaches it on either of its sides.
@@ -619,9 +758,9 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
     use rayon::prelude::*;
     if parallel {
-        comps.par_iter().filter_map(|c| fit_quad(binary, c, params)).collect()
+        comps.par_iter().flat_map_iter(|c| fit_quad(binary, c, params).into_iter().flatten()).collect()
     } else {
-        comps.iter().filter_map(|c| fit_quad(binary, c, params)).collect()
+        comps.iter().flat_map(|c| fit_quad(binary, c, params).into_iter().flatten()).collect()
     }
 }
 
@@ -664,7 +803,7 @@ mod tests {
         let b = filled_polygon(50, 50, &poly);
         let comps = segment(&b, &SegmentParams::default());
         assert_eq!(comps.len(), 1);
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(polygon_area(&q.corners) > 0.0);
         for p in poly.iter() {
             let d = q
@@ -684,7 +823,7 @@ mod tests {
             }
         }
         let comps = segment(&disc, &SegmentParams::default());
-        assert!(fit_quad(&disc, &comps[0], &QuadParams::default()).is_none());
+        assert!(fit_quad(&disc, &comps[0], &QuadParams::default()).iter().all(Option::is_none));
     }
     #[test]
     fn hidden_corner_is_where_the_visible_sides_meet() {
@@ -702,7 +841,7 @@ mod tests {
         }
         let comps = segment(&b, &SegmentParams::default());
         assert_eq!(comps.len(), 1);
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(q.is_occluded(), "{q:?}");
         let k = (0..4)
             .min_by(|&i, &j| {
@@ -718,7 +857,7 @@ mod tests {
             assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
         }
         // Without the occluded fit, the hull quad puts that corner well off.
-        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() });
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone();
         if let Some(p) = plain {
             let d = p.corners.iter().map(|c| (c[0] - poly[2][0]).hypot(c[1] - poly[2][1])).fold(f64::MAX, f64::min);
             assert!(d > 3.0, "the hull quad found it too ({d}): the test is too easy");
@@ -730,9 +869,65 @@ mod tests {
         let poly = [[10.0, 8.0], [60.0, 14.0], [54.0, 62.0], [6.0, 56.0]];
         let b = filled_polygon(70, 70, &poly);
         let comps = segment(&b, &SegmentParams::default());
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(!q.is_occluded(), "{q:?}");
-        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() }).unwrap();
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone().unwrap();
         assert_eq!(q, plain);
+    }
+}
+
+#[cfg(test)]
+mod diag_tmp {
+    use super::*;
+    use crate::segment::{segment, SegmentParams};
+
+    fn load_pgm(path: &str) -> ImageBuf {
+        let data = std::fs::read(path).unwrap();
+        // P5\nW H\n255\n
+        let mut parts = Vec::new();
+        let mut i = 0;
+        while parts.len() < 4 {
+            while data[i].is_ascii_whitespace() {
+                i += 1;
+            }
+            let s = i;
+            while !data[i].is_ascii_whitespace() {
+                i += 1;
+            }
+            parts.push(String::from_utf8(data[s..i].to_vec()).unwrap());
+        }
+        i += 1;
+        let w: usize = parts[1].parse().unwrap();
+        let h: usize = parts[2].parse().unwrap();
+        let mut b = ImageBuf::filled(w, h, 1, 255);
+        b.data.copy_from_slice(&data[i..i + w * h]);
+        b
+    }
+
+    #[test]
+    #[ignore]
+    fn diag() {
+        let name = std::env::var("DIAG").unwrap();
+        let bin = load_pgm(&format!("/tmp/rob/bin_{name}.pgm"));
+        let t: Vec<f64> = std::fs::read_to_string(format!("/tmp/rob/bin_{name}.txt"))
+            .unwrap()
+            .split_whitespace()
+            .map(|s| s.parse().unwrap())
+            .collect();
+        let cx = (t[0] + t[2] + t[4] + t[6]) / 4.0;
+        let cy = (t[1] + t[3] + t[5] + t[7]) / 4.0;
+        let comps = segment(&bin, &SegmentParams { min_area: 8, min_extent: 3, drop_border: true });
+        let params = QuadParams::default();
+        for c in comps.iter().filter(|c| (c.x0 as f64) < cx && (c.x1 as f64) > cx && (c.y0 as f64) < cy && (c.y1 as f64) > cy) {
+            let boundary = trace_boundary(&bin, c.start, 4 * c.area + 16);
+            let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
+            let (fast, big) = fit_hull_quad(&pts, &params);
+            eprintln!("comp {:?} n {} hull {:?} big {}", c, pts.len(), fast.map(|q| q.corners), big);
+            DIAG.store(true, std::sync::atomic::Ordering::Relaxed);
+            let o = fit_occluded(&pts, &params);
+            DIAG.store(false, std::sync::atomic::Ordering::Relaxed);
+            eprintln!("  occluded: {:?}", o);
+        }
+        eprintln!("truth {:?}", t);
     }
 }
