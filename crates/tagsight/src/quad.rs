@@ -231,8 +231,8 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
 /// searched outwards from each of its sides for the border's outer edge, and a line is fitted robustly
 /// to the edge points found. This finds tags whose outer contour merged with a dark cover and, through
 /// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
-/// never the inner edge). Only a quad with a hidden stretch is returned: a border seen whole has its own
-/// component.
+/// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
+/// quad only when no component's own contour gave the same one.
 fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
     let (qi, tol) = border_lines(pts, params)?;
     let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
@@ -243,20 +243,19 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
         x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK
     };
     let mut lines = [Line2 { n: [0.0; 2], c: 0.0 }; 4];
-    let mut edge_pts: Vec<[f64; 2]> = Vec::new();
     for i in 0..4 {
         let (a, b) = (qi[i], qi[(i + 1) % 4]);
         let l = side_in[i];
         let u = [(b[0] - a[0]) / l, (b[1] - a[1]) / l];
         let out = [u[1], -u[0]]; // outward: the quad is clockwise on screen
-        // The outer edge is two cells (half the inner side) out; the line's own width and perspective
-        // move it by less than a cell. Rays cover the outer side's whole length (it is about twice the
-        // inner one), about one per pixel.
-        let (d0, d1) = (0.2 * s, 0.85 * s);
+        // The outer edge is two cells (half the inner side) out, less the inner line's width (up to
+        // about half a cell); rays start just past the line's own boundary pixel and cover the outer
+        // side's whole length (about twice the inner one), about one per pixel.
+        let (d0, d1) = (2.0, 0.75 * s);
         let mut found: Vec<[f64; 2]> = Vec::new();
-        let steps = (2.2 * l).ceil() as usize;
+        let steps = (2.0 * l).ceil() as usize;
         for k in 0..=steps {
-            let t = -0.6 + 2.2 * k as f64 / steps as f64;
+            let t = -0.5 + 2.0 * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
             let mut d = d0;
             let mut prev: Option<[f64; 2]> = None;
@@ -273,17 +272,21 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
                 d += 0.5;
             }
         }
-        let line = robust_line(&found, tol)?;
+        let Some(line) = robust_line(&found, tol) else {
+            dbg_!("side {i}: no robust line from {} points", found.len());
+            return None;
+        };
         // Normal pointing outwards, as the inner side's.
+        dbg_!("side {i} found {} line {:?} pts {:?}", found.len(), line, found.iter().map(|p| ((p[0]-a[0])*out[0]+(p[1]-a[1])*out[1]) as i32).collect::<Vec<_>>());
         lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
             Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
         } else {
             line
         };
-        edge_pts.extend(found.into_iter().filter(|p| (lines[i].n[0] * p[0] + lines[i].n[1] * p[1] - lines[i].c).abs() <= tol));
     }
     let q = corners_of(&lines)?;
     if !plausible(&q, params) {
+        dbg_!("outer implausible {q:?}");
         return None;
     }
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
@@ -293,7 +296,28 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
     if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
         return None;
     }
-    visibility(&q, &edge_pts, tol).filter(Quad::is_occluded)
+    // Where the border is seen: the points of each side where the binary image steps from black inside
+    // to white outside within `tol` of the line (rays near the corners run along the next side, so the
+    // rays' own edge points say little there).
+    let mut edge_pts: Vec<[f64; 2]> = Vec::new();
+    let reach = (2.0 * tol).ceil() as i32;
+    for i in 0..4 {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        let l = dist(a, b);
+        let out = [(b[1] - a[1]) / l, -(b[0] - a[0]) / l];
+        let steps = l.ceil() as usize;
+        for k in 0..=steps {
+            let t = k as f64 / steps as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let at = |j: i32| black([p[0] + 0.5 * j as f64 * out[0], p[1] + 0.5 * j as f64 * out[1]]);
+            if (-reach..reach).any(|j| at(j) && !at(j + 1)) {
+                edge_pts.push(p);
+            }
+        }
+    }
+    let v = visibility(&q, &edge_pts, tol);
+    dbg_!("visibility {v:?}");
+    v
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -757,11 +781,25 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
 /// Stage entry point: fits quads to all components (in parallel when `parallel`).
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
     use rayon::prelude::*;
-    if parallel {
-        comps.par_iter().flat_map_iter(|c| fit_quad(binary, c, params).into_iter().flatten()).collect()
+    let fits: Vec<[Option<Quad>; 2]> = if parallel {
+        comps.par_iter().map(|c| fit_quad(binary, c, params)).collect()
     } else {
-        comps.iter().flat_map(|c| fit_quad(binary, c, params).into_iter().flatten()).collect()
+        comps.iter().map(|c| fit_quad(binary, c, params)).collect()
+    };
+    let (mut own, mut inner) = (Vec::new(), Vec::new());
+    for [a, b] in fits {
+        own.extend(a);
+        inner.extend(b);
     }
+    // A quad found from an inner edge is the same tag as a quad of a component's own contour when every
+    // corner is within half a cell (a sixteenth of the side) of one of its corners: that one stands.
+    let same = |a: &Quad, b: &Quad| {
+        let side = (0..4).map(|i| dist(a.corners[i], a.corners[(i + 1) % 4])).fold(f64::INFINITY, f64::min);
+        a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / 16.0))
+    };
+    inner.retain(|q| !own.iter().any(|o| same(q, o)));
+    own.extend(inner);
+    own
 }
 
 #[cfg(test)]
@@ -927,6 +965,10 @@ mod diag_tmp {
             let o = fit_occluded(&pts, &params);
             DIAG.store(false, std::sync::atomic::Ordering::Relaxed);
             eprintln!("  occluded: {:?}", o);
+            DIAG.store(true, std::sync::atomic::Ordering::Relaxed);
+            let o = fit_from_inner(&bin, &pts, &params);
+            DIAG.store(false, std::sync::atomic::Ordering::Relaxed);
+            eprintln!("  inner: {:?}", o);
         }
         eprintln!("truth {:?}", t);
     }
