@@ -40,6 +40,9 @@ crate::params! {
         /// Smallest side (binary-image pixels) of a quad tried as occluded: below it a notch cannot be
         /// told from pixelation.
         occluded_min_side: f64 = 16.0,
+        /// Also try every component big enough as the line along a border's inner edge, and search
+        /// outwards from it for the outer edge (a border merged with a dark cover; see `fit_from_inner`).
+        occluded_inner: bool = true,
     }
 }
 
@@ -205,24 +208,39 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Fits a quad to one component, or `None` when the component is not quadrilateral. A component big
 /// enough is also tried as an occluded tag ([`fit_occluded`]) when `params.occluded` is set; that fit
 /// wins only when it finds a hidden stretch of the border.
-pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 2] {
+pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 3] {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
     if boundary.len() < 8 {
-        return [None, None];
+        return [None, None, None];
     }
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
     let (fast, try_occluded) = fit_hull_quad(&pts, params);
     if !try_occluded || !params.occluded {
-        return [fast, None];
+        return [fast, None, None];
     }
     // The hull quad stands unless the occluded fit finds a hidden stretch (so tags seen whole keep
     // exactly the corners they always had).
-    if let Some(q) = fit_occluded(&pts, params).filter(Quad::is_occluded) {
-        return [Some(q), None];
+    let occ = fit_occluded(&pts, params);
+    if let Some(q) = occ.clone().filter(Quad::is_occluded) {
+        return [Some(q), None, None];
     }
+    if !params.occluded_inner {
+        return [fast, None, None];
+    }
+    // A cover small enough to leave the whole border's outline (a coin on a corner, its outline crossing
+    // the corner) puts the hull quad's corner on the cover: the sides' lines are a second reading,
+    // kept when it is another quad.
+    let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
-    [fast, fit_from_inner(binary, &pts, params)]
+    [fast, lines, fit_from_inner(binary, &pts, params)]
+}
+
+/// Whether two quads are the same tag: every corner of `a` within half a cell (a sixteenth of its
+/// shortest side) of a corner of `b` (two tags' corners are cells apart).
+fn same_tag(a: &Quad, b: &Quad) -> bool {
+    let side = (0..4).map(|i| dist(a.corners[i], a.corners[(i + 1) % 4])).fold(f64::INFINITY, f64::min);
+    a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / 16.0))
 }
 
 /// The outer border of a tag found from its inner edge: `pts` taken as the contour of the black line
@@ -781,23 +799,20 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
 /// Stage entry point: fits quads to all components (in parallel when `parallel`).
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
     use rayon::prelude::*;
-    let fits: Vec<[Option<Quad>; 2]> = if parallel {
+    let fits: Vec<[Option<Quad>; 3]> = if parallel {
         comps.par_iter().map(|c| fit_quad(binary, c, params)).collect()
     } else {
         comps.iter().map(|c| fit_quad(binary, c, params)).collect()
     };
     let (mut own, mut inner) = (Vec::new(), Vec::new());
-    for [a, b] in fits {
+    for [a, b, c] in fits {
         own.extend(a);
-        inner.extend(b);
+        own.extend(b);
+        inner.extend(c);
     }
-    // A quad found from an inner edge is the same tag as a quad of a component's own contour when every
-    // corner is within half a cell (a sixteenth of the side) of one of its corners: that one stands.
-    let same = |a: &Quad, b: &Quad| {
-        let side = (0..4).map(|i| dist(a.corners[i], a.corners[(i + 1) % 4])).fold(f64::INFINITY, f64::min);
-        a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / 16.0))
-    };
-    inner.retain(|q| !own.iter().any(|o| same(q, o)));
+    // A quad found from an inner edge that is the same tag as a quad of a component's own contour: that
+    // one stands.
+    inner.retain(|q| !own.iter().any(|o| same_tag(q, o)));
     own.extend(inner);
     own
 }
