@@ -130,3 +130,58 @@ def test_switching_the_occluded_fit_off_loses_the_tags():
         n_on += sum(d is not None for _, d in match(on.detect(img), truth["tags"])[0])
         n_off += sum(d is not None for _, d in match(off.detect(img), truth["tags"])[0])
     assert n_on > n_off
+
+
+def _merged(img, tag):
+    """Whether the black component along the tag's outer edge (in the search stage's binary image, at
+    decimate 2) reaches well beyond the tag: its border merged, through the cover, with other dark things
+    (the paper's outline, the background), so its own contour is not the border's."""
+    cv2 = pytest.importorskip("cv2")
+    binary, _ = tagsight.Detector()._core.debug(img)
+    binary = np.asarray(binary)
+    _, lab, stats, _ = cv2.connectedComponentsWithStats((binary == 0).astype(np.uint8), connectivity=8)
+    c = (np.asarray(tag["corners"]) - 0.5) / 2
+    m = c.mean(axis=0)
+    labels = []
+    for k in range(4):
+        for s in np.linspace(0.1, 0.9, 30):
+            p = c[k] + s * (c[(k + 1) % 4] - c[k])
+            p = p + (m - p) / np.linalg.norm(m - p)  # a pixel inside the outer edge
+            labels.append(lab[int(round(p[1])), int(round(p[0]))])
+    labels = [v for v in labels if v]
+    if not labels:
+        return False
+    x, y, w, h, _ = stats[np.bincount(labels).argmax()]
+    span = c.max(axis=0) - c.min(axis=0)
+    touches = x == 0 or y == 0 or x + w == binary.shape[1] or y + h == binary.shape[0]
+    return bool(touches or w * h > 1.5 * span[0] * span[1])
+
+
+def test_dark_cover_merged_with_the_border_is_found():
+    # A dark thumb or coin over the border joins it, in the binary image, to the paper's dark outline or
+    # the background: the border has no contour of its own. The line along the border's inner edge (which
+    # a cover at most 1.5 cells deep never reaches) is searched outwards for the outer edge. Measured on
+    # these 120 frames: 16 such tags (15 of them wider than 64 px, whose inner-edge line is a component of
+    # its own), none found before this search (main, or quad_occluded_inner=False), 10 with it, every
+    # corner within 0.05 px (hidden ones 0.010 px median).
+    det = tagsight.Detector()
+    n, found, fp, occ_err = 0, 0, 0, []
+    for seed in (21, 7):
+        for img, truth in synth.make_dataset("occluded", 60, seed=seed):
+            (tag,) = truth["tags"]
+            if tag["occluder"]["colour_kind"] != "dark" or not _merged(img, tag):
+                continue
+            pairs, extra = match(det.detect(img), truth["tags"])
+            fp += len(extra)
+            n += 1
+            d = pairs[0][1]
+            if d is None:
+                continue
+            assert d.id == tag["id"]
+            found += 1
+            e = np.linalg.norm(d.corners - tag["corners"], axis=1)
+            assert e.max() < 2.0, e
+            occ_err += [e[i] for i in range(4) if tag["occluded"][i]]
+    assert n >= 15 and fp == 0
+    assert found >= 0.55 * n, f"{found} of {n}"
+    assert occ_err and np.median(occ_err) <= 0.05, np.median(occ_err)

@@ -13,14 +13,16 @@
 //! ([`fit_occluded`]): each side's line is fitted to the visible part of it only, and a hidden corner
 //! is the intersection of the lines of its two sides. The quad says which stretch of each side was
 //! not seen ([`Quad::hidden`]) and which corners ([`Quad::occluded`]).
+//!
+//! **Dark covers merged with the border.** A dark cover that reaches past the paper joins the border,
+//! in the binary image, to the paper's dark outline or the background: the border has no contour of its
+//! own. The line along the border's inner edge, which such a cover never reaches, is then a component of
+//! its own (on tags whose border is wide enough to be flat inside): [`fit_from_inner`] searches outwards
+//! from its sides for the outer edge and fits each side's line robustly to the edge points found.
 
 use crate::image::ImageBuf;
 use crate::segment::Component;
 use crate::threshold::BLACK;
-pub(crate) static DIAG: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-macro_rules! dbg_ {
-    ($($t:tt)*) => { if DIAG.load(std::sync::atomic::Ordering::Relaxed) { eprintln!($($t)*); } };
-}
 crate::params! {
     /// Parameters of the quad stage.
     pub struct QuadParams {
@@ -205,9 +207,11 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     qx * qx + qy * qy
 }
 
-/// Fits a quad to one component, or `None` when the component is not quadrilateral. A component big
-/// enough is also tried as an occluded tag ([`fit_occluded`]) when `params.occluded` is set; that fit
-/// wins only when it finds a hidden stretch of the border.
+/// Fits quads to one component: `[hull or occluded quad, second reading, quad from the inner edge]`,
+/// each `None` when there is none. A component big enough is also tried as an occluded tag
+/// ([`fit_occluded`]) when `params.occluded` is set; that fit wins only when it finds a hidden stretch
+/// of the border, and is a second candidate when it finds another quad than the hull's. With
+/// `params.occluded_inner`, the component is also tried as a border's inner edge ([`fit_from_inner`]).
 pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 3] {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
@@ -265,10 +269,11 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
         let (a, b) = (qi[i], qi[(i + 1) % 4]);
         let l = side_in[i];
         let u = [(b[0] - a[0]) / l, (b[1] - a[1]) / l];
-        let out = [u[1], -u[0]]; // outward: the quad is clockwise on screen
-        // The outer edge is two cells (half the inner side) out, less the inner line's width (up to
-        // about half a cell); rays start just past the line's own boundary pixel and cover the outer
-        // side's whole length (about twice the inner one), about one per pixel.
+        // Outwards (the quad is clockwise on screen). The outer edge is two cells (half the inner side)
+        // out, less the inner line's width (up to about half a cell); rays start just past the line's own
+        // boundary pixel and cover the outer side's whole length (about twice the inner one), about one
+        // per pixel; each stops at its first step from black to white, the outer edge where it is seen.
+        let out = [u[1], -u[0]];
         let (d0, d1) = (2.0, 0.75 * s);
         let mut found: Vec<[f64; 2]> = Vec::new();
         let steps = (2.0 * l).ceil() as usize;
@@ -290,12 +295,8 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
                 d += 0.5;
             }
         }
-        let Some(line) = robust_line(&found, tol) else {
-            dbg_!("side {i}: no robust line from {} points", found.len());
-            return None;
-        };
+        let line = robust_line(&found, tol)?;
         // Normal pointing outwards, as the inner side's.
-        dbg_!("side {i} found {} line {:?} pts {:?}", found.len(), line, found.iter().map(|p| ((p[0]-a[0])*out[0]+(p[1]-a[1])*out[1]) as i32).collect::<Vec<_>>());
         lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
             Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
         } else {
@@ -304,13 +305,11 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
     }
     let q = corners_of(&lines)?;
     if !plausible(&q, params) {
-        dbg_!("outer implausible {q:?}");
         return None;
     }
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
     // one's area (less the width of the inner line, which the contour lies outside of).
     let ratio = polygon_area(&q) / polygon_area(&qi);
-    dbg_!("inner seed {qi:?} outer {q:?} ratio {ratio}");
     if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
         return None;
     }
@@ -333,9 +332,7 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> O
             }
         }
     }
-    let v = visibility(&q, &edge_pts, tol);
-    dbg_!("visibility {v:?}");
-    v
+    visibility(&q, &edge_pts, tol)
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -543,8 +540,7 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
     let perim_px = n as f64;
     // Not past 3 px: a shallow cover on a corner of a big tag cuts it by only a few pixels.
     let eps = (0.012 * perim_px).clamp(1.2, 3.0);
-    let Some(verts) = simplify_closed(pts, eps, 32) else { dbg_!("too many verts eps {eps}"); return None };
-    dbg_!("verts {} eps {eps}: {:?}", verts.len(), verts.iter().map(|&i| pts[i]).collect::<Vec<_>>());
+    let verts = simplify_closed(pts, eps, 32)?;
     let m = verts.len();
     // Four vertices: a quad seen whole (the hull quad has it).
     if m <= 4 {
@@ -588,7 +584,6 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
             }
         }
     }
-    dbg_!("groups {:?}", groups.iter().map(|g| (g.1.len(), g.2)).collect::<Vec<_>>());
     if groups.len() < 4 {
         return None;
     }
@@ -631,7 +626,6 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
             }
         }
     }
-    dbg_!("best {:?}", best.as_ref().map(|b| (b.0, corners_of(&b.1))));
     let (_, mut lines) = best?;
     // Refit each side to the contour points nearest it (within tol), twice; then its visibility.
     let mut q = corners_of(&lines)?;
@@ -652,7 +646,6 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
         lines = new;
         q = corners_of(&lines)?;
         if !plausible(&q, params) {
-            dbg_!("refit implausible {q:?}");
             return None;
         }
     }
@@ -716,7 +709,6 @@ fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
         }
         seen_len += seen_count as f64 / nb as f64 * sides[i];
         if seen_count * 2 < nb {
-            dbg_!("side {i} mostly unseen {seen_count}/{nb}");
             return None; // a side mostly unseen: not a tag this fit can vouch for
         }
         if lo < hi {
@@ -740,7 +732,6 @@ fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
         }
     }
     if seen_len < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
-        dbg_!("seen {seen_len} hidden {hidden_len} perim {perim} q {q:?}");
         return None;
     }
     // A corner is occluded when a hidden stretch reaches it on either of its sides.
@@ -926,65 +917,5 @@ mod tests {
         assert!(!q.is_occluded(), "{q:?}");
         let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone().unwrap();
         assert_eq!(q, plain);
-    }
-}
-
-#[cfg(test)]
-mod diag_tmp {
-    use super::*;
-    use crate::segment::{segment, SegmentParams};
-
-    fn load_pgm(path: &str) -> ImageBuf {
-        let data = std::fs::read(path).unwrap();
-        // P5\nW H\n255\n
-        let mut parts = Vec::new();
-        let mut i = 0;
-        while parts.len() < 4 {
-            while data[i].is_ascii_whitespace() {
-                i += 1;
-            }
-            let s = i;
-            while !data[i].is_ascii_whitespace() {
-                i += 1;
-            }
-            parts.push(String::from_utf8(data[s..i].to_vec()).unwrap());
-        }
-        i += 1;
-        let w: usize = parts[1].parse().unwrap();
-        let h: usize = parts[2].parse().unwrap();
-        let mut b = ImageBuf::filled(w, h, 1, 255);
-        b.data.copy_from_slice(&data[i..i + w * h]);
-        b
-    }
-
-    #[test]
-    #[ignore]
-    fn diag() {
-        let name = std::env::var("DIAG").unwrap();
-        let bin = load_pgm(&format!("/tmp/rob/bin_{name}.pgm"));
-        let t: Vec<f64> = std::fs::read_to_string(format!("/tmp/rob/bin_{name}.txt"))
-            .unwrap()
-            .split_whitespace()
-            .map(|s| s.parse().unwrap())
-            .collect();
-        let cx = (t[0] + t[2] + t[4] + t[6]) / 4.0;
-        let cy = (t[1] + t[3] + t[5] + t[7]) / 4.0;
-        let comps = segment(&bin, &SegmentParams { min_area: 8, min_extent: 3, drop_border: true });
-        let params = QuadParams::default();
-        for c in comps.iter().filter(|c| (c.x0 as f64) < cx && (c.x1 as f64) > cx && (c.y0 as f64) < cy && (c.y1 as f64) > cy) {
-            let boundary = trace_boundary(&bin, c.start, 4 * c.area + 16);
-            let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
-            let (fast, big) = fit_hull_quad(&pts, &params);
-            eprintln!("comp {:?} n {} hull {:?} big {}", c, pts.len(), fast.map(|q| q.corners), big);
-            DIAG.store(true, std::sync::atomic::Ordering::Relaxed);
-            let o = fit_occluded(&pts, &params);
-            DIAG.store(false, std::sync::atomic::Ordering::Relaxed);
-            eprintln!("  occluded: {:?}", o);
-            DIAG.store(true, std::sync::atomic::Ordering::Relaxed);
-            let o = fit_from_inner(&bin, &pts, &params);
-            DIAG.store(false, std::sync::atomic::Ordering::Relaxed);
-            eprintln!("  inner: {:?}", o);
-        }
-        eprintln!("truth {:?}", t);
     }
 }
