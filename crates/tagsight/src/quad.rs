@@ -233,18 +233,19 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
         return [fast, None, None];
     }
     // A cover small enough to leave the whole border's outline (a coin on a corner, its outline crossing
-    // the corner) puts the hull quad's corner on the cover: the sides' lines are a second reading,
-    // kept when it is another quad.
-    let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f)));
+    // the corner) puts the hull quad's corner on the cover: the sides' lines are a second reading, kept
+    // when a corner is more than a cell from the hull quad's (motion blur rounds corners by less: at half
+    // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
+    let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
     [fast, lines, fit_from_inner(binary, &pts, params)]
 }
 
-/// Whether two quads are the same tag: every corner of `a` within half a cell (a sixteenth of its
-/// shortest side) of a corner of `b` (two tags' corners are cells apart).
-fn same_tag(a: &Quad, b: &Quad) -> bool {
+/// Whether two quads are the same tag: every corner of `a` within `1 / per_side` of its shortest side
+/// of a corner of `b` (16: half a cell; two tags' corners are cells apart).
+fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
     let side = (0..4).map(|i| dist(a.corners[i], a.corners[(i + 1) % 4])).fold(f64::INFINITY, f64::min);
-    a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / 16.0))
+    a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / per_side))
 }
 
 /// The outer border of a tag found from its inner edge: `pts` taken as the contour of the black line
@@ -803,7 +804,7 @@ pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, pa
     }
     // A quad found from an inner edge that is the same tag as a quad of a component's own contour: that
     // one stands.
-    inner.retain(|q| !own.iter().any(|o| same_tag(q, o)));
+    inner.retain(|q| !own.iter().any(|o| same_tag(q, o, 16.0)));
     own.extend(inner);
     own
 }
