@@ -238,7 +238,8 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
     let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
-    [fast, lines, fit_from_inner(binary, &pts, params)]
+    let inner = fit_from_inner(binary, &pts, fast.as_ref(), params);
+    [fast, lines, inner]
 }
 
 /// Whether two quads are the same tag: every corner of `a` within `1 / per_side` of its shortest side
@@ -248,16 +249,18 @@ fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
     a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / per_side))
 }
 
-/// The outer border of a tag found from its inner edge: `pts` taken as the contour of the black line
-/// along the border's inner edge (the course tag's border is two cells of its eight, so that line is a
-/// component of its own wherever the border is wide enough to be flat inside), the binary image is
+/// The outer border of a tag found from its inner edge: `pts` (with its hull quad `hull`) taken as the
+/// contour of the black line along the border's inner edge (the course tag's border is two cells of its
+/// eight, so that line is a component of its own wherever the border is wide enough to be flat inside),
+/// the binary image is
 /// searched outwards from each of its sides for the border's outer edge, and a line is fitted robustly
 /// to the edge points found. This finds tags whose outer contour merged with a dark cover and, through
 /// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
 /// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
 /// quad only when no component's own contour gave the same one.
-fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
-    let (qi, tol) = border_lines(pts, params)?;
+fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], hull: Option<&Quad>, params: &QuadParams) -> Option<Quad> {
+    // The seed: the sides' lines, or the hull quad when the contour is a clean quad (no notches).
+    let (qi, tol) = border_lines(pts, params).or_else(|| hull.map(|q| (q.corners, 1.5)))?;
     let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
     let s = side_in.iter().sum::<f64>() / 4.0;
     let (w, h) = (binary.width as i32, binary.height as i32);
@@ -918,5 +921,55 @@ mod tests {
         assert!(!q.is_occluded(), "{q:?}");
         let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone().unwrap();
         assert_eq!(q, plain);
+    }
+
+    #[test]
+    fn border_merged_with_a_dark_cover_is_found_from_its_inner_edge() {
+        // The binary image of a big tag: its border flat inside (white), so only a 4 px line along its
+        // outer edge and one along its inner edge (two cells in) are black; a dark cover over the top
+        // right corner, solid black, runs off the image, so the outer line's component touches the image
+        // edge and is dropped. The inner line alone finds the outer border.
+        let (w, h) = (140usize, 140usize);
+        let cell = 12.0;
+        let (x0, y0) = (22.0, 30.0);
+        let outer = [[x0, y0], [x0 + 8.0 * cell, y0], [x0 + 8.0 * cell, y0 + 8.0 * cell], [x0, y0 + 8.0 * cell]];
+        let ring = |p: [f64; 2], a: f64, b: f64| {
+            let inside =
+                |m: f64| p[0] >= x0 + m && p[0] <= x0 + 8.0 * cell - m && p[1] >= y0 + m && p[1] <= y0 + 8.0 * cell - m;
+            inside(a) && !inside(b)
+        };
+        let mut b = ImageBuf::filled(w, h, 1, WHITE);
+        for y in 0..h {
+            for x in 0..w {
+                let p = [x as f64, y as f64];
+                let cover = (p[0] - (x0 + 8.0 * cell)).hypot(p[1] - y0) <= 1.2 * cell
+                    || (p[0] >= x0 + 7.0 * cell && p[1] <= y0);
+                // The black orientation cells at three corners of the inner 4x4 notch the inner line.
+                let cell_at = |r: f64, c: f64| {
+                    p[0] >= x0 + c * cell
+                        && p[0] < x0 + (c + 1.0) * cell
+                        && p[1] >= y0 + r * cell
+                        && p[1] < y0 + (r + 1.0) * cell
+                };
+                let notch = cell_at(2.0, 2.0) || cell_at(2.0, 5.0) || cell_at(5.0, 2.0);
+                if ring(p, 0.0, 4.0) || ring(p, 2.0 * cell - 4.0, 2.0 * cell) || notch || cover {
+                    b.set(x, y, BLACK);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        assert!(comps.iter().all(|c| c.x1 - c.x0 < 70), "the outer line's component is dropped: {comps:?}");
+        let params = QuadParams::default();
+        let quads = fit_quads(&b, &comps, &params, false);
+        let q = quads.iter().find(|q| q.is_occluded()).expect("an occluded quad");
+        // Corners at the outer line's boundary pixels (the quad stage's convention: about half a pixel in).
+        for p in outer {
+            let d = q.corners.iter().map(|c| dist(*c, p)).fold(f64::INFINITY, f64::min);
+            assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
+        }
+        assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
+        // Switched off, nothing finds it.
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        assert!(off.iter().all(|q| q.corners.iter().all(|c| dist(*c, outer[0]) > 5.0)), "{off:?}");
     }
 }
