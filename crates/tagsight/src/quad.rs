@@ -10,7 +10,7 @@
 //! has a contour with a notch (a light occluder) or a bulge (a dark one), so the quad inscribed in its
 //! hull has a corner in the wrong place, or none fits. On every component big enough, the contour is simplified into straight runs (Douglas–Peucker), collinear runs are grouped into lines,
 //! and the four lines that explain most of the contour are the border's sides
-//! ([`fit_occluded`]): each side's line is fitted to the visible part of it only, and a hidden corner
+//! ([`border_lines`], [`visibility`]): each side's line is fitted to the visible part of it only, and a hidden corner
 //! is the intersection of the lines of its two sides. The quad says which stretch of each side was
 //! not seen ([`Quad::hidden`]) and which corners ([`Quad::occluded`]).
 //!
@@ -209,7 +209,7 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 
 /// Fits quads to one component: `[hull or occluded quad, second reading, quad from the inner edge]`,
 /// each `None` when there is none. A component big enough is also tried as an occluded tag
-/// ([`fit_occluded`]) when `params.occluded` is set; that fit wins only when it finds a hidden stretch
+/// ([`border_lines`], [`visibility`]) when `params.occluded` is set; that fit wins only when it finds a hidden stretch
 /// of the border, and is a second candidate when it finds another quad than the hull's. With
 /// `params.occluded_inner`, the component is also tried as a border's inner edge ([`fit_from_inner`]).
 pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 3] {
@@ -225,7 +225,8 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     }
     // The hull quad stands unless the occluded fit finds a hidden stretch (so tags seen whole keep
     // exactly the corners they always had).
-    let occ = fit_occluded(&pts, params);
+    let seed = border_lines(&pts, params);
+    let occ = seed.and_then(|(q, tol)| visibility(&q, &pts, tol));
     if let Some(q) = occ.clone().filter(Quad::is_occluded) {
         return [Some(q), None, None];
     }
@@ -238,7 +239,7 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
     let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
-    let inner = fit_from_inner(binary, &pts, fast.as_ref(), params);
+    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params));
     [fast, lines, inner]
 }
 
@@ -249,18 +250,18 @@ fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
     a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / per_side))
 }
 
-/// The outer border of a tag found from its inner edge: `pts` (with its hull quad `hull`) taken as the
-/// contour of the black line along the border's inner edge (the course tag's border is two cells of its
-/// eight, so that line is a component of its own wherever the border is wide enough to be flat inside),
-/// the binary image is
+/// The outer border of a tag found from its inner edge: `qi`, the quad of a contour's four lines
+/// ([`border_lines`], points within `tol` of them on it), taken as the contour of the black line along
+/// the border's inner edge (the course tag's border is two cells of its eight, so that line is a
+/// component of its own wherever the border is wide enough to be flat inside; the three black
+/// orientation cells notch it, so its contour is never a plain quad), the binary image is
 /// searched outwards from each of its sides for the border's outer edge, and a line is fitted robustly
 /// to the edge points found. This finds tags whose outer contour merged with a dark cover and, through
 /// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
 /// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
 /// quad only when no component's own contour gave the same one.
-fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], hull: Option<&Quad>, params: &QuadParams) -> Option<Quad> {
-    // The seed: the sides' lines, or the hull quad when the contour is a clean quad (no notches).
-    let (qi, tol) = border_lines(pts, params).or_else(|| hull.map(|q| (q.corners, 1.5)))?;
+fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams) -> Option<Quad> {
+    let qi = *qi;
     let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
     let s = side_in.iter().sum::<f64>() / 4.0;
     let (w, h) = (binary.width as i32, binary.height as i32);
@@ -275,12 +276,13 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], hull: Option<&Quad>, para
         let u = [(b[0] - a[0]) / l, (b[1] - a[1]) / l];
         // Outwards (the quad is clockwise on screen). The outer edge is two cells (half the inner side)
         // out, less the inner line's width (up to about half a cell); rays start just past the line's own
-        // boundary pixel and cover the outer side's whole length (about twice the inner one), about one
-        // per pixel; each stops at its first step from black to white, the outer edge where it is seen.
+        // boundary pixel and cover the outer side's whole length (about twice the inner one), one per two
+        // pixels, in steps of a pixel; each stops at its first step from black to white, the outer edge
+        // where it is seen.
         let out = [u[1], -u[0]];
         let (d0, d1) = (2.0, 0.75 * s);
         let mut found: Vec<[f64; 2]> = Vec::new();
-        let steps = (2.0 * l).ceil() as usize;
+        let steps = l.ceil() as usize;
         for k in 0..=steps {
             let t = -0.5 + 2.0 * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
@@ -296,7 +298,7 @@ fn fit_from_inner(binary: &ImageBuf, pts: &[[f64; 2]], hull: Option<&Quad>, para
                     }
                 }
                 prev = is_black.then_some(p);
-                d += 0.5;
+                d += 1.0;
             }
         }
         let line = robust_line(&found, tol)?;
@@ -529,16 +531,10 @@ fn meet(a: &Line2, b: &Line2) -> Option<[f64; 2]> {
 /// Bins along a side for its visibility (which stretches of the side the contour follows).
 const VIS_BINS: usize = 48;
 
-/// The occlusion-robust fit: the four lines that explain most of the contour (see the module doc), or
-/// `None` when no four lines make a plausible quad. The result's corners are intersections of lines
-/// fitted to the visible parts of the sides.
-pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
-    let (q, tol) = border_lines(pts, params)?;
-    visibility(&q, pts, tol)
-}
-
-/// The four lines that explain most of the contour `pts`, each refitted to the contour points on it: the
-/// quad they make and the distance (px) within which a contour point counts as on a side.
+/// The occlusion-robust fit's lines: the four lines that explain most of the contour `pts` (see the
+/// module doc), each refitted to the contour points on it (the visible part of each side): the quad
+/// they make and the distance (px) within which a contour point counts as on a side; `None` when no
+/// four lines make a plausible quad, or the contour is a plain quad (the hull quad has it).
 fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4], f64)> {
     let n = pts.len();
     let perim_px = n as f64;
@@ -925,34 +921,32 @@ mod tests {
 
     #[test]
     fn border_merged_with_a_dark_cover_is_found_from_its_inner_edge() {
-        // The binary image of a big tag: its border flat inside (white), so only a 4 px line along its
-        // outer edge and one along its inner edge (two cells in) are black; a dark cover over the top
-        // right corner, solid black, runs off the image, so the outer line's component touches the image
-        // edge and is dropped. The inner line alone finds the outer border.
+        // The binary image of a big tag: its border (with the three black orientation cells at corners
+        // of the inner 4x4) flat inside, so only a 4 px line along its edges is black, outside and
+        // inside; a dark cover over the top right corner, solid black, runs off the image, so the outer
+        // line's component touches the image edge and is dropped. The inner line alone finds the border.
         let (w, h) = (140usize, 140usize);
         let cell = 12.0;
         let (x0, y0) = (22.0, 30.0);
         let outer = [[x0, y0], [x0 + 8.0 * cell, y0], [x0 + 8.0 * cell, y0 + 8.0 * cell], [x0, y0 + 8.0 * cell]];
-        let ring = |p: [f64; 2], a: f64, b: f64| {
-            let inside =
-                |m: f64| p[0] >= x0 + m && p[0] <= x0 + 8.0 * cell - m && p[1] >= y0 + m && p[1] <= y0 + 8.0 * cell - m;
-            inside(a) && !inside(b)
+        let in_cells = |x: f64, y: f64, c0: f64, c1: f64, r0: f64, r1: f64| {
+            x >= x0 + c0 * cell && x < x0 + c1 * cell && y >= y0 + r0 * cell && y < y0 + r1 * cell
+        };
+        let border = |x: f64, y: f64| {
+            let notch = in_cells(x, y, 2.0, 3.0, 2.0, 3.0)
+                || in_cells(x, y, 5.0, 6.0, 2.0, 3.0)
+                || in_cells(x, y, 2.0, 3.0, 5.0, 6.0);
+            in_cells(x, y, 0.0, 8.0, 0.0, 8.0) && (!in_cells(x, y, 2.0, 6.0, 2.0, 6.0) || notch)
         };
         let mut b = ImageBuf::filled(w, h, 1, WHITE);
         for y in 0..h {
             for x in 0..w {
-                let p = [x as f64, y as f64];
-                let cover = (p[0] - (x0 + 8.0 * cell)).hypot(p[1] - y0) <= 1.2 * cell
-                    || (p[0] >= x0 + 7.0 * cell && p[1] <= y0);
-                // The black orientation cells at three corners of the inner 4x4 notch the inner line.
-                let cell_at = |r: f64, c: f64| {
-                    p[0] >= x0 + c * cell
-                        && p[0] < x0 + (c + 1.0) * cell
-                        && p[1] >= y0 + r * cell
-                        && p[1] < y0 + (r + 1.0) * cell
-                };
-                let notch = cell_at(2.0, 2.0) || cell_at(2.0, 5.0) || cell_at(5.0, 2.0);
-                if ring(p, 0.0, 4.0) || ring(p, 2.0 * cell - 4.0, 2.0 * cell) || notch || cover {
+                let (fx, fy) = (x as f64, y as f64);
+                let near_edge = border(fx, fy)
+                    && (-4..=4).any(|dy: i32| (-4..=4).any(|dx: i32| !border(fx + dx as f64, fy + dy as f64)));
+                let cover =
+                    (fx - (x0 + 8.0 * cell)).hypot(fy - y0) <= 1.2 * cell || (fx >= x0 + 7.0 * cell && fy <= y0);
+                if near_edge || cover {
                     b.set(x, y, BLACK);
                 }
             }
