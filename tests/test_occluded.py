@@ -74,9 +74,10 @@ def test_occluded_tags_are_found_with_good_corners(occluded_run):
             for i in range(4):
                 (occ_err if t["occluded"][i] else vis_err).append(e[i])
     assert fp == 0
-    # Measured on these 40 frames: 30 found; 9 of the 10 misses are dark occluders, which merge the border
-    # with dark things beyond the paper (a known limit). Hidden corners 0.012 px median, 1.37 px at worst.
-    assert found / tags >= 0.7, f"recall {found}/{tags}"
+    # Measured on these 40 frames: 38 found (30 without the inner-edge search, quad_occluded_inner=False:
+    # 9 of those 10 misses are dark covers merging the border with dark things beyond the paper; see
+    # test_dark_cover_merged_with_the_border_is_found). Hidden corners 0.012 px median, 1.37 px at worst.
+    assert found / tags >= 0.85, f"recall {found}/{tags}"
     assert len(occ_err) >= 10
     assert np.median(occ_err) <= 0.05, np.median(occ_err)
     assert np.max(occ_err) <= 2.0, np.max(occ_err)
@@ -163,7 +164,7 @@ def test_dark_cover_merged_with_the_border_is_found():
     # a cover at most 1.5 cells deep never reaches) is searched outwards for the outer edge. Measured on
     # these 120 frames: 16 such tags (15 of them wider than 64 px, whose inner-edge line is a component of
     # its own), none found before this search (main, or quad_occluded_inner=False), 10 with it, every
-    # corner within 0.05 px (hidden ones 0.010 px median).
+    # corner within 0.05 px (hidden ones 0.011 px median).
     det = tagsight.Detector()
     n, found, fp, occ_err = 0, 0, 0, []
     for seed in (21, 7):
