@@ -10,9 +10,15 @@
 //! has a contour with a notch (a light occluder) or a bulge (a dark one), so the quad inscribed in its
 //! hull has a corner in the wrong place, or none fits. On every component big enough, the contour is simplified into straight runs (Douglas–Peucker), collinear runs are grouped into lines,
 //! and the four lines that explain most of the contour are the border's sides
-//! ([`fit_occluded`]): each side's line is fitted to the visible part of it only, and a hidden corner
+//! ([`border_lines`], [`visibility`]): each side's line is fitted to the visible part of it only, and a hidden corner
 //! is the intersection of the lines of its two sides. The quad says which stretch of each side was
 //! not seen ([`Quad::hidden`]) and which corners ([`Quad::occluded`]).
+//!
+//! **Dark covers merged with the border.** A dark cover that reaches past the paper joins the border,
+//! in the binary image, to the paper's dark outline or the background: the border has no contour of its
+//! own. The line along the border's inner edge, which such a cover never reaches, is then a component of
+//! its own (on tags whose border is wide enough to be flat inside): [`fit_from_inner`] searches outwards
+//! from its sides for the outer edge and fits each side's line robustly to the edge points found.
 
 use crate::image::ImageBuf;
 use crate::segment::Component;
@@ -36,6 +42,9 @@ crate::params! {
         /// Smallest side (binary-image pixels) of a quad tried as occluded: below it a notch cannot be
         /// told from pixelation.
         occluded_min_side: f64 = 16.0,
+        /// Also try every component big enough as the line along a border's inner edge, and search
+        /// outwards from it for the outer edge (a border merged with a dark cover; see `fit_from_inner`).
+        occluded_inner: bool = true,
     }
 }
 
@@ -198,26 +207,180 @@ fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     qx * qx + qy * qy
 }
 
-/// Fits a quad to one component, or `None` when the component is not quadrilateral. A component big
-/// enough is also tried as an occluded tag ([`fit_occluded`]) when `params.occluded` is set; that fit
-/// wins only when it finds a hidden stretch of the border.
-pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
+/// Fits quads to one component: `[hull or occluded quad, second reading, quad from the inner edge]`,
+/// each `None` when there is none. A component big enough is also tried as an occluded tag
+/// ([`border_lines`], [`visibility`]) when `params.occluded` is set; that fit wins only when it finds a hidden stretch
+/// of the border, and is a second candidate when it finds another quad than the hull's. With
+/// `params.occluded_inner`, the component is also tried as a border's inner edge ([`fit_from_inner`]).
+pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> [Option<Quad>; 3] {
     let max_len = 4 * comp.area + 16;
     let boundary = trace_boundary(binary, comp.start, max_len);
     if boundary.len() < 8 {
-        return None;
+        return [None, None, None];
     }
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
     let (fast, try_occluded) = fit_hull_quad(&pts, params);
     if !try_occluded || !params.occluded {
-        return fast;
+        return [fast, None, None];
     }
     // The hull quad stands unless the occluded fit finds a hidden stretch (so tags seen whole keep
     // exactly the corners they always had).
-    match fit_occluded(&pts, params) {
-        Some(q) if q.is_occluded() => Some(q),
-        _ => fast,
+    let seed = border_lines(&pts, params);
+    let occ = seed.and_then(|(q, tol)| visibility(&q, &pts, tol));
+    if let Some(q) = occ.clone().filter(Quad::is_occluded) {
+        return [Some(q), None, None];
     }
+    if !params.occluded_inner {
+        return [fast, None, None];
+    }
+    // A cover small enough to leave the whole border's outline (a coin on a corner, its outline crossing
+    // the corner) puts the hull quad's corner on the cover: the sides' lines are a second reading, kept
+    // when a corner is more than a cell from the hull quad's (motion blur rounds corners by less: at half
+    // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
+    let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
+    // The component may also be the inner edge of a border whose own outer contour was lost.
+    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params));
+    [fast, lines, inner]
+}
+
+/// Whether two quads are the same tag: every corner of `a` within `1 / per_side` of its shortest side
+/// of a corner of `b` (16: half a cell; two tags' corners are cells apart).
+fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
+    let side = (0..4).map(|i| dist(a.corners[i], a.corners[(i + 1) % 4])).fold(f64::INFINITY, f64::min);
+    a.corners.iter().all(|&p| b.corners.iter().any(|&r| dist(p, r) <= side / per_side))
+}
+
+/// The outer border of a tag found from its inner edge: `qi`, the quad of a contour's four lines
+/// ([`border_lines`], points within `tol` of them on it), taken as the contour of the black line along
+/// the border's inner edge (the course tag's border is two cells of its eight, so that line is a
+/// component of its own wherever the border is wide enough to be flat inside; the three black
+/// orientation cells notch it, so its contour is never a plain quad), the binary image is
+/// searched outwards from each of its sides for the border's outer edge, and a line is fitted robustly
+/// to the edge points found. This finds tags whose outer contour merged with a dark cover and, through
+/// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
+/// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
+/// quad only when no component's own contour gave the same one.
+fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams) -> Option<Quad> {
+    let qi = *qi;
+    let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
+    let s = side_in.iter().sum::<f64>() / 4.0;
+    let (w, h) = (binary.width as i32, binary.height as i32);
+    let black = |p: [f64; 2]| {
+        let (x, y) = (p[0].round() as i32, p[1].round() as i32);
+        x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK
+    };
+    let mut lines = [Line2 { n: [0.0; 2], c: 0.0 }; 4];
+    for i in 0..4 {
+        let (a, b) = (qi[i], qi[(i + 1) % 4]);
+        let l = side_in[i];
+        let u = [(b[0] - a[0]) / l, (b[1] - a[1]) / l];
+        // Outwards (the quad is clockwise on screen). The outer edge is two cells (half the inner side)
+        // out, less the inner line's width (up to about half a cell); rays start just past the line's own
+        // boundary pixel and cover the outer side's whole length (about twice the inner one), one per two
+        // pixels, in steps of a pixel; each stops at its first step from black to white, the outer edge
+        // where it is seen.
+        let out = [u[1], -u[0]];
+        let (d0, d1) = (2.0, 0.75 * s);
+        let mut found: Vec<[f64; 2]> = Vec::new();
+        let steps = l.ceil() as usize;
+        for k in 0..=steps {
+            let t = -0.5 + 2.0 * k as f64 / steps as f64;
+            let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let mut d = d0;
+            let mut prev: Option<[f64; 2]> = None;
+            while d <= d1 {
+                let p = [o[0] + d * out[0], o[1] + d * out[1]];
+                let is_black = black(p);
+                if !is_black {
+                    if let Some(pb) = prev {
+                        found.push([pb[0].round(), pb[1].round()]);
+                        break;
+                    }
+                }
+                prev = is_black.then_some(p);
+                d += 1.0;
+            }
+        }
+        let line = robust_line(&found, tol)?;
+        // Normal pointing outwards, as the inner side's.
+        lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
+            Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
+        } else {
+            line
+        };
+    }
+    let q = corners_of(&lines)?;
+    if !plausible(&q, params) {
+        return None;
+    }
+    // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
+    // one's area (less the width of the inner line, which the contour lies outside of).
+    let ratio = polygon_area(&q) / polygon_area(&qi);
+    if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
+        return None;
+    }
+    // Where the border is seen: the points of each side where the binary image steps from black inside
+    // to white outside within `tol` of the line (rays near the corners run along the next side, so the
+    // rays' own edge points say little there).
+    let mut edge_pts: Vec<[f64; 2]> = Vec::new();
+    let reach = (2.0 * tol).ceil() as i32;
+    for i in 0..4 {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        let l = dist(a, b);
+        let out = [(b[1] - a[1]) / l, -(b[0] - a[0]) / l];
+        let steps = l.ceil() as usize;
+        for k in 0..=steps {
+            let t = k as f64 / steps as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let at = |j: i32| black([p[0] + 0.5 * j as f64 * out[0], p[1] + 0.5 * j as f64 * out[1]]);
+            if (-reach..reach).any(|j| at(j) && !at(j + 1)) {
+                edge_pts.push(p);
+            }
+        }
+    }
+    visibility(&q, &edge_pts, tol)
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (b[0] - a[0]).hypot(b[1] - a[1])
+}
+
+/// A line through most of `pts` (at least 40% of them within `tol`), by consensus over pairs of points
+/// then total least squares on its inliers, twice; `None` when no line holds that many.
+fn robust_line(pts: &[[f64; 2]], tol: f64) -> Option<Line2> {
+    let n = pts.len();
+    if n < 8 {
+        return None;
+    }
+    let count = |l: &Line2| pts.iter().filter(|p| (l.n[0] * p[0] + l.n[1] * p[1] - l.c).abs() <= tol).count();
+    let mut best: Option<(usize, Line2)> = None;
+    let tries = 32.min(n);
+    for k in 0..tries {
+        let i = k * n / tries;
+        for j in [(i + n / 3) % n, (i + n / 2) % n] {
+            let (a, b) = (pts[i], pts[j]);
+            let l = dist(a, b);
+            if l < 1.0 {
+                continue;
+            }
+            let nrm = [-(b[1] - a[1]) / l, (b[0] - a[0]) / l];
+            let line = Line2 { n: nrm, c: nrm[0] * a[0] + nrm[1] * a[1] };
+            let c = count(&line);
+            if best.as_ref().is_none_or(|(bc, _)| c > *bc) {
+                best = Some((c, line));
+            }
+        }
+    }
+    let (c, mut line) = best?;
+    if c * 5 < n * 2 {
+        return None;
+    }
+    for _ in 0..2 {
+        let l0 = line;
+        let mut it = pts.iter().copied().filter(|p| (l0.n[0] * p[0] + l0.n[1] * p[1] - l0.c).abs() <= tol);
+        line = tls_line(&mut it)?;
+    }
+    Some(line)
 }
 
 /// The hull quad and its checks; also whether the component is worth trying as an occluded border
@@ -368,10 +531,11 @@ fn meet(a: &Line2, b: &Line2) -> Option<[f64; 2]> {
 /// Bins along a side for its visibility (which stretches of the side the contour follows).
 const VIS_BINS: usize = 48;
 
-/// The occlusion-robust fit: the four lines that explain most of the contour (see the module doc), or
-/// `None` when no four lines make a plausible quad. The result's corners are intersections of lines
-/// fitted to the visible parts of the sides.
-pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad> {
+/// The occlusion-robust fit's lines: the four lines that explain most of the contour `pts` (see the
+/// module doc), each refitted to the contour points on it (the visible part of each side): the quad
+/// they make and the distance (px) within which a contour point counts as on a side; `None` when no
+/// four lines make a plausible quad, or the contour is a plain quad (the hull quad has it).
+fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4], f64)> {
     let n = pts.len();
     let perim_px = n as f64;
     // Not past 3 px: a shallow cover on a corner of a big tag cuts it by only a few pixels.
@@ -485,6 +649,14 @@ pub(crate) fn fit_occluded(pts: &[[f64; 2]], params: &QuadParams) -> Option<Quad
             return None;
         }
     }
+    Some((q, tol))
+}
+
+/// Which stretches of the sides of `q` the points `pts` (a contour, or edge points found along the sides)
+/// follow within `tol`: the quad with its hidden stretches and covered corners, or `None` when too little
+/// of the border is seen to vouch for it (see the module doc).
+fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
+    let q = *q;
     let sides: [f64; 4] = std::array::from_fn(|i| {
         let (a, b) = (q[i], q[(i + 1) % 4]);
         ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt()
@@ -618,11 +790,22 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
 /// Stage entry point: fits quads to all components (in parallel when `parallel`).
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
     use rayon::prelude::*;
-    if parallel {
-        comps.par_iter().filter_map(|c| fit_quad(binary, c, params)).collect()
+    let fits: Vec<[Option<Quad>; 3]> = if parallel {
+        comps.par_iter().map(|c| fit_quad(binary, c, params)).collect()
     } else {
-        comps.iter().filter_map(|c| fit_quad(binary, c, params)).collect()
+        comps.iter().map(|c| fit_quad(binary, c, params)).collect()
+    };
+    let (mut own, mut inner) = (Vec::new(), Vec::new());
+    for [a, b, c] in fits {
+        own.extend(a);
+        own.extend(b);
+        inner.extend(c);
     }
+    // A quad found from an inner edge that is the same tag as a quad of a component's own contour: that
+    // one stands.
+    inner.retain(|q| !own.iter().any(|o| same_tag(q, o, 16.0)));
+    own.extend(inner);
+    own
 }
 
 #[cfg(test)]
@@ -664,7 +847,7 @@ mod tests {
         let b = filled_polygon(50, 50, &poly);
         let comps = segment(&b, &SegmentParams::default());
         assert_eq!(comps.len(), 1);
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(polygon_area(&q.corners) > 0.0);
         for p in poly.iter() {
             let d = q
@@ -684,7 +867,7 @@ mod tests {
             }
         }
         let comps = segment(&disc, &SegmentParams::default());
-        assert!(fit_quad(&disc, &comps[0], &QuadParams::default()).is_none());
+        assert!(fit_quad(&disc, &comps[0], &QuadParams::default()).iter().all(Option::is_none));
     }
     #[test]
     fn hidden_corner_is_where_the_visible_sides_meet() {
@@ -702,7 +885,7 @@ mod tests {
         }
         let comps = segment(&b, &SegmentParams::default());
         assert_eq!(comps.len(), 1);
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(q.is_occluded(), "{q:?}");
         let k = (0..4)
             .min_by(|&i, &j| {
@@ -718,7 +901,7 @@ mod tests {
             assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
         }
         // Without the occluded fit, the hull quad puts that corner well off.
-        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() });
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone();
         if let Some(p) = plain {
             let d = p.corners.iter().map(|c| (c[0] - poly[2][0]).hypot(c[1] - poly[2][1])).fold(f64::MAX, f64::min);
             assert!(d > 3.0, "the hull quad found it too ({d}): the test is too easy");
@@ -730,9 +913,57 @@ mod tests {
         let poly = [[10.0, 8.0], [60.0, 14.0], [54.0, 62.0], [6.0, 56.0]];
         let b = filled_polygon(70, 70, &poly);
         let comps = segment(&b, &SegmentParams::default());
-        let q = fit_quad(&b, &comps[0], &QuadParams::default()).expect("quad");
+        let q = fit_quad(&b, &comps[0], &QuadParams::default())[0].clone().expect("quad");
         assert!(!q.is_occluded(), "{q:?}");
-        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() }).unwrap();
+        let plain = fit_quad(&b, &comps[0], &QuadParams { occluded: false, ..Default::default() })[0].clone().unwrap();
         assert_eq!(q, plain);
+    }
+
+    #[test]
+    fn border_merged_with_a_dark_cover_is_found_from_its_inner_edge() {
+        // The binary image of a big tag: its border (with the three black orientation cells at corners
+        // of the inner 4x4) flat inside, so only a 4 px line along its edges is black, outside and
+        // inside; a dark cover over the top right corner, solid black, runs off the image, so the outer
+        // line's component touches the image edge and is dropped. The inner line alone finds the border.
+        let (w, h) = (140usize, 140usize);
+        let cell = 12.0;
+        let (x0, y0) = (22.0, 30.0);
+        let outer = [[x0, y0], [x0 + 8.0 * cell, y0], [x0 + 8.0 * cell, y0 + 8.0 * cell], [x0, y0 + 8.0 * cell]];
+        let in_cells = |x: f64, y: f64, c0: f64, c1: f64, r0: f64, r1: f64| {
+            x >= x0 + c0 * cell && x < x0 + c1 * cell && y >= y0 + r0 * cell && y < y0 + r1 * cell
+        };
+        let border = |x: f64, y: f64| {
+            let notch = in_cells(x, y, 2.0, 3.0, 2.0, 3.0)
+                || in_cells(x, y, 5.0, 6.0, 2.0, 3.0)
+                || in_cells(x, y, 2.0, 3.0, 5.0, 6.0);
+            in_cells(x, y, 0.0, 8.0, 0.0, 8.0) && (!in_cells(x, y, 2.0, 6.0, 2.0, 6.0) || notch)
+        };
+        let mut b = ImageBuf::filled(w, h, 1, WHITE);
+        for y in 0..h {
+            for x in 0..w {
+                let (fx, fy) = (x as f64, y as f64);
+                let near_edge = border(fx, fy)
+                    && (-4..=4).any(|dy: i32| (-4..=4).any(|dx: i32| !border(fx + dx as f64, fy + dy as f64)));
+                let cover =
+                    (fx - (x0 + 8.0 * cell)).hypot(fy - y0) <= 1.2 * cell || (fx >= x0 + 7.0 * cell && fy <= y0);
+                if near_edge || cover {
+                    b.set(x, y, BLACK);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        assert!(comps.iter().all(|c| c.x1 - c.x0 < 70), "the outer line's component is dropped: {comps:?}");
+        let params = QuadParams::default();
+        let quads = fit_quads(&b, &comps, &params, false);
+        let q = quads.iter().find(|q| q.is_occluded()).expect("an occluded quad");
+        // Corners at the outer line's boundary pixels (the quad stage's convention: about half a pixel in).
+        for p in outer {
+            let d = q.corners.iter().map(|c| dist(*c, p)).fold(f64::INFINITY, f64::min);
+            assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
+        }
+        assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
+        // Switched off, nothing finds it.
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        assert!(off.iter().all(|q| q.corners.iter().all(|c| dist(*c, outer[0]) > 5.0)), "{off:?}");
     }
 }
