@@ -30,7 +30,7 @@ from tagsight.peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
 N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100,
-     "occluded": 60, "decoys": 60}
+     "overexposed_motion": 100, "occluded": 60, "decoys": 60}
 SPEED_N = 40
 
 

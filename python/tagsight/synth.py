@@ -955,6 +955,16 @@ def _p_overexposed(rng, w, h):
                  exposure=float(rng.uniform(1.2, 3.0)))
 
 
+def _p_overexposed_motion(rng, w, h):
+    # Hand-held course footage: the paper clipped at white, a short shake. Unlike `overexposed`, every tag
+    # here is one a person reads at once, so recall and corner accuracy are targets (issue 10).
+    K = default_camera(w, h)
+    sheet = random_sheet(rng, K, w, h, (75, 210), 60)
+    return _base(rng, w, h, [sheet], gaussian_blur=float(rng.uniform(0, 0.6)), noise_sigma=float(rng.uniform(0, 2)),
+                 motion_blur=(float(rng.uniform(0, 12)), float(rng.uniform(0, 180))),
+                 exposure=float(rng.uniform(1.3, 1.6)))
+
+
 def _p_lighting(rng, w, h):
     K = default_camera(w, h)
     return _base(rng, w, h, [random_sheet(rng, K, w, h, (40, 400), 60)], lighting=(float(rng.uniform(0.45, 0.6)), 1.0))
@@ -1017,6 +1027,9 @@ PRESETS = {
         Preset("overexposed", "1 tag, 30-200 px, tilt <= 60 deg, motion blur up to 30 px, then exposure "
                "1.2-3x clipped at white (a stress set: zero wrong IDs is the target, not recall)",
                (1280, 720), _p_overexposed),
+        Preset("overexposed_motion", "1 tag, 75-210 px, tilt <= 60 deg, motion blur up to 12 px in any direction, "
+               "then exposure 1.3-1.6x clipped at white, light noise (hand-held course footage; recall is a target)",
+               (1280, 720), _p_overexposed_motion),
         Preset("multi", "3 tags with distinct IDs, 40-300 px, tilt <= 60 deg, non-overlapping sheets",
                (1920, 1080), _p_multi),
         Preset("cut", "1 tag, 60-400 px, tilt <= 60 deg, cut by the image border (centre inside, a corner outside)",
