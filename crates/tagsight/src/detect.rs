@@ -420,13 +420,13 @@ impl Detector {
             refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
-            refine::Refined { corners: c, sigma: [0.5 * fs; 4] }
+            refine::Refined { corners: c, sigma: [0.5 * fs; 4], modelled: false }
         };
-        let (refined, sigma) = (refined.corners, refined.sigma);
+        let (refined, sigma, modelled) = (refined.corners, refined.sigma, refined.modelled);
         let mut first_err = None;
         if course {
             let unknown = decode::Unknown::from_hidden(&quad.hidden, 0.5 / crate::tag::GRID as f64);
-            match self.read_course(gray, &refined, expect, &unknown) {
+            match self.read_course(gray, &refined, modelled, expect, &unknown) {
                 Ok((d, candidates)) => {
                     let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
@@ -521,13 +521,14 @@ impl Detector {
         &self,
         gray: &ImageView,
         refined: &[[f64; 2]; 4],
+        modelled: bool,
         expect: Option<u32>,
         unknown: &decode::Unknown,
     ) -> std::result::Result<(decode::Decoded, u32), Reject> {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
         let expect = expect.filter(|&e| e < 16 && in_use(e));
-        match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
+        match decode::decode_masked(gray, refined, modelled, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => {
                 let m = 1u32 << d.id;
                 Ok((d, m))
@@ -540,7 +541,7 @@ impl Detector {
                 let mut mask = 0u32;
                 let mut best: Option<decode::Decoded> = None;
                 for id in (0..16u32).filter(|&id| in_use(id)) {
-                    if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
+                    if let Ok(d) = decode::decode_masked(gray, refined, modelled, &p.decode, Some(id), unknown) {
                         if d.id == id {
                             mask |= 1 << id;
                             if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {

@@ -19,6 +19,7 @@
 //! out by δ and the inner lines moved in by δ agree with one homography; the corners follow.
 
 use crate::image::ImageView;
+mod border_model;
 crate::params! {
     /// Parameters of the refine stage.
     pub struct RefineParams {
@@ -363,6 +364,9 @@ pub struct Refined {
     /// Per-corner standard deviation of each coordinate (px), from the scatter of the edge points about
     /// the two lines that meet there: the noise level the pose's ambiguity is judged against.
     pub sigma: [f64; 4],
+    /// The border's forward model settled the edges (see [`refine_ruled`]): the corners are already
+    /// unbiased under clipping and blur, so nothing downstream should move them again for clipping.
+    pub modelled: bool,
 }
 
 /// Stage entry point: refines four corners (clockwise on screen) on the full-resolution gray image.
@@ -482,10 +486,13 @@ fn refine_full(
         c = nc;
         profile.learn();
     }
+    let mut modelled = false;
     if let (true, Some(b)) = (params.ruler, border) {
-        if let Some(rc) = ruler(img, &lines, &halves, params, b) {
+        let (rc, settled) = ruler(img, &lines, &halves, params, b);
+        if let Some(rc) = rc {
             c = rc;
         }
+        modelled = settled;
     }
     let limit = 2.0 * params.search_radius + 1.5;
     for i in 0..4 {
@@ -497,7 +504,7 @@ fn refine_full(
     let ls: Vec<Line> = lines.iter().map(|l| l.expect("four lines after a pass")).collect();
     let sigma: [f64; 4] =
         std::array::from_fn(|i| corner_sigma(&ls[(i + 3) % 4], &noise[(i + 3) % 4], &ls[i], &noise[i], c[i]));
-    Some(Refined { corners: c, sigma })
+    Some(Refined { corners: c, sigma, modelled })
 }
 
 /// Where the border's inner edge lies in tag units for edge i of the quad (edge 0 from corner 0 to 1 is
@@ -513,15 +520,17 @@ fn inner_point(b: &BorderRuler, edge: usize, t: f64) -> P2 {
     }
 }
 
-/// Stage 5b — the border as a ruler (see the module doc). `lines`: the four outer edge lines (normals
+/// Stage 5b, while the blur is narrower than the white ring — the border as a ruler (see the module doc). `lines`: the four outer edge lines (normals
 /// outwards). Returns the corrected corners, or `None` when the inner edges cannot be measured (cells
-/// under 3 px, no contrast) or the shifts are not significant (below `ruler_min_z` standard errors).
-fn ruler(
+/// under 3 px, no contrast) or the shifts are not significant (below `ruler_min_z` standard errors); `blurred` is set when the
+/// ruler's premise fails because the blur is too wide for the ring.
+fn ruler_shifts(
     img: &ImageView,
     lines: &[Option<Line>; 4],
     halves: &[f64; 4],
     params: &RefineParams,
     b: &BorderRuler,
+    blurred: &mut bool,
 ) -> Option<[P2; 4]> {
     let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
     let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
@@ -571,6 +580,7 @@ fn ruler(
         inner_halves.sort_unstable_by(|x, y| x.total_cmp(y));
         let inner_half = inner_halves[inner_halves.len() / 2];
         if inner_half.max(halves[i]) > 0.8 * radius {
+            *blurred = true;
             return None;
         }
         max_shift[i] = halves[i].max(inner_half);
@@ -618,6 +628,7 @@ fn ruler(
     // valid shifts stay under 0.15 of the ring and the failures are above 0.3). Nor can clipping move an
     // edge's centroid by more than its profile's half-width.
     if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.2 * min_room)) {
+        *blurred = (0..4).any(|i| d[i].abs() > 0.2 * min_room);
         return None;
     }
     // Significance: δ_i is about 2/3 of the inner line's misfit, so its standard error ~ se_i.
@@ -626,6 +637,221 @@ fn ruler(
         return None;
     }
     corners_of(&d)
+}
+
+/// A point of edge `edge`'s strip in tag units (edge 0 from corner 0 to 1 is v = 0, edge 1 is u = 1, …):
+/// at `a` along the side (from its first corner) and `depth` in from the outer edge.
+fn tag_point(edge: usize, a: f64, depth: f64) -> P2 {
+    let (d, e) = (depth, 1.0 - depth);
+    match edge {
+        0 => [a, d],
+        1 => [e, a],
+        2 => [1.0 - a, e],
+        _ => [d, 1.0 - a],
+    }
+}
+
+/// The distance along the ray `p + s·n` to the image under `h` of the tag line of edge `edge` at `depth`.
+fn ray_to_depth(h: &nalgebra::Matrix3<f64>, edge: usize, depth: f64, p: P2, n: P2) -> Option<f64> {
+    let q0 = crate::homography::apply(h, tag_point(edge, 0.0, depth))?;
+    let q1 = crate::homography::apply(h, tag_point(edge, 1.0, depth))?;
+    let (dx, dy) = (q1[0] - q0[0], q1[1] - q0[1]);
+    // Line normal (any sign): (−dy, dx); solve ((p + s n) − q0) · ln = 0.
+    let ln = [-dy, dx];
+    let den = n[0] * ln[0] + n[1] * ln[1];
+    if den.abs() < 1e-9 {
+        return None;
+    }
+    Some(((q0[0] - p[0]) * ln[0] + (q0[1] - p[1]) * ln[1]) / den)
+}
+
+/// Bilinear sample, `None` outside the image.
+#[inline]
+fn sample(img: &ImageView, x: f64, y: f64) -> Option<f64> {
+    if !(x >= 0.0 && y >= 0.0 && x < img.width as f64 - 1.0 && y < img.height as f64 - 1.0) {
+        return None;
+    }
+    let (xi, yi) = (x as usize, y as usize);
+    let (fx, fy) = (x - xi as f64, y - yi as f64);
+    let (st, ch) = (img.stride, img.channels);
+    let o = yi * st + xi * ch;
+    let d = img.data;
+    let (a, b, c, e) = (d[o] as f64, d[o + ch] as f64, d[o + st] as f64, d[o + st + ch] as f64);
+    Some((a + (b - a) * fx) * (1.0 - fy) + (c + (e - c) * fx) * fy)
+}
+
+/// Reads side `i`'s cross-profile (see [`border_model`]) along the ring span, under the quad's homography
+/// `h`: rows across the side at `rows` positions of the span, each sampled along the inward normal with
+/// its step scaled so that the border's inner edge falls at the same bin in every row (perspective makes
+/// the border's apparent width vary along the side); the rows' samples are averaged bin by bin.
+#[allow(clippy::too_many_arguments)]
+fn read_side(
+    img: &ImageView,
+    h: &nalgebra::Matrix3<f64>,
+    outer: &Line,
+    i: usize,
+    b: &BorderRuler,
+    half: f64,
+    rows: usize,
+    step: f64,
+) -> Option<border_model::SideProfile> {
+    let n_in = [-outer.n[0], -outer.n[1]];
+    let mut geo = Vec::with_capacity(rows);
+    for k in 0..rows {
+        let t = b.span.0 + (b.span.1 - b.span.0) * (0.1 + 0.8 * (k as f64 + 0.5) / rows as f64);
+        let p = crate::homography::apply(h, tag_point(i, t, 0.0))?;
+        let bk = ray_to_depth(h, i, b.depth, p, n_in)?;
+        let bck = ray_to_depth(h, i, b.depth + b.clear, p, n_in)?;
+        if !(bk > 0.0 && bck > bk) {
+            return None;
+        }
+        geo.push((p, bk, bck));
+    }
+    let b_mid = geo.iter().map(|g| g.1).sum::<f64>() / rows as f64;
+    let bc_mid = geo.iter().map(|g| g.2 * b_mid / g.1).sum::<f64>() / rows as f64;
+    let cell = bc_mid - b_mid;
+    // Outside: up to 3/4 of a cell (the paper margin is at least about a cell) or the outer edge's
+    // profile and 2 px; inside: past the ring into the ID cells by as much, at most half a cell.
+    let s_out = (half + 2.0).min(0.75 * cell);
+    let s_in = bc_mid + (half + 2.0).min(0.5 * cell);
+    let j0 = -(s_out / step).ceil() as i64;
+    let j1 = (s_in / step).ceil() as i64;
+    let nb = (j1 - j0 + 1) as usize;
+    let mut y = vec![0.0; nb];
+    let mut wt = vec![0.0; nb];
+    for &(p, bk, _) in &geo {
+        let r = bk / b_mid;
+        for (jj, (yv, wv)) in y.iter_mut().zip(wt.iter_mut()).enumerate() {
+            let s = (j0 + jj as i64) as f64 * step * r;
+            if let Some(v) = sample(img, p[0] + s * n_in[0], p[1] + s * n_in[1]) {
+                *yv += v;
+                *wv += 1.0;
+            }
+        }
+    }
+    for (yv, &wv) in y.iter_mut().zip(&wt) {
+        if wv > 0.0 {
+            *yv /= wv;
+        }
+    }
+    Some(border_model::SideProfile {
+        s0: j0 as f64 * step,
+        h: step,
+        y,
+        wt,
+        b: b_mid,
+        bc: bc_mid,
+        kb: 1.0 - b.depth,
+        kc: 1.0 - b.depth - b.clear,
+    })
+}
+
+/// Stage 5b — the border's forward model (see the module doc and [`border_model`]). `lines`: the four
+/// outer edge lines (normals outwards) from the gradient centroids; `halves`: their profiles'
+/// half-widths. Each side's cross-profile along the ring span is fitted under its own edge-spread function
+/// and the tag's tone response; the outer lines move to the fitted edges, the quad's geometry (where the
+/// inner edges are) is re-derived from them and the fit repeated. Returns the corrected corners, or `None`
+/// when the cells are too small to read (under 3 px), a fit fails or moves an edge implausibly far, or no
+/// side's correction is significant (below `ruler_min_z` standard errors: an unclipped edge's centroid is
+/// already where the model puts it, and the fit would only add its noise).
+fn ruler(
+    img: &ImageView,
+    lines: &[Option<Line>; 4],
+    halves: &[f64; 4],
+    params: &RefineParams,
+    b: &BorderRuler,
+) -> (Option<[P2; 4]>, bool) {
+    let mut blurred = false;
+    if let Some(c) = ruler_shifts(img, lines, halves, params, b, &mut blurred) {
+        return (Some(c), false);
+    }
+    if !blurred {
+        return (None, false);
+    }
+    match border_fit(img, lines, halves, params, b) {
+        None => (None, false),
+        Some((_, z, corners)) => ((z >= params.ruler_min_z).then_some(corners), true),
+    }
+}
+
+/// [`ruler`]'s fit: the per-side shifts (outwards), their largest significance, the shifted corners.
+fn border_fit(
+    img: &ImageView,
+    lines: &[Option<Line>; 4],
+    halves: &[f64; 4],
+    params: &RefineParams,
+    b: &BorderRuler,
+) -> Option<([f64; 4], f64, [P2; 4])> {
+    let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
+    let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
+        let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
+        let mut c = [[0.0; 2]; 4];
+        for i in 0..4 {
+            c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
+        }
+        Some(c)
+    };
+    let mut d = [0.0f64; 4];
+    let mut fits: [Option<border_model::SideFit>; 4] = [None; 4];
+    let mut cell_px = f64::INFINITY;
+    for pass in 0..4 {
+        let c = corners_of(&d)?;
+        let h = crate::homography::square_to_quad(&c)?;
+        let mut moved = 0.0f64;
+        for i in 0..4 {
+            let line = Line { n: outer[i].n, c: outer[i].c + d[i] };
+            let p0 = crate::homography::apply(&h, tag_point(i, b.span.0, 0.0))?;
+            let p1 = crate::homography::apply(&h, tag_point(i, b.span.1, 0.0))?;
+            let span_px = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt();
+            let cell = b.clear * span_px / (b.span.1 - b.span.0);
+            if cell < 3.0 {
+                return None;
+            }
+            cell_px = cell_px.min(cell);
+            let rows = ((0.8 * span_px) as usize).clamp(4, 8);
+            let pr = read_side(img, &h, &line, i, b, halves[i], rows, params.step)?;
+            let start = match fits[i] {
+                Some(f) => [0.0, f.p[1], f.p[2], f.p[3], f.p[4], f.p[5], f.p[6]],
+                None => {
+                    // Ink from the middle of the border, the clip from the brightest bin, the blur from the
+                    // centroid run's half-width (box ± 2σ).
+                    let mid = ((0.5 * pr.b - pr.s0) / pr.h) as usize;
+                    let a = pr.y[mid.min(pr.y.len() - 1)];
+                    let c = pr.y.iter().copied().fold(f64::MIN, f64::max);
+                    let w = (2.0 * halves[i] - 2.0).max(0.5);
+                    [0.0, w, 0.6, a, 1.2 * (c - a).max(10.0), c, 0.5]
+                }
+            };
+            let f = border_model::fit_side(&pr, start, if pass == 0 { 40 } else { 15 })?;
+            // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
+            if std::env::var("TS_DBG").is_ok() {
+                eprintln!(
+                    "pass {pass} side {i} half {:.2} b {:.2} bc {:.2} fit {:?} se {:.4} d {:.3}",
+                    halves[i], pr.b, pr.bc, f.p, f.se_e, d[i]
+                );
+                if pass == 0 && i == 0 {
+                    eprintln!(
+                        "prof s0 {} h {} y {:?}",
+                        pr.s0,
+                        pr.h,
+                        pr.y.iter().map(|v| v.round() as i64).collect::<Vec<_>>()
+                    );
+                }
+            }
+            d[i] -= f.p[0];
+            moved = moved.max(f.p[0].abs());
+            fits[i] = Some(f);
+        }
+        if moved < 0.005 {
+            break;
+        }
+    }
+    // Clipping moves a centroid by less than its profile's half-width, and by less than half a cell.
+    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > (halves[i] + 1.0).min(0.5 * cell_px)) {
+        return None;
+    }
+    let z = (0..4).map(|i| d[i].abs() / fits[i].map_or(f64::INFINITY, |f| f.se_e).max(1e-6)).fold(0.0f64, f64::max);
+    Some((d, z, corners_of(&d)?))
 }
 
 #[cfg(test)]
