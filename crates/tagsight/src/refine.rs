@@ -208,6 +208,7 @@ fn measure_edge(
     params: &RefineParams,
     keep: &dyn Fn(P2) -> bool,
     profile: &mut Profile,
+    corner_clear: f64,
 ) -> Option<(Line, f64, EdgeNoise)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
@@ -221,8 +222,9 @@ fn measure_edge(
         None => [u[1], -u[0]],
     };
     let n_samples = (len.floor() as usize).clamp(4, params.max_samples);
-    // Stay clear of the corners, where the other edge's gradient mixes in.
-    let margin = (radius + 0.5).min(0.25 * len);
+    // Stay clear of the corners, where the other edge's gradient mixes in: by this edge's window, and by
+    // the adjacent edges' blur (`corner_clear`: under clipping, their blur erodes the black corner).
+    let margin = (radius + 0.5).max(corner_clear).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
     let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
     for i in 0..n_samples {
@@ -465,13 +467,28 @@ fn refine_full(
     for it in 0..params.iterations.max(1) {
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
+        let prev = halves;
         for i in 0..4 {
             let (a, b) = (c[i], c[(i + 1) % 4]);
-            let (l, half, nz) =
-                match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt), &mut profile) {
-                    Some(m) => m,
-                    None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile)?,
-                };
+            // The adjacent edges' profile half-widths (from the previous pass) plus 1 px.
+            let clear = if it == 0 { 0.0 } else { 2.0 * prev[(i + 1) % 4].max(prev[(i + 3) % 4]) + 1.0 };
+            let (l, half, nz) = match measure_edge(
+                img,
+                a,
+                b,
+                lines[i],
+                radius[i],
+                step,
+                params,
+                &|pt| keep(i, pt),
+                &mut profile,
+                clear,
+            ) {
+                Some(m) => m,
+                None => {
+                    measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile, clear)?
+                }
+            };
             halves[i] = half;
             noise[i] = nz;
             new_lines[i] = Some(l);
@@ -681,9 +698,8 @@ fn sample(img: &ImageView, x: f64, y: f64) -> Option<f64> {
 }
 
 /// Reads side `i`'s cross-profile (see [`border_model`]) along the ring span, under the quad's homography
-/// `h`: rows across the side at `rows` positions of the span, each sampled along the inward normal with
-/// its step scaled so that the border's inner edge falls at the same bin in every row (perspective makes
-/// the border's apparent width vary along the side); the rows' samples are averaged bin by bin.
+/// `h`: `rows` rows across the side, spread over the middle `keep` (a fraction) of the span, each sampled
+/// along the inward normal every `step` px, with where the border's and the ring's inner edges cross it.
 #[allow(clippy::too_many_arguments)]
 fn read_side(
     img: &ImageView,
@@ -693,12 +709,13 @@ fn read_side(
     b: &BorderRuler,
     half: f64,
     rows: usize,
+    keep: f64,
     step: f64,
 ) -> Option<border_model::SideProfile> {
     let n_in = [-outer.n[0], -outer.n[1]];
     let mut geo = Vec::with_capacity(rows);
     for k in 0..rows {
-        let t = b.span.0 + (b.span.1 - b.span.0) * (0.1 + 0.8 * (k as f64 + 0.5) / rows as f64);
+        let t = 0.5 * (b.span.0 + b.span.1) + keep * (b.span.1 - b.span.0) * ((k as f64 + 0.5) / rows as f64 - 0.5);
         let p = crate::homography::apply(h, tag_point(i, t, 0.0))?;
         let bk = ray_to_depth(h, i, b.depth, p, n_in)?;
         let bck = ray_to_depth(h, i, b.depth + b.clear, p, n_in)?;
@@ -707,40 +724,30 @@ fn read_side(
         }
         geo.push((p, bk, bck));
     }
-    let b_mid = geo.iter().map(|g| g.1).sum::<f64>() / rows as f64;
-    let bc_mid = geo.iter().map(|g| g.2 * b_mid / g.1).sum::<f64>() / rows as f64;
-    let cell = bc_mid - b_mid;
-    // Outside: up to 3/4 of a cell (the paper margin is at least about a cell) or the outer edge's
-    // profile and 2 px; inside: past the ring into the ID cells by as much, at most half a cell.
-    let s_out = (half + 2.0).min(0.75 * cell);
-    let s_in = bc_mid + (half + 2.0).min(0.5 * cell);
+    let (bmin, bcmax) = geo.iter().fold((f64::INFINITY, 0.0f64), |(m, x), g| (m.min(g.1), x.max(g.2)));
+    let cell = geo.iter().map(|g| g.2 - g.1).fold(f64::INFINITY, f64::min);
+    // Outside: the outer edge's profile and 3 px, at most 0.9 of a cell (the paper margin is at least
+    // about a cell); inside: past the ring into the ID cells by the profile and 2 px, at most half a cell.
+    let s_out = (half + 3.0).min(0.9 * cell);
+    let s_in = bcmax + (half + 2.0).min(0.5 * cell);
+    debug_assert!(bmin > 0.0);
     let j0 = -(s_out / step).ceil() as i64;
     let j1 = (s_in / step).ceil() as i64;
     let nb = (j1 - j0 + 1) as usize;
-    let mut y = vec![0.0; nb];
-    let mut wt = vec![0.0; nb];
-    for &(p, bk, _) in &geo {
-        let r = bk / b_mid;
-        for (jj, (yv, wv)) in y.iter_mut().zip(wt.iter_mut()).enumerate() {
-            let s = (j0 + jj as i64) as f64 * step * r;
-            if let Some(v) = sample(img, p[0] + s * n_in[0], p[1] + s * n_in[1]) {
-                *yv += v;
-                *wv += 1.0;
-            }
-        }
-    }
-    for (yv, &wv) in y.iter_mut().zip(&wt) {
-        if wv > 0.0 {
-            *yv /= wv;
-        }
+    let mut out = Vec::with_capacity(rows);
+    for &(p, bk, bck) in &geo {
+        let y = (0..nb)
+            .map(|jj| {
+                let s = (j0 + jj as i64) as f64 * step;
+                sample(img, p[0] + s * n_in[0], p[1] + s * n_in[1]).unwrap_or(f64::NAN)
+            })
+            .collect();
+        out.push(border_model::Row { y, b: bk, bc: bck });
     }
     Some(border_model::SideProfile {
         s0: j0 as f64 * step,
         h: step,
-        y,
-        wt,
-        b: b_mid,
-        bc: bc_mid,
+        rows: out,
         kb: 1.0 - b.depth,
         kc: 1.0 - b.depth - b.clear,
     })
@@ -768,7 +775,11 @@ fn ruler(
     if !blurred {
         return (None, false);
     }
-    match border_fit(img, lines, halves, params, b) {
+    let r = border_fit(img, lines, halves, params, b);
+    if std::env::var("TS_PATH").is_ok() {
+        eprintln!("MODEL {:?}", r.as_ref().map(|x| (x.0, x.1)));
+    }
+    match r {
         None => (None, false),
         Some((_, z, corners)) => ((z >= params.ruler_min_z).then_some(corners), true),
     }
@@ -808,35 +819,28 @@ fn border_fit(
                 return None;
             }
             cell_px = cell_px.min(cell);
-            let rows = ((0.8 * span_px) as usize).clamp(4, 8);
-            let pr = read_side(img, &h, &line, i, b, halves[i], rows, params.step)?;
+            // Blur along the side mixes the orientation cells at the span's ends into the ring: the rows stay
+            // clear of them by the along-side blur, the profile half-width of the adjacent sides.
+            let along = halves[(i + 1) % 4].max(halves[(i + 3) % 4]) + 1.0;
+            let keep = ((span_px - 2.0 * along) / span_px).clamp(0.1, 0.8);
+            let rows = ((keep * span_px) as usize).clamp(4, border_model::MAX_ROWS);
+            let pr = read_side(img, &h, &line, i, b, halves[i], rows, keep, 0.5)?;
             let start = match fits[i] {
-                Some(f) => [0.0, f.p[1], f.p[2], f.p[3], f.p[4], f.p[5], f.p[6]],
+                Some(f) => f.restart(),
                 None => {
-                    // Ink from the middle of the border, the clip from the brightest bin, the blur from the
-                    // centroid run's half-width (box ± 2σ).
-                    let mid = ((0.5 * pr.b - pr.s0) / pr.h) as usize;
-                    let a = pr.y[mid.min(pr.y.len() - 1)];
-                    let c = pr.y.iter().copied().fold(f64::MIN, f64::max);
-                    let w = (2.0 * halves[i] - 2.0).max(0.5);
-                    [0.0, w, 0.6, a, 1.2 * (c - a).max(10.0), c, 0.5]
+                    // Ink from the middle of the border, the clip from the brightest sample, the blur from
+                    // the centroid run's half-width (box ± 2σ).
+                    let r0 = &pr.rows[0];
+                    let mid = ((0.5 * r0.b - pr.s0) / pr.h) as usize;
+                    let a = r0.y[mid.min(r0.y.len() - 1)];
+                    let c = pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+                    border_model::start(a, c, (2.0 * halves[i] - 2.0).max(0.5))
                 }
             };
             let f = border_model::fit_side(&pr, start, if pass == 0 { 40 } else { 15 })?;
             // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
             if std::env::var("TS_DBG").is_ok() {
-                eprintln!(
-                    "pass {pass} side {i} half {:.2} b {:.2} bc {:.2} fit {:?} se {:.4} d {:.3}",
-                    halves[i], pr.b, pr.bc, f.p, f.se_e, d[i]
-                );
-                if pass == 0 && i == 0 {
-                    eprintln!(
-                        "prof s0 {} h {} y {:?}",
-                        pr.s0,
-                        pr.h,
-                        pr.y.iter().map(|v| v.round() as i64).collect::<Vec<_>>()
-                    );
-                }
+                eprintln!("pass {pass} side {i} half {:.2} fit {:?} se {:.4} d {:.3}", halves[i], &f.p[..6], f.se_e, d[i]);
             }
             d[i] -= f.p[0];
             moved = moved.max(f.p[0].abs());

@@ -46,63 +46,91 @@ fn esf(d: f64, w: f64, s: f64) -> [f64; 4] {
     [e, (cp - cm) / w, (0.5 * (cp + cm) - e) / w, (pp - pm) / w]
 }
 
-/// One side's cross-profile: bin `j` holds the mean of the samples at `s = s0 + j·h` (px along the
-/// inward normal from the current outer line), with its sample count as its weight; `b`, `bc`: where
-/// the border's inner edge and the ring's inner edge are (px, from the geometry).
+/// Most rows a side's profile is read along (each has its own ID-cell level).
+pub(crate) const MAX_ROWS: usize = 8;
+/// The shared parameters: e, w, σ, A, G, C; then one `u` per row.
+const NS: usize = 6;
+const NP: usize = NS + MAX_ROWS;
+
+/// One row of a side's cross-profile: samples at `s = s0 + j·h` (px along the inward normal from the
+/// current outer line; `NaN` where off the image); `b`, `bc`: where the border's inner edge and the ring's
+/// inner edge cross this row (px, from the geometry).
+#[derive(Clone, Debug)]
+pub(crate) struct Row {
+    pub y: Vec<f64>,
+    pub b: f64,
+    pub bc: f64,
+}
+
+/// One side's cross-profile: its rows, all sampled at the same `s0 + j·h`.
 #[derive(Clone, Debug)]
 pub(crate) struct SideProfile {
     pub s0: f64,
     pub h: f64,
-    pub y: Vec<f64>,
-    pub wt: Vec<f64>,
-    pub b: f64,
-    pub bc: f64,
+    pub rows: Vec<Row>,
     /// How far the inner edges move per unit of outer-edge move (1 − their depth in tag sides, the
     /// opposite side held): the border's width follows the edge being fitted.
     pub kb: f64,
     pub kc: f64,
 }
 
-/// The fitted model of one side: [e, w, σ, A, G, C, u] and the standard error of `e`.
+/// The fitted model of one side: [e, w, σ, A, G, C, u₀, u₁, …] and the standard error of `e`.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct SideFit {
-    pub p: [f64; 7],
+    pub p: [f64; NP],
     pub se_e: f64,
 }
 
-const NP: usize = 7;
+impl SideFit {
+    /// A start for the next fit of the same side: these parameters, the edge at the (moved) line.
+    pub fn restart(&self) -> [f64; NP] {
+        let mut p = self.p;
+        p[0] = 0.0;
+        p
+    }
+}
 
-/// The model's value at `s` and its gradient with respect to the parameters.
+/// A first start: ink `a`, clip `c`, box width `w`; the gain a little above the visible contrast.
+pub(crate) fn start(a: f64, c: f64, w: f64) -> [f64; NP] {
+    let mut p = [0.5; NP];
+    p[..NS].copy_from_slice(&[0.0, w, 0.6, a, 1.2 * (c - a).max(10.0), c]);
+    p
+}
+
+/// The model's value at `s` on row `r` (index `k`) and its gradient with respect to the parameters
+/// (only the shared ones and this row's `u` are non-zero; `gk` is this row's `u` slot's derivative).
 #[inline]
-fn model(p: &[f64; NP], pr: &SideProfile, s: f64) -> (f64, [f64; NP]) {
-    let [e, w, sg, a, g, c, u] = *p;
+fn model(p: &[f64; NP], pr: &SideProfile, r: &Row, k: usize, s: f64) -> (f64, [f64; NS], f64) {
+    let [e, w, sg, a, g, c] = [p[0], p[1], p[2], p[3], p[4], p[5]];
+    let u = p[NS + k];
     let e1 = esf(s - e, w, sg);
-    let e2 = esf(s - pr.b - pr.kb * e, w, sg);
-    let e3 = esf(s - pr.bc - pr.kc * e, w, sg);
-    let k = 1.0 - u;
-    let x = 1.0 - e1[0] + e2[0] - k * e3[0];
+    let e2 = esf(s - r.b - pr.kb * e, w, sg);
+    let e3 = esf(s - r.bc - pr.kc * e, w, sg);
+    let q = 1.0 - u;
+    let x = 1.0 - e1[0] + e2[0] - q * e3[0];
     let v = a + g * x;
-    let mut grad = [0.0; NP];
+    let mut grad = [0.0; NS];
     if v >= c {
         grad[5] = 1.0;
-        return (c, grad);
+        return (c, grad, 0.0);
     }
     // ∂E(s − e)/∂e = −E'.
-    grad[0] = g * (e1[1] - pr.kb * e2[1] + k * pr.kc * e3[1]);
-    grad[1] = g * (-e1[2] + e2[2] - k * e3[2]);
-    grad[2] = g * (-e1[3] + e2[3] - k * e3[3]);
+    grad[0] = g * (e1[1] - pr.kb * e2[1] + q * pr.kc * e3[1]);
+    grad[1] = g * (-e1[2] + e2[2] - q * e3[2]);
+    grad[2] = g * (-e1[3] + e2[3] - q * e3[3]);
     grad[3] = 1.0;
     grad[4] = x;
-    grad[6] = g * e3[0];
-    (v, grad)
+    (v, grad, g * e3[0])
 }
 
 fn cost(p: &[f64; NP], pr: &SideProfile) -> f64 {
     let mut c = 0.0;
-    for (j, (&y, &wt)) in pr.y.iter().zip(&pr.wt).enumerate() {
-        if wt > 0.0 {
-            let (v, _) = model(p, pr, pr.s0 + j as f64 * pr.h);
-            c += wt * (y - v) * (y - v);
+    for (k, r) in pr.rows.iter().enumerate() {
+        for (j, &y) in r.y.iter().enumerate() {
+            if y.is_finite() {
+                let (v, _, _) = model(p, pr, r, k, pr.s0 + j as f64 * pr.h);
+                c += (y - v) * (y - v);
+            }
         }
     }
     c
@@ -112,39 +140,51 @@ fn clamp_params(p: &mut [f64; NP]) {
     p[1] = p[1].abs();
     p[2] = p[2].clamp(0.2, 20.0);
     p[4] = p[4].max(1.0);
-    p[6] = p[6].clamp(0.0, 1.0);
+    for u in &mut p[NS..] {
+        *u = u.clamp(0.0, 1.0);
+    }
 }
 
 /// Fits the model to `pr` from the start `p0` (Levenberg–Marquardt, at most `iters` steps). `None` when
-/// the fit does not converge to finite values.
+/// the fit does not converge to finite values or there are too few samples.
 pub(crate) fn fit_side(pr: &SideProfile, p0: [f64; NP], iters: usize) -> Option<SideFit> {
     use nalgebra::{SMatrix, SVector};
+    let np = NS + pr.rows.len();
+    if pr.rows.is_empty() || pr.rows.len() > MAX_ROWS {
+        return None;
+    }
     let mut p = p0;
     clamp_params(&mut p);
     let mut cur = cost(&p, pr);
     let mut lambda = 1e-3;
-    let n_bins = pr.wt.iter().filter(|&&w| w > 0.0).count();
-    if n_bins <= NP + 2 {
+    let n: usize = pr.rows.iter().map(|r| r.y.iter().filter(|y| y.is_finite()).count()).sum();
+    if n <= np + 2 {
         return None;
     }
     let mut jtj = SMatrix::<f64, NP, NP>::zeros();
     for _ in 0..iters {
         jtj = SMatrix::<f64, NP, NP>::zeros();
         let mut jtr = SVector::<f64, NP>::zeros();
-        for (j, (&y, &wt)) in pr.y.iter().zip(&pr.wt).enumerate() {
-            if wt <= 0.0 {
-                continue;
-            }
-            let (v, gr) = model(&p, pr, pr.s0 + j as f64 * pr.h);
-            let r = y - v;
-            for a in 0..NP {
-                if gr[a] == 0.0 {
+        for (k, r) in pr.rows.iter().enumerate() {
+            let ku = NS + k;
+            for (j, &y) in r.y.iter().enumerate() {
+                if !y.is_finite() {
                     continue;
                 }
-                jtr[a] += wt * gr[a] * r;
-                for bb in a..NP {
-                    jtj[(a, bb)] += wt * gr[a] * gr[bb];
+                let (v, gr, gu) = model(&p, pr, r, k, pr.s0 + j as f64 * pr.h);
+                let res = y - v;
+                for a in 0..NS {
+                    if gr[a] == 0.0 {
+                        continue;
+                    }
+                    jtr[a] += gr[a] * res;
+                    for bb in a..NS {
+                        jtj[(a, bb)] += gr[a] * gr[bb];
+                    }
+                    jtj[(a, ku)] += gr[a] * gu;
                 }
+                jtr[ku] += gu * res;
+                jtj[(ku, ku)] += gu * gu;
             }
         }
         for a in 0..NP {
@@ -156,24 +196,23 @@ pub(crate) fn fit_side(pr: &SideProfile, p0: [f64; NP], iters: usize) -> Option<
         for _ in 0..16 {
             let mut m = jtj;
             // Marquardt's scaling, with a floor so that a parameter the data say little about (C without
-            // clipping, u when the ID edge is barely in the window) is held instead of thrown far off.
+            // clipping, a row's u when its ID edge is barely in the window) is held instead of thrown off.
             let floor = 1e-4 * (0..NP).map(|a| jtj[(a, a)]).fold(0.0, f64::max);
             for a in 0..NP {
                 m[(a, a)] += lambda * jtj[(a, a)].max(floor) + 1e-9 * (1.0 + jtj[(a, a)]);
             }
             let Some(step) = m.cholesky().map(|ch| ch.solve(&jtr)) else {
-                if std::env::var("TS_DBG2").is_ok() {
-                    eprintln!("cholesky failed {jtj}");
-                }
                 lambda *= 10.0;
                 continue;
             };
-            // A trust region: at most 1 px for the geometry and the blur, 0.25 for u, per step.
-            let big =
-                [step[0].abs(), step[1].abs(), step[2].abs(), 4.0 * step[6].abs()].into_iter().fold(0.0, f64::max);
+            // A trust region: at most 1 px for the geometry and the blur, 0.25 for a u, per step.
+            let mut big = [step[0].abs(), step[1].abs(), step[2].abs()].into_iter().fold(0.0, f64::max);
+            for a in NS..np {
+                big = big.max(4.0 * step[a].abs());
+            }
             let scale = if big > 1.0 { 1.0 / big } else { 1.0 };
             let mut q = p;
-            for a in 0..NP {
+            for a in 0..np {
                 q[a] += scale * step[a];
             }
             clamp_params(&mut q);
@@ -185,12 +224,9 @@ pub(crate) fn fit_side(pr: &SideProfile, p0: [f64; NP], iters: usize) -> Option<
                 lambda = (lambda / 3.0).max(1e-7);
                 improved = true;
                 if done {
-                    return finish(p, cur, n_bins, &jtj);
+                    return finish(p, cur, n, np, &jtj);
                 }
                 break;
-            }
-            if std::env::var("TS_DBG2").is_ok() {
-                eprintln!("reject lambda {lambda:e} cur {cur} trial {c} step {:?}", step.as_slice());
             }
             lambda *= 4.0;
         }
@@ -198,14 +234,14 @@ pub(crate) fn fit_side(pr: &SideProfile, p0: [f64; NP], iters: usize) -> Option<
             break;
         }
     }
-    finish(p, cur, n_bins, &jtj)
+    finish(p, cur, n, np, &jtj)
 }
 
-fn finish(p: [f64; NP], cost: f64, n_bins: usize, jtj: &nalgebra::SMatrix<f64, NP, NP>) -> Option<SideFit> {
+fn finish(p: [f64; NP], cost: f64, n: usize, np: usize, jtj: &nalgebra::SMatrix<f64, NP, NP>) -> Option<SideFit> {
     if p.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    let s2 = cost / (n_bins - NP) as f64;
+    let s2 = cost / (n - np) as f64;
     let mut m = *jtj;
     for a in 0..NP {
         m[(a, a)] += 1e-9 * (1.0 + m[(a, a)]);
@@ -245,18 +281,26 @@ mod tests {
         }
     }
 
-    /// A clipped, motion-blurred profile rendered from the model itself is fitted back to its edge from a
-    /// start 1 px off (the centroid's bias there).
+    /// A clipped, motion-blurred profile rendered from the model itself (two rows, one with a black ID
+    /// cell behind the ring, one with a white) is fitted back to its edge from a start 1 px off (the
+    /// centroid's bias there).
     #[test]
     fn recovers_clipped_blurred_edge() {
-        let truth = [0.0, 9.0, 0.6, 45.0, 330.0, 255.0, 0.3];
-        let (b, bc) = (16.0, 24.0);
-        let h = 0.25;
-        let s0 = -6.0;
-        let n = ((bc + 4.0 - s0) / h) as usize;
-        let mut pr = SideProfile { s0, h, wt: vec![1.0; n], y: vec![], b, bc, kb: 0.75, kc: 0.625 };
-        pr.y = (0..n).map(|j| model(&truth, &pr, s0 + j as f64 * h).0).collect();
-        let f = fit_side(&pr, [-1.0, 6.0, 0.8, 50.0, 260.0, 250.0, 0.5], 60).expect("fit");
+        let mut truth = start(45.0, 255.0, 9.0);
+        truth[..NS].copy_from_slice(&[0.0, 9.0, 0.6, 45.0, 330.0, 255.0]);
+        truth[NS] = 0.0;
+        truth[NS + 1] = 1.0;
+        let (h, s0) = (0.5, -6.0);
+        let n = ((28.0 - s0) / h) as usize;
+        let mut pr = SideProfile { s0, h, rows: vec![], kb: 0.75, kc: 0.625 };
+        for (k, (b, bc)) in [(16.0, 24.0), (16.4, 24.6)].into_iter().enumerate() {
+            let row = Row { y: vec![], b, bc };
+            let y = (0..n).map(|j| model(&truth, &pr, &row, k, s0 + j as f64 * h).0).collect();
+            pr.rows.push(Row { y, ..row });
+        }
+        let mut p0 = start(50.0, 250.0, 6.0);
+        p0[0] = -1.0;
+        let f = fit_side(&pr, p0, 80).expect("fit");
         assert!(f.p[0].abs() < 1e-3, "{:?}", f.p);
     }
 }
