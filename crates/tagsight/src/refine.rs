@@ -208,7 +208,6 @@ fn measure_edge(
     params: &RefineParams,
     keep: &dyn Fn(P2) -> bool,
     profile: &mut Profile,
-    corner_clear: f64,
 ) -> Option<(Line, f64, EdgeNoise)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
@@ -222,9 +221,8 @@ fn measure_edge(
         None => [u[1], -u[0]],
     };
     let n_samples = (len.floor() as usize).clamp(4, params.max_samples);
-    // Stay clear of the corners, where the other edge's gradient mixes in: by this edge's window, and by
-    // the adjacent edges' blur (`corner_clear`: under clipping, their blur erodes the black corner).
-    let margin = (radius + 0.5).max(corner_clear).min(0.25 * len);
+    // Stay clear of the corners, where the other edge's gradient mixes in.
+    let margin = (radius + 0.5).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
     let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
     for i in 0..n_samples {
@@ -467,28 +465,13 @@ fn refine_full(
     for it in 0..params.iterations.max(1) {
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
-        let prev = halves;
         for i in 0..4 {
             let (a, b) = (c[i], c[(i + 1) % 4]);
-            // The adjacent edges' profile half-widths (from the previous pass) plus 1 px.
-            let clear = if it == 0 { 0.0 } else { 2.0 * prev[(i + 1) % 4].max(prev[(i + 3) % 4]) + 1.0 };
-            let (l, half, nz) = match measure_edge(
-                img,
-                a,
-                b,
-                lines[i],
-                radius[i],
-                step,
-                params,
-                &|pt| keep(i, pt),
-                &mut profile,
-                clear,
-            ) {
-                Some(m) => m,
-                None => {
-                    measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile, clear)?
-                }
-            };
+            let (l, half, nz) =
+                match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt), &mut profile) {
+                    Some(m) => m,
+                    None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile)?,
+                };
             halves[i] = half;
             noise[i] = nz;
             new_lines[i] = Some(l);
@@ -640,12 +623,15 @@ fn ruler_shifts(
             d[k] -= step[k];
         }
     }
-    // The blur that moves an edge by δ spans at least 2δ; once 2δ passes 0.4 of the white ring, the ring's
-    // two edges (border and ID cells) blur into each other and the premise fails (on the stress renders,
-    // valid shifts stay under 0.15 of the ring and the failures are above 0.3). Nor can clipping move an
-    // edge's centroid by more than its profile's half-width.
-    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.2 * min_room)) {
-        *blurred = (0..4).any(|i| d[i].abs() > 0.2 * min_room);
+    // The blur that moves an edge by δ spans at least 2δ; as 2δ nears 0.4 of the white ring, the ring's two
+    // edges (border and ID cells) blur into each other and the premise fails (on the stress renders, valid
+    // shifts stay under 0.15 of the ring and the failures are above 0.3). Past 0.12 of the ring the border
+    // model takes over ([`border_fit`]): chosen on 1.6x renders of 60–200 px tags, where the model's
+    // corners are the better ones above it (with 12 px of motion blur, p90 0.45 → 0.31 px when the switch
+    // moved from 0.2 to 0.12) and the ruler's below (6 px of blur: p90 0.032 → 0.025 px; no blur: as before).
+    // Nor can clipping move an edge's centroid by more than its profile's half-width.
+    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.12 * min_room)) {
+        *blurred = (0..4).any(|i| d[i].abs() > 0.12 * min_room);
         return None;
     }
     // Significance: δ_i is about 2/3 of the inner line's misfit, so its standard error ~ se_i.
@@ -775,11 +761,7 @@ fn ruler(
     if !blurred {
         return (None, false);
     }
-    let r = border_fit(img, lines, halves, params, b);
-    if std::env::var("TS_PATH").is_ok() {
-        eprintln!("MODEL {:?}", r.as_ref().map(|x| (x.0, x.1)));
-    }
-    match r {
+    match border_fit(img, lines, halves, b) {
         None => (None, false),
         Some((_, z, corners)) => ((z >= params.ruler_min_z).then_some(corners), true),
     }
@@ -790,7 +772,6 @@ fn border_fit(
     img: &ImageView,
     lines: &[Option<Line>; 4],
     halves: &[f64; 4],
-    params: &RefineParams,
     b: &BorderRuler,
 ) -> Option<([f64; 4], f64, [P2; 4])> {
     let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
@@ -833,15 +814,13 @@ fn border_fit(
                     let r0 = &pr.rows[0];
                     let mid = ((0.5 * r0.b - pr.s0) / pr.h) as usize;
                     let a = r0.y[mid.min(r0.y.len() - 1)];
-                    let c = pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+                    let c =
+                        pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
                     border_model::start(a, c, (2.0 * halves[i] - 2.0).max(0.5))
                 }
             };
             let f = border_model::fit_side(&pr, start, if pass == 0 { 40 } else { 15 })?;
             // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
-            if std::env::var("TS_DBG").is_ok() {
-                eprintln!("pass {pass} side {i} half {:.2} fit {:?} se {:.4} d {:.3}", halves[i], &f.p[..6], f.se_e, d[i]);
-            }
             d[i] -= f.p[0];
             moved = moved.max(f.p[0].abs());
             fits[i] = Some(f);
