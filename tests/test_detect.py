@@ -643,6 +643,40 @@ def test_border_ruler_undoes_clipping_bias():
     assert median_error(ruled, motion_blur=(6, 30)) < 0.05
 
 
+def test_border_model_under_clipping_and_heavy_motion_blur():
+    """Paper over-exposed 1.6x and 12 px of motion blur in any direction on 60-200 px tags: the white ring is
+    narrower than the blur, the border-as-ruler's premise fails, and the border's forward model (refine.rs,
+    border_fit) fits each side's cross-profile under its own edge-spread function and the clipped tone
+    response. Before it: median 0.157 px, p90 1.07 px; with it 0.087 / 0.31."""
+    rng = np.random.default_rng(3)
+    W, H = 1280, 720
+    K = tagsight.default_camera(W, H)
+    det = tagsight.Detector()
+    errs = []
+    for i in range(24):
+        s = synth.random_sheet(rng, K, W, H, (60, 200), 45)
+        s["black"], s["white"] = 28.0, 235.0
+        img, tr = synth.render_scene(W, H, K, [s], background=128, exposure=1.6, seed=i,
+                                     motion_blur=(12, float(rng.uniform(0, 180))))
+        gt = tr["tags"][0]["corners"]
+        d = [d for d in det.detect(img) if np.linalg.norm(d.corners - gt, axis=1).max() < 3]
+        assert len(d) == 1, f"frame {i}: tag not found"
+        errs += list(np.linalg.norm(d[0].corners - gt, axis=1))
+    assert np.median(errs) < 0.12
+    assert np.percentile(errs, 90) < 0.5
+
+
+def test_overexposed_motion_preset_targets():
+    """The hand-held course footage preset (75-210 px, motion blur <= 12 px, paper 1.3-1.6x clipped): every
+    tag found with its ID, corners to issue 10's 0.15 px median, and the tail the forward model removed
+    (p90 0.69 px before it, 0.26 after)."""
+    s = summary(evaluate("overexposed_motion", 50, seed=100, with_pose=False))
+    assert s["recall"] >= 0.99
+    assert s["false_positives"] == 0 and s["wrong_id"] == 0
+    assert s["corner_rms_median"] <= 0.15
+    assert s["corner_rms_p90"] < 0.45
+
+
 def test_ids_in_use_are_the_only_hypotheses(tmp_path):
     """ids=: a degraded ID-15 tag (18 px motion blur, 2.5x exposure) reads as an unsure ID without a prior
     (its black cells could be hidden), as 15 certain with ids=[15], as unsure between the two when two IDs

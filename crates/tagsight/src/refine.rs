@@ -17,6 +17,14 @@
 //! must be: 2 of 8 cells in, along cells 3–4 of every side (always white inside). [`ruler`] measures
 //! those inner edges the same way, then finds the four per-side shifts δ for which the outer lines moved
 //! out by δ and the inner lines moved in by δ agree with one homography; the corners follow.
+//!
+//! **The border's forward model.** The ruler needs the ring's two edges apart; once the blur is as wide
+//! as the white ring (its shift past 0.12 of the ring), [`border_fit`] fits each side's cross-profile
+//! instead — paper → black border → white ring → ID cells, blurred by the side's own edge-spread function
+//! (box ⊗ Gaussian: motion blur's projection on that side) and passed through a tone response clipped at
+//! a fitted level — with the inner edges placed by the quad's geometry ([`border_model`] has the model).
+//! The corners it settles are unbiased under clipping and blur, and decoding leaves them as they are
+//! ([`Refined::modelled`]). docs/detect.md, "The border's forward model", has the measurements.
 
 use crate::image::ImageView;
 mod border_model;
@@ -628,12 +636,15 @@ fn ruler_shifts(
     // shifts stay under 0.15 of the ring and the failures are above 0.3). Past 0.12 of the ring the border
     // model takes over ([`border_fit`]): chosen on 1.6x renders of 60–200 px tags, where the model's
     // corners are the better ones above it (with 12 px of motion blur, p90 0.45 → 0.31 px when the switch
-    // moved from 0.2 to 0.12) and the ruler's below (6 px of blur: p90 0.032 → 0.025 px; no blur: as before).
+    // moved from 0.2 to 0.12) and the ruler's below (6 px of blur: p90 0.032 → 0.025 px; no blur: as before);
+    // when the model finds no clipping, the ruler's corners stand up to 0.2.
     // Nor can clipping move an edge's centroid by more than its profile's half-width.
-    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.12 * min_room)) {
-        *blurred = (0..4).any(|i| d[i].abs() > 0.12 * min_room);
+    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.2 * min_room)) {
+        *blurred = (0..4).any(|i| d[i].abs() > 0.2 * min_room);
         return None;
     }
+    // Past 0.12 of the ring the ruler's corners are a fallback: the model is tried first.
+    *blurred = (0..4).any(|i| d[i].abs() > 0.12 * min_room);
     // Significance: δ_i is about 2/3 of the inner line's misfit, so its standard error ~ se_i.
     let z = (0..4).map(|i| d[i].abs() / se[i].max(1e-6)).fold(0.0f64, f64::max);
     if z < params.ruler_min_z {
@@ -755,14 +766,12 @@ fn ruler(
     b: &BorderRuler,
 ) -> (Option<[P2; 4]>, bool) {
     let mut blurred = false;
-    if let Some(c) = ruler_shifts(img, lines, halves, params, b, &mut blurred) {
-        return (Some(c), false);
-    }
+    let ruled = ruler_shifts(img, lines, halves, params, b, &mut blurred);
     if !blurred {
-        return (None, false);
+        return (ruled, false);
     }
     match border_fit(img, lines, halves, b) {
-        None => (None, false),
+        None => (ruled, false),
         Some((_, z, corners)) => ((z >= params.ruler_min_z).then_some(corners), true),
     }
 }
@@ -829,11 +838,31 @@ fn border_fit(
             break;
         }
     }
-    // Clipping moves a centroid by less than its profile's half-width, and by less than half a cell.
-    if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > (halves[i] + 1.0).min(0.5 * cell_px)) {
+    // Without clipping the model's profile is symmetric about each edge and its centroid is already where
+    // the model puts it: a tag none of whose sides' fitted tone clips (the white, A + G, above the clip C
+    // by 5% of the contrast) is left to the ruler and the centroids.
+    // The clip must also be the sensor's (C at the top of the 8-bit range, 245 or more): over flat,
+    // unclipped paper a slightly lower C with a larger gain fits about as well, and is not evidence.
+    let clipped: Vec<bool> =
+        fits.iter().map(|f| f.is_some_and(|f| f.p[5] >= 245.0 && f.p[3] + f.p[4] > f.p[5] + 0.05 * f.p[4])).collect();
+    if !clipped.iter().any(|&c| c) {
         return None;
     }
-    let z = (0..4).map(|i| d[i].abs() / fits[i].map_or(f64::INFINITY, |f| f.se_e).max(1e-6)).fold(0.0f64, f64::max);
+    // Clipping moves a centroid inwards (onto the black side), never out: a side the model would move
+    // inwards keeps its centroid line too.
+    for di in d.iter_mut() {
+        if *di < 0.0 {
+            *di = 0.0;
+        }
+    }
+    // And by less than its profile's half-width and less than half a cell.
+    if (0..4).any(|i| !d[i].is_finite() || d[i] > (halves[i] + 1.0).min(0.5 * cell_px)) {
+        return None;
+    }
+    let z = (0..4)
+        .filter(|&i| d[i] > 0.0)
+        .map(|i| d[i].abs() / fits[i].map_or(f64::INFINITY, |f| f.se_e).max(1e-6))
+        .fold(0.0f64, f64::max);
     Some((d, z, corners_of(&d)?))
 }
 
