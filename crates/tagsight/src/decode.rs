@@ -486,17 +486,14 @@ pub(crate) fn decode_expecting(
     params: &DecodeParams,
     expect: Option<u32>,
 ) -> Result<Decoded, Reject> {
-    decode_masked(img, corners, false, params, expect, &Unknown::NONE)
+    decode_masked(img, corners, params, expect, &Unknown::NONE)
 }
 
 /// [`decode_expecting`] with the cells under an occluder unknown ([`Unknown`], cells as seen through
-/// `corners` in the order given): left out of the level fits, the model and every check. `modelled`:
-/// the corners come from the refine stage's border model (already unbiased under clipping), so the
-/// bloom estimate only places the sampling grid and the corners are returned as given.
+/// `corners` in the order given): left out of the level fits, the model and every check.
 pub(crate) fn decode_masked(
     img: &ImageView,
     corners: &[[f64; 2]; 4],
-    modelled: bool,
     params: &DecodeParams,
     expect: Option<u32>,
     unknown: &Unknown,
@@ -510,7 +507,7 @@ pub(crate) fn decode_masked(
     let mut first_err = None;
     let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
     for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        match decode_on_grid(img, &h, bloom, corners, modelled, params, expect, bloomed, unknown) {
+        match decode_on_grid(img, &h, bloom, corners, params, expect, bloomed, unknown) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -526,7 +523,6 @@ fn decode_on_grid(
     h: &Matrix3<f64>,
     bloom: [f64; 2],
     corners: &[[f64; 2]; 4],
-    modelled: bool,
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
@@ -537,7 +533,7 @@ fn decode_on_grid(
     // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
     // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
     let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= 250.0).count() >= 3;
-    let b = bloom.map(|d| if clipped && !modelled && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
+    let b = bloom.map(|d| if clipped && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
     let stretched;
     let corners = if b == [0.0, 0.0] {
         corners

@@ -420,14 +420,23 @@ impl Detector {
             refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
-            refine::Refined { corners: c, sigma: [0.5 * fs; 4], modelled: false }
+            refine::Refined::unrefined(c, [0.5 * fs; 4])
         };
-        let (refined, sigma, modelled) = (refined.corners, refined.sigma, refined.modelled);
+        let full = refined;
+        let (refined, sigma) = (refined.corners, refined.sigma);
         let mut first_err = None;
         if course {
             let unknown = decode::Unknown::from_hidden(&quad.hidden, 0.5 / crate::tag::GRID as f64);
-            match self.read_course(gray, &refined, modelled, expect, &unknown) {
-                Ok((d, candidates)) => {
+            match self.read_course(gray, &refined, expect, &unknown) {
+                Ok((mut d, candidates)) => {
+                    // Blur as wide as the white ring: the border's forward model settles the corners of a tag
+                    // that has read (upright corner j is image corner (j + rotation) % 4); the decoder's
+                    // bloom stretch stands where the model finds no clipping.
+                    if let (true, Some(b)) = (full.blur_wide && p.refine.ruler, ruler) {
+                        if let Some(m) = refine::model_corners(search, &full.centroid, &rp, b) {
+                            d.corners = std::array::from_fn(|j| m[(j + d.rotation) % 4]);
+                        }
+                    }
                     let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
                     let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
@@ -521,14 +530,13 @@ impl Detector {
         &self,
         gray: &ImageView,
         refined: &[[f64; 2]; 4],
-        modelled: bool,
         expect: Option<u32>,
         unknown: &decode::Unknown,
     ) -> std::result::Result<(decode::Decoded, u32), Reject> {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
         let expect = expect.filter(|&e| e < 16 && in_use(e));
-        match decode::decode_masked(gray, refined, modelled, &p.decode, expect, unknown) {
+        match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => {
                 let m = 1u32 << d.id;
                 Ok((d, m))
@@ -541,7 +549,7 @@ impl Detector {
                 let mut mask = 0u32;
                 let mut best: Option<decode::Decoded> = None;
                 for id in (0..16u32).filter(|&id| in_use(id)) {
-                    if let Ok(d) = decode::decode_masked(gray, refined, modelled, &p.decode, Some(id), unknown) {
+                    if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
                         if d.id == id {
                             mask |= 1 << id;
                             if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {

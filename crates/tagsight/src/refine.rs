@@ -23,8 +23,10 @@
 //! instead — paper → black border → white ring → ID cells, blurred by the side's own edge-spread function
 //! (box ⊗ Gaussian: motion blur's projection on that side) and passed through a tone response clipped at
 //! a fitted level — with the inner edges placed by the quad's geometry ([`border_model`] has the model).
-//! The corners it settles are unbiased under clipping and blur, and decoding leaves them as they are
-//! ([`Refined::modelled`]). docs/detect.md, "The border's forward model", has the measurements.
+//! The corners it settles are unbiased under clipping and blur. It runs once a candidate has read as a
+//! tag ([`model_corners`], called by the detector when [`Refined::blur_wide`]), so that the many
+//! candidates that are not tags never pay for the fit. docs/detect.md, "The border's forward model", has
+//! the measurements.
 
 use crate::image::ImageView;
 mod border_model;
@@ -372,9 +374,52 @@ pub struct Refined {
     /// Per-corner standard deviation of each coordinate (px), from the scatter of the edge points about
     /// the two lines that meet there: the noise level the pose's ambiguity is judged against.
     pub sigma: [f64; 4],
-    /// The border's forward model settled the edges (see [`refine_ruled`]): the corners are already
-    /// unbiased under clipping and blur, so nothing downstream should move them again for clipping.
-    pub modelled: bool,
+    /// The ruler's premise failed (see [`refine_ruled`]): the blur is about as wide as the border's white
+    /// ring. [`model_corners`] can then settle the corners under clipping; the detector calls it once the
+    /// tag has read (so that candidates that are not tags never pay for the fit).
+    pub blur_wide: bool,
+    /// The corners where the edges' gradient centroids put them (before the ruler): [`model_corners`]'s
+    /// start.
+    pub centroid: [P2; 4],
+}
+
+impl Refined {
+    /// Corners as given, with a per-corner `sigma`, nothing measured.
+    pub fn unrefined(corners: [P2; 4], sigma: [f64; 4]) -> Refined {
+        Refined { corners, sigma, blur_wide: false, centroid: corners }
+    }
+}
+
+/// The border's forward model (see the module doc, [`border_model`] and docs/detect.md) from the
+/// centroid corners of [`Refined::centroid`]: the corners unbiased under clipping and blur, or `None` where
+/// the model finds no clipping, the cells are under 3 px, or a fit fails or is implausible (then the
+/// refine stage's corners stand).
+pub fn model_corners(
+    img: &ImageView,
+    centroid: &[P2; 4],
+    params: &RefineParams,
+    border: &BorderRuler,
+) -> Option<[P2; 4]> {
+    let mut lines: [Option<Line>; 4] = [None; 4];
+    let mut halves = [0.0f64; 4];
+    let mut profile = Profile::default();
+    for i in 0..4 {
+        let (a, b) = (centroid[i], centroid[(i + 1) % 4]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len = (dx * dx + dy * dy).sqrt();
+        if len < 2.0 {
+            return None;
+        }
+        let n = [dy / len, -dx / len];
+        let l = Line { n, c: n[0] * a[0] + n[1] * a[1] };
+        // The edge profile's half-width, in a window that holds the widest blur the refine stage reads.
+        let radius = 2.0 * params.search_radius.max(2.0);
+        let (_, half, _) = measure_edge(img, a, b, Some(l), radius, params.step, params, &|_| true, &mut profile)?;
+        lines[i] = Some(l);
+        halves[i] = half;
+    }
+    let (d, z, corners) = border_fit(img, &lines, &halves, border)?;
+    (d.iter().any(|&v| v > 0.0) && z >= params.ruler_min_z).then_some(corners)
 }
 
 /// Stage entry point: refines four corners (clockwise on screen) on the full-resolution gray image.
@@ -494,13 +539,12 @@ fn refine_full(
         c = nc;
         profile.learn();
     }
-    let mut modelled = false;
+    let centroid = c;
+    let mut blur_wide = false;
     if let (true, Some(b)) = (params.ruler, border) {
-        let (rc, settled) = ruler(img, &lines, &halves, params, b);
-        if let Some(rc) = rc {
+        if let Some(rc) = ruler_shifts(img, &lines, &halves, params, b, &mut blur_wide) {
             c = rc;
         }
-        modelled = settled;
     }
     let limit = 2.0 * params.search_radius + 1.5;
     for i in 0..4 {
@@ -512,7 +556,7 @@ fn refine_full(
     let ls: Vec<Line> = lines.iter().map(|l| l.expect("four lines after a pass")).collect();
     let sigma: [f64; 4] =
         std::array::from_fn(|i| corner_sigma(&ls[(i + 3) % 4], &noise[(i + 3) % 4], &ls[i], &noise[i], c[i]));
-    Some(Refined { corners: c, sigma, modelled })
+    Some(Refined { corners: c, sigma, blur_wide, centroid })
 }
 
 /// Where the border's inner edge lies in tag units for edge i of the quad (edge 0 from corner 0 to 1 is
@@ -754,29 +798,9 @@ fn read_side(
 /// outer edge lines (normals outwards) from the gradient centroids; `halves`: their profiles'
 /// half-widths. Each side's cross-profile along the ring span is fitted under its own edge-spread function
 /// and the tag's tone response; the outer lines move to the fitted edges, the quad's geometry (where the
-/// inner edges are) is re-derived from them and the fit repeated. Returns the corrected corners, or `None`
-/// when the cells are too small to read (under 3 px), a fit fails or moves an edge implausibly far, or no
-/// side's correction is significant (below `ruler_min_z` standard errors: an unclipped edge's centroid is
-/// already where the model puts it, and the fit would only add its noise).
-fn ruler(
-    img: &ImageView,
-    lines: &[Option<Line>; 4],
-    halves: &[f64; 4],
-    params: &RefineParams,
-    b: &BorderRuler,
-) -> (Option<[P2; 4]>, bool) {
-    let mut blurred = false;
-    let ruled = ruler_shifts(img, lines, halves, params, b, &mut blurred);
-    if !blurred {
-        return (ruled, false);
-    }
-    match border_fit(img, lines, halves, b) {
-        None => (ruled, false),
-        Some((_, z, corners)) => ((z >= params.ruler_min_z).then_some(corners), true),
-    }
-}
-
-/// [`ruler`]'s fit: the per-side shifts (outwards), their largest significance, the shifted corners.
+/// inner edges are) is re-derived from them and the fit repeated. Returns the per-side shifts (outwards),
+/// their largest significance (in standard errors) and the shifted corners; `None` when the cells are
+/// under 3 px, a fit fails, no side's tone clips, or a shift is implausible.
 fn border_fit(
     img: &ImageView,
     lines: &[Option<Line>; 4],
