@@ -794,6 +794,12 @@ fn read_side(
     })
 }
 
+/// The fitted tone clips (see [`border_fit`]): the white A + G above the clip C by 5% of the contrast,
+/// and C at the sensor's top (245 or more).
+fn clips(p: &[f64]) -> bool {
+    p[5] >= 245.0 && p[3] + p[4] > p[5] + 0.05 * p[4]
+}
+
 /// Stage 5b — the border's forward model (see the module doc and [`border_model`]). `lines`: the four
 /// outer edge lines (normals outwards) from the gradient centroids; `halves`: their profiles'
 /// half-widths. Each side's cross-profile along the ring span is fitted under its own edge-spread function
@@ -852,11 +858,15 @@ fn border_fit(
                     border_model::start(a, c, (2.0 * halves[i] - 2.0).max(0.5))
                 }
             };
-            let f = border_model::fit_side(&pr, start, if pass == 0 { 40 } else { 15 })?;
+            let f = border_model::fit_side(&pr, start, if pass == 0 { 30 } else { 10 })?;
             // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
             d[i] -= f.p[0];
             moved = moved.max(f.p[0].abs());
             fits[i] = Some(f);
+        }
+        // No side's tone clips after the first fit: nothing for the model to correct (see below).
+        if pass == 0 && !fits.iter().any(|f| f.is_some_and(|f| clips(&f.p))) {
+            return None;
         }
         if moved < 0.005 {
             break;
@@ -867,9 +877,7 @@ fn border_fit(
     // by 5% of the contrast) is left to the ruler and the centroids.
     // The clip must also be the sensor's (C at the top of the 8-bit range, 245 or more): over flat,
     // unclipped paper a slightly lower C with a larger gain fits about as well, and is not evidence.
-    let clipped: Vec<bool> =
-        fits.iter().map(|f| f.is_some_and(|f| f.p[5] >= 245.0 && f.p[3] + f.p[4] > f.p[5] + 0.05 * f.p[4])).collect();
-    if !clipped.iter().any(|&c| c) {
+    if !fits.iter().any(|f| f.is_some_and(|f| clips(&f.p))) {
         return None;
     }
     // Clipping moves a centroid inwards (onto the black side), never out: a side the model would move
