@@ -845,6 +845,12 @@ fn border_fit(
             let keep = ((span_px - 2.0 * along) / span_px).clamp(0.1, 0.8);
             let rows = ((keep * span_px) as usize).clamp(4, border_model::MAX_ROWS);
             let pr = read_side(img, &h, &line, i, b, halves[i], rows, keep, 0.5)?;
+            // A side that never reaches the sensor's top cannot be clipped: its centroid is unbiased and
+            // stays (and the fit is not spent on it).
+            let top = pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+            if (pass == 0 && top < 245.0) || (pass > 0 && fits[i].is_none()) {
+                continue;
+            }
             let start = match fits[i] {
                 Some(f) => f.restart(),
                 None => {
@@ -853,9 +859,7 @@ fn border_fit(
                     let r0 = &pr.rows[0];
                     let mid = ((0.5 * r0.b - pr.s0) / pr.h) as usize;
                     let a = r0.y[mid.min(r0.y.len() - 1)];
-                    let c =
-                        pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
-                    border_model::start(a, c, (2.0 * halves[i] - 2.0).max(0.5))
+                    border_model::start(a, top, (2.0 * halves[i] - 2.0).max(0.5))
                 }
             };
             let f = border_model::fit_side(&pr, start, if pass == 0 { 30 } else { 10 })?;
