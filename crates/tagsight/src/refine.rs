@@ -884,6 +884,12 @@ fn border_fit(
     if !fits.iter().any(|f| f.is_some_and(|f| clips(&f.p))) {
         return None;
     }
+    // Where more than half of a clipped ramp is hidden ((C − A) / G under 0.5: paper exposed past about
+    // 2x), the edge rests on extrapolating the ramp's foot; on renders at 2.5x with 18 px of blur the fit
+    // was 3 px off. Those tags are left to the ruler and the centroids (and the decoder's bloom stretch).
+    if fits.iter().any(|f| f.is_some_and(|f| clips(&f.p) && (f.p[5] - f.p[3]) < 0.5 * f.p[4])) {
+        return None;
+    }
     // Clipping moves a centroid inwards (onto the black side), never out: a side the model would move
     // inwards keeps its centroid line too.
     for di in d.iter_mut() {
