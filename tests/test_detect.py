@@ -647,7 +647,7 @@ def test_border_model_under_clipping_and_heavy_motion_blur():
     """Paper over-exposed 1.6x and 12 px of motion blur in any direction on 60-200 px tags: the white ring is
     narrower than the blur, the border-as-ruler's premise fails, and the border's forward model (refine.rs,
     border_fit) fits each side's cross-profile under its own edge-spread function and the clipped tone
-    response. Before it: median 0.157 px, p90 1.07 px; with it 0.087 / 0.31."""
+    response. Before it: median 0.157 px, p90 1.07 px; with it 0.078 / 0.31."""
     rng = np.random.default_rng(3)
     W, H = 1280, 720
     K = tagsight.default_camera(W, H)

@@ -825,7 +825,7 @@ fn border_fit(
     let mut d = [0.0f64; 4];
     let mut fits: [Option<border_model::SideFit>; 4] = [None; 4];
     let mut cell_px = f64::INFINITY;
-    for pass in 0..4 {
+    for pass in 0..3 {
         let c = corners_of(&d)?;
         let h = crate::homography::square_to_quad(&c)?;
         let mut moved = 0.0f64;
@@ -843,7 +843,7 @@ fn border_fit(
             // clear of them by the along-side blur, the profile half-width of the adjacent sides.
             let along = halves[(i + 1) % 4].max(halves[(i + 3) % 4]) + 1.0;
             let keep = ((span_px - 2.0 * along) / span_px).clamp(0.1, 0.8);
-            let rows = ((keep * span_px) as usize).clamp(4, border_model::MAX_ROWS);
+            let rows = ((keep * span_px) as usize).clamp(4, 5);
             let pr = read_side(img, &h, &line, i, b, halves[i], rows, keep, 0.5)?;
             // A side that never reaches the sensor's top cannot be clipped: its centroid is unbiased and
             // stays (and the fit is not spent on it).
@@ -862,7 +862,7 @@ fn border_fit(
                     border_model::start(a, top, (2.0 * halves[i] - 2.0).max(0.5))
                 }
             };
-            let f = border_model::fit_side(&pr, start, if pass == 0 { 30 } else { 10 })?;
+            let f = border_model::fit_side(&pr, start, if pass == 0 { 20 } else { 6 })?;
             // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
             d[i] -= f.p[0];
             moved = moved.max(f.p[0].abs());
