@@ -430,14 +430,23 @@ impl Detector {
             refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
-            refine::Refined { corners: c, sigma: [0.5 * fs; 4] }
+            refine::Refined::unrefined(c, [0.5 * fs; 4])
         };
+        let full = refined;
         let (refined, sigma) = (refined.corners, refined.sigma);
         let mut first_err = None;
         if course {
             let unknown = decode::Unknown::from_hidden(&quad.hidden, 0.5 / crate::tag::GRID as f64);
             match self.read_course(gray, &refined, expect, &unknown) {
-                Ok((d, candidates)) => {
+                Ok((mut d, candidates)) => {
+                    // Blur as wide as the white ring: the border's forward model settles the corners of a tag
+                    // that has read (upright corner j is image corner (j + rotation) % 4); the decoder's
+                    // bloom stretch stands where the model finds no clipping.
+                    if let (true, Some(b)) = (full.blur_wide && p.refine.ruler, ruler) {
+                        if let Some(m) = refine::model_corners(search, &full.centroid, &rp, b) {
+                            d.corners = std::array::from_fn(|j| m[(j + d.rotation) % 4]);
+                        }
+                    }
                     let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
                     let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);

@@ -17,8 +17,19 @@
 //! must be: 2 of 8 cells in, along cells 3–4 of every side (always white inside). [`ruler`] measures
 //! those inner edges the same way, then finds the four per-side shifts δ for which the outer lines moved
 //! out by δ and the inner lines moved in by δ agree with one homography; the corners follow.
+//!
+//! **The border's forward model.** The ruler needs the ring's two edges apart; once the blur is as wide
+//! as the white ring (its shift past 0.12 of the ring), [`border_fit`] fits each side's cross-profile
+//! instead — paper → black border → white ring → ID cells, blurred by the side's own edge-spread function
+//! (box ⊗ Gaussian: motion blur's projection on that side) and passed through a tone response clipped at
+//! a fitted level — with the inner edges placed by the quad's geometry ([`border_model`] has the model).
+//! The corners it settles are unbiased under clipping and blur. It runs once a candidate has read as a
+//! tag ([`model_corners`], called by the detector when [`Refined::blur_wide`]), so that the many
+//! candidates that are not tags never pay for the fit. docs/detect.md, "The border's forward model", has
+//! the measurements.
 
 use crate::image::ImageView;
+mod border_model;
 crate::params! {
     /// Parameters of the refine stage.
     pub struct RefineParams {
@@ -363,6 +374,52 @@ pub struct Refined {
     /// Per-corner standard deviation of each coordinate (px), from the scatter of the edge points about
     /// the two lines that meet there: the noise level the pose's ambiguity is judged against.
     pub sigma: [f64; 4],
+    /// The ruler's premise failed (see [`refine_ruled`]): the blur is about as wide as the border's white
+    /// ring. [`model_corners`] can then settle the corners under clipping; the detector calls it once the
+    /// tag has read (so that candidates that are not tags never pay for the fit).
+    pub blur_wide: bool,
+    /// The corners where the edges' gradient centroids put them (before the ruler): [`model_corners`]'s
+    /// start.
+    pub centroid: [P2; 4],
+}
+
+impl Refined {
+    /// Corners as given, with a per-corner `sigma`, nothing measured.
+    pub fn unrefined(corners: [P2; 4], sigma: [f64; 4]) -> Refined {
+        Refined { corners, sigma, blur_wide: false, centroid: corners }
+    }
+}
+
+/// The border's forward model (see the module doc, [`border_model`] and docs/detect.md) from the
+/// centroid corners of [`Refined::centroid`]: the corners unbiased under clipping and blur, or `None` where
+/// the model finds no clipping, the cells are under 3 px, or a fit fails or is implausible (then the
+/// refine stage's corners stand).
+pub fn model_corners(
+    img: &ImageView,
+    centroid: &[P2; 4],
+    params: &RefineParams,
+    border: &BorderRuler,
+) -> Option<[P2; 4]> {
+    let mut lines: [Option<Line>; 4] = [None; 4];
+    let mut halves = [0.0f64; 4];
+    let mut profile = Profile::default();
+    for i in 0..4 {
+        let (a, b) = (centroid[i], centroid[(i + 1) % 4]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len = (dx * dx + dy * dy).sqrt();
+        if len < 2.0 {
+            return None;
+        }
+        let n = [dy / len, -dx / len];
+        let l = Line { n, c: n[0] * a[0] + n[1] * a[1] };
+        // The edge profile's half-width, in a window that holds the widest blur the refine stage reads.
+        let radius = 2.0 * params.search_radius.max(2.0);
+        let (_, half, _) = measure_edge(img, a, b, Some(l), radius, params.step, params, &|_| true, &mut profile)?;
+        lines[i] = Some(l);
+        halves[i] = half;
+    }
+    let (d, z, corners) = border_fit(img, &lines, &halves, border)?;
+    (d.iter().any(|&v| v > 0.0) && z >= params.ruler_min_z).then_some(corners)
 }
 
 /// Stage entry point: refines four corners (clockwise on screen) on the full-resolution gray image.
@@ -482,8 +539,10 @@ fn refine_full(
         c = nc;
         profile.learn();
     }
+    let centroid = c;
+    let mut blur_wide = false;
     if let (true, Some(b)) = (params.ruler, border) {
-        if let Some(rc) = ruler(img, &lines, &halves, params, b) {
+        if let Some(rc) = ruler_shifts(img, &lines, &halves, params, b, &mut blur_wide) {
             c = rc;
         }
     }
@@ -497,7 +556,7 @@ fn refine_full(
     let ls: Vec<Line> = lines.iter().map(|l| l.expect("four lines after a pass")).collect();
     let sigma: [f64; 4] =
         std::array::from_fn(|i| corner_sigma(&ls[(i + 3) % 4], &noise[(i + 3) % 4], &ls[i], &noise[i], c[i]));
-    Some(Refined { corners: c, sigma })
+    Some(Refined { corners: c, sigma, blur_wide, centroid })
 }
 
 /// Where the border's inner edge lies in tag units for edge i of the quad (edge 0 from corner 0 to 1 is
@@ -513,15 +572,17 @@ fn inner_point(b: &BorderRuler, edge: usize, t: f64) -> P2 {
     }
 }
 
-/// Stage 5b — the border as a ruler (see the module doc). `lines`: the four outer edge lines (normals
+/// Stage 5b, while the blur is narrower than the white ring — the border as a ruler (see the module doc). `lines`: the four outer edge lines (normals
 /// outwards). Returns the corrected corners, or `None` when the inner edges cannot be measured (cells
-/// under 3 px, no contrast) or the shifts are not significant (below `ruler_min_z` standard errors).
-fn ruler(
+/// under 3 px, no contrast) or the shifts are not significant (below `ruler_min_z` standard errors); `blurred` is set when the
+/// ruler's premise fails because the blur is too wide for the ring.
+fn ruler_shifts(
     img: &ImageView,
     lines: &[Option<Line>; 4],
     halves: &[f64; 4],
     params: &RefineParams,
     b: &BorderRuler,
+    blurred: &mut bool,
 ) -> Option<[P2; 4]> {
     let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
     let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
@@ -571,6 +632,7 @@ fn ruler(
         inner_halves.sort_unstable_by(|x, y| x.total_cmp(y));
         let inner_half = inner_halves[inner_halves.len() / 2];
         if inner_half.max(halves[i]) > 0.8 * radius {
+            *blurred = true;
             return None;
         }
         max_shift[i] = halves[i].max(inner_half);
@@ -613,19 +675,237 @@ fn ruler(
             d[k] -= step[k];
         }
     }
-    // The blur that moves an edge by δ spans at least 2δ; once 2δ passes 0.4 of the white ring, the ring's
-    // two edges (border and ID cells) blur into each other and the premise fails (on the stress renders,
-    // valid shifts stay under 0.15 of the ring and the failures are above 0.3). Nor can clipping move an
-    // edge's centroid by more than its profile's half-width.
+    // The blur that moves an edge by δ spans at least 2δ; as 2δ nears 0.4 of the white ring, the ring's two
+    // edges (border and ID cells) blur into each other and the premise fails (on the stress renders, valid
+    // shifts stay under 0.15 of the ring and the failures are above 0.3). Past 0.12 of the ring the border
+    // model takes over ([`border_fit`]): chosen on 1.6x renders of 60–200 px tags, where the model's
+    // corners are the better ones above it (with 12 px of motion blur, p90 0.45 → 0.31 px when the switch
+    // moved from 0.2 to 0.12) and the ruler's below (6 px of blur: p90 0.032 → 0.025 px; no blur: as before);
+    // when the model finds no clipping, the ruler's corners stand up to 0.2.
+    // Nor can clipping move an edge's centroid by more than its profile's half-width.
     if (0..4).any(|i| !d[i].is_finite() || d[i].abs() > max_shift[i].min(0.2 * min_room)) {
+        *blurred = (0..4).any(|i| d[i].abs() > 0.2 * min_room);
         return None;
     }
+    // Past 0.12 of the ring the ruler's corners are a fallback: the model is tried first.
+    *blurred = (0..4).any(|i| d[i].abs() > 0.12 * min_room);
     // Significance: δ_i is about 2/3 of the inner line's misfit, so its standard error ~ se_i.
     let z = (0..4).map(|i| d[i].abs() / se[i].max(1e-6)).fold(0.0f64, f64::max);
     if z < params.ruler_min_z {
         return None;
     }
     corners_of(&d)
+}
+
+/// A point of edge `edge`'s strip in tag units (edge 0 from corner 0 to 1 is v = 0, edge 1 is u = 1, …):
+/// at `a` along the side (from its first corner) and `depth` in from the outer edge.
+fn tag_point(edge: usize, a: f64, depth: f64) -> P2 {
+    let (d, e) = (depth, 1.0 - depth);
+    match edge {
+        0 => [a, d],
+        1 => [e, a],
+        2 => [1.0 - a, e],
+        _ => [d, 1.0 - a],
+    }
+}
+
+/// The distance along the ray `p + s·n` to the image under `h` of the tag line of edge `edge` at `depth`.
+fn ray_to_depth(h: &nalgebra::Matrix3<f64>, edge: usize, depth: f64, p: P2, n: P2) -> Option<f64> {
+    let q0 = crate::homography::apply(h, tag_point(edge, 0.0, depth))?;
+    let q1 = crate::homography::apply(h, tag_point(edge, 1.0, depth))?;
+    let (dx, dy) = (q1[0] - q0[0], q1[1] - q0[1]);
+    // Line normal (any sign): (−dy, dx); solve ((p + s n) − q0) · ln = 0.
+    let ln = [-dy, dx];
+    let den = n[0] * ln[0] + n[1] * ln[1];
+    if den.abs() < 1e-9 {
+        return None;
+    }
+    Some(((q0[0] - p[0]) * ln[0] + (q0[1] - p[1]) * ln[1]) / den)
+}
+
+/// Bilinear sample, `None` outside the image.
+#[inline]
+fn sample(img: &ImageView, x: f64, y: f64) -> Option<f64> {
+    if !(x >= 0.0 && y >= 0.0 && x < img.width as f64 - 1.0 && y < img.height as f64 - 1.0) {
+        return None;
+    }
+    let (xi, yi) = (x as usize, y as usize);
+    let (fx, fy) = (x - xi as f64, y - yi as f64);
+    let (st, ch) = (img.stride, img.channels);
+    let o = yi * st + xi * ch;
+    let d = img.data;
+    let (a, b, c, e) = (d[o] as f64, d[o + ch] as f64, d[o + st] as f64, d[o + st + ch] as f64);
+    Some((a + (b - a) * fx) * (1.0 - fy) + (c + (e - c) * fx) * fy)
+}
+
+/// Reads side `i`'s cross-profile (see [`border_model`]) along the ring span, under the quad's homography
+/// `h`: `rows` rows across the side, spread over the middle `keep` (a fraction) of the span, each sampled
+/// along the inward normal every `step` px, with where the border's and the ring's inner edges cross it.
+#[allow(clippy::too_many_arguments)]
+fn read_side(
+    img: &ImageView,
+    h: &nalgebra::Matrix3<f64>,
+    outer: &Line,
+    i: usize,
+    b: &BorderRuler,
+    half: f64,
+    rows: usize,
+    keep: f64,
+    step: f64,
+) -> Option<border_model::SideProfile> {
+    let n_in = [-outer.n[0], -outer.n[1]];
+    let mut geo = Vec::with_capacity(rows);
+    for k in 0..rows {
+        let t = 0.5 * (b.span.0 + b.span.1) + keep * (b.span.1 - b.span.0) * ((k as f64 + 0.5) / rows as f64 - 0.5);
+        let p = crate::homography::apply(h, tag_point(i, t, 0.0))?;
+        let bk = ray_to_depth(h, i, b.depth, p, n_in)?;
+        let bck = ray_to_depth(h, i, b.depth + b.clear, p, n_in)?;
+        if !(bk > 0.0 && bck > bk) {
+            return None;
+        }
+        geo.push((p, bk, bck));
+    }
+    let (bmin, bcmax) = geo.iter().fold((f64::INFINITY, 0.0f64), |(m, x), g| (m.min(g.1), x.max(g.2)));
+    let cell = geo.iter().map(|g| g.2 - g.1).fold(f64::INFINITY, f64::min);
+    // Outside: the outer edge's profile and 3 px, at most 0.9 of a cell (the paper margin is at least
+    // about a cell); inside: past the ring into the ID cells by the profile and 2 px, at most half a cell.
+    let s_out = (half + 3.0).min(0.9 * cell);
+    let s_in = bcmax + (half + 2.0).min(0.5 * cell);
+    debug_assert!(bmin > 0.0);
+    let j0 = -(s_out / step).ceil() as i64;
+    let j1 = (s_in / step).ceil() as i64;
+    let nb = (j1 - j0 + 1) as usize;
+    let mut out = Vec::with_capacity(rows);
+    for &(p, bk, bck) in &geo {
+        let y = (0..nb)
+            .map(|jj| {
+                let s = (j0 + jj as i64) as f64 * step;
+                sample(img, p[0] + s * n_in[0], p[1] + s * n_in[1]).unwrap_or(f64::NAN)
+            })
+            .collect();
+        out.push(border_model::Row { y, b: bk, bc: bck });
+    }
+    Some(border_model::SideProfile {
+        s0: j0 as f64 * step,
+        h: step,
+        rows: out,
+        kb: 1.0 - b.depth,
+        kc: 1.0 - b.depth - b.clear,
+    })
+}
+
+/// The fitted tone clips (see [`border_fit`]): the white A + G above the clip C by 5% of the contrast,
+/// and C at the sensor's top (245 or more).
+fn clips(p: &[f64]) -> bool {
+    p[5] >= 245.0 && p[3] + p[4] > p[5] + 0.05 * p[4]
+}
+
+/// Stage 5b — the border's forward model (see the module doc and [`border_model`]). `lines`: the four
+/// outer edge lines (normals outwards) from the gradient centroids; `halves`: their profiles'
+/// half-widths. Each side's cross-profile along the ring span is fitted under its own edge-spread function
+/// and the tag's tone response; the outer lines move to the fitted edges, the quad's geometry (where the
+/// inner edges are) is re-derived from them and the fit repeated. Returns the per-side shifts (outwards),
+/// their largest significance (in standard errors) and the shifted corners; `None` when the cells are
+/// under 3 px, a fit fails, no side's tone clips, or a shift is implausible.
+fn border_fit(
+    img: &ImageView,
+    lines: &[Option<Line>; 4],
+    halves: &[f64; 4],
+    b: &BorderRuler,
+) -> Option<([f64; 4], f64, [P2; 4])> {
+    let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
+    let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
+        let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
+        let mut c = [[0.0; 2]; 4];
+        for i in 0..4 {
+            c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
+        }
+        Some(c)
+    };
+    let mut d = [0.0f64; 4];
+    let mut fits: [Option<border_model::SideFit>; 4] = [None; 4];
+    let mut cell_px = f64::INFINITY;
+    for pass in 0..3 {
+        let c = corners_of(&d)?;
+        let h = crate::homography::square_to_quad(&c)?;
+        let mut moved = 0.0f64;
+        for i in 0..4 {
+            let line = Line { n: outer[i].n, c: outer[i].c + d[i] };
+            let p0 = crate::homography::apply(&h, tag_point(i, b.span.0, 0.0))?;
+            let p1 = crate::homography::apply(&h, tag_point(i, b.span.1, 0.0))?;
+            let span_px = ((p1[0] - p0[0]).powi(2) + (p1[1] - p0[1]).powi(2)).sqrt();
+            let cell = b.clear * span_px / (b.span.1 - b.span.0);
+            if cell < 3.0 {
+                return None;
+            }
+            cell_px = cell_px.min(cell);
+            // Blur along the side mixes the orientation cells at the span's ends into the ring: the rows stay
+            // clear of them by the along-side blur, the profile half-width of the adjacent sides.
+            let along = halves[(i + 1) % 4].max(halves[(i + 3) % 4]) + 1.0;
+            let keep = ((span_px - 2.0 * along) / span_px).clamp(0.1, 0.8);
+            let rows = ((keep * span_px) as usize).clamp(4, 5);
+            let pr = read_side(img, &h, &line, i, b, halves[i], rows, keep, 0.5)?;
+            // A side that never reaches the sensor's top cannot be clipped: its centroid is unbiased and
+            // stays (and the fit is not spent on it).
+            let top = pr.rows.iter().flat_map(|r| r.y.iter().copied()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+            if (pass == 0 && top < 245.0) || (pass > 0 && fits[i].is_none()) {
+                continue;
+            }
+            let start = match fits[i] {
+                Some(f) => f.restart(),
+                None => {
+                    // Ink from the middle of the border, the clip from the brightest sample, the blur from
+                    // the centroid run's half-width (box ± 2σ).
+                    let r0 = &pr.rows[0];
+                    let mid = ((0.5 * r0.b - pr.s0) / pr.h) as usize;
+                    let a = r0.y[mid.min(r0.y.len() - 1)];
+                    border_model::start(a, top, (2.0 * halves[i] - 2.0).max(0.5))
+                }
+            };
+            let f = border_model::fit_side(&pr, start, if pass == 0 { 20 } else { 6 })?;
+            // The fitted edge is e inwards of the current line: the line moves by −e along its outward normal.
+            d[i] -= f.p[0];
+            moved = moved.max(f.p[0].abs());
+            fits[i] = Some(f);
+        }
+        // No side's tone clips after the first fit: nothing for the model to correct (see below).
+        if pass == 0 && !fits.iter().any(|f| f.is_some_and(|f| clips(&f.p))) {
+            return None;
+        }
+        if moved < 0.005 {
+            break;
+        }
+    }
+    // Without clipping the model's profile is symmetric about each edge and its centroid is already where
+    // the model puts it: a tag none of whose sides' fitted tone clips (the white, A + G, above the clip C
+    // by 5% of the contrast) is left to the ruler and the centroids.
+    // The clip must also be the sensor's (C at the top of the 8-bit range, 245 or more): over flat,
+    // unclipped paper a slightly lower C with a larger gain fits about as well, and is not evidence.
+    if !fits.iter().any(|f| f.is_some_and(|f| clips(&f.p))) {
+        return None;
+    }
+    // Where more than half of a clipped ramp is hidden ((C − A) / G under 0.5: paper exposed past about
+    // 2x), the edge rests on extrapolating the ramp's foot; on renders at 2.5x with 18 px of blur the fit
+    // was 3 px off. Those tags are left to the ruler and the centroids (and the decoder's bloom stretch).
+    if fits.iter().any(|f| f.is_some_and(|f| clips(&f.p) && (f.p[5] - f.p[3]) < 0.5 * f.p[4])) {
+        return None;
+    }
+    // Clipping moves a centroid inwards (onto the black side), never out: a side the model would move
+    // inwards keeps its centroid line too.
+    for di in d.iter_mut() {
+        if *di < 0.0 {
+            *di = 0.0;
+        }
+    }
+    // And by less than its profile's half-width and less than half a cell.
+    if (0..4).any(|i| !d[i].is_finite() || d[i] > (halves[i] + 1.0).min(0.5 * cell_px)) {
+        return None;
+    }
+    let z = (0..4)
+        .filter(|&i| d[i] > 0.0)
+        .map(|i| d[i].abs() / fits[i].map_or(f64::INFINITY, |f| f.se_e).max(1e-6))
+        .fold(0.0f64, f64::max);
+    Some((d, z, corners_of(&d)?))
 }
 
 #[cfg(test)]
