@@ -647,11 +647,12 @@ def test_border_model_under_clipping_and_heavy_motion_blur():
     """Paper over-exposed 1.6x and 12 px of motion blur in any direction on 60-200 px tags: the white ring is
     narrower than the blur, the border-as-ruler's premise fails, and the border's forward model (refine.rs,
     border_fit) fits each side's cross-profile under its own edge-spread function and the clipped tone
-    response. Before it: median 0.157 px, p90 1.07 px; with it 0.078 / 0.31."""
+    response (refine_border_model, off by default: see its doc). Without it: median 0.157 px, p90 1.07 px;
+    with it 0.078 / 0.31."""
     rng = np.random.default_rng(3)
     W, H = 1280, 720
     K = tagsight.default_camera(W, H)
-    det = tagsight.Detector()
+    det = tagsight.Detector(refine_border_model=True)
     errs = []
     for i in range(24):
         s = synth.random_sheet(rng, K, W, H, (60, 200), 45)
@@ -669,12 +670,15 @@ def test_border_model_under_clipping_and_heavy_motion_blur():
 def test_overexposed_motion_preset_targets():
     """The hand-held course footage preset (75-210 px, motion blur <= 12 px, paper 1.3-1.6x clipped): every
     tag found with its ID, corners to issue 10's 0.15 px median, and the tail the forward model removed
-    (p90 0.69 px before it, 0.26 after)."""
-    s = summary(evaluate("overexposed_motion", 50, seed=100, with_pose=False))
-    assert s["recall"] >= 0.99
-    assert s["false_positives"] == 0 and s["wrong_id"] == 0
-    assert s["corner_rms_median"] <= 0.15
-    assert s["corner_rms_p90"] < 0.45
+    (p90 0.69 px without it, the default, 0.26 with it)."""
+    for model, p90 in ((False, None), (True, 0.45)):
+        det = tagsight.Detector(refine_border_model=model)
+        s = summary(evaluate("overexposed_motion", 50, seed=100, detector=det, with_pose=False))
+        assert s["recall"] >= 0.99
+        assert s["false_positives"] == 0 and s["wrong_id"] == 0
+        assert s["corner_rms_median"] <= 0.15
+        if p90 is not None:
+            assert s["corner_rms_p90"] < p90
 
 
 def test_ids_in_use_are_the_only_hypotheses(tmp_path):

@@ -442,7 +442,7 @@ impl Detector {
                     // Blur as wide as the white ring: the border's forward model settles the corners of a tag
                     // that has read (upright corner j is image corner (j + rotation) % 4); the decoder's
                     // bloom stretch stands where the model finds no clipping.
-                    if let (true, Some(b)) = (full.blur_wide && p.refine.ruler, ruler) {
+                    if let (true, Some(b)) = (full.blur_wide && p.refine.ruler && p.refine.border_model, ruler) {
                         if let Some(m) = refine::model_corners(search, &full.centroid, &rp, b) {
                             d.corners = std::array::from_fn(|j| m[(j + d.rotation) % 4]);
                         }

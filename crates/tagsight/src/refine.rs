@@ -45,6 +45,13 @@ crate::params! {
         /// Use the tag's own border as a ruler to undo the edge shift of clipping and blur (see
         /// [`ruler`]); off: the corners are where the edges' gradient centroids put them.
         ruler: bool = true,
+        /// Where the blur is as wide as the white ring (the ruler's premise fails), fit the border's
+        /// forward model ([`model_corners`]) to the corners of a tag that has read. Off by default: on the
+        /// 1.6x-exposure, 12 px motion-blur renders it halves the corner error (median 0.157 -> 0.078 px,
+        /// p90 1.07 -> 0.31; `overexposed_motion` p90 0.69 -> 0.26), but on Tag0.mp4, where nearly every
+        /// frame is clipped and blurred, it makes the detector 2-3x slower (9-13 -> 24-27 ms per 1080p
+        /// frame) and the corners' frame-to-frame jitter larger (see docs/detect.md).
+        border_model: bool = false,
         /// The ruler's shifts are applied only when they exceed this many standard errors of their own
         /// estimate (from the scatter of the inner-edge points), so an unclipped tag keeps corners that
         /// the inner edges' noise would only blur.

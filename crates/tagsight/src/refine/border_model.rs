@@ -218,7 +218,9 @@ pub(crate) fn fit_side(pr: &SideProfile, p0: [f64; NP], iters: usize) -> Option<
             clamp_params(&mut q);
             let c = cost(&q, pr);
             if c.is_finite() && c <= cur {
-                let done = (q[0] - p[0]).abs() < 1e-4 && cur - c <= 1e-9 * cur.max(1e-12);
+                // Converged when the step moves the edge by less than a thousandth of a pixel (a tenth of
+                // the best corner accuracy measured, 0.01 px) — the cost's own decrease then is noise.
+                let done = (q[0] - p[0]).abs() < 1e-3 && (q[1] - p[1]).abs() < 1e-3;
                 p = q;
                 cur = c;
                 lambda = (lambda / 3.0).max(1e-7);
