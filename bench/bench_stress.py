@@ -77,10 +77,13 @@ def stress_frame(kind: str, i: int):
     return img, tr
 
 
+COUNTS = ("certain_right", "certain_wrong", "unsure_in", "unsure_out", "missed", "false_pos")
+
+
 def count(job):
     kind, lo, hi = job
     det = tagsight.Detector()
-    c = dict(certain_right=0, certain_wrong=0, unsure_in=0, unsure_out=0, missed=0, false_pos=0)
+    c = dict.fromkeys(COUNTS, 0)
     for i in range(lo, hi):
         img, truth = stress_frame(kind, i)
         dets = det.detect(img)
@@ -101,14 +104,13 @@ def main() -> int:
     ap.add_argument("--scale", type=float, default=1.0, help="fraction of each set's size (default 1)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    sizes = {kind: max(1, int(n * args.scale)) for kind, n in SETS.items()}
     jobs = []
-    for kind, n in SETS.items():
-        n = max(1, int(n * args.scale))
+    for kind, n in sizes.items():
         step = max(1, n // (4 * args.workers))
         jobs += [(kind, lo, min(n, lo + step)) for lo in range(0, n, step)]
     t0 = time.perf_counter()
-    totals = {k: dict(certain_right=0, certain_wrong=0, unsure_in=0, unsure_out=0, missed=0, false_pos=0)
-              for k in SETS}
+    totals = {k: dict.fromkeys(COUNTS, 0) for k in SETS}
     with mp.get_context("spawn").Pool(args.workers) as pool:
         for kind, c in pool.imap_unordered(count, jobs):
             for k, v in c.items():
@@ -119,18 +121,17 @@ def main() -> int:
         print(s, flush=True)
         lines.append(s)
 
-    frames = sum(max(1, int(n * args.scale)) for n in SETS.values())
+    frames = sum(sizes.values())
     emit(f"### Decoding under stress: certain / unsure / not reported ({frames} renders, one tag each; "
          f"{time.perf_counter() - t0:.0f} s)\n")
     emit("| set | renders | certain, right ID | certain, wrong ID | unsure, truth among the candidates | "
          "unsure, truth not among them | not reported | false positives |")
     emit("|---|---:|---:|---:|---:|---:|---:|---:|")
-    all_ = dict.fromkeys(next(iter(totals.values())), 0)
+    all_ = dict.fromkeys(COUNTS, 0)
     for kind, c in totals.items():
         for k, v in c.items():
             all_[k] += v
-        n = max(1, int(SETS[kind] * args.scale))
-        emit(f"| {kind} | {n} | {c['certain_right']} | {c['certain_wrong']} | {c['unsure_in']} | "
+        emit(f"| {kind} | {sizes[kind]} | {c['certain_right']} | {c['certain_wrong']} | {c['unsure_in']} | "
              f"{c['unsure_out']} | {c['missed']} | {c['false_pos']} |")
     read = all_["certain_right"] + all_["certain_wrong"] + all_["unsure_in"] + all_["unsure_out"]
     emit(f"| **all** | **{frames}** | **{all_['certain_right']}** | **{all_['certain_wrong']}** | "

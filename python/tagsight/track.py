@@ -218,7 +218,7 @@ def smoother_param_docs() -> dict:
 
 
 def _samples(recs) -> dict:
-    """{(family, id): (record index, candidates for smooth_track, tag size px)} of one frame's records
+    """{(family, id): (record index, candidates for smooth_track)} of one frame's records
     with a pose (IDs seen twice in the frame are left out)."""
     keys = [(r.get("family", "course"), r["id"]) for r in recs]
     out = {}
@@ -233,9 +233,7 @@ def _samples(recs) -> dict:
                 e0, e1 = p.reprojection_error or 0.0, p.alternative.reprojection_error or 0.0
                 llr = 4 * (e1 ** 2 - e0 ** 2) / (2 * 0.3 ** 2)
             c.append((p.alternative.R.tolist(), p.alternative.t.tolist(), -float(np.clip(llr, -20, 20))))
-        q = np.asarray(r["corners"], dtype=np.float64)
-        a, b = q[2] - q[0], q[3] - q[1]  # the diagonals: area = |a x b| / 2
-        out[k] = (j, c, float(np.sqrt(abs(a[0] * b[1] - a[1] * b[0]) / 2)))
+        out[k] = (j, c)
     return out
 
 
@@ -279,12 +277,8 @@ def smooth_poses(frames, K, tag_size: float = 1.0, dist=None, max_gap: int = 10,
             if len(seg) < 3 or not any(seg[0] <= i <= seg[-1] for i in want):
                 continue
             frames_i = list(range(seg[0], seg[-1] + 1))
-            times, cands, sizes = [], [], []
-            for i in frames_i:
-                times.append(out[i][0])
-                smp = per_frame[i].get(key)
-                cands.append([] if smp is None else smp[1])
-                sizes.append(smp[2] if smp is not None else (sizes[-1] if sizes else 50.0))
+            times = [out[i][0] for i in frames_i]
+            cands = [per_frame[i][key][1] if key in per_frame[i] else [] for i in frames_i]
             sm = _core.smooth_track(times, cands, [None] * len(times), K, dist, float(tag_size), params)
             for i, (R, t) in zip(frames_i, sm):
                 if i not in want:

@@ -105,20 +105,22 @@ class YuvImage:
 
     @property
     def y(self) -> np.ndarray:
-        return self.data[: self.height]
-
-    def _chroma(self, k: int) -> np.ndarray:
-        h, w = self.height, self.width
-        n = (h // 2) * (w // 2)
-        return self.data.reshape(-1)[h * w + k * n: h * w + (k + 1) * n].reshape(h // 2, w // 2)
+        return _i420_planes(self.data, self.width, self.height)[0]
 
     @property
     def u(self) -> np.ndarray:
-        return self._chroma(0)
+        return _i420_planes(self.data, self.width, self.height)[1]
 
     @property
     def v(self) -> np.ndarray:
-        return self._chroma(1)
+        return _i420_planes(self.data, self.width, self.height)[2]
+
+    def _region(self, box) -> tuple:
+        """Views of the Y, U and V planes over ``box`` = (x0, y0, x1, y1) (even coordinates)."""
+        x0, y0, x1, y1 = box
+        y, u, v = _i420_planes(self.data, self.width, self.height)
+        half = (slice(y0 // 2, y1 // 2), slice(x0 // 2, x1 // 2))
+        return y[y0:y1, x0:x1], u[half], v[half]
 
     @property
     def gray(self) -> np.ndarray:
@@ -133,9 +135,8 @@ class YuvImage:
         """The frame (or the region ``box`` = (x0, y0, x1, y1), even coordinates) in BGR, a new array."""
         from . import _core
 
-        x0, y0, x1, y1 = (0, 0, self.width, self.height) if box is None else box
-        return _core.yuv420_to_bgr(self.y[y0:y1, x0:x1], self.u[y0 // 2:y1 // 2, x0 // 2:x1 // 2],
-                                   self.v[y0 // 2:y1 // 2, x0 // 2:x1 // 2], self.matrix, self.full_range)
+        planes = self._region((0, 0, self.width, self.height) if box is None else box)
+        return _core.yuv420_to_bgr(*planes, self.matrix, self.full_range)
 
     def put_bgr(self, box, image: np.ndarray) -> None:
         """Writes the BGR ``image`` into the region ``box`` = (x0, y0, x1, y1) (even coordinates, the
@@ -146,11 +147,9 @@ class YuvImage:
         w, h = x1 - x0, y1 - y0
         if x0 % 2 or y0 % 2 or w % 2 or h % 2 or image.shape[:2] != (h, w):
             raise ValueError(f"box {box} must have even corners and the image's size {image.shape[:2]}")
-        i420 = _core.bgr_to_yuv420(image, self.matrix, self.full_range)
-        n = (h // 2) * (w // 2)
-        self.y[y0:y1, x0:x1] = i420[: w * h].reshape(h, w)
-        self.u[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = i420[w * h: w * h + n].reshape(h // 2, w // 2)
-        self.v[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = i420[w * h + n:].reshape(h // 2, w // 2)
+        new = _i420_planes(_core.bgr_to_yuv420(image, self.matrix, self.full_range), w, h)
+        for dst, src in zip(self._region(box), new):
+            dst[...] = src
         self._gray = None
 
     def copy(self) -> "YuvImage":
@@ -158,6 +157,14 @@ class YuvImage:
 
     def __repr__(self) -> str:
         return f"YuvImage({self.width}x{self.height}, {self.matrix}, {'full' if self.full_range else 'limited'} range)"
+
+
+def _i420_planes(buf: np.ndarray, w: int, h: int) -> tuple:
+    """Views of the Y (h, w), U and V (h/2, w/2) planes of a contiguous I420 buffer of an even-sized frame."""
+    flat = buf.reshape(-1)
+    n = (h // 2) * (w // 2)
+    return (flat[: w * h].reshape(h, w), flat[w * h: w * h + n].reshape(h // 2, w // 2),
+            flat[w * h + n: w * h + 2 * n].reshape(h // 2, w // 2))
 
 
 def yuv_image(frame) -> "YuvImage | None":

@@ -68,6 +68,17 @@ struct Line {
     c: f64,
 }
 
+/// The corners of the quad whose sides are the lines `outer` (normals outwards) moved by `d[i]` along
+/// their normals: corner i where side i - 1 meets side i.
+fn shifted_corners(outer: &[Line], d: &[f64; 4]) -> Option<[P2; 4]> {
+    let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
+    let mut c = [[0.0; 2]; 4];
+    for i in 0..4 {
+        c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
+    }
+    Some(c)
+}
+
 fn intersect(a: &Line, b: &Line) -> Option<P2> {
     let det = a.n[0] * b.n[1] - a.n[1] * b.n[0];
     if det.abs() < 1e-9 {
@@ -592,14 +603,7 @@ fn ruler_shifts(
     blurred: &mut bool,
 ) -> Option<[P2; 4]> {
     let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
-    let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
-        let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
-        let mut c = [[0.0; 2]; 4];
-        for i in 0..4 {
-            c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
-        }
-        Some(c)
-    };
+    let corners_of = |d: &[f64; 4]| shifted_corners(&outer, d);
     let c0 = corners_of(&[0.0; 4])?;
     let h0 = crate::homography::square_to_quad(&c0)?;
     // Measure the inner edges (black border → white ring, read inwards) across cells 3–4 of each side.
@@ -821,14 +825,7 @@ fn border_fit(
     b: &BorderRuler,
 ) -> Option<([f64; 4], f64, [P2; 4])> {
     let outer: Vec<Line> = lines.iter().copied().collect::<Option<Vec<_>>>()?;
-    let corners_of = |d: &[f64; 4]| -> Option<[P2; 4]> {
-        let sh: Vec<Line> = (0..4).map(|i| Line { n: outer[i].n, c: outer[i].c + d[i] }).collect();
-        let mut c = [[0.0; 2]; 4];
-        for i in 0..4 {
-            c[i] = intersect(&sh[(i + 3) % 4], &sh[i])?;
-        }
-        Some(c)
-    };
+    let corners_of = |d: &[f64; 4]| shifted_corners(&outer, d);
     let mut d = [0.0f64; 4];
     let mut fits: [Option<border_model::SideFit>; 4] = [None; 4];
     let mut cell_px = f64::INFINITY;
