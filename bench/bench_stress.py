@@ -7,7 +7,7 @@ with a lone black ID cell under blur and over-exposure, crushed blacks, S-shaped
 range (16-235) video and its expansion back to full range (clipping both ends). 320x240 renders of one
 tag of 22-90 px (the lone-black-cell set: 640x480, 22-40 px), seeded per set and frame.
 
-    .venv/bin/python bench/bench_stress.py [--scale 1.0] [--workers 2]
+    .venv/bin/python bench/bench_stress.py [--scale 1.0] [--workers 2] [--param decode_tau_id=25 ...]
 
 Prints a markdown table and writes it to bench/out/bench_stress.md.
 """
@@ -81,8 +81,8 @@ COUNTS = ("certain_right", "certain_wrong", "unsure_in", "unsure_out", "missed",
 
 
 def count(job):
-    kind, lo, hi = job
-    det = tagsight.Detector()
+    kind, lo, hi, params = job
+    det = tagsight.Detector(**params)
     c = dict.fromkeys(COUNTS, 0)
     for i in range(lo, hi):
         img, truth = stress_frame(kind, i)
@@ -103,12 +103,20 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scale", type=float, default=1.0, help="fraction of each set's size (default 1)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a Detector parameter (number or true/false), e.g. decode_tau_id=25; repeatable")
     args = ap.parse_args()
+    params = {}
+    for kv in args.param:
+        name, _, value = kv.partition("=")
+        params[name] = {"true": True, "false": False}.get(value.lower(), None)
+        if params[name] is None:
+            params[name] = float(value)
     sizes = {kind: max(1, int(n * args.scale)) for kind, n in SETS.items()}
     jobs = []
     for kind, n in sizes.items():
         step = max(1, n // (4 * args.workers))
-        jobs += [(kind, lo, min(n, lo + step)) for lo in range(0, n, step)]
+        jobs += [(kind, lo, min(n, lo + step), params) for lo in range(0, n, step)]
     t0 = time.perf_counter()
     totals = {k: dict.fromkeys(COUNTS, 0) for k in SETS}
     with mp.get_context("spawn").Pool(args.workers) as pool:

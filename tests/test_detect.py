@@ -284,6 +284,52 @@ def test_decoys_give_nothing():
     assert s["false_positives"] == 0
 
 
+def test_likelihood_reading_reports_small_tags_the_checks_reject():
+    """The likelihood reading (docs/detect.md, step 9) reports quads the checks reject when their
+    orientation is certain: on `hard` (14-40 px) recall rises (0.90 -> 0.97 on these frames), every tag it
+    adds has the true orientation (corners within a fraction of a side), its ID is never certain and the
+    truth is among its candidates; nothing false is reported."""
+    base = summary(evaluate("hard", 60, seed=31, detector=tagsight.Detector(decode_likelihood=False), with_pose=False))
+    det = tagsight.Detector()
+    s = summary(evaluate("hard", 60, seed=31, detector=det, with_pose=False))
+    assert s["recall"] >= base["recall"] + 0.04, (base["recall"], s["recall"])
+    assert s["false_positives"] == s["wrong_id"] == s["wrong_orientation"] == s["unsure_missing_truth"] == 0, s
+    added = 0
+    for img, truth in synth.make_dataset("hard", 60, seed=31):
+        pairs, _ = match(det.detect(img), truth["tags"])
+        for t, d in pairs:
+            if d is not None and d.margin == 0:  # a likelihood reading (the checks' readings have a margin)
+                added += 1
+                assert not d.id_certain and t["id"] in d.id_candidates, (t["id"], d)
+                assert np.abs(d.corners - t["corners"]).max() < 0.3 * t["side_px"], (t["corners"], d.corners)
+    assert added >= 2
+
+
+def test_a_decoy_one_cell_off_a_tag_is_not_a_tag():
+    """A pattern that differs from a tag in one structural cell fits every other cell tightly and that
+    one not at all: the likelihood reading's "not a tag" test (`max_outlier`) rejects it. Without the test,
+    the decoys set gives false tags (16 in these 80 frames); with it, none."""
+    loose = tagsight.Detector(decode_max_outlier=1e9)
+    det = tagsight.Detector()
+    fp_loose = fp = 0
+    for img, truth in synth.make_dataset("decoys", 80, seed=99):
+        fp_loose += len(loose.detect(img))
+        fp += len(det.detect(img))
+    assert fp_loose >= 3 and fp == 0, (fp_loose, fp)
+
+
+def test_unsure_readings_need_a_certain_orientation():
+    """Tiny texture quads that no reading rules any ID out for (all 16 candidates) were reported as
+    unsure tags; the orientation rule (`tau_orientation`) applies to every unsure report (decoys seed 100,
+    frame 108 had 14 of them)."""
+    frames = synth.make_dataset("decoys", 109, seed=100)
+    for _ in range(108):
+        next(frames)
+    img, _ = next(frames)
+    assert len(tagsight.Detector(decode_likelihood=False).detect(img)) >= 5  # the checks alone: 14
+    assert tagsight.Detector().detect(img) == []
+
+
 @pytest.mark.parametrize("folder", ["apriltag_test", "aruco_photos"])
 def test_real_photos_of_other_markers_give_nothing(folder):
     from tagsight.video import read_image
@@ -297,8 +343,9 @@ def test_real_photos_of_other_markers_give_nothing(folder):
 
 
 def test_real_course_video_consistency():
-    """Tag0.mp4: one tag, ID 15, hand-held; no ground truth, so: never another ID, found in most frames,
-    corner tracks continuous (the camera moves a few pixels a frame)."""
+    """Tag0.mp4: one tag, ID 15, hand-held; no ground truth, so: never another certain ID, 15 among the
+    candidates of every unsure reading, found in most frames, corner tracks continuous (the camera moves a
+    few pixels a frame; a wrong orientation would move a corner by a side, 80-110 px)."""
     import av
 
     path = DATA / "course_artag" / "Tag0.mp4"
@@ -309,7 +356,8 @@ def test_real_course_video_consistency():
                 break
             dets = tagsight.detect(f.to_ndarray(format="gray"))
             n += 1
-            assert all(d.id == 15 for d in dets) and len(dets) <= 1, (i, dets)
+            assert len(dets) <= 1, (i, dets)
+            assert all(d.id == 15 if d.id_certain else 15 in d.id_candidates for d in dets), (i, dets)
             if dets:
                 found += 1
                 if prev is not None:
@@ -317,7 +365,7 @@ def test_real_course_video_consistency():
                 prev = dets[0].corners
             else:
                 prev = None
-    assert found / n >= 0.75, found / n
+    assert found / n >= 0.95, found / n  # 1.0 with the likelihood reading (0.89 by the checks alone)
     assert np.median(jumps) < 12 and max(jumps) < 40, (np.median(jumps), max(jumps))
 
 
@@ -433,9 +481,9 @@ def test_cli_detect_tracks_tags_through_a_real_video():
     tracked, alone = runs[()], runs[("--independent-frames",)]
     certain = lambda recs: sum(any(d["id_certain"] for d in x["detections"]) for x in recs)  # noqa: E731
     n_alone = sum(bool(x["detections"]) for x in alone)
-    assert n_alone >= 0.8 * 554 and certain(alone) >= 0.6 * 554, (n_alone, certain(alone))  # 473, 375
+    assert n_alone >= 0.9 * 554 and certain(alone) >= 0.6 * 554, (n_alone, certain(alone))  # 520, 375
     n_tracked = certain(tracked)
-    assert n_tracked >= certain(alone) + 60, (certain(alone), n_tracked)  # 375 and 472
+    assert n_tracked >= certain(alone) + 100, (certain(alone), n_tracked)  # 375 and 517
     flagged = sum(d.get("id_from_track", False) for x in tracked for d in x["detections"])
     assert flagged >= 60 and not any("id_from_track" in d for x in alone for d in x["detections"])
     # --bridge: the AR pipeline's tracker also follows the tag through frames it cannot read.
@@ -445,7 +493,7 @@ def test_cli_detect_tracks_tags_through_a_real_video():
     assert len(bridged) == 554 and all(d["id"] == 15 for x in bridged for d in x["detections"])
     n_bridged = sum(bool(x["detections"]) for x in bridged)
     aligned = [d for x in bridged for d in x["detections"] if d.get("bridged")]
-    assert n_bridged >= n_tracked + 40 and len(aligned) >= 40, (n_tracked, n_bridged, len(aligned))  # 538, 70
+    assert n_bridged >= 545 and len(aligned) >= 20, (n_tracked, n_bridged, len(aligned))  # 554, 33
     assert all(d["margin"] == 0 for d in aligned)
 
 

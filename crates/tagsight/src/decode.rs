@@ -51,6 +51,26 @@ crate::params! {
         /// before the tone response is taken to have a toe (convex at the dark end), under which the
         /// hidden-cell bound is not trusted (see [`response_has_toe`]).
         max_toe: f64 = 0.05,
+        /// Read the quads the checks above reject by likelihood ([`soft_read`]): reported, with an unsure
+        /// ID, when their orientation is certain; the checks' own unsure readings then need a certain
+        /// orientation too. Off: the checks alone (their unsure readings without that condition).
+        likelihood: bool = true,
+        /// Likelihood reading (a quad the checks above reject): the orientation is accepted, and the tag
+        /// reported with its candidate IDs, when the best rotation's log-likelihood beats every other
+        /// rotation's by this many nats (see [`soft_read`]; chosen on data, docs/detect.md).
+        tau_orientation: f64 = 15.0,
+        /// Likelihood reading: the IDs within this many nats of the best one are its candidates; a
+        /// reading whose best ID beats every other ID in use by more is certain.
+        tau_id: f64 = 50.0,
+        /// Likelihood reading: the largest anomaly (nats) one cell may show, its squared residual under the
+        /// best hypothesis over twice the residuals' robust variance. A pattern that differs from a tag
+        /// in one cell (a decoy) fits every other cell tightly and that one not at all (55-1400 nats on the
+        /// synthetic decoys); blur the model does not capture spreads its misfit over many cells (at most
+        /// 22 on Tag0, 46 on over-exposed renders).
+        max_outlier: f64 = 20.0,
+        /// Likelihood reading: the noise floor (fraction of the contrast) under the model's residuals, so
+        /// that a crisp render's near-zero residuals do not make every ratio infinite.
+        noise_floor: f64 = 0.02,
     }
 }
 
@@ -373,6 +393,40 @@ fn hypotheses() -> &'static [Hypothesis] {
     })
 }
 
+/// The model of [`model_decode`] fitted under every hypothesis (index as [`hypotheses`]): its residual
+/// sum of squares over the known cells and its coefficients, `None` where the known cells leave it
+/// undetermined. Unknown cells (under an occluder) are left out of the fit: weight 0.
+fn fit_hypotheses(z: &[[f64; GRID]; GRID], unknown: &Unknown) -> Vec<Option<(f64, nalgebra::SVector<f64, 5>)>> {
+    use nalgebra::SVector;
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let masked = unknown.0 != 0;
+    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
+    hypotheses()
+        .iter()
+        .map(|hyp| {
+            let mut atb = SVector::<f64, 5>::zeros();
+            let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+            for (i, f) in hyp.feats.iter().enumerate() {
+                if !known(i) {
+                    continue;
+                }
+                let zi = z[i / GRID][i % GRID];
+                for j in 0..5 {
+                    atb[j] += f[j] * zi;
+                }
+                if masked {
+                    let fv = SVector::<f64, 5>::from(*f);
+                    ata += fv * fv.transpose();
+                }
+            }
+            let inv = if masked { ata.try_inverse()? } else { hyp.inv };
+            let th = inv * atb;
+            // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
+            Some(((zz - atb.dot(&th)).max(0.0), th))
+        })
+        .collect()
+}
+
 /// A reading's verdict: (id, rotation, margin) or why it failed.
 type Reading = Result<(u32, usize, f64), Reject>;
 
@@ -391,39 +445,12 @@ fn model_decode(
     unknown: &Unknown,
 ) -> (Option<(u32, usize)>, Reading) {
     use nalgebra::SVector;
-    // Unknown cells (under an occluder) are left out of the fit: weight 0.
     let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
-    let masked = unknown.0 != 0;
-    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
+    let fits = fit_hypotheses(z, unknown);
     let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
     let mut second = f64::INFINITY;
-    for (hi, hyp) in hypotheses().iter().enumerate() {
-        let mut atb = SVector::<f64, 5>::zeros();
-        let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
-        for (i, f) in hyp.feats.iter().enumerate() {
-            if !known(i) {
-                continue;
-            }
-            let zi = z[i / GRID][i % GRID];
-            for j in 0..5 {
-                atb[j] += f[j] * zi;
-            }
-            if masked {
-                let fv = SVector::<f64, 5>::from(*f);
-                ata += fv * fv.transpose();
-            }
-        }
-        let inv = if masked {
-            match ata.try_inverse() {
-                Some(m) => m,
-                None => continue,
-            }
-        } else {
-            hyp.inv
-        };
-        let th = inv * atb;
-        // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
-        let sse = (zz - atb.dot(&th)).max(0.0);
+    for (hi, fit) in fits.iter().enumerate() {
+        let Some((sse, th)) = *fit else { continue };
         match best {
             Some((bs, ..)) if sse >= bs => second = second.min(sse),
             _ => {
@@ -517,6 +544,115 @@ pub(crate) fn decode_masked(
     Err(first_err.unwrap_or(Reject::CellsOutsideImage))
 }
 
+/// The "not a tag" test of [`soft_read`]: the worst cell's squared residual under hypothesis `hyp`
+/// (coefficients `th`, residuals in units of its fitted contrast) over twice the residuals' robust
+/// variance (1.4826 x their median absolute value, at least `floor`), in nats: the log-likelihood a
+/// pattern gains by having that one cell differ from the tag.
+fn cell_anomaly(
+    z: &[[f64; GRID]; GRID],
+    hyp: &Hypothesis,
+    th: &nalgebra::SVector<f64, 5>,
+    unknown: &Unknown,
+    floor: f64,
+) -> f64 {
+    let mut r: Vec<f64> = (0..GRID * GRID)
+        .filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32))
+        .map(|i| {
+            let pred: f64 = (0..5).map(|j| th[j] * hyp.feats[i][j]).sum();
+            ((z[i / GRID][i % GRID] - pred) / th[1]).abs()
+        })
+        .collect();
+    r.sort_by(f64::total_cmp);
+    let sigma = (1.4826 * r[r.len() / 2]).max(floor);
+    0.5 * (r[r.len() - 1] / sigma).powi(2)
+}
+
+/// A quad read by likelihood alone: the orientation its cells support and how well each ID fits.
+#[derive(Clone, Debug)]
+pub(crate) struct SoftReading {
+    /// Quarter turns (clockwise) undone.
+    pub rotation: usize,
+    /// Corners TL, TR, BR, BL of the upright tag.
+    pub corners: [[f64; 2]; 4],
+    /// Log-likelihood ratio (nats) of the best rotation to the best of the other three.
+    pub llr_orientation: f64,
+    /// Log-likelihood (nats) of each ID at that rotation, relative to the best ID (0; −∞ where the
+    /// model is undetermined).
+    pub ll_id: [f64; tag::NUM_IDS as usize],
+}
+
+/// Reads a quad by likelihood alone, the decision rule of issue #10 (docs/detect.md, "Decoding by
+/// likelihood"): every hypothesis (16 IDs x 4 rotations) is fitted with the blur model of
+/// [`model_decode`] on each grid and white reference the checks try, and scored by its profile
+/// log-likelihood under Gaussian noise of unknown level, `−(n/2)·ln(SSE/n + σ0²)` over the n known
+/// cells (σ0 = [`DecodeParams::noise_floor`]): whatever the model does not explain (bloom, clipping,
+/// a codec) counts as noise, so a tag the model fits badly gets small ratios, never confident ones.
+/// The reading kept is the one whose orientation is best supported. `None` without contrast, or when
+/// no hypothesis shows a tag pattern (the fitted contrast of the best below 0.15).
+pub(crate) fn soft_read(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    params: &DecodeParams,
+    unknown: &Unknown,
+) -> Option<SoftReading> {
+    let h = square_to_quad(corners)?;
+    let est = estimate_bloom(img, &h);
+    let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
+    let n = (0..GRID * GRID).filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32)).count() as f64;
+    let mut best: Option<SoftReading> = None;
+    for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
+        let Ok(grid) = Grid::read(img, &h, bloom, corners, unknown) else { continue };
+        let black = fit_plane(&border_samples(&grid.cells, unknown));
+        for white in grid.white_refs() {
+            let white = fit_plane(&white);
+            let mut z = [[0.0; GRID]; GRID];
+            let mut flat = false;
+            for (r, row) in z.iter_mut().enumerate() {
+                for (c, zc) in row.iter_mut().enumerate() {
+                    let (u, v) = cell_centre(r as f64, c as f64);
+                    let b = black[0] + black[1] * u + black[2] * v;
+                    let w = white[0] + white[1] * u + white[2] * v;
+                    flat |= w - b < params.min_contrast;
+                    *zc = (grid.cells[r][c] - b) / (w - b);
+                }
+            }
+            if flat {
+                continue;
+            }
+            let fits = fit_hypotheses(&z, unknown);
+            let ll: Vec<f64> = fits
+                .iter()
+                .map(|f| match f {
+                    Some((sse, _)) => -0.5 * n * (sse / n + params.noise_floor.powi(2)).ln(),
+                    None => f64::NEG_INFINITY,
+                })
+                .collect();
+            let Some(bi) = (0..ll.len()).max_by(|&a, &b| ll[a].total_cmp(&ll[b])) else { continue };
+            let hyps = hypotheses();
+            let Some((_, th)) = fits[bi] else { continue };
+            if th[1] < 0.15 {
+                continue;
+            }
+            let k = hyps[bi].k;
+            let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
+            let llr_orientation = ll[bi] - other;
+            if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)
+                || cell_anomaly(&z, &hyps[bi], &th, unknown, params.noise_floor) > params.max_outlier
+            {
+                continue;
+            }
+            let mut ll_id = [f64::NEG_INFINITY; tag::NUM_IDS as usize];
+            for (i, hyp) in hyps.iter().enumerate().filter(|(_, hyp)| hyp.k == k) {
+                ll_id[hyp.id as usize] = ll[i] - ll[bi];
+            }
+            // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
+            let corners = std::array::from_fn(|j| grid.corners[(j + k) % 4]);
+            best = Some(SoftReading { rotation: k, corners, llr_orientation, ll_id });
+        }
+    }
+    best
+}
+
 #[allow(clippy::too_many_arguments)]
 fn decode_on_grid(
     img: &ImageView,
@@ -528,41 +664,10 @@ fn decode_on_grid(
     bloomed: bool,
     unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
-    let cells = read_cells(img, h, bloom).ok_or(Reject::CellsOutsideImage)?;
-    // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
-    // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
-    // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
-    let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= 250.0).count() >= 3;
-    let b = bloom.map(|d| if clipped && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
-    let stretched;
-    let corners = if b == [0.0, 0.0] {
-        corners
-    } else {
-        let at = |u: f64, v: f64| apply(h, [u, v]).ok_or(Reject::DegenerateQuad);
-        stretched = [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?];
-        &stretched
-    };
-    // The white reference: first the paper just outside the tag (a ring of 36 cells one cell out,
-    // untouched by the tag's own pattern, so it stays white when blur greys the 1-cell-wide white ring
-    // of a tiny tag), then, where there is no clean paper there (a thin margin, the image border),
-    // the tag's own white ring.
-    let paper = read_paper(img, h, bloom, unknown);
+    let grid = Grid::read(img, h, bloom, corners, unknown)?;
     let mut first_err = None;
-    for white_ref in [WhiteRef::Paper, WhiteRef::Ring] {
-        let samples = match white_ref {
-            WhiteRef::Paper => match &paper {
-                Some(p) => p.clone(),
-                None => continue,
-            },
-            WhiteRef::Ring => RING_CELLS
-                .iter()
-                .map(|&(r, c)| {
-                    let (u, v) = cell_centre(r as f64, c as f64);
-                    (u, v, cells[r][c])
-                })
-                .collect(),
-        };
-        match read_with(&cells, &samples, corners, params, expect, bloomed, unknown) {
+    for white in grid.white_refs() {
+        match read_with(&grid.cells, &white, &grid.corners, params, expect, bloomed, unknown) {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -572,10 +677,52 @@ fn decode_on_grid(
     Err(first_err.unwrap_or(Reject::NoWhiteReference))
 }
 
-#[derive(Clone, Copy)]
-enum WhiteRef {
-    Paper,
-    Ring,
+/// The cells of one quad read on one grid: the tag's 8x8, the paper around it, and the corners that
+/// go with that grid.
+struct Grid {
+    cells: [[f64; GRID]; GRID],
+    paper: Option<Vec<(f64, f64, f64)>>,
+    corners: [[f64; 2]; 4],
+}
+
+impl Grid {
+    /// Reads the cells on the grid stretched by `bloom`.
+    fn read(
+        img: &ImageView,
+        h: &Matrix3<f64>,
+        bloom: [f64; 2],
+        corners: &[[f64; 2]; 4],
+        unknown: &Unknown,
+    ) -> Result<Grid, Reject> {
+        let cells = read_cells(img, h, bloom).ok_or(Reject::CellsOutsideImage)?;
+        // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
+        // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
+        // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
+        let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= 250.0).count() >= 3;
+        let b = bloom.map(|d| if clipped && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
+        let corners = if b == [0.0, 0.0] {
+            *corners
+        } else {
+            let at = |u: f64, v: f64| apply(h, [u, v]).ok_or(Reject::DegenerateQuad);
+            [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?]
+        };
+        Ok(Grid { cells, paper: read_paper(img, h, bloom, unknown), corners })
+    }
+
+    /// The white references, in the order tried: first the paper just outside the tag (a ring of 36
+    /// cells one cell out, untouched by the tag's own pattern, so it stays white when blur greys the
+    /// 1-cell-wide white ring of a tiny tag), then, where there is no clean paper there (a thin margin,
+    /// the image border), the tag's own white ring.
+    fn white_refs(&self) -> impl Iterator<Item = Vec<(f64, f64, f64)>> + '_ {
+        let ring = RING_CELLS
+            .iter()
+            .map(|&(r, c)| {
+                let (u, v) = cell_centre(r as f64, c as f64);
+                (u, v, self.cells[r][c])
+            })
+            .collect();
+        self.paper.clone().into_iter().chain(std::iter::once(ring))
+    }
 }
 
 /// Centre of cell (r, c) in tag coordinates relative to the tag's centre (for the level planes).
@@ -673,6 +820,20 @@ fn suspect(expect: Option<u32>, degraded: &mut bool, why: Reject) -> Result<(), 
     Ok(())
 }
 
+/// The known border cells as (u, v, value) (the black level's samples).
+fn border_samples(cells: &[[f64; GRID]; GRID], unknown: &Unknown) -> Vec<(f64, f64, f64)> {
+    let mut border = Vec::with_capacity(48);
+    for r in 0..GRID {
+        for c in 0..GRID {
+            if tag::is_border(r, c) && !unknown.has(r as i32, c as i32) {
+                let (u, v) = cell_centre(r as f64, c as f64);
+                border.push((u, v, cells[r][c]));
+            }
+        }
+    }
+    border
+}
+
 /// Normalises the cells between the border's black plane and the given white samples' plane, then
 /// reads them both ways.
 #[allow(clippy::too_many_arguments)]
@@ -686,15 +847,7 @@ fn read_with(
     unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
     let known = |r: usize, c: usize| !unknown.has(r as i32, c as i32);
-    let mut border = Vec::with_capacity(48);
-    for r in 0..GRID {
-        for c in 0..GRID {
-            if tag::is_border(r, c) && known(r, c) {
-                let (u, v) = cell_centre(r as f64, c as f64);
-                border.push((u, v, cells[r][c]));
-            }
-        }
-    }
+    let border = border_samples(cells, unknown);
     let black = fit_plane(&border);
     let white = fit_plane(white_samples);
     let floor = border.iter().map(|b| b.2).fold(f64::INFINITY, f64::min);
@@ -868,8 +1021,36 @@ mod tests {
                 assert_eq!(d.id, id);
                 assert_eq!(d.corners, base, "id {id} start {k}");
                 assert!(d.margin > 0.5, "margin {}", d.margin);
+                // The likelihood reading: the right orientation by far more than tau_orientation, the
+                // true ID its best, the same upright corners.
+                let p = DecodeParams::default();
+                let s = soft_read(&view, &q, &p, &Unknown::NONE).expect("read");
+                assert!(s.llr_orientation > 3.0 * p.tau_orientation, "id {id}: {}", s.llr_orientation);
+                assert_eq!(s.corners, base, "id {id} start {k}");
+                assert_eq!(s.ll_id[id as usize], 0.0, "id {id}: {:?}", s.ll_id);
             }
         }
+    }
+
+    #[test]
+    fn soft_read_has_no_orientation_for_a_blank_frame() {
+        let base = [[14.0, 12.0], [62.0, 16.0], [60.0, 63.0], [11.0, 58.0]];
+        let p = DecodeParams::default();
+        // A blank white square inside a black frame has no orientation to read.
+        let h = square_to_quad(&base).unwrap();
+        let blank = crate::testutil::supersample(76, 76, 4, |x, y| {
+            let q = h.try_inverse().unwrap() * Vector3::new(x, y, 1.0);
+            let (u, v) = (q[0] / q[2], q[1] / q[2]);
+            let inside = (0.0..1.0).contains(&u) && (0.0..1.0).contains(&v);
+            let inner = (0.25..0.75).contains(&u) && (0.25..0.75).contains(&v);
+            if inside && !inner {
+                30.0
+            } else {
+                220.0
+            }
+        });
+        let view = ImageView::gray(&blank, 76, 76).unwrap();
+        assert!(soft_read(&view, &base, &p, &Unknown::NONE).is_none_or(|s| s.llr_orientation < p.tau_orientation));
     }
 
     /// Separable box blur of radius 1, `passes` times (approximates a Gaussian of sigma ~0.8·sqrt(passes)).

@@ -438,7 +438,7 @@ impl Detector {
         if course {
             let unknown = decode::Unknown::from_hidden(&quad.hidden, 0.5 / crate::tag::GRID as f64);
             match self.read_course(gray, &refined, expect, &unknown) {
-                Ok((mut d, candidates)) => {
+                Ok((mut d, candidates, llr)) => {
                     // Blur as wide as the white ring: the border's forward model settles the corners of a tag
                     // that has read (upright corner j is image corner (j + rotation) % 4); the decoder's
                     // bloom stretch stands where the model finds no clipping.
@@ -460,7 +460,7 @@ impl Detector {
                         id_from_track: d.id_from_prior,
                         hamming: 0,
                         decision_margin: d.margin * 255.0,
-                        llr_margin: f64::INFINITY,
+                        llr_margin: llr,
                         corner_sigma,
                         id_candidates: candidates,
                         occluded: quad.is_occluded(),
@@ -535,45 +535,85 @@ impl Detector {
     }
 
     /// The course tag's reading of refined corners, with the IDs in use (`ids`) as the hypotheses: the
-    /// decoded tag and its candidates mask (see [`Detection::id_candidates`]).
+    /// decoded tag, its candidates mask (see [`Detection::id_candidates`]) and the log-likelihood ratio
+    /// of its ID to the next ID in use (infinite for a reading the checks accept).
     fn read_course(
         &self,
         gray: &ImageView,
         refined: &[[f64; 2]; 4],
         expect: Option<u32>,
         unknown: &decode::Unknown,
-    ) -> std::result::Result<(decode::Decoded, u32), Reject> {
+    ) -> std::result::Result<(decode::Decoded, u32, f64), Reject> {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
         let expect = expect.filter(|&e| e < 16 && in_use(e));
-        match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
+        let e = match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => {
                 let m = 1u32 << d.id;
-                Ok((d, m))
+                return Ok((d, m, f64::INFINITY));
             }
-            Ok(_) => Err(Reject::IdNotInUse),
-            // Too degraded to read alone (a black ID cell could be hidden): the IDs in use the reading is
-            // compatible with are the candidates. One: that is the tag, certain. Several: the tag is
-            // reported with the most likely (the reading as read: the most white bits), uncertain.
-            Err(e) if expect.is_none() && e.is_suspect() => {
-                let mut mask = 0u32;
-                let mut best: Option<decode::Decoded> = None;
-                for id in (0..16u32).filter(|&id| in_use(id)) {
-                    if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
-                        if d.id == id {
-                            mask |= 1 << id;
-                            if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {
-                                best = Some(d);
-                            }
+            Ok(_) => return Err(Reject::IdNotInUse),
+            Err(e) => e,
+        };
+        // Not read by the checks: reported, unsure, only when the likelihood says the orientation is
+        // certain (see decode::soft_read).
+        let soft = match p.decode.likelihood.then(|| decode::soft_read(gray, refined, &p.decode, unknown)) {
+            Some(Some(s)) if s.llr_orientation >= p.decode.tau_orientation => Some(s),
+            Some(_) => return Err(e),
+            None => None, // the checks alone
+        };
+        // Too degraded to read alone (a black ID cell could be hidden): the IDs in use the reading is
+        // compatible with are the candidates. One: that is the tag, certain. Several: the tag is
+        // reported with the most likely (the reading as read: the most white bits), uncertain.
+        if expect.is_none() && e.is_suspect() {
+            let mut mask = 0u32;
+            let mut best: Option<decode::Decoded> = None;
+            for id in (0..16u32).filter(|&id| in_use(id)) {
+                if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
+                    if d.id == id && soft.as_ref().is_none_or(|s| d.rotation == s.rotation) {
+                        mask |= 1 << id;
+                        if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {
+                            best = Some(d);
                         }
                     }
                 }
-                match best {
-                    Some(d) => Ok((decode::Decoded { id_from_prior: false, ..d }, mask)),
-                    None => Err(e),
-                }
             }
-            Err(e) => Err(e),
+            if let Some(d) = best {
+                return Ok((decode::Decoded { id_from_prior: false, ..d }, mask, f64::INFINITY));
+            }
+        }
+        // Otherwise by likelihood alone:
+        let Some(s) = soft else { return Err(e) };
+        let mut ids: Vec<u32> = (0..16u32).filter(|&id| in_use(id) && s.ll_id[id as usize].is_finite()).collect();
+        ids.sort_by(|a, b| s.ll_id[*b as usize].total_cmp(&s.ll_id[*a as usize]));
+        let Some(&top) = ids.first() else { return Err(e) };
+        let ll_top = s.ll_id[top as usize];
+        let llr = ids.get(1).map_or(f64::INFINITY, |&n| ll_top - s.ll_id[n as usize]);
+        // The candidates: the IDs within tau_id of the best, and every ID the best could be with black
+        // cells hidden (its white cells a superset's: what the checks could not rule out). A reading the
+        // checks reject is never certain on its own likelihood (on the stress sets the best ID's
+        // likelihood ratio reached 25+ nats for wrong IDs): with one candidate, the runner-up joins.
+        let mut mask = ids
+            .iter()
+            .filter(|&&id| s.ll_id[id as usize] >= ll_top - p.decode.tau_id || (id | top) == top)
+            .fold(0u32, |m, &id| m | 1 << id);
+        if mask.count_ones() < 2 {
+            if let Some(&n) = ids.get(1) {
+                mask |= 1 << n;
+            }
+        }
+        let d = |id, id_from_prior| decode::Decoded {
+            id,
+            corners: s.corners,
+            margin: 0.0,
+            rotation: s.rotation,
+            id_from_prior,
+        };
+        match expect {
+            // A prior settles an unsure reading when it is among the candidates.
+            Some(x) if mask >> x & 1 == 1 => Ok((d(x, true), 1 << x, llr)),
+            _ if mask.count_ones() < 2 => Err(e),
+            _ => Ok((d(top, false), mask, llr)),
         }
     }
 
