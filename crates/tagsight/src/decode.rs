@@ -525,16 +525,62 @@ pub(crate) fn decode_masked(
     expect: Option<u32>,
     unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
-    let h = square_to_quad(corners).ok_or(Reject::DegenerateQuad)?;
-    let est = estimate_bloom(img, &h);
-    // Past `max_bloom` the reading is suspect: it stands only if the hidden-cell bound clears it.
-    let bloomed = est[0].max(est[1]) > params.max_bloom;
-    // The bloom estimate is itself a measurement on a blurred border: when the cells do not read on
-    // its grid, they get a second chance on the plain grid.
+    decode_grids(&Grids::read(img, corners, params, unknown)?, params, expect, unknown)
+}
+
+/// The cells of one quad, read once for every reading of it (with and without a prior, by the checks
+/// and by likelihood): on the grid stretched by the estimated bloom and, when that is significant, on
+/// the plain grid too (the bloom estimate is itself a measurement on a blurred border: when the cells
+/// do not read on its grid, they get a second chance on the plain one).
+pub(crate) struct Grids {
+    grids: Vec<Result<Grid, Reject>>,
+    /// Past `max_bloom`: a reading stands only if the hidden-cell bound clears it.
+    bloomed: bool,
+}
+
+impl Grids {
+    /// Reads the quad with corners clockwise on screen (any starting corner).
+    pub(crate) fn read(
+        img: &ImageView,
+        corners: &[[f64; 2]; 4],
+        params: &DecodeParams,
+        unknown: &Unknown,
+    ) -> Result<Grids, Reject> {
+        let h = square_to_quad(corners).ok_or(Reject::DegenerateQuad)?;
+        let est = estimate_bloom(img, &h);
+        let bloomed = est[0].max(est[1]) > params.max_bloom;
+        let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
+        let grids = [est, [0.0, 0.0]]
+            .into_iter()
+            .take(if significant { 2 } else { 1 })
+            .map(|bloom| Grid::read(img, &h, bloom, corners, unknown))
+            .collect();
+        Ok(Grids { grids, bloomed })
+    }
+}
+
+/// [`decode_masked`] on cells already read.
+pub(crate) fn decode_grids(
+    g: &Grids,
+    params: &DecodeParams,
+    expect: Option<u32>,
+    unknown: &Unknown,
+) -> Result<Decoded, Reject> {
     let mut first_err = None;
-    let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
-    for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        match decode_on_grid(img, &h, bloom, corners, params, expect, bloomed, unknown) {
+    for grid in &g.grids {
+        let r = grid.as_ref().map_err(|e| *e).and_then(|grid| {
+            let mut first = None;
+            for white in grid.white_refs() {
+                match read_with(&grid.cells, &white, &grid.corners, params, expect, g.bloomed, unknown) {
+                    Ok(d) => return Ok(d),
+                    Err(e) => {
+                        first.get_or_insert(e);
+                    }
+                }
+            }
+            Err(first.unwrap_or(Reject::NoWhiteReference))
+        });
+        match r {
             Ok(d) => return Ok(d),
             Err(e) => {
                 first_err.get_or_insert(e);
@@ -589,19 +635,10 @@ pub(crate) struct SoftReading {
 /// a codec) counts as noise, so a tag the model fits badly gets small ratios, never confident ones.
 /// The reading kept is the one whose orientation is best supported. `None` without contrast, or when
 /// no hypothesis shows a tag pattern (the fitted contrast of the best below 0.15).
-pub(crate) fn soft_read(
-    img: &ImageView,
-    corners: &[[f64; 2]; 4],
-    params: &DecodeParams,
-    unknown: &Unknown,
-) -> Option<SoftReading> {
-    let h = square_to_quad(corners)?;
-    let est = estimate_bloom(img, &h);
-    let significant = est[0].abs().max(est[1].abs()) > BLOOM_SIGNIFICANT;
+pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> Option<SoftReading> {
     let n = (0..GRID * GRID).filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32)).count() as f64;
     let mut best: Option<SoftReading> = None;
-    for bloom in [est, [0.0, 0.0]].into_iter().take(if significant { 2 } else { 1 }) {
-        let Ok(grid) = Grid::read(img, &h, bloom, corners, unknown) else { continue };
+    for grid in g.grids.iter().flatten() {
         let black = fit_plane(&border_samples(&grid.cells, unknown));
         for white in grid.white_refs() {
             let white = fit_plane(&white);
@@ -651,30 +688,6 @@ pub(crate) fn soft_read(
         }
     }
     best
-}
-
-#[allow(clippy::too_many_arguments)]
-fn decode_on_grid(
-    img: &ImageView,
-    h: &Matrix3<f64>,
-    bloom: [f64; 2],
-    corners: &[[f64; 2]; 4],
-    params: &DecodeParams,
-    expect: Option<u32>,
-    bloomed: bool,
-    unknown: &Unknown,
-) -> Result<Decoded, Reject> {
-    let grid = Grid::read(img, h, bloom, corners, unknown)?;
-    let mut first_err = None;
-    for white in grid.white_refs() {
-        match read_with(&grid.cells, &white, &grid.corners, params, expect, bloomed, unknown) {
-            Ok(d) => return Ok(d),
-            Err(e) => {
-                first_err.get_or_insert(e);
-            }
-        }
-    }
-    Err(first_err.unwrap_or(Reject::NoWhiteReference))
 }
 
 /// The cells of one quad read on one grid: the tag's 8x8, the paper around it, and the corners that
@@ -1024,7 +1037,8 @@ mod tests {
                 // The likelihood reading: the right orientation by far more than tau_orientation, the
                 // true ID its best, the same upright corners.
                 let p = DecodeParams::default();
-                let s = soft_read(&view, &q, &p, &Unknown::NONE).expect("read");
+                let g = Grids::read(&view, &q, &p, &Unknown::NONE).unwrap();
+                let s = soft_read(&g, &p, &Unknown::NONE).expect("read");
                 assert!(s.llr_orientation > 3.0 * p.tau_orientation, "id {id}: {}", s.llr_orientation);
                 assert_eq!(s.corners, base, "id {id} start {k}");
                 assert_eq!(s.ll_id[id as usize], 0.0, "id {id}: {:?}", s.ll_id);
@@ -1050,7 +1064,8 @@ mod tests {
             }
         });
         let view = ImageView::gray(&blank, 76, 76).unwrap();
-        assert!(soft_read(&view, &base, &p, &Unknown::NONE).is_none_or(|s| s.llr_orientation < p.tau_orientation));
+        let g = Grids::read(&view, &base, &p, &Unknown::NONE).unwrap();
+        assert!(soft_read(&g, &p, &Unknown::NONE).is_none_or(|s| s.llr_orientation < p.tau_orientation));
     }
 
     /// Separable box blur of radius 1, `passes` times (approximates a Gaussian of sigma ~0.8·sqrt(passes)).

@@ -547,7 +547,8 @@ impl Detector {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
         let expect = expect.filter(|&e| e < 16 && in_use(e));
-        let e = match decode::decode_masked(gray, refined, &p.decode, expect, unknown) {
+        let grids = decode::Grids::read(gray, refined, &p.decode, unknown)?;
+        let e = match decode::decode_grids(&grids, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => {
                 let m = 1u32 << d.id;
                 return Ok((d, m, f64::INFINITY));
@@ -557,7 +558,7 @@ impl Detector {
         };
         // Not read by the checks: reported, unsure, only when the likelihood says the orientation is
         // certain (see decode::soft_read).
-        let soft = match p.decode.likelihood.then(|| decode::soft_read(gray, refined, &p.decode, unknown)) {
+        let soft = match p.decode.likelihood.then(|| decode::soft_read(&grids, &p.decode, unknown)) {
             Some(Some(s)) if s.llr_orientation >= p.decode.tau_orientation => Some(s),
             Some(_) => return Err(e),
             None => None, // the checks alone
@@ -569,7 +570,7 @@ impl Detector {
             let mut mask = 0u32;
             let mut best: Option<decode::Decoded> = None;
             for id in (0..16u32).filter(|&id| in_use(id)) {
-                if let Ok(d) = decode::decode_masked(gray, refined, &p.decode, Some(id), unknown) {
+                if let Ok(d) = decode::decode_grids(&grids, &p.decode, Some(id), unknown) {
                     if d.id == id && soft.as_ref().is_none_or(|s| d.rotation == s.rotation) {
                         mask |= 1 << id;
                         if best.as_ref().is_none_or(|b| id.count_ones() > b.id.count_ones()) {
