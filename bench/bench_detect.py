@@ -30,7 +30,7 @@ from tagsight.peers import apriltag_detector  # noqa: E402
 from tagsight import synth  # noqa: E402
 
 N = {"standard": 100, "hard": 300, "hard_tilted": 300, "motion": 60, "lighting": 60, "multi": 30, "cut": 40, "overexposed": 100,
-     "overexposed_motion": 100, "occluded": 60, "decoys": 60}
+     "overexposed_motion": 100, "occluded": 60, "decoys": 200}
 SPEED_N = 40
 
 
@@ -161,19 +161,20 @@ def main() -> None:
             for f in c.decode(video=0):
                 frames.append(f.to_ndarray(format="gray"))
         lines += ["", "### Real video: Tag0.mp4 (1920x1080, 554 frames, hand-held, motion blur), detection only, one thread", "",
-                  "| search | frames with the tag found | of those, ID from the track | IDs seen | ms / frame |",
-                  "|---|---|---|---|---|"]
+                  "| search | frames with the tag found | of those, ID certain | of those, ID from the track | IDs seen (certain) | ms / frame |",
+                  "|---|---|---|---|---|---|"]
         # Each frame alone (Detector.detect), and in order with the track's ID prior (VideoDetector,
         # what `tagsight detect` does on a video).
         for label, det in (("each frame alone", ours), ("in order, track's ID prior", tagsight.VideoDetector(ours))):
-            ids, found, prior, t0 = set(), 0, 0, time.perf_counter()
+            ids, found, certain, prior, t0 = set(), 0, 0, 0, time.perf_counter()
             for g in frames:
                 dets = det.detect(g)
                 found += bool(dets)
+                certain += any(d.id_certain for d in dets)
                 prior += any(d.id_from_track for d in dets)
-                ids.update(d.id for d in dets)
+                ids.update(d.id for d in dets if d.id_certain)
             ms = (time.perf_counter() - t0) / len(frames) * 1000
-            lines.append(f"| {label} | {found} ({found / len(frames):.1%}) | {prior} | {sorted(ids)} | {ms:.2f} |")
+            lines.append(f"| {label} | {found} ({found / len(frames):.1%}) | {certain} | {prior} | {sorted(ids)} | {ms:.2f} |")
             print(lines[-1], flush=True)
         # Memory: resident size before and after 3000 more detections on the same frames.
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

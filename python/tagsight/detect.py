@@ -526,7 +526,7 @@ def _print_table(source: str, frame: Optional[int], dets: list, out, image=None,
     if any(d.bridged for d in dets):
         note += "  (~ bridged: not detected here, followed from its last detection)"
     if any(not d.id_certain for d in dets):
-        note += "  (? ID unsure: blur or clipping could hide black cells; the candidates follow)"
+        note += "  (? ID unsure: blur or clipping leave other IDs possible; the candidates follow, the reading first)"
     if any(d.occluded for d in dets):
         note += "  (occluded: part of the border covered; a hidden corner is where its sides' lines meet)"
     print(f"{where}: {len(dets)} tag{'s' if len(dets) != 1 else ''}{note}", file=out)
