@@ -1,0 +1,145 @@
+//! The blur-aware model reading (step 4): every tag hypothesis (16 IDs x 4 rotations) fitted with a
+//! linear cross-talk model of each cell and its neighbours.
+
+use super::*;
+
+/// One hypothesis of the model reading: a tag (id, rotation k), its 64x5 design matrix and the inverse
+/// of its normal matrix — both independent of the image, so they are built once for all 64 hypotheses.
+pub(super) struct Hypothesis {
+    pub(super) id: u32,
+    pub(super) k: usize,
+    pub(super) feats: [[f64; 5]; GRID * GRID],
+    pub(super) inv: nalgebra::SMatrix<f64, 5, 5>,
+}
+
+pub(super) fn hypotheses() -> &'static [Hypothesis] {
+    use nalgebra::{SMatrix, SVector};
+    static H: std::sync::OnceLock<Vec<Hypothesis>> = std::sync::OnceLock::new();
+    H.get_or_init(|| {
+        let mut out = Vec::with_capacity(64);
+        for id in 0..tag::NUM_IDS {
+            let up = tag::pattern(id).expect("id in range");
+            for k in 0..4 {
+                let p = tag::rotate_cw(&up, k);
+                let at = |r: i32, c: i32| -> f64 {
+                    if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+                        1.0
+                    } else {
+                        p[r as usize][c as usize] as u8 as f64
+                    }
+                };
+                let mut feats = [[0.0f64; 5]; GRID * GRID];
+                let mut ata = SMatrix::<f64, 5, 5>::zeros();
+                for r in 0..GRID as i32 {
+                    for c in 0..GRID as i32 {
+                        // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
+                        let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
+                        let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
+                        let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
+                        let f = SVector::<f64, 5>::new(1.0, at(r, c), nv, nh, nd);
+                        feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
+                        ata += f * f.transpose();
+                    }
+                }
+                if let Some(inv) = ata.try_inverse() {
+                    out.push(Hypothesis { id, k, feats, inv });
+                }
+            }
+        }
+        out
+    })
+}
+
+/// The model of [`model_decode`] fitted under every hypothesis (index as [`hypotheses`]): its residual
+/// sum of squares over the known cells and its coefficients, `None` where the known cells leave it
+/// undetermined. Unknown cells (under an occluder) are left out of the fit: weight 0.
+pub(super) fn fit_hypotheses(
+    z: &[[f64; GRID]; GRID],
+    unknown: &Unknown,
+) -> Vec<Option<(f64, nalgebra::SVector<f64, 5>)>> {
+    use nalgebra::SVector;
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let masked = unknown.0 != 0;
+    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
+    hypotheses()
+        .iter()
+        .map(|hyp| {
+            let mut atb = SVector::<f64, 5>::zeros();
+            let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+            for (i, f) in hyp.feats.iter().enumerate() {
+                if !known(i) {
+                    continue;
+                }
+                let zi = z[i / GRID][i % GRID];
+                for j in 0..5 {
+                    atb[j] += f[j] * zi;
+                }
+                if masked {
+                    let fv = SVector::<f64, 5>::from(*f);
+                    ata += fv * fv.transpose();
+                }
+            }
+            let inv = if masked { ata.try_inverse()? } else { hyp.inv };
+            let th = inv * atb;
+            // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
+            Some(((zz - atb.dot(&th)).max(0.0), th))
+        })
+        .collect()
+}
+
+/// A reading's verdict: (id, rotation, margin) or why it failed.
+pub(super) type Reading = Result<(u32, usize, f64), Reject>;
+
+/// Blur-aware decoding: every valid tag (16 IDs x 4 rotations) is a hypothesis for the whole 8x8
+/// grid, and each is fitted to the normalised cell values with a linear cross-talk model
+/// `z = a + b·P + c·NV + d·NH + e·ND`, where P is the hypothesis' own cell (1 = white), NV, NH and ND
+/// the means of its vertical, horizontal and diagonal neighbours (the white paper outside the tag counts as white). Blur mixes each
+/// cell with its neighbours — the model predicts exactly how much from the known cells — so a black
+/// ID cell among white ones, lifted above a fixed threshold, still fits "black" better than "white".
+/// Returns (id, rotation k, margin) when the best hypothesis explains every cell (largest residual
+/// below `max_residual`·b) and is clearly better than the runner-up.
+pub(super) fn model_decode(
+    z: &[[f64; GRID]; GRID],
+    max_residual: f64,
+    max_ratio: f64,
+    unknown: &Unknown,
+) -> (Option<(u32, usize)>, Reading) {
+    use nalgebra::SVector;
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let fits = fit_hypotheses(z, unknown);
+    let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
+    let mut second = f64::INFINITY;
+    for (hi, fit) in fits.iter().enumerate() {
+        let Some((sse, th)) = *fit else { continue };
+        match best {
+            Some((bs, ..)) if sse >= bs => second = second.min(sse),
+            _ => {
+                if let Some((bs, ..)) = best {
+                    second = second.min(bs);
+                }
+                best = Some((sse, hi, th));
+            }
+        }
+    }
+    let Some((sse, hi, th)) = best else { return (None, Err(Reject::NoHypothesisFits)) };
+    let hyp = &hypotheses()[hi];
+    let (id, k, b) = (hyp.id, hyp.k, th[1]);
+    let mut worst: f64 = 0.0;
+    for (i, f) in hyp.feats.iter().enumerate().filter(|(i, _)| known(*i)) {
+        let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
+        worst = worst.max((z[i / GRID][i % GRID] - pred).abs());
+    }
+    let verdict = if b < 0.15 {
+        Err(Reject::NoTagPattern)
+    } else if worst > max_residual * b {
+        Err(Reject::CellContradicts)
+    } else {
+        let ratio = (sse / second.max(1e-12)).sqrt();
+        if ratio > max_ratio {
+            Err(Reject::TwoTagsFit)
+        } else {
+            Ok((id, k, 1.0 - ratio))
+        }
+    };
+    (Some((id, k)), verdict)
+}
