@@ -52,7 +52,7 @@ crate::params! {
         /// A threshold reading this clean (margin, 0..1) stands even when the model cannot read the tag
         /// (strong bloom and saturation are outside the model).
         sure_margin: f64 = 0.4,
-        /// Largest bloom (see [`estimate_bloom`], measured-square units) at which a reading is trusted as
+        /// Largest bloom (see `sampling::estimate_bloom`, measured-square units) at which a reading is trusted as
         /// it is. Over-exposure plus blur makes white grow into black; past about a third of a cell (0.04)
         /// a lone black ID cell between white ones can vanish altogether and read white, so the ID would
         /// be a guess (e.g. ID 14 read as 15). Past it the reading stands only if the hidden-cell bound
@@ -64,19 +64,19 @@ crate::params! {
         max_corner_lift: f64 = 0.25,
         /// A quad past `max_bloom` or `max_corner_lift` is still read when every ID cell that reads white
         /// is brighter, by this much (normalised units), than any black cell could read there (the bound
-        /// measured on the border, see [`hidden_cell_bound`]).
+        /// measured on the border, see `checks::hidden_cell_bound`).
         min_hidden_gap: f64 = 0.15,
         /// How much more than the sum of its two one-sided border lifts a black orientation corner may read
         /// before the tone response is taken to have a toe (convex at the dark end), under which the
-        /// hidden-cell bound is not trusted (see [`response_has_toe`]).
+        /// hidden-cell bound is not trusted (see `checks::response_has_toe`).
         max_toe: f64 = 0.05,
-        /// Read the quads the checks above reject by likelihood ([`soft_read`]): reported, with an unsure
+        /// Read the quads the checks above reject by likelihood (`likelihood::soft_read`): reported, with an unsure
         /// ID, when their orientation is certain; the checks' own unsure readings then need a certain
         /// orientation too. Off: the checks alone (their unsure readings without that condition).
         likelihood: bool = true,
         /// Likelihood reading (a quad the checks above reject): the orientation is accepted, and the tag
         /// reported with its candidate IDs, when the best rotation's log-likelihood beats every other
-        /// rotation's by this many nats (see [`soft_read`]; chosen on data, docs/detect.md).
+        /// rotation's by this many nats (see `likelihood::soft_read`; chosen on data, docs/detect.md).
         tau_orientation: f64 = 15.0,
         /// Likelihood reading: the IDs within this many nats of the best one are its candidates; a
         /// reading whose best ID beats every other ID in use by more is certain.
@@ -105,7 +105,7 @@ pub struct Decoded {
     /// Number of quarter turns (clockwise) that were undone.
     pub rotation: usize,
     /// The reading alone could not rule out IDs with hidden black cells; the ID is the expected one
-    /// ([`decode_expecting`]).
+    /// (`decode_expecting`).
     pub id_from_prior: bool,
 }
 
