@@ -328,14 +328,43 @@ impl FamilyDecoder {
         corners: &[[f64; 2]; 4],
         params: &FamilyDecodeParams,
     ) -> Result<FamilyDecoded, &'static str> {
+        self.decode_hidden(img, corners, &[None; 4], params)
+    }
+
+    /// [`FamilyDecoder::decode`] with parts of the border covered (an occluder, see
+    /// [`crate::quad::Quad::hidden`]: side i from corner i to corner i + 1 of `corners`, stretch `[t0, t1]`
+    /// in fractions of the side): the cells under each hidden stretch, grown by a cell along the side and
+    /// from a cell and a half outside it to two cells in (a cover at most 1.5 cells deep, half a cell of
+    /// blur), are unknown — left out of the level planes and the structure check, and their bits carry no
+    /// evidence (LLR 0, left out of the Hamming count), so a code that differs from the reading only there
+    /// ties with it rather than losing.
+    pub fn decode_hidden(
+        &self,
+        img: &ImageView,
+        corners: &[[f64; 2]; 4],
+        hidden: &[Option<[f64; 2]>; 4],
+        params: &FamilyDecodeParams,
+    ) -> Result<FamilyDecoded, &'static str> {
         let fam = &*self.family;
         let h = square_to_quad(corners).ok_or("degenerate quad")?;
         let cell = 1.0 / fam.quad_cells as f64;
+        let covered = |u: f64, v: f64| -> bool {
+            hidden.iter().enumerate().any(|(side, st)| {
+                let Some([t0, t1]) = *st else { return false };
+                let (t, depth) = match side {
+                    0 => (u, v),
+                    1 => (v, 1.0 - u),
+                    2 => (1.0 - u, 1.0 - v),
+                    _ => (1.0 - v, u),
+                };
+                (t0 - cell..=t1 + cell).contains(&t) && (-1.5 * cell..=2.0 * cell).contains(&depth)
+            })
+        };
         let (g, spread) = self.read_grid(img, &h, cell, params.sharpening);
         // Known cells and quiet zone.
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
-        for &(u, v, wh, gi) in &self.known {
+        for &(u, v, wh, gi) in self.known.iter().filter(|k| !covered(k.0, k.1)) {
             let Some(x) = g[gi] else {
                 if wh {
                     continue;
@@ -349,7 +378,7 @@ impl FamilyDecoder {
             }
         }
         let nknown = white.len();
-        for &(u, v, gi) in &self.quiet {
+        for &(u, v, gi) in self.quiet.iter().filter(|q| !covered(q.0, q.1)) {
             if let Some(x) = g[gi] {
                 white.push((u, v, x));
             }
@@ -395,7 +424,13 @@ impl FamilyDecoder {
         let mut hard = 0u64;
         let (mut wsum, mut wn, mut bsum, mut bn) = (0.0, 0usize, 0.0, 0usize);
         let mut weakest = f64::INFINITY;
+        let mut known_bits = u64::MAX >> (64 - nb);
         for &(u, v, bit, gi) in &self.data {
+            if covered(u, v) {
+                known_bits &= !(1u64 << (nb - 1 - bit as usize));
+                z[bit as usize] = f64::NAN;
+                continue;
+            }
             let x = g[gi].ok_or("marker cells outside the image")?;
             let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
             let d = x - 0.5 * (b + w);
@@ -435,7 +470,7 @@ impl FamilyDecoder {
         let mut second = f64::INFINITY;
         let mut min_hard = u32::MAX;
         for (t, &(code, _, _)) in self.table.iter().enumerate() {
-            let mask = hard ^ code;
+            let mask = (hard ^ code) & known_bits;
             let d = mask.count_ones();
             min_hard = min_hard.min(d);
             if d > cut {
@@ -472,8 +507,10 @@ impl FamilyDecoder {
         }
         let (code, id, k) = self.table[t];
         let k = k as usize;
-        let misfit = (0..nb).map(|i| (z[i].clamp(0.0, 1.0) - ((code >> (nb - 1 - i)) & 1) as f64).abs()).sum::<f64>()
-            / nb as f64;
+        let seen = (0..nb).filter(|&i| !z[i].is_nan());
+        let misfit =
+            seen.clone().map(|i| (z[i].clamp(0.0, 1.0) - ((code >> (nb - 1 - i)) & 1) as f64).abs()).sum::<f64>()
+                / seen.count().max(1) as f64;
         if misfit > params.max_misfit {
             return Err("the data cells fit neither level");
         }
@@ -486,7 +523,7 @@ impl FamilyDecoder {
             })
             .fold(f64::INFINITY, f64::min);
         if side / fam.quad_cells as f64 >= 4.0 {
-            let split = self.data.iter().filter(|d| spread[d.3] > 0.5 * contrast).count();
+            let split = self.data.iter().filter(|d| !covered(d.0, d.1) && spread[d.3] > 0.5 * contrast).count();
             if split as f64 > params.max_cell_spread * nb as f64 {
                 return Err("cells split by edges: not this family's grid");
             }
@@ -553,6 +590,45 @@ mod tests {
 
     fn decoder(name: &str) -> FamilyDecoder {
         FamilyDecoder::new(Arc::new(lookup(name).unwrap().clone()))
+    }
+
+    #[test]
+    fn cells_under_a_cover_are_unknown() {
+        // tag36h11 ID 5 with a black cover over the top-left corner, 2 cells deep and 3.5 cells along
+        // both sides: several white data cells read black, more than the 2 bits AprilTag corrects. As
+        // evidence they reject the marker; as unknown cells (the quad's hidden stretches) they let it read,
+        // with no bit counted against it.
+        let dec = decoder("tag36h11");
+        let fam = &dec.family;
+        let s = 80.0 * fam.quad_cells as f64 / (fam.size + 2) as f64;
+        let base = [
+            [48.0 - s / 2.0, 48.0 - s / 2.0],
+            [48.0 + s / 2.0, 48.0 - s / 2.0],
+            [48.0 + s / 2.0, 48.0 + s / 2.0],
+            [48.0 - s / 2.0, 48.0 + s / 2.0],
+        ];
+        let h = square_to_quad(&base).unwrap();
+        let mut img = render_marker(96, 96, fam, 5, 0, &h);
+        let cell = s / fam.quad_cells as f64;
+        let (x0, y0) = (base[0][0] - 1.0 * cell, base[0][1] - 1.0 * cell);
+        for y in 0..96usize {
+            for x in 0..96usize {
+                let (fx, fy) = (x as f64, y as f64);
+                if fx >= x0 && fy >= y0 && fx < base[0][0] + 3.5 * cell && fy < base[0][1] + 3.5 * cell {
+                    let inside_l = fx < base[0][0] + 2.0 * cell || fy < base[0][1] + 2.0 * cell;
+                    if inside_l {
+                        img[y * 96 + x] = 30;
+                    }
+                }
+            }
+        }
+        let view = ImageView::gray(&img, 96, 96).unwrap();
+        let p = FamilyDecodeParams::default();
+        assert!(dec.decode(&view, &base, &p).is_err(), "the cover as evidence");
+        let t = 3.5 / fam.quad_cells as f64;
+        let hidden = [Some([0.0, t]), None, None, Some([1.0 - t, 1.0])];
+        let d = dec.decode_hidden(&view, &base, &hidden, &p).expect("the cover as unknown cells");
+        assert_eq!((d.id, d.hamming), (5, 0));
     }
 
     #[test]

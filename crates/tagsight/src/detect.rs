@@ -476,7 +476,7 @@ impl Detector {
             // borders other dark surfaces can pull an edge a pixel off), the quad as found.
             let grids: &[[[f64; 2]; 4]] = if p.refine_edges { &[refined, c] } else { &[refined] };
             for q in grids {
-                match f.decode(gray, q, &p.family) {
+                match f.decode_hidden(gray, q, &quad.hidden, &p.family) {
                     Ok(d) => {
                         if best.as_ref().is_none_or(|(b, _)| d.llr_margin > b.llr_margin) {
                             best = Some((d, f));
