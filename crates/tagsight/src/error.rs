@@ -110,6 +110,9 @@ pub enum Reject {
     Family(&'static str),
     /// The blacks are clipped and the tag is blurred: an ID cell could be hidden.
     CrushedBlacks,
+    /// A white ID cell's centre is darker than the points around it: a black cell lost to blur could be
+    /// there.
+    CellDip,
 }
 
 impl Reject {
@@ -117,7 +120,10 @@ impl Reject {
     /// blacks, two tags fitting under a toe): the kinds a prior or the IDs in use can settle. Every other
     /// reason rejects the quad whatever is expected.
     pub fn is_suspect(&self) -> bool {
-        matches!(self, Reject::Bloomed | Reject::CornersLifted | Reject::CrushedBlacks | Reject::TwoTagsFit)
+        matches!(
+            self,
+            Reject::Bloomed | Reject::CornersLifted | Reject::CrushedBlacks | Reject::TwoTagsFit | Reject::CellDip
+        )
     }
 }
 
@@ -128,6 +134,7 @@ impl std::fmt::Display for Reject {
             Reject::RingCellNotWhite => "a ring cell is not white",
             Reject::DegenerateQuad => "degenerate quad",
             Reject::TwoTagsFit => "two tags fit the cells about equally well",
+            Reject::CellDip => "a white ID cell has a dark centre: a black cell lost to blur could be there",
             Reject::TouchesBorder => "touches the image border (a tag needs light paper around it)",
             Reject::TooLittleContrast => "too little contrast",
             Reject::ReadingsDisagree => "threshold and model readings disagree",

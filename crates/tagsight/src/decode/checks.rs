@@ -139,14 +139,14 @@ pub(super) fn suspect(expect: Option<u32>, degraded: &mut bool, why: Reject) -> 
 /// reads them both ways.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn read_with(
-    cells: &[[f64; GRID]; GRID],
+    grid: &Grid,
     white_samples: &[(f64, f64, f64)],
-    corners: &[[f64; 2]; 4],
     params: &DecodeParams,
     expect: Option<u32>,
     bloomed: bool,
     unknown: &Unknown,
 ) -> Result<Decoded, Reject> {
+    let (cells, corners) = (&grid.cells, &grid.corners);
     let known = |r: usize, c: usize| !unknown.has(r as i32, c as i32);
     let border = border_samples(cells, unknown);
     let black = fit_plane(&border);
@@ -229,6 +229,18 @@ pub(super) fn read_with(
         ORIENT_CELLS.iter().enumerate().any(|(i, &(r, c))| i != white_corner && z[r][c] > params.max_corner_lift);
     if (bloomed || lifted) && !clears_hidden(id, k) {
         suspect(expect, &mut degraded, if bloomed { Reject::Bloomed } else { Reject::CornersLifted })?;
+    }
+    // A white ID cell whose centre lies below the four points around it is a black cell that blur and
+    // clipping (or a steep tone curve) turned white: a white cell's centre is its brightest point.
+    let dipped = (0..4).any(|b| {
+        let pos = (b + k) % 4;
+        let (r, c) = ID_CELLS[pos];
+        let (u, v) = cell_centre(r as f64, c as f64);
+        let contrast = (white[0] + white[1] * u + white[2] * v) - (black[0] + black[1] * u + black[2] * v);
+        (id >> b) & 1 == 1 && known(r, c) && grid.dips[pos] > params.max_dip * contrast
+    });
+    if dipped {
+        suspect(expect, &mut degraded, Reject::CellDip)?;
     }
     // Crushed blacks: when the darkest border cells sit at the image's floor, a tone curve (levels, a
     // contrast stretch) has clipped the dark side. That erases the lift blur gives the border and the

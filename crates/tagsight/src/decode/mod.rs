@@ -70,6 +70,12 @@ crate::params! {
         /// before the tone response is taken to have a toe (convex at the dark end), under which the
         /// hidden-cell bound is not trusted (see `checks::response_has_toe`).
         max_toe: f64 = 0.05,
+        /// The deepest a white ID cell's centre may lie below the four points around it
+        /// (`sampling::centre_dip`), as a fraction of the local contrast, before the cell is taken for a
+        /// black one lost to blur and clipping (the reading is then suspect, as with bloom). The order
+        /// of those five points survives any monotone tone curve. 0.06 on the stress sets (docs/detect.md):
+        /// wrong certain IDs under S-curves 13 -> 10 in 900 renders, nothing else changed.
+        max_dip: f64 = 0.06,
         /// Read the quads the checks above reject by likelihood (`likelihood::soft_read`): reported, with an unsure
         /// ID, when their orientation is certain; the checks' own unsure readings then need a certain
         /// orientation too. Off: the checks alone (their unsure readings without that condition).
@@ -216,7 +222,7 @@ pub(crate) fn decode_grids(
         let r = grid.as_ref().map_err(|e| *e).and_then(|grid| {
             let mut first = None;
             for white in grid.white_refs() {
-                match read_with(&grid.cells, &white, &grid.corners, params, expect, g.bloomed, unknown) {
+                match read_with(grid, &white, params, expect, g.bloomed, unknown) {
                     Ok(d) => return Ok(d),
                     Err(e) => {
                         first.get_or_insert(e);

@@ -46,6 +46,25 @@ pub(super) fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i
     Some(acc / 9.0)
 }
 
+/// How far the centre of cell (r, c) lies below the four points around it, at ±0.3 cell along each
+/// axis of the tag (gray levels; negative when it is not a local minimum), on the grid stretched by
+/// `bloom`. A white cell's centre is the point of it farthest from any black, so under any blur it is no
+/// darker than those four; a black cell that blur and clipping have turned white keeps its dip there
+/// (the light it lost is least at its centre), and a monotone tone curve, however steep, keeps the order.
+pub(super) fn centre_dip(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: usize, c: usize) -> Option<f64> {
+    let g = GRID as f64;
+    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
+    let at = |dc: f64, dr: f64| -> Option<f64> {
+        let u = -bloom[0] + su * (c as f64 + 0.5 + dc) / g;
+        let v = -bloom[1] + sv * (r as f64 + 0.5 + dr) / g;
+        let p = apply(h, [u, v])?;
+        sample_bilinear(img, p[0], p[1])
+    };
+    let centre = at(0.0, 0.0)?;
+    let around = [at(-0.3, 0.0)?, at(0.3, 0.0)?, at(0.0, -0.3)?, at(0.0, 0.3)?];
+    Some(around.iter().copied().fold(f64::INFINITY, f64::min) - centre)
+}
+
 /// Reads the mean value of every cell (row-major, as seen in the image through `h`), on the grid
 /// stretched by `bloom`.
 pub(crate) fn read_cells(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2]) -> Option<[[f64; GRID]; GRID]> {
@@ -186,6 +205,8 @@ pub(super) struct Grid {
     pub(super) cells: [[f64; GRID]; GRID],
     pub(super) paper: Option<Vec<(f64, f64, f64)>>,
     pub(super) corners: [[f64; 2]; 4],
+    /// [`centre_dip`] of the four ID cells (image order of `ID_CELLS`).
+    pub(super) dips: [f64; 4],
 }
 
 impl Grid {
@@ -209,7 +230,11 @@ impl Grid {
             let at = |u: f64, v: f64| apply(h, [u, v]).ok_or(Reject::DegenerateQuad);
             [at(-b[0], -b[1])?, at(1.0 + b[0], -b[1])?, at(1.0 + b[0], 1.0 + b[1])?, at(-b[0], 1.0 + b[1])?]
         };
-        Ok(Grid { cells, paper: read_paper(img, h, bloom, unknown), corners })
+        let mut dips = [0.0; 4];
+        for (d, &(r, c)) in dips.iter_mut().zip(ID_CELLS.iter()) {
+            *d = centre_dip(img, h, bloom, r, c).ok_or(Reject::CellsOutsideImage)?;
+        }
+        Ok(Grid { cells, paper: read_paper(img, h, bloom, unknown), corners, dips })
     }
 
     /// The white references, in the order tried: first the paper just outside the tag (a ring of 36

@@ -263,3 +263,32 @@ fn rejects_blank_frame_and_flat_patch() {
     let view = ImageView::gray(&flat, w, hh).unwrap();
     assert!(decode(&view, &q, &DecodeParams::default()).is_none());
 }
+
+#[test]
+fn a_dark_centre_makes_a_white_reading_suspect() {
+    // ID 14 (one black ID cell) blurred, over-exposed, then through a steep S-shaped tone curve: the
+    // black cell's mean reads white. Where its centre still lies below the points around it the dip
+    // test makes the reading suspect; where the centre is clipped too, nothing in the image shows the
+    // cell (still open, docs/detect.md: measured 8 -> 6 of these 126 renders read as 15).
+    let base = [[20.2, 19.6], [62.1, 20.4], [61.4, 62.3], [19.5, 61.7]];
+    let h = square_to_quad(&base).unwrap();
+    let lax = DecodeParams { max_dip: 10.0, ..Default::default() };
+    let (mut fooled, mut wrong) = (0, 0);
+    for passes in (4..=16).step_by(2) {
+        for gain in [1.0, 1.5, 2.0] {
+            for (k, m) in [(8.0, 0.4), (8.0, 0.5), (8.0, 0.6), (12.0, 0.4), (12.0, 0.5), (12.0, 0.6)] {
+                let mut img = render_tag(82, 82, 14, &h);
+                box_blur(&mut img, 82, 82, passes);
+                let f = |x: f64| 1.0 / (1.0 + (-k * (x - m)).exp());
+                for v in img.iter_mut() {
+                    let x = (*v as f64 * gain / 255.0).min(1.0);
+                    *v = ((f(x) - f(0.0)) / (f(1.0) - f(0.0)) * 255.0).round().clamp(0.0, 255.0) as u8;
+                }
+                let view = ImageView::gray(&img, 82, 82).unwrap();
+                fooled += decode(&view, &base, &lax).is_some_and(|d| d.id == 15) as usize;
+                wrong += decode(&view, &base, &DecodeParams::default()).is_some_and(|d| d.id != 14) as usize;
+            }
+        }
+    }
+    assert!(fooled >= 6 && wrong + 2 <= fooled, "fooled without the dip test {fooled}, wrong with it {wrong}");
+}
