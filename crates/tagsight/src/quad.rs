@@ -21,7 +21,7 @@
 //! from its sides for the outer edge and fits each side's line robustly to the edge points found.
 
 use crate::image::ImageBuf;
-use crate::segment::Component;
+use crate::segment::{self, Component, WhiteComponent};
 use crate::threshold::BLACK;
 crate::params! {
     /// Parameters of the quad stage.
@@ -45,6 +45,10 @@ crate::params! {
         /// Also try every component big enough as the line along a border's inner edge, and search
         /// outwards from it for the outer edge (a border merged with a dark cover; see `fit_from_inner`).
         occluded_inner: bool = true,
+        /// Also try the white inside of every border (a hole of its black component, split by the black
+        /// cells into pieces) as the seed of the outwards search (a border merged with a dark cover whose
+        /// border has no line of its own along its inner edge; see `fit_from_hole`).
+        occluded_hole: bool = true,
     }
 }
 
@@ -239,7 +243,7 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
     let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
-    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params));
+    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params, Seed::InnerLine));
     [fast, lines, inner]
 }
 
@@ -260,10 +264,14 @@ fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
 /// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
 /// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
 /// quad only when no component's own contour gave the same one.
-fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams) -> Option<Quad> {
+fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams, seed: Seed) -> Option<Quad> {
     let qi = *qi;
     let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
     let s = side_in.iter().sum::<f64>() / 4.0;
+    // The inner quad's centre (where its diagonals meet: the centre under perspective too) and its
+    // distance from each side's line: the outer edge is twice as far from it (the border is two cells
+    // of the eight, the inside four).
+    let centre = meet(&line_through(qi[0], qi[2])?, &line_through(qi[1], qi[3])?)?;
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |p: [f64; 2]| {
         let (x, y) = (p[0].round() as i32, p[1].round() as i32);
@@ -280,9 +288,18 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         // pixels, in steps of a pixel; each stops at its first step from black to white, the outer edge
         // where it is seen.
         let out = [u[1], -u[0]];
-        let (d0, d1) = (2.0, 0.75 * s);
+        let (d0, d1) = match seed {
+            Seed::InnerLine => (2.0, 0.75 * s),
+            // From the white inside, a cell in (past the line along the inner edge of a border flat
+            // inside), to three cells out.
+            Seed::Hole => {
+                let h = (centre[0] - a[0]) * out[0] + (centre[1] - a[1]) * out[1];
+                (0.5 * -h, 1.5 * -h)
+            }
+        };
         let mut found: Vec<[f64; 2]> = Vec::new();
-        let steps = l.ceil() as usize;
+        // From the white inside (small tags), one ray per pixel of the outer side.
+        let steps = if seed == Seed::Hole { (2.0 * l).ceil() as usize } else { l.ceil() as usize };
         for k in 0..=steps {
             let t = -0.5 + 2.0 * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
@@ -301,7 +318,11 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
                 d += 1.0;
             }
         }
-        let line = robust_line(&found, tol)?;
+        let line = robust_line(&found, tol);
+        if dbg_at(qi[0]) {
+            eprintln!("  INNER {seed:?} side {i} found {} line {}", found.len(), line.is_some());
+        }
+        let line = line?;
         // Normal pointing outwards, as the inner side's.
         lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
             Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
@@ -310,13 +331,21 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         };
     }
     let q = corners_of(&lines)?;
+    if dbg_at(qi[0]) {
+        eprintln!("  INNER q {q:?} plaus {} ratio {}", plausible(&q, params), polygon_area(&q) / polygon_area(&qi));
+    }
     if !plausible(&q, params) {
         return None;
     }
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
     // one's area (less the width of the inner line, which the contour lies outside of).
     let ratio = polygon_area(&q) / polygon_area(&qi);
-    if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
+    // From the white inside: four times, a little more where the threshold ate into the white.
+    let ratios = match seed {
+        Seed::InnerLine => 2.0..=6.0,
+        Seed::Hole => 3.0..=7.0,
+    };
+    if !ratios.contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
         return None;
     }
     // Where the border is seen: the points of each side where the binary image steps from black inside
@@ -338,7 +367,176 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
             }
         }
     }
-    visibility(&q, &edge_pts, tol)
+    let v = visibility(&q, &edge_pts, tol);
+    if dbg_at(qi[0]) {
+        eprintln!("  INNER vis {v:?}");
+    }
+    v
+}
+
+/// What the inner quad of [`fit_from_inner`] is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Seed {
+    /// The contour of the black line along the border's inner edge (about the line's width outside the
+    /// inner edge).
+    InnerLine,
+    /// The white inside of the border ([`fit_from_hole`]): the inner edge itself.
+    Hole,
+}
+
+// DBG-BEGIN
+pub(crate) fn dbg_at(p: [f64; 2]) -> bool {
+    static R: std::sync::OnceLock<Option<[f64; 4]>> = std::sync::OnceLock::new();
+    let r = R.get_or_init(|| {
+        let v = std::env::var("TSDBG").ok()?;
+        let f: Vec<f64> = v.split(',').filter_map(|x| x.parse().ok()).collect();
+        (f.len() == 4).then(|| [f[0], f[1], f[2], f[3]])
+    });
+    r.is_some_and(|r| p[0] >= r[0] && p[1] >= r[1] && p[0] <= r[2] && p[1] <= r[3])
+}
+// DBG-END
+
+fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<Line2> {
+    let l = dist(a, b);
+    if !(l > 0.0) {
+        return None;
+    }
+    let n = [-(b[1] - a[1]) / l, (b[0] - a[0]) / l];
+    Some(Line2 { n, c: n[0] * a[0] + n[1] * a[1] })
+}
+
+/// The outer border of a tag found from its white inside (the four by four cells within the border):
+/// `members` are white components ([`segment::white_components`]), the pieces of one hole of a black
+/// component (the black ID and orientation cells split it). Their convex hull is the inside square with
+/// up to three corners cut off (the black orientation cells; the cut sides are at most 1.4 cells long, each
+/// side at least 2 of its 4 cells): the four longest sides of the hull, simplified, are the seed of the
+/// outwards search of [`fit_from_inner`]. This finds tags whose border merged with a dark cover and has no
+/// black line of its own along its inner edge (small tags, whose border is solid black in the binary image;
+/// noisy ones).
+fn fit_from_hole(binary: &ImageBuf, members: &[&WhiteComponent], params: &QuadParams) -> Option<Quad> {
+    // The pieces' boundary pixels: the ends of their runs, and the pixels with black above or below.
+    let w = binary.width;
+    let black = |x: usize, y: usize| binary.data[y * w + x] == BLACK;
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    let mut area = 0usize;
+    for m in members {
+        area += m.area;
+        for &(y, x0, x1) in &m.runs {
+            let y = y as usize;
+            for x in x0 as usize..x1 as usize {
+                if x == x0 as usize || x + 1 == x1 as usize || black(x, y - 1) || black(x, y + 1) {
+                    pts.push([x as f64, y as f64]);
+                }
+            }
+        }
+    }
+    let hull = convex_hull(&pts);
+    if hull.len() < 4 {
+        return None;
+    }
+    let dbg = dbg_at(hull[0]);
+    let hull_area = polygon_area(&hull);
+    let mut qi = enclosing_parallelogram(&hull)?;
+    if std::env::var_os("TSREFIT").is_some() {
+    let tol = 1.5;
+    for _ in 0..2 {
+        let mut lines = [Line2 { n: [0.0; 2], c: 0.0 }; 4];
+        for (i, l) in lines.iter_mut().enumerate() {
+            let (a, b) = (qi[i], qi[(i + 1) % 4]);
+            let mut it =
+                pts.iter().copied().filter(|&p| nearest_side(&qi, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
+            *l = tls_line(&mut it).or_else(|| line_through(a, b))?;
+        }
+        qi = corners_of(&lines)?;
+        if !(polygon_area(&qi) > 0.0) {
+            return None;
+        }
+    }
+    }
+    let qa = polygon_area(&qi);
+    let inner_params = QuadParams { occluded_min_side: 0.4 * params.occluded_min_side, ..params.clone() };
+    if dbg {
+        eprintln!("HOLE members {} area {area} qi {qi:?} plaus {} hull/qa {} area/qa {}", members.len(), plausible(&qi, &inner_params), hull_area / qa, area as f64 / qa);
+    }
+    if !plausible(&qi, &inner_params) || hull_area < 0.8 * qa || (area as f64) < 0.4 * qa {
+        return None;
+    }
+    fit_from_inner(binary, &qi, 1.5, params, Seed::Hole)
+}
+
+/// The smallest parallelogram holding the convex polygon `hull` (positive area): two of its sides
+/// flush with sides of the hull, each opposite side through the hull's farthest vertex. Corners
+/// clockwise on screen.
+fn enclosing_parallelogram(hull: &[[f64; 2]]) -> Option<[[f64; 2]; 4]> {
+    let n = hull.len();
+    // Per hull side: its line (normal pointing inwards) and the hull's width across it.
+    let strips: Vec<(Line2, f64)> = (0..n)
+        .filter_map(|i| {
+            let l = line_through(hull[i], hull[(i + 1) % n])?;
+            let w = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1] - l.c).fold(0.0, |m: f64, d| m.max(d.abs()));
+            Some((l, w))
+        })
+        .collect();
+    let mut best: Option<(f64, usize, usize)> = None;
+    for a in 0..strips.len() {
+        for b in a + 1..strips.len() {
+            let (la, wa) = strips[a];
+            let (lb, wb) = strips[b];
+            let sin = (la.n[0] * lb.n[1] - la.n[1] * lb.n[0]).abs();
+            if sin < 0.2 {
+                continue;
+            }
+            let area = wa * wb / sin;
+            if best.is_none_or(|(ba, _, _)| area < ba) {
+                best = Some((area, a, b));
+            }
+        }
+    }
+    let (_, a, b) = best?;
+    let side = |k: usize, far: bool| {
+        let (l, _) = strips[k];
+        if !far {
+            return l;
+        }
+        // The parallel line through the farthest vertex (same normal).
+        let c = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1]).fold(f64::NEG_INFINITY, f64::max);
+        let c2 = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1]).fold(f64::INFINITY, f64::min);
+        Line2 { n: l.n, c: if (c - l.c).abs() > (c2 - l.c).abs() { c } else { c2 } }
+    };
+    let (ea, fa, eb, fb) = (side(a, false), side(a, true), side(b, false), side(b, true));
+    let mut q = [meet(&ea, &eb)?, meet(&eb, &fa)?, meet(&fa, &fb)?, meet(&fb, &ea)?];
+    if polygon_area(&q) < 0.0 {
+        q.swap(1, 3);
+    }
+    Some(q)
+}
+
+/// The white components that are the pieces of one tag's inside, each group given by its largest piece:
+/// the components whose bounding boxes lie in that piece's grown by a third of its size (the pieces of the
+/// four by four cells are at least three cells of them wide or tall, the others within a cell of them).
+fn hole_groups<'a>(holes: &'a [WhiteComponent], params: &QuadParams) -> Vec<Vec<&'a WhiteComponent>> {
+    let mut by_x: Vec<&WhiteComponent> = holes.iter().collect();
+    by_x.sort_by_key(|c| c.x0);
+    let min_extent = (0.3 * params.occluded_min_side) as usize;
+    let mut out = Vec::new();
+    for seed in holes {
+        let (bw, bh) = (seed.x1 - seed.x0, seed.y1 - seed.y0);
+        if bw.min(bh) < min_extent || seed.area < 2 * min_extent * min_extent {
+            continue;
+        }
+        let g = bw.max(bh) / 3 + 1;
+        let (gx0, gy0, gx1, gy1) = (seed.x0.saturating_sub(g), seed.y0.saturating_sub(g), seed.x1 + g, seed.y1 + g);
+        let lo = by_x.partition_point(|c| c.x0 < gx0);
+        let hi = by_x.partition_point(|c| c.x0 < gx1);
+        let members: Vec<&WhiteComponent> =
+            by_x[lo..hi].iter().copied().filter(|c| c.y0 >= gy0 && c.x1 <= gx1 && c.y1 <= gy1).collect();
+        // The largest piece seeds the group (the others would find the same tag, or less of it).
+        if members.iter().any(|c| c.area > seed.area || (c.area == seed.area && (c.y0, c.x0) < (seed.y0, seed.x0))) {
+            continue;
+        }
+        out.push(members);
+    }
+    out
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -800,6 +998,23 @@ pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, pa
         own.extend(a);
         own.extend(b);
         inner.extend(c);
+    }
+    if params.occluded && params.occluded_hole {
+        // The white insides of borders (pieces down to two pixels: the black cells can cut a small tag's
+        // inside into slivers), at most half the image.
+        let max_extent = binary.width.max(binary.height) / 2;
+        let holes = segment::white_components(binary, 2, 1, max_extent);
+        let groups = hole_groups(&holes, params);
+        let from_holes: Vec<Option<Quad>> = if parallel {
+            groups.par_iter().map(|g| fit_from_hole(binary, g, params)).collect()
+        } else {
+            groups.iter().map(|g| fit_from_hole(binary, g, params)).collect()
+        };
+        for q in from_holes.into_iter().flatten() {
+            if !inner.iter().any(|o| same_tag(&q, o, 16.0)) {
+                inner.push(q);
+            }
+        }
     }
     // A quad found from an inner edge that is the same tag as a quad of a component's own contour: that
     // one stands.
