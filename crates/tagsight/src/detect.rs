@@ -346,14 +346,21 @@ impl Detector {
             min_extent: (min_side_dec * 0.6).max(3.0) as usize,
             drop_border: !at_border,
         };
-        let mut comps = segment::segment(&bin, &seg_params);
+        // The white components too when the quad stage searches from the insides of borders.
+        let hole_search = p.quad.occluded && p.quad.occluded_hole;
+        let (mut comps, holes) = if hole_search {
+            let (c, h) = segment::segment_with_holes(&bin, &seg_params, quad::hole_max_extent(&bin));
+            (c, Some(h))
+        } else {
+            (segment::segment(&bin, &seg_params), None)
+        };
         if at_border {
             let (w, h) = (bin.width, bin.height);
             comps.retain(|c| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h);
         }
         // The quad stage's own bound (decimated pixels) or the one min_tag_size implies, whichever is larger.
         let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side), ..p.quad.clone() };
-        let quads = quad::fit_quads(&bin, &comps, &qp, parallel);
+        let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
         let full = quads

@@ -21,7 +21,7 @@
 //! from its sides for the outer edge and fits each side's line robustly to the edge points found.
 
 use crate::image::ImageBuf;
-use crate::segment::{self, Component, WhiteComponent};
+use crate::segment::{self, Component, WhiteComponent, WhiteComponents};
 use crate::threshold::BLACK;
 crate::params! {
     /// Parameters of the quad stage.
@@ -298,8 +298,8 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
             }
         };
         let mut found: Vec<[f64; 2]> = Vec::new();
-        // From the white inside (small tags), one ray per pixel of the outer side.
-        let steps = if seed == Seed::Hole { (2.0 * l).ceil() as usize } else { l.ceil() as usize };
+        // From the white inside, one ray per pixel of the outer side (small tags), at most 24.
+        let steps = if seed == Seed::Hole { ((2.0 * l).ceil() as usize).min(24) } else { l.ceil() as usize };
         for k in 0..=steps {
             let t = -0.5 + 2.0 * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
@@ -318,11 +318,7 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
                 d += 1.0;
             }
         }
-        let line = robust_line(&found, tol);
-        if dbg_at(qi[0]) {
-            eprintln!("  INNER {seed:?} side {i} found {} line {}", found.len(), line.is_some());
-        }
-        let line = line?;
+        let line = robust_line(&found, tol)?;
         // Normal pointing outwards, as the inner side's.
         lines[i] = if line.n[0] * out[0] + line.n[1] * out[1] < 0.0 {
             Line2 { n: [-line.n[0], -line.n[1]], c: -line.c }
@@ -331,9 +327,6 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         };
     }
     let q = corners_of(&lines)?;
-    if dbg_at(qi[0]) {
-        eprintln!("  INNER q {q:?} plaus {} ratio {}", plausible(&q, params), polygon_area(&q) / polygon_area(&qi));
-    }
     if !plausible(&q, params) {
         return None;
     }
@@ -367,11 +360,7 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
             }
         }
     }
-    let v = visibility(&q, &edge_pts, tol);
-    if dbg_at(qi[0]) {
-        eprintln!("  INNER vis {v:?}");
-    }
-    v
+    visibility(&q, &edge_pts, tol)
 }
 
 /// What the inner quad of [`fit_from_inner`] is.
@@ -383,18 +372,6 @@ enum Seed {
     /// The white inside of the border ([`fit_from_hole`]): the inner edge itself.
     Hole,
 }
-
-// DBG-BEGIN
-pub(crate) fn dbg_at(p: [f64; 2]) -> bool {
-    static R: std::sync::OnceLock<Option<[f64; 4]>> = std::sync::OnceLock::new();
-    let r = R.get_or_init(|| {
-        let v = std::env::var("TSDBG").ok()?;
-        let f: Vec<f64> = v.split(',').filter_map(|x| x.parse().ok()).collect();
-        (f.len() == 4).then(|| [f[0], f[1], f[2], f[3]])
-    });
-    r.is_some_and(|r| p[0] >= r[0] && p[1] >= r[1] && p[0] <= r[2] && p[1] <= r[3])
-}
-// DBG-END
 
 fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<Line2> {
     let l = dist(a, b);
@@ -413,52 +390,36 @@ fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<Line2> {
 /// outwards search of [`fit_from_inner`]. This finds tags whose border merged with a dark cover and has no
 /// black line of its own along its inner edge (small tags, whose border is solid black in the binary image;
 /// noisy ones).
-fn fit_from_hole(binary: &ImageBuf, members: &[&WhiteComponent], params: &QuadParams) -> Option<Quad> {
-    // The pieces' boundary pixels: the ends of their runs, and the pixels with black above or below.
-    let w = binary.width;
-    let black = |x: usize, y: usize| binary.data[y * w + x] == BLACK;
+fn fit_from_hole(
+    binary: &ImageBuf,
+    holes: &WhiteComponents,
+    members: &[&WhiteComponent],
+    params: &QuadParams,
+) -> Option<Quad> {
+    // The hull of the pieces is the hull of their runs' ends.
     let mut pts: Vec<[f64; 2]> = Vec::new();
     let mut area = 0usize;
     for m in members {
         area += m.area;
-        for &(y, x0, x1) in &m.runs {
-            let y = y as usize;
-            for x in x0 as usize..x1 as usize {
-                if x == x0 as usize || x + 1 == x1 as usize || black(x, y - 1) || black(x, y + 1) {
-                    pts.push([x as f64, y as f64]);
-                }
-            }
+        for &(y, x0, x1) in holes.runs_of(m) {
+            pts.push([x0 as f64, y as f64]);
+            pts.push([(x1 - 1) as f64, y as f64]);
         }
     }
     let hull = convex_hull(&pts);
     if hull.len() < 4 {
         return None;
     }
-    let dbg = dbg_at(hull[0]);
     let hull_area = polygon_area(&hull);
-    let mut qi = enclosing_parallelogram(&hull)?;
-    if std::env::var_os("TSREFIT").is_some() {
-    let tol = 1.5;
-    for _ in 0..2 {
-        let mut lines = [Line2 { n: [0.0; 2], c: 0.0 }; 4];
-        for (i, l) in lines.iter_mut().enumerate() {
-            let (a, b) = (qi[i], qi[(i + 1) % 4]);
-            let mut it =
-                pts.iter().copied().filter(|&p| nearest_side(&qi, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
-            *l = tls_line(&mut it).or_else(|| line_through(a, b))?;
-        }
-        qi = corners_of(&lines)?;
-        if !(polygon_area(&qi) > 0.0) {
-            return None;
-        }
-    }
-    }
+    let qi = enclosing_parallelogram(&hull)?;
     let qa = polygon_area(&qi);
     let inner_params = QuadParams { occluded_min_side: 0.4 * params.occluded_min_side, ..params.clone() };
-    if dbg {
-        eprintln!("HOLE members {} area {area} qi {qi:?} plaus {} hull/qa {} area/qa {}", members.len(), plausible(&qi, &inner_params), hull_area / qa, area as f64 / qa);
-    }
-    if !plausible(&qi, &inner_params) || hull_area < 0.8 * qa || (area as f64) < 0.4 * qa {
+    // The hull fills the parallelogram but for the three cut corners (at most about 0.9 of it, at least
+    // about 0.8: 0.81-0.90 on the `occluded` preset); the white is 9 to 13 cells of the 16 (0.57-0.85).
+    if !plausible(&qi, &inner_params)
+        || !(0.78 * qa..=0.94 * qa).contains(&hull_area)
+        || !(0.4 * qa..=0.92 * qa).contains(&(area as f64))
+    {
         return None;
     }
     fit_from_inner(binary, &qi, 1.5, params, Seed::Hole)
@@ -514,29 +475,67 @@ fn enclosing_parallelogram(hull: &[[f64; 2]]) -> Option<[[f64; 2]; 4]> {
 /// The white components that are the pieces of one tag's inside, each group given by its largest piece:
 /// the components whose bounding boxes lie in that piece's grown by a third of its size (the pieces of the
 /// four by four cells are at least three cells of them wide or tall, the others within a cell of them).
-fn hole_groups<'a>(holes: &'a [WhiteComponent], params: &QuadParams) -> Vec<Vec<&'a WhiteComponent>> {
-    let mut by_x: Vec<&WhiteComponent> = holes.iter().collect();
+fn hole_groups<'a>(holes: &'a WhiteComponents, own: &[Quad], params: &QuadParams) -> Vec<Vec<&'a WhiteComponent>> {
+    let mut by_x: Vec<&WhiteComponent> = holes.comps.iter().collect();
     by_x.sort_by_key(|c| c.x0);
     let min_extent = (0.3 * params.occluded_min_side) as usize;
     let mut out = Vec::new();
-    for seed in holes {
+    for seed in &holes.comps {
         let (bw, bh) = (seed.x1 - seed.x0, seed.y1 - seed.y0);
         if bw.min(bh) < min_extent || seed.area < 2 * min_extent * min_extent {
+            continue;
+        }
+        // Inside a tag-sized quad of a component's own contour: that tag's inside (or no tag's), which
+        // the quad stands for.
+        let centre = [(seed.x0 + seed.x1) as f64 / 2.0, (seed.y0 + seed.y1) as f64 / 2.0];
+        let bbox_area = (bw * bh) as f64;
+        if own.iter().any(|q| {
+            (2.5 * bbox_area..=9.0 * bbox_area).contains(&polygon_area(&q.corners))
+                && !q.is_occluded()
+                && (0..4).all(|j| cross(q.corners[j], q.corners[(j + 1) % 4], centre) > 0.0)
+        }) {
             continue;
         }
         let g = bw.max(bh) / 3 + 1;
         let (gx0, gy0, gx1, gy1) = (seed.x0.saturating_sub(g), seed.y0.saturating_sub(g), seed.x1 + g, seed.y1 + g);
         let lo = by_x.partition_point(|c| c.x0 < gx0);
         let hi = by_x.partition_point(|c| c.x0 < gx1);
-        let members: Vec<&WhiteComponent> =
+        let near: Vec<&WhiteComponent> =
             by_x[lo..hi].iter().copied().filter(|c| c.y0 >= gy0 && c.x1 <= gx1 && c.y1 <= gy1).collect();
         // The largest piece seeds the group (the others would find the same tag, or less of it).
-        if members.iter().any(|c| c.area > seed.area || (c.area == seed.area && (c.y0, c.x0) < (seed.y0, seed.x0))) {
+        if near.iter().any(|c| c.area > seed.area || (c.area == seed.area && (c.y0, c.x0) < (seed.y0, seed.x0))) {
             continue;
+        }
+        // The pieces are cut apart where a black cell meets another at a corner, by a thin line of black:
+        // a piece joins the group when it comes within `gap` black pixels of a piece in it (a white speck
+        // in the border is farther from the inside).
+        let gap = 1;
+        let mut members: Vec<&WhiteComponent> = vec![seed];
+        let mut left: Vec<&WhiteComponent> = near.into_iter().filter(|c| !std::ptr::eq(*c, seed)).collect();
+        let mut k = 0;
+        while k < members.len() {
+            let m = members[k];
+            let (joined, rest): (Vec<_>, Vec<_>) = left.into_iter().partition(|c| pieces_touch(holes, m, c, gap));
+            members.extend(joined);
+            left = rest;
+            k += 1;
         }
         out.push(members);
     }
     out
+}
+
+/// Whether two white components come within `gap` pixels of each other (at most `gap` black pixels
+/// between them along a row, a column or a diagonal).
+fn pieces_touch(holes: &WhiteComponents, a: &WhiteComponent, b: &WhiteComponent, gap: u32) -> bool {
+    let g = gap as usize + 1;
+    if a.x0 > b.x1 + g || b.x0 > a.x1 + g || a.y0 > b.y1 + g || b.y0 > a.y1 + g {
+        return false;
+    }
+    let g = gap + 1;
+    holes.runs_of(a).iter().any(|&(ya, a0, a1)| {
+        holes.runs_of(b).iter().any(|&(yb, b0, b1)| ya.abs_diff(yb) <= g && a0 <= b1 - 1 + g && b0 <= a1 - 1 + g)
+    })
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -985,8 +984,30 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
     (0..4).any(|i| point_segment_dist2(p, q[i], q[(i + 1) % 4]) <= tol * tol)
 }
 
-/// Stage entry point: fits quads to all components (in parallel when `parallel`).
+/// Stage entry point: fits quads to all components (in parallel when `parallel`), and with
+/// `params.occluded_hole` to the white insides of borders (see [`fit_quads_with`]).
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
+    let holes = (params.occluded && params.occluded_hole)
+        .then(|| segment::white_components(binary, 2, 1, hole_max_extent(binary)));
+    fit_quads_with(binary, comps, holes.as_ref(), params, parallel)
+}
+
+/// The largest white component tried as a border's inside ([`QuadParams::occluded_hole`]): half the
+/// image either way.
+pub fn hole_max_extent(binary: &ImageBuf) -> usize {
+    binary.width.max(binary.height) / 2
+}
+
+/// [`fit_quads`] with the white components of the binary image already found
+/// ([`segment::segment_with_holes`], pieces down to two pixels, at most [`hole_max_extent`]); `None`:
+/// no search from the white insides of borders.
+pub fn fit_quads_with(
+    binary: &ImageBuf,
+    comps: &[Component],
+    holes: Option<&WhiteComponents>,
+    params: &QuadParams,
+    parallel: bool,
+) -> Vec<Quad> {
     use rayon::prelude::*;
     let fits: Vec<[Option<Quad>; 3]> = if parallel {
         comps.par_iter().map(|c| fit_quad(binary, c, params)).collect()
@@ -999,16 +1020,12 @@ pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, pa
         own.extend(b);
         inner.extend(c);
     }
-    if params.occluded && params.occluded_hole {
-        // The white insides of borders (pieces down to two pixels: the black cells can cut a small tag's
-        // inside into slivers), at most half the image.
-        let max_extent = binary.width.max(binary.height) / 2;
-        let holes = segment::white_components(binary, 2, 1, max_extent);
-        let groups = hole_groups(&holes, params);
+    if let Some(holes) = holes.filter(|_| params.occluded && params.occluded_hole) {
+        let groups = hole_groups(holes, &own, params);
         let from_holes: Vec<Option<Quad>> = if parallel {
-            groups.par_iter().map(|g| fit_from_hole(binary, g, params)).collect()
+            groups.par_iter().map(|g| fit_from_hole(binary, holes, g, params)).collect()
         } else {
-            groups.iter().map(|g| fit_from_hole(binary, g, params)).collect()
+            groups.iter().map(|g| fit_from_hole(binary, holes, g, params)).collect()
         };
         for q in from_holes.into_iter().flatten() {
             if !inner.iter().any(|o| same_tag(&q, o, 16.0)) {

@@ -67,29 +67,79 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
     }
 }
 
-/// Finds the 8-connected components of [`BLACK`] pixels in a binary image.
-pub fn segment(binary: &ImageBuf, params: &SegmentParams) -> Vec<Component> {
+/// Both colours' row runs of a binary image, in one pass: `[black, white]`, each with the index of
+/// every row's first run (and one past the last row's).
+struct Runs {
+    runs: [Vec<Run>; 2],
+    row_start: [Vec<usize>; 2],
+}
+
+fn scan(binary: &ImageBuf) -> Runs {
     let (w, h) = (binary.width, binary.height);
-    let mut runs: Vec<Run> = Vec::new();
-    let mut row_start: Vec<usize> = Vec::with_capacity(h + 1);
+    let mut out =
+        Runs { runs: [Vec::new(), Vec::new()], row_start: [Vec::with_capacity(h + 1), Vec::with_capacity(h + 1)] };
     for y in 0..h {
-        row_start.push(runs.len());
+        out.row_start[0].push(out.runs[0].len());
+        out.row_start[1].push(out.runs[1].len());
         let row = &binary.data[y * w..(y + 1) * w];
-        let mut x = 0;
-        while x < w {
-            if row[x] == BLACK {
-                let s = x;
-                while x < w && row[x] == BLACK {
-                    x += 1;
+        scan_row(row, y as u32, &mut out.runs);
+    }
+    out.row_start[0].push(out.runs[0].len());
+    out.row_start[1].push(out.runs[1].len());
+    out
+}
+
+/// One row's runs, pushed onto `runs[0]` (black) and `runs[1]` (white). Eight pixels at a time: the
+/// bytes that differ from their left neighbour are the candidate colour changes.
+fn scan_row(row: &[u8], y: u32, runs: &mut [Vec<Run>; 2]) {
+    let w = row.len();
+    if w == 0 {
+        return;
+    }
+    let mut start = 0usize;
+    let mut black = row[0] == BLACK;
+    let push = |runs: &mut [Vec<Run>; 2], s: usize, e: usize, black: bool| {
+        runs[usize::from(!black)].push(Run { y, x0: s as u32, x1: e as u32 });
+    };
+    let mut x = 1;
+    while x + 8 <= w {
+        let a = u64::from_le_bytes(row[x..x + 8].try_into().expect("8 bytes"));
+        let b = u64::from_le_bytes(row[x - 1..x + 7].try_into().expect("8 bytes"));
+        let mut t = a ^ b;
+        if t != 0 {
+            // Bit 0 of each byte: whether any bit of that byte differs.
+            t |= t >> 4;
+            t |= t >> 2;
+            t |= t >> 1;
+            t &= 0x0101_0101_0101_0101;
+            while t != 0 {
+                let pos = x + (t.trailing_zeros() / 8) as usize;
+                t &= t - 1;
+                if (row[pos] == BLACK) != black {
+                    push(runs, start, pos, black);
+                    start = pos;
+                    black = !black;
                 }
-                runs.push(Run { y: y as u32, x0: s as u32, x1: x as u32 });
-            } else {
-                x += 1;
             }
         }
+        x += 8;
     }
-    row_start.push(runs.len());
+    for (pos, &v) in row.iter().enumerate().skip(x) {
+        if (v == BLACK) != black {
+            push(runs, start, pos, black);
+            start = pos;
+            black = !black;
+        }
+    }
+    push(runs, start, w, black);
+}
+
+/// Union-find over the runs of one colour: 8-connected (runs of adjacent rows that touch diagonally are
+/// joined) or 4-connected (they must share a column). The parent array, roots the first run in scan order.
+fn unite(runs: &[Run], row_start: &[usize], eight: bool) -> Vec<u32> {
+    let h = row_start.len() - 1;
     let mut parent: Vec<u32> = (0..runs.len() as u32).collect();
+    let d = u32::from(eight);
     for y in 1..h {
         let (a0, a1) = (row_start[y - 1], row_start[y]);
         let (b0, b1) = (row_start[y], row_start[y + 1]);
@@ -98,16 +148,40 @@ pub fn segment(binary: &ImageBuf, params: &SegmentParams) -> Vec<Component> {
             let rb = runs[j];
             // Skip runs of the previous row that end before this one starts (8-connectivity: touch
             // diagonally when prev.x1 == rb.x0).
-            while i < a1 && runs[i].x1 < rb.x0 {
+            while i < a1 && runs[i].x1 + d <= rb.x0 {
                 i += 1;
             }
             let mut k = i;
-            while k < a1 && runs[k].x0 <= rb.x1 {
+            while k < a1 && runs[k].x0 < rb.x1 + d {
                 union(&mut parent, j as u32, k as u32);
                 k += 1;
             }
         }
     }
+    parent
+}
+
+/// Finds the 8-connected components of [`BLACK`] pixels in a binary image.
+pub fn segment(binary: &ImageBuf, params: &SegmentParams) -> Vec<Component> {
+    let r = scan(binary);
+    black_components(binary, &r, params)
+}
+
+/// [`segment`] and [`white_components`] (with `min_area` 2, `min_extent` 1 and `max_extent`), the binary
+/// image scanned once.
+pub fn segment_with_holes(
+    binary: &ImageBuf,
+    params: &SegmentParams,
+    max_extent: usize,
+) -> (Vec<Component>, WhiteComponents) {
+    let r = scan(binary);
+    (black_components(binary, &r, params), white_of(binary, &r, 2, 1, max_extent))
+}
+
+fn black_components(binary: &ImageBuf, r: &Runs, params: &SegmentParams) -> Vec<Component> {
+    let (w, h) = (binary.width, binary.height);
+    let runs = &r.runs[0];
+    let mut parent = unite(runs, &r.row_start[0], true);
     // Gather stats per root.
     let mut index_of_root: Vec<u32> = vec![u32::MAX; runs.len()];
     let mut comps: Vec<Component> = Vec::new();
@@ -159,51 +233,38 @@ pub struct WhiteComponent {
     pub x1: usize,
     /// Bounding box: one past the last row.
     pub y1: usize,
-    /// Its runs `(row, first column, one past the last column)`, in scan order.
+    /// Its runs: the range of [`WhiteComponents::runs`] that holds them.
+    pub runs: std::ops::Range<usize>,
+}
+
+/// The result of [`white_components`]: the components and their runs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WhiteComponents {
+    /// The components.
+    pub comps: Vec<WhiteComponent>,
+    /// The components' runs `(row, first column, one past the last column)`, each component's together
+    /// in scan order.
     pub runs: Vec<(u32, u32, u32)>,
+}
+
+impl WhiteComponents {
+    /// The runs of component `c`.
+    pub fn runs_of(&self, c: &WhiteComponent) -> &[(u32, u32, u32)] {
+        &self.runs[c.runs.clone()]
+    }
 }
 
 /// Finds the 4-connected components of white (non-[`BLACK`]) pixels in a binary image that do not
 /// touch the image border, at least `min_area` pixels and `min_extent` wide and tall, at most
 /// `max_extent` either way (the white inside of a tag's border: see `quad::fit_from_hole`).
-pub fn white_components(binary: &ImageBuf, min_area: usize, min_extent: usize, max_extent: usize) -> Vec<WhiteComponent> {
+pub fn white_components(binary: &ImageBuf, min_area: usize, min_extent: usize, max_extent: usize) -> WhiteComponents {
+    white_of(binary, &scan(binary), min_area, min_extent, max_extent)
+}
+
+fn white_of(binary: &ImageBuf, r: &Runs, min_area: usize, min_extent: usize, max_extent: usize) -> WhiteComponents {
     let (w, h) = (binary.width, binary.height);
-    let mut runs: Vec<Run> = Vec::new();
-    let mut row_start: Vec<usize> = Vec::with_capacity(h + 1);
-    for y in 0..h {
-        row_start.push(runs.len());
-        let row = &binary.data[y * w..(y + 1) * w];
-        let mut x = 0;
-        while x < w {
-            if row[x] != BLACK {
-                let s = x;
-                while x < w && row[x] != BLACK {
-                    x += 1;
-                }
-                runs.push(Run { y: y as u32, x0: s as u32, x1: x as u32 });
-            } else {
-                x += 1;
-            }
-        }
-    }
-    row_start.push(runs.len());
-    let mut parent: Vec<u32> = (0..runs.len() as u32).collect();
-    for y in 1..h {
-        let (a0, a1) = (row_start[y - 1], row_start[y]);
-        let mut i = a0;
-        for j in row_start[y]..row_start[y + 1] {
-            let rb = runs[j];
-            // 4-connectivity: runs of the previous row that share a column with this one.
-            while i < a1 && runs[i].x1 <= rb.x0 {
-                i += 1;
-            }
-            let mut k = i;
-            while k < a1 && runs[k].x0 < rb.x1 {
-                union(&mut parent, j as u32, k as u32);
-                k += 1;
-            }
-        }
-    }
+    let runs = &r.runs[1];
+    let mut parent = unite(runs, &r.row_start[1], false);
     // Stats per root first; runs gathered only for the components kept.
     const NONE: u32 = u32::MAX;
     let mut stat_of_root: Vec<u32> = vec![NONE; runs.len()];
@@ -226,6 +287,7 @@ pub fn white_components(binary: &ImageBuf, min_area: usize, min_extent: usize, m
     }
     let mut out_of_stat: Vec<u32> = vec![NONE; stats.len()];
     let mut out: Vec<WhiteComponent> = Vec::new();
+    let mut start = 0usize;
     for (k, &(area, x0, y0, x1, y1)) in stats.iter().enumerate() {
         let (bw, bh) = (x1 - x0, y1 - y0);
         if area >= min_area
@@ -236,16 +298,31 @@ pub fn white_components(binary: &ImageBuf, min_area: usize, min_extent: usize, m
             && !(x0 == 0 || y0 == 0 || x1 == w || y1 == h)
         {
             out_of_stat[k] = out.len() as u32;
-            out.push(WhiteComponent { area, x0, y0, x1, y1, runs: Vec::new() });
+            // Its runs: counted below, placed after the previous component's.
+            out.push(WhiteComponent { area, x0, y0, x1, y1, runs: start..start });
         }
     }
+    for i in 0..runs.len() {
+        let o = out_of_stat[stat_of_root[root_of[i] as usize] as usize];
+        if o != NONE {
+            out[o as usize].runs.end += 1;
+        }
+    }
+    for c in out.iter_mut() {
+        let n = c.runs.len();
+        c.runs = start..start;
+        start += n;
+    }
+    let mut kept = vec![(0u32, 0u32, 0u32); start];
     for (i, run) in runs.iter().enumerate() {
         let o = out_of_stat[stat_of_root[root_of[i] as usize] as usize];
         if o != NONE {
-            out[o as usize].runs.push((run.y, run.x0, run.x1));
+            let c = &mut out[o as usize];
+            kept[c.runs.end] = (run.y, run.x0, run.x1);
+            c.runs.end += 1;
         }
     }
-    out
+    WhiteComponents { comps: out, runs: kept }
 }
 
 #[cfg(test)]
@@ -297,12 +374,14 @@ mod tests {
         // Two holes touching diagonally are two components (the black ring around them is 8-connected);
         // the white outside touches the border and is dropped.
         let b = img(&["........", ".######.", ".#..####", ".#..#..#", ".####..#", ".#######", "........"]);
-        let mut c = white_components(&b, 1, 1, 100);
+        let w = white_components(&b, 1, 1, 100);
+        let mut c = w.comps.clone();
         c.sort_by_key(|c| (c.y0, c.x0));
         assert_eq!(c.len(), 2, "{c:?}");
         assert_eq!((c[0].area, c[0].x0, c[0].y0, c[0].x1, c[0].y1), (4, 2, 2, 4, 4));
-        assert_eq!(c[0].runs, vec![(2, 2, 4), (3, 2, 4)]);
+        assert_eq!(w.runs_of(&c[0]), [(2, 2, 4), (3, 2, 4)]);
         assert_eq!((c[1].area, c[1].x0, c[1].y0), (4, 5, 3));
-        assert!(white_components(&b, 1, 1, 1).is_empty());
+        assert_eq!(w.runs_of(&c[1]), [(3, 5, 7), (4, 5, 7)]);
+        assert!(white_components(&b, 1, 1, 1).comps.is_empty());
     }
 }
