@@ -3,6 +3,8 @@ corner up to 1.5 cells deep, or over up to a third of a side — is found from t
 parts of its sides, flagged ``occluded`` with the covered corners, and its corners are as good as a clean
 tag's. Checked against the `occluded` synth preset's exact truth; tags seen whole are never flagged."""
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -186,3 +188,56 @@ def test_dark_cover_merged_with_the_border_is_found():
     assert n >= 15 and fp == 0
     assert found >= 0.55 * n, f"{found} of {n}"
     assert occ_err and np.median(occ_err) <= 0.05, np.median(occ_err)
+
+
+def _occluded_frame(seed, i):
+    """Frame ``i`` of ``make_dataset("occluded", n, seed)`` alone (it depends only on seed and index)."""
+    p = synth.PRESETS["occluded"]
+    rng = np.random.default_rng([seed, i, zlib.crc32(b"occluded")])
+    img, truth = synth.render_scene(seed=rng, **p.make(rng, *p.size))
+    return img, truth
+
+
+# The tags of 240 `occluded` frames (seeds 100, 21, 7, 3; 60 each) that neither the component's own contour
+# nor the line along the border's inner edge finds: a dark or grey cover merges the border with the dark
+# outside, and the border is solid black in the binary image (or its inner line is broken), so there is no
+# inner line to search from.
+_FROM_THE_WHITE_INSIDE = [(100, 3), (100, 20), (100, 22), (100, 50), (21, 28), (21, 38), (21, 47), (21, 52),
+                          (21, 57), (7, 50), (7, 53), (3, 12), (3, 51)]
+
+
+def test_merged_border_is_found_from_its_white_inside():
+    # The white inside of the border (a hole of the merged blob, cut into pieces by the black cells) seeds the
+    # outwards search for the outer edge (quad_occluded_hole). Measured: all 13 found (0 with
+    # quad_occluded_hole=False, as on main before it), every corner within 0.05 px; 238 of the 240 frames
+    # found in all (225 before), 0 false positives.
+    on, off = tagsight.Detector(), tagsight.Detector(quad_occluded_hole=False)
+    found_off, occ_err = 0, []
+    for seed, i in _FROM_THE_WHITE_INSIDE:
+        img, truth = _occluded_frame(seed, i)
+        (tag,) = truth["tags"]
+        pairs, extra = match(on.detect(img), truth["tags"])
+        assert extra == []
+        d = pairs[0][1]
+        assert d is not None and d.id == tag["id"], (seed, i)
+        e = np.linalg.norm(d.corners - tag["corners"], axis=1)
+        assert e.max() < 0.25, (seed, i, e)
+        # A corner flagged covered is covered.
+        assert not any(f and not o for f, o in zip(d.occluded_corners, tag["occluded"])), (seed, i)
+        occ_err += [e[k] for k in range(4) if tag["occluded"][k]]
+        found_off += match(off.detect(img), truth["tags"])[0][0][1] is not None
+    assert found_off <= 2, found_off
+    assert occ_err and np.median(occ_err) <= 0.05
+
+
+def test_hole_search_adds_no_false_positives_on_real_photos_of_other_markers():
+    # AprilTag's and OpenCV's own photos (markers with white insides and black borders, no course tag).
+    cv2 = pytest.importorskip("cv2")
+    import pathlib
+    data = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+    paths = sorted((data / "aruco_photos").glob("*.jpg")) + sorted((data / "apriltag_test").glob("*.jpg"))
+    if not paths:
+        pytest.skip("../shared/data is not there")
+    det = tagsight.Detector()
+    for path in paths:
+        assert det.detect(cv2.imread(str(path))) == [], path.name

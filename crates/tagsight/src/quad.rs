@@ -1194,8 +1194,59 @@ mod tests {
             assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
         }
         assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
-        // Switched off, nothing finds it.
-        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        // Switched off, nothing finds it (the search from the white inside finds it too).
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, occluded_hole: false, ..params }, false);
         assert!(off.iter().all(|q| q.corners.iter().all(|c| dist(*c, outer[0]) > 5.0)), "{off:?}");
+        let hole = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        assert!(hole.iter().any(|q| q.corners.iter().all(|c| outer.iter().any(|p| dist(*c, *p) < 1.5))), "{hole:?}");
+    }
+
+    #[test]
+    fn small_solid_border_merged_with_a_dark_cover_is_found_from_its_white_inside() {
+        // A small tag (8 cells of 4 px, tilted) whose border is solid black in the binary image (no line of
+        // its own along its inner edge), ID 0: its white inside is cut by the black ID and orientation cells
+        // into three pieces that touch only at corners. A dark cover over one corner runs off the image, so
+        // the border's component touches the image edge and is dropped: only the white inside finds it.
+        let (w, h) = (80usize, 80usize);
+        let (cx, cy, cell, ang) = (38.0, 42.0, 4.0, 0.3f64);
+        let (c, s) = (ang.cos(), ang.sin());
+        // Tag coordinates (cells, 0..8) of an image point.
+        let to_tag = |x: f64, y: f64| {
+            let (dx, dy) = (x - cx, y - cy);
+            ((c * dx + s * dy) / cell + 4.0, (-s * dx + c * dy) / cell + 4.0)
+        };
+        let of_tag = |u: f64, v: f64| {
+            let (a, b) = ((u - 4.0) * cell, (v - 4.0) * cell);
+            [cx + c * a - s * b, cy + s * a + c * b]
+        };
+        let pattern = crate::tag::pattern(0).unwrap();
+        let outer = [of_tag(0.0, 0.0), of_tag(8.0, 0.0), of_tag(8.0, 8.0), of_tag(0.0, 8.0)];
+        let mut b = ImageBuf::filled(w, h, 1, WHITE);
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = to_tag(x as f64, y as f64);
+                let in_tag = (0.0..8.0).contains(&u) && (0.0..8.0).contains(&v);
+                let black_cell = in_tag && !pattern[v as usize][u as usize];
+                // The cover: a disc on corner 1 (TR), and a band from it to the image's top edge.
+                let p1 = outer[1];
+                let cover = (x as f64 - p1[0]).hypot(y as f64 - p1[1]) <= 1.2 * cell
+                    || ((x as f64 - p1[0]).abs() <= 3.0 && (y as f64) <= p1[1]);
+                if black_cell || cover {
+                    b.set(x, y, BLACK);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        let params = QuadParams::default();
+        let found = |q: &Quad| q.corners.iter().all(|c| outer.iter().any(|p| dist(*c, *p) < 1.5));
+        let quads = fit_quads(&b, &comps, &params, false);
+        let q = quads.iter().find(|q| found(q)).unwrap_or_else(|| panic!("{quads:?}"));
+        assert!(q.is_occluded(), "{q:?}");
+        // The covered corner is flagged, the others not.
+        let k = (0..4).min_by(|&i, &j| dist(q.corners[i], outer[1]).total_cmp(&dist(q.corners[j], outer[1]))).unwrap();
+        assert!(q.occluded[k], "{q:?}");
+        assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_hole: false, ..params }, false);
+        assert!(!off.iter().any(found), "{off:?}");
     }
 }
