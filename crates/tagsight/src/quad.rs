@@ -333,13 +333,29 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
     // one's area (less the width of the inner line, which the contour lies outside of).
     let ratio = polygon_area(&q) / polygon_area(&qi);
-    // From the white inside: four times, a little more where the threshold ate into the white.
+    // From the white inside: four times (3.64-4.01 on the `occluded` preset: the quad is at the boundary
+    // pixels, about half a pixel in, the white eaten into by the threshold).
     let ratios = match seed {
         Seed::InnerLine => 2.0..=6.0,
-        Seed::Hole => 3.0..=7.0,
+        Seed::Hole => 3.3..=4.8,
     };
     if !ratios.contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
         return None;
+    }
+    if seed == Seed::Hole {
+        // The inside is the middle of the tag: the tag's centre is where the diagonals of both squares meet
+        // (under perspective too), and each inner corner lies on the diagonal to its outer corner (on the
+        // `occluded` preset: within 0.021 and 0.048 of the side; other quads the search finds, 0.057 and
+        // 0.135 median).
+        let cq = meet(&line_through(q[0], q[2])?, &line_through(q[1], q[3])?)?;
+        let side = (0..4).map(|i| dist(q[i], q[(i + 1) % 4])).sum::<f64>() / 4.0;
+        let on_diagonal = qi.iter().all(|&p| {
+            let k = (0..4).min_by(|&a, &b| dist(q[a], p).total_cmp(&dist(q[b], p))).unwrap_or(0);
+            line_through(cq, q[k]).is_some_and(|l| (l.n[0] * p[0] + l.n[1] * p[1] - l.c).abs() <= 0.08 * side)
+        });
+        if dist(cq, centre) > 0.05 * side || !on_diagonal {
+            return None;
+        }
     }
     // Where the border is seen: the points of each side where the binary image steps from black inside
     // to white outside within `tol` of the line (rays near the corners run along the next side, so the
