@@ -418,11 +418,13 @@ fn fit_from_hole(
     for m in members {
         area += m.area;
         for &(y, x0, x1) in holes.runs_of(m) {
-            pts.push([x0 as f64, y as f64]);
-            pts.push([(x1 - 1) as f64, y as f64]);
+            pts.push([y as f64, x0 as f64]);
+            pts.push([y as f64, (x1 - 1) as f64]);
         }
     }
-    let hull = convex_hull(&pts);
+    // The points are (y, x): the runs come in scan order, so the hull's sort finds them sorted; the swap
+    // mirrors the plane, so the hull comes back reversed.
+    let hull: Vec<[f64; 2]> = convex_hull(&pts).iter().rev().map(|p| [p[1], p[0]]).collect();
     if hull.len() < 4 {
         return None;
     }
