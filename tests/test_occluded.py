@@ -76,10 +76,11 @@ def test_occluded_tags_are_found_with_good_corners(occluded_run):
             for i in range(4):
                 (occ_err if t["occluded"][i] else vis_err).append(e[i])
     assert fp == 0
-    # Measured on these 40 frames: 38 found (30 without the inner-edge search, quad_occluded_inner=False:
-    # 9 of those 10 misses are dark covers merging the border with dark things beyond the paper; see
-    # test_dark_cover_merged_with_the_border_is_found). Hidden corners 0.012 px median, 1.37 px at worst.
-    assert found / tags >= 0.85, f"recall {found}/{tags}"
+    # Measured on these 40 frames: 40 found (38 without the search from the white inside,
+    # quad_occluded_hole=False; 31 without it and the inner-edge search, quad_occluded_inner=False: most
+    # misses are dark covers merging the border with dark things beyond the paper; see
+    # test_dark_cover_merged_with_the_border_is_found). Hidden corners 0.013 px median, 1.37 px at worst.
+    assert found / tags >= 0.95, f"recall {found}/{tags}"
     assert len(occ_err) >= 10
     assert np.median(occ_err) <= 0.05, np.median(occ_err)
     assert np.max(occ_err) <= 2.0, np.max(occ_err)
