@@ -19,6 +19,9 @@
 //! own. The line along the border's inner edge, which such a cover never reaches, is then a component of
 //! its own (on tags whose border is wide enough to be flat inside): [`fit_from_inner`] searches outwards
 //! from its sides for the outer edge and fits each side's line robustly to the edge points found.
+//! Where there is no such line (small tags, whose border is solid black in the binary image; noisy
+//! borders), the seed is the tag's white inside, a hole of the merged blob cut into pieces by the black
+//! cells ([`fit_from_hole`]): the outer edge is twice as far from the centre as its sides.
 
 use crate::image::ImageBuf;
 use crate::segment::{self, Component, WhiteComponent, WhiteComponents};

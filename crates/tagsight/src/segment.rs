@@ -1,7 +1,9 @@
 //! Stage 2 — connected components of the black pixels (8-connected), by union-find over row runs.
 //!
 //! Each component reports its area, bounding box and the first pixel in scan order (its top-most,
-//! then left-most pixel), from which the quad stage traces the outer boundary.
+//! then left-most pixel), from which the quad stage traces the outer boundary. The white pixels'
+//! 4-connected components (the holes of the black ones) can come from the same row scan
+//! ([`segment_with_holes`]): the quad stage seeds occluded borders from the white inside of a tag.
 
 use crate::image::ImageBuf;
 use crate::threshold::BLACK;
