@@ -19,9 +19,12 @@
 //! own. The line along the border's inner edge, which such a cover never reaches, is then a component of
 //! its own (on tags whose border is wide enough to be flat inside): [`fit_from_inner`] searches outwards
 //! from its sides for the outer edge and fits each side's line robustly to the edge points found.
+//! Where there is no such line (small tags, whose border is solid black in the binary image; noisy
+//! borders), the seed is the tag's white inside, a hole of the merged blob cut into pieces by the black
+//! cells ([`fit_from_hole`]): the outer edge is twice as far from the centre as its sides.
 
 use crate::image::ImageBuf;
-use crate::segment::Component;
+use crate::segment::{self, Component, WhiteComponent, WhiteComponents};
 use crate::threshold::BLACK;
 crate::params! {
     /// Parameters of the quad stage.
@@ -45,6 +48,10 @@ crate::params! {
         /// Also try every component big enough as the line along a border's inner edge, and search
         /// outwards from it for the outer edge (a border merged with a dark cover; see `fit_from_inner`).
         occluded_inner: bool = true,
+        /// Also try the white inside of every border (a hole of its black component, split by the black
+        /// cells into pieces) as the seed of the outwards search (a border merged with a dark cover whose
+        /// border has no line of its own along its inner edge; see `fit_from_hole`).
+        occluded_hole: bool = true,
     }
 }
 
@@ -239,7 +246,7 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     // a cell, one 45 px tag of 60 on `motion` got a second, worse reading).
     let lines = occ.filter(|q| fast.as_ref().is_none_or(|f| !same_tag(q, f, 8.0)));
     // The component may also be the inner edge of a border whose own outer contour was lost.
-    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params));
+    let inner = seed.and_then(|(q, tol)| fit_from_inner(binary, &q, tol, params, Seed::InnerLine));
     [fast, lines, inner]
 }
 
@@ -260,10 +267,14 @@ fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
 /// it, with the dark outline of the paper or the background (the cover reaches at most 1.5 cells in, so
 /// never the inner edge). A border seen whole usually has its own component: [`fit_quads`] keeps this
 /// quad only when no component's own contour gave the same one.
-fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams) -> Option<Quad> {
+fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &QuadParams, seed: Seed) -> Option<Quad> {
     let qi = *qi;
     let side_in: [f64; 4] = std::array::from_fn(|i| dist(qi[i], qi[(i + 1) % 4]));
     let s = side_in.iter().sum::<f64>() / 4.0;
+    // The inner quad's centre (where its diagonals meet: the centre under perspective too) and its
+    // distance from each side's line: the outer edge is twice as far from it (the border is two cells
+    // of the eight, the inside four).
+    let centre = meet(&line_through(qi[0], qi[2])?, &line_through(qi[1], qi[3])?)?;
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |p: [f64; 2]| {
         let (x, y) = (p[0].round() as i32, p[1].round() as i32);
@@ -280,9 +291,18 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         // pixels, in steps of a pixel; each stops at its first step from black to white, the outer edge
         // where it is seen.
         let out = [u[1], -u[0]];
-        let (d0, d1) = (2.0, 0.75 * s);
+        let (d0, d1) = match seed {
+            Seed::InnerLine => (2.0, 0.75 * s),
+            // From the white inside, a cell in (past the line along the inner edge of a border flat
+            // inside), to three cells out.
+            Seed::Hole => {
+                let h = (centre[0] - a[0]) * out[0] + (centre[1] - a[1]) * out[1];
+                (0.5 * -h, 1.5 * -h)
+            }
+        };
         let mut found: Vec<[f64; 2]> = Vec::new();
-        let steps = l.ceil() as usize;
+        // From the white inside, one ray per pixel of the outer side (small tags), at most 24.
+        let steps = if seed == Seed::Hole { ((2.0 * l).ceil() as usize).min(24) } else { l.ceil() as usize };
         for k in 0..=steps {
             let t = -0.5 + 2.0 * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
@@ -316,8 +336,29 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
     // one's area (less the width of the inner line, which the contour lies outside of).
     let ratio = polygon_area(&q) / polygon_area(&qi);
-    if !(2.0..=6.0).contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
+    // From the white inside: four times (3.64-4.01 on the `occluded` preset: the quad is at the boundary
+    // pixels, about half a pixel in, the white eaten into by the threshold).
+    let ratios = match seed {
+        Seed::InnerLine => 2.0..=6.0,
+        Seed::Hole => 3.3..=4.8,
+    };
+    if !ratios.contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
         return None;
+    }
+    if seed == Seed::Hole {
+        // The inside is the middle of the tag: the tag's centre is where the diagonals of both squares meet
+        // (under perspective too), and each inner corner lies on the diagonal to its outer corner (on the
+        // `occluded` preset: within 0.021 and 0.048 of the side; other quads the search finds, 0.057 and
+        // 0.135 median).
+        let cq = meet(&line_through(q[0], q[2])?, &line_through(q[1], q[3])?)?;
+        let side = (0..4).map(|i| dist(q[i], q[(i + 1) % 4])).sum::<f64>() / 4.0;
+        let on_diagonal = qi.iter().all(|&p| {
+            let k = (0..4).min_by(|&a, &b| dist(q[a], p).total_cmp(&dist(q[b], p))).unwrap_or(0);
+            line_through(cq, q[k]).is_some_and(|l| (l.n[0] * p[0] + l.n[1] * p[1] - l.c).abs() <= 0.08 * side)
+        });
+        if dist(cq, centre) > 0.05 * side || !on_diagonal {
+            return None;
+        }
     }
     // Where the border is seen: the points of each side where the binary image steps from black inside
     // to white outside within `tol` of the line (rays near the corners run along the next side, so the
@@ -339,6 +380,183 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         }
     }
     visibility(&q, &edge_pts, tol)
+}
+
+/// What the inner quad of [`fit_from_inner`] is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Seed {
+    /// The contour of the black line along the border's inner edge (about the line's width outside the
+    /// inner edge).
+    InnerLine,
+    /// The white inside of the border ([`fit_from_hole`]): the inner edge itself.
+    Hole,
+}
+
+fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<Line2> {
+    let l = dist(a, b);
+    if !(l > 0.0) {
+        return None;
+    }
+    let n = [-(b[1] - a[1]) / l, (b[0] - a[0]) / l];
+    Some(Line2 { n, c: n[0] * a[0] + n[1] * a[1] })
+}
+
+/// The outer border of a tag found from its white inside (the four by four cells within the border):
+/// `members` are white components ([`segment::white_components`]), the pieces of one hole of a black
+/// component (the black ID and orientation cells split it). Their convex hull is the inside square with
+/// up to three corners cut off (the black orientation cells; the cut sides are at most 1.4 cells long, each
+/// side at least 2 of its 4 cells): the four longest sides of the hull, simplified, are the seed of the
+/// outwards search of [`fit_from_inner`]. This finds tags whose border merged with a dark cover and has no
+/// black line of its own along its inner edge (small tags, whose border is solid black in the binary image;
+/// noisy ones).
+fn fit_from_hole(
+    binary: &ImageBuf,
+    holes: &WhiteComponents,
+    members: &[&WhiteComponent],
+    params: &QuadParams,
+) -> Option<Quad> {
+    // The hull of the pieces is the hull of their runs' ends.
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    let mut area = 0usize;
+    for m in members {
+        area += m.area;
+        for &(y, x0, x1) in holes.runs_of(m) {
+            pts.push([y as f64, x0 as f64]);
+            pts.push([y as f64, (x1 - 1) as f64]);
+        }
+    }
+    // The points are (y, x): the runs come in scan order, so the hull's sort finds them sorted; the swap
+    // mirrors the plane, so the hull comes back reversed.
+    let hull: Vec<[f64; 2]> = convex_hull(&pts).iter().rev().map(|p| [p[1], p[0]]).collect();
+    if hull.len() < 4 {
+        return None;
+    }
+    let hull_area = polygon_area(&hull);
+    let qi = enclosing_parallelogram(&hull)?;
+    let qa = polygon_area(&qi);
+    let inner_params = QuadParams { occluded_min_side: 0.4 * params.occluded_min_side, ..params.clone() };
+    // The hull fills the parallelogram but for the three cut corners (at most about 0.9 of it, at least
+    // about 0.8: 0.81-0.90 on the `occluded` preset); the white is 9 to 13 cells of the 16 (0.57-0.85).
+    if !plausible(&qi, &inner_params)
+        || !(0.78 * qa..=0.94 * qa).contains(&hull_area)
+        || !(0.4 * qa..=0.92 * qa).contains(&(area as f64))
+    {
+        return None;
+    }
+    fit_from_inner(binary, &qi, 1.5, params, Seed::Hole)
+}
+
+/// The smallest parallelogram holding the convex polygon `hull` (positive area): two of its sides
+/// flush with sides of the hull, each opposite side through the hull's farthest vertex. Corners
+/// clockwise on screen.
+fn enclosing_parallelogram(hull: &[[f64; 2]]) -> Option<[[f64; 2]; 4]> {
+    let n = hull.len();
+    // Per hull side: its line (normal pointing inwards) and the hull's width across it.
+    let strips: Vec<(Line2, f64)> = (0..n)
+        .filter_map(|i| {
+            let l = line_through(hull[i], hull[(i + 1) % n])?;
+            let w = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1] - l.c).fold(0.0, |m: f64, d| m.max(d.abs()));
+            Some((l, w))
+        })
+        .collect();
+    let mut best: Option<(f64, usize, usize)> = None;
+    for a in 0..strips.len() {
+        for b in a + 1..strips.len() {
+            let (la, wa) = strips[a];
+            let (lb, wb) = strips[b];
+            let sin = (la.n[0] * lb.n[1] - la.n[1] * lb.n[0]).abs();
+            if sin < 0.2 {
+                continue;
+            }
+            let area = wa * wb / sin;
+            if best.is_none_or(|(ba, _, _)| area < ba) {
+                best = Some((area, a, b));
+            }
+        }
+    }
+    let (_, a, b) = best?;
+    let side = |k: usize, far: bool| {
+        let (l, _) = strips[k];
+        if !far {
+            return l;
+        }
+        // The parallel line through the farthest vertex (same normal).
+        let c = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1]).fold(f64::NEG_INFINITY, f64::max);
+        let c2 = hull.iter().map(|p| l.n[0] * p[0] + l.n[1] * p[1]).fold(f64::INFINITY, f64::min);
+        Line2 { n: l.n, c: if (c - l.c).abs() > (c2 - l.c).abs() { c } else { c2 } }
+    };
+    let (ea, fa, eb, fb) = (side(a, false), side(a, true), side(b, false), side(b, true));
+    let mut q = [meet(&ea, &eb)?, meet(&eb, &fa)?, meet(&fa, &fb)?, meet(&fb, &ea)?];
+    if polygon_area(&q) < 0.0 {
+        q.swap(1, 3);
+    }
+    Some(q)
+}
+
+/// The white components that are the pieces of one tag's inside, each group given by its largest piece:
+/// the components whose bounding boxes lie in that piece's grown by a third of its size (the pieces of the
+/// four by four cells are at least three cells of them wide or tall, the others within a cell of them).
+fn hole_groups<'a>(holes: &'a WhiteComponents, own: &[Quad], params: &QuadParams) -> Vec<Vec<&'a WhiteComponent>> {
+    let mut by_x: Vec<&WhiteComponent> = holes.comps.iter().collect();
+    by_x.sort_by_key(|c| c.x0);
+    let min_extent = (0.3 * params.occluded_min_side) as usize;
+    let mut out = Vec::new();
+    for seed in &holes.comps {
+        let (bw, bh) = (seed.x1 - seed.x0, seed.y1 - seed.y0);
+        if bw.min(bh) < min_extent || seed.area < 2 * min_extent * min_extent {
+            continue;
+        }
+        // Inside a tag-sized quad of a component's own contour: that tag's inside (or no tag's), which
+        // the quad stands for.
+        let centre = [(seed.x0 + seed.x1) as f64 / 2.0, (seed.y0 + seed.y1) as f64 / 2.0];
+        let bbox_area = (bw * bh) as f64;
+        if own.iter().any(|q| {
+            (2.5 * bbox_area..=9.0 * bbox_area).contains(&polygon_area(&q.corners))
+                && !q.is_occluded()
+                && (0..4).all(|j| cross(q.corners[j], q.corners[(j + 1) % 4], centre) > 0.0)
+        }) {
+            continue;
+        }
+        let g = bw.max(bh) / 3 + 1;
+        let (gx0, gy0, gx1, gy1) = (seed.x0.saturating_sub(g), seed.y0.saturating_sub(g), seed.x1 + g, seed.y1 + g);
+        let lo = by_x.partition_point(|c| c.x0 < gx0);
+        let hi = by_x.partition_point(|c| c.x0 < gx1);
+        let near: Vec<&WhiteComponent> =
+            by_x[lo..hi].iter().copied().filter(|c| c.y0 >= gy0 && c.x1 <= gx1 && c.y1 <= gy1).collect();
+        // The largest piece seeds the group (the others would find the same tag, or less of it).
+        if near.iter().any(|c| c.area > seed.area || (c.area == seed.area && (c.y0, c.x0) < (seed.y0, seed.x0))) {
+            continue;
+        }
+        // The pieces are cut apart where a black cell meets another at a corner, by a thin line of black:
+        // a piece joins the group when it comes within `gap` black pixels of a piece in it (a white speck
+        // in the border is farther from the inside).
+        let gap = 1;
+        let mut members: Vec<&WhiteComponent> = vec![seed];
+        let mut left: Vec<&WhiteComponent> = near.into_iter().filter(|c| !std::ptr::eq(*c, seed)).collect();
+        let mut k = 0;
+        while k < members.len() {
+            let m = members[k];
+            let (joined, rest): (Vec<_>, Vec<_>) = left.into_iter().partition(|c| pieces_touch(holes, m, c, gap));
+            members.extend(joined);
+            left = rest;
+            k += 1;
+        }
+        out.push(members);
+    }
+    out
+}
+
+/// Whether two white components come within `gap` pixels of each other (at most `gap` black pixels
+/// between them along a row, a column or a diagonal).
+fn pieces_touch(holes: &WhiteComponents, a: &WhiteComponent, b: &WhiteComponent, gap: u32) -> bool {
+    let g = gap as usize + 1;
+    if a.x0 > b.x1 + g || b.x0 > a.x1 + g || a.y0 > b.y1 + g || b.y0 > a.y1 + g {
+        return false;
+    }
+    let g = gap + 1;
+    holes.runs_of(a).iter().any(|&(ya, a0, a1)| {
+        holes.runs_of(b).iter().any(|&(yb, b0, b1)| ya.abs_diff(yb) <= g && a0 <= b1 - 1 + g && b0 <= a1 - 1 + g)
+    })
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -787,8 +1005,30 @@ fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
     (0..4).any(|i| point_segment_dist2(p, q[i], q[(i + 1) % 4]) <= tol * tol)
 }
 
-/// Stage entry point: fits quads to all components (in parallel when `parallel`).
+/// Stage entry point: fits quads to all components (in parallel when `parallel`), and with
+/// `params.occluded_hole` to the white insides of borders (see [`fit_quads_with`]).
 pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, parallel: bool) -> Vec<Quad> {
+    let holes = (params.occluded && params.occluded_hole)
+        .then(|| segment::white_components(binary, 2, 1, hole_max_extent(binary)));
+    fit_quads_with(binary, comps, holes.as_ref(), params, parallel)
+}
+
+/// The largest white component tried as a border's inside ([`QuadParams::occluded_hole`]): half the
+/// image either way.
+pub fn hole_max_extent(binary: &ImageBuf) -> usize {
+    binary.width.max(binary.height) / 2
+}
+
+/// [`fit_quads`] with the white components of the binary image already found
+/// ([`segment::segment_with_holes`], pieces down to two pixels, at most [`hole_max_extent`]); `None`:
+/// no search from the white insides of borders.
+pub fn fit_quads_with(
+    binary: &ImageBuf,
+    comps: &[Component],
+    holes: Option<&WhiteComponents>,
+    params: &QuadParams,
+    parallel: bool,
+) -> Vec<Quad> {
     use rayon::prelude::*;
     let fits: Vec<[Option<Quad>; 3]> = if parallel {
         comps.par_iter().map(|c| fit_quad(binary, c, params)).collect()
@@ -800,6 +1040,19 @@ pub fn fit_quads(binary: &ImageBuf, comps: &[Component], params: &QuadParams, pa
         own.extend(a);
         own.extend(b);
         inner.extend(c);
+    }
+    if let Some(holes) = holes.filter(|_| params.occluded && params.occluded_hole) {
+        let groups = hole_groups(holes, &own, params);
+        let from_holes: Vec<Option<Quad>> = if parallel {
+            groups.par_iter().map(|g| fit_from_hole(binary, holes, g, params)).collect()
+        } else {
+            groups.iter().map(|g| fit_from_hole(binary, holes, g, params)).collect()
+        };
+        for q in from_holes.into_iter().flatten() {
+            if !inner.iter().any(|o| same_tag(&q, o, 16.0)) {
+                inner.push(q);
+            }
+        }
     }
     // A quad found from an inner edge that is the same tag as a quad of a component's own contour: that
     // one stands.
@@ -962,8 +1215,59 @@ mod tests {
             assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
         }
         assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
-        // Switched off, nothing finds it.
-        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        // Switched off, nothing finds it (the search from the white inside finds it too).
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, occluded_hole: false, ..params }, false);
         assert!(off.iter().all(|q| q.corners.iter().all(|c| dist(*c, outer[0]) > 5.0)), "{off:?}");
+        let hole = fit_quads(&b, &comps, &QuadParams { occluded_inner: false, ..params }, false);
+        assert!(hole.iter().any(|q| q.corners.iter().all(|c| outer.iter().any(|p| dist(*c, *p) < 1.5))), "{hole:?}");
+    }
+
+    #[test]
+    fn small_solid_border_merged_with_a_dark_cover_is_found_from_its_white_inside() {
+        // A small tag (8 cells of 4 px, tilted) whose border is solid black in the binary image (no line of
+        // its own along its inner edge), ID 0: its white inside is cut by the black ID and orientation cells
+        // into three pieces that touch only at corners. A dark cover over one corner runs off the image, so
+        // the border's component touches the image edge and is dropped: only the white inside finds it.
+        let (w, h) = (80usize, 80usize);
+        let (cx, cy, cell, ang) = (38.0, 42.0, 4.0, 0.3f64);
+        let (c, s) = (ang.cos(), ang.sin());
+        // Tag coordinates (cells, 0..8) of an image point.
+        let to_tag = |x: f64, y: f64| {
+            let (dx, dy) = (x - cx, y - cy);
+            ((c * dx + s * dy) / cell + 4.0, (-s * dx + c * dy) / cell + 4.0)
+        };
+        let of_tag = |u: f64, v: f64| {
+            let (a, b) = ((u - 4.0) * cell, (v - 4.0) * cell);
+            [cx + c * a - s * b, cy + s * a + c * b]
+        };
+        let pattern = crate::tag::pattern(0).unwrap();
+        let outer = [of_tag(0.0, 0.0), of_tag(8.0, 0.0), of_tag(8.0, 8.0), of_tag(0.0, 8.0)];
+        let mut b = ImageBuf::filled(w, h, 1, WHITE);
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = to_tag(x as f64, y as f64);
+                let in_tag = (0.0..8.0).contains(&u) && (0.0..8.0).contains(&v);
+                let black_cell = in_tag && !pattern[v as usize][u as usize];
+                // The cover: a disc on corner 1 (TR), and a band from it to the image's top edge.
+                let p1 = outer[1];
+                let cover = (x as f64 - p1[0]).hypot(y as f64 - p1[1]) <= 1.2 * cell
+                    || ((x as f64 - p1[0]).abs() <= 3.0 && (y as f64) <= p1[1]);
+                if black_cell || cover {
+                    b.set(x, y, BLACK);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        let params = QuadParams::default();
+        let found = |q: &Quad| q.corners.iter().all(|c| outer.iter().any(|p| dist(*c, *p) < 1.5));
+        let quads = fit_quads(&b, &comps, &params, false);
+        let q = quads.iter().find(|q| found(q)).unwrap_or_else(|| panic!("{quads:?}"));
+        assert!(q.is_occluded(), "{q:?}");
+        // The covered corner is flagged, the others not.
+        let k = (0..4).min_by(|&i, &j| dist(q.corners[i], outer[1]).total_cmp(&dist(q.corners[j], outer[1]))).unwrap();
+        assert!(q.occluded[k], "{q:?}");
+        assert_eq!(q.occluded.iter().filter(|&&o| o).count(), 1, "{q:?}");
+        let off = fit_quads(&b, &comps, &QuadParams { occluded_hole: false, ..params }, false);
+        assert!(!off.iter().any(found), "{off:?}");
     }
 }
