@@ -82,10 +82,13 @@ crate::params! {
         likelihood: bool = true,
         /// Likelihood reading (a quad the checks above reject): the orientation is accepted, and the tag
         /// reported with its candidate IDs, when the best rotation's log-likelihood beats every other
-        /// rotation's by this many nats (see `likelihood::soft_read`; chosen on data, docs/detect.md).
-        tau_orientation: f64 = 15.0,
-        /// Likelihood reading: the IDs within this many nats of the best one are its candidates; a
-        /// reading whose best ID beats every other ID in use by more is certain.
+        /// rotation's by this many nats (see `likelihood::soft_read`; chosen on data for about 3e-6 false reports per
+        /// candidate quad, docs/detect.md).
+        tau_orientation: f64 = 18.0,
+        /// Likelihood reading: the IDs within this many nats of the best one are its candidates (with the
+        /// IDs it could be with black cells hidden). Such a reading is never certain on its own: a prior
+        /// among the candidates, or one ID in use, makes it so. 50: on the stress sets every unsure reading
+        /// then had the truth among its candidates (at 25, 17 of 434 did not).
         tau_id: f64 = 50.0,
         /// Likelihood reading: the largest anomaly (nats) one cell may show, its squared residual under the
         /// best hypothesis over twice the residuals' robust variance. A pattern that differs from a tag
