@@ -369,6 +369,23 @@ def test_real_course_video_consistency():
     assert np.median(jumps) < 12 and max(jumps) < 40, (np.median(jumps), max(jumps))
 
 
+def test_one_id_in_use_makes_every_reading_certain():
+    """With `ids=[15]` (the IDs in use), every tag read on Tag0 is certain: the checks' unsure readings and
+    the likelihood's alike (a reading compatible with the one ID in use is that tag), and no frame is lost
+    against all 16 IDs in use."""
+    import av
+
+    both, alone = tagsight.Detector(ids=[15]), tagsight.Detector()
+    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if i >= 120:
+                break
+            g = f.to_ndarray(format="gray")
+            d15, dall = both.detect(g), alone.detect(g)
+            assert len(d15) == len(dall), (i, d15, dall)
+            assert all(d.id == 15 and d.id_certain for d in d15), (i, d15)
+
+
 def _degrading_sequence(ids):
     """Frames of one tag drifting 3 px a frame to the right; frame i shows ID ids[i]. Frames 0-3 and
     10-11 are clean; 4-9 are over-exposed (2.5x) with 18 px motion blur, where a lone black ID cell

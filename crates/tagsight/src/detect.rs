@@ -600,7 +600,8 @@ impl Detector {
         // The candidates: the IDs within tau_id of the best, and every ID the best could be with black
         // cells hidden (its white cells a superset's: what the checks could not rule out). A reading the
         // checks reject is never certain on its own likelihood (on the stress sets the best ID's
-        // likelihood ratio reached 25+ nats for wrong IDs): with one candidate, the runner-up joins.
+        // likelihood ratio reached 25+ nats for wrong IDs): with one candidate, the runner-up in use
+        // joins (there is none when a single ID is in use).
         let mut mask = ids
             .iter()
             .filter(|&&id| s.ll_id[id as usize] >= ll_top - p.decode.tau_id || (id | top) == top)
@@ -620,7 +621,8 @@ impl Detector {
         match expect {
             // A prior settles an unsure reading when it is among the candidates.
             Some(x) if mask >> x & 1 == 1 => Ok((d(x, true), 1 << x, llr)),
-            _ if mask.count_ones() < 2 => Err(e),
+            // One candidate only when one ID is in use (`ids`): the reading is compatible with it, so
+            // it is that tag, certain.
             _ => Ok((d(top, false), mask, llr)),
         }
     }
