@@ -30,7 +30,7 @@
 //! corrected bits is at most `max_correction_llr`, the data cells are on average within `max_misfit`
 //! of their code's levels and the `llr_margin` is at least `min_llr_margin`.
 
-use crate::decode::fit_plane;
+use crate::decode::{fit_plane, plane_at};
 use crate::family::{Cell, Family};
 use crate::homography::{apply, square_to_quad};
 use crate::image::{sample_bilinear, ImageView};
@@ -128,10 +128,6 @@ pub struct FamilyDecoded {
     /// The weakest data cell's distance from the local threshold relative to the contrast, scaled to
     /// 0..1 (1 = every cell as black or white as the known cells), as the course decoder's margin.
     pub margin: f64,
-}
-
-fn plane_at(p: &[f64; 3], u: f64, v: f64) -> f64 {
-    p[0] + p[1] * u + p[2] * v
 }
 
 /// Mean and spread (max - min) of 3x3 bilinear samples over the central 40% of the cell centred at
@@ -610,15 +606,12 @@ mod tests {
         let h = square_to_quad(&base).unwrap();
         let mut img = render_marker(96, 96, fam, 5, 0, &h);
         let cell = s / fam.quad_cells as f64;
-        let (x0, y0) = (base[0][0] - 1.0 * cell, base[0][1] - 1.0 * cell);
+        // An L-shaped cover, from a cell outside the corner to 2 cells in, 3.5 cells along each side.
         for y in 0..96usize {
             for x in 0..96usize {
-                let (fx, fy) = (x as f64, y as f64);
-                if fx >= x0 && fy >= y0 && fx < base[0][0] + 3.5 * cell && fy < base[0][1] + 3.5 * cell {
-                    let inside_l = fx < base[0][0] + 2.0 * cell || fy < base[0][1] + 2.0 * cell;
-                    if inside_l {
-                        img[y * 96 + x] = 30;
-                    }
+                let (u, v) = ((x as f64 - base[0][0]) / cell, (y as f64 - base[0][1]) / cell);
+                if (-1.0..3.5).contains(&u) && (-1.0..3.5).contains(&v) && (u < 2.0 || v < 2.0) {
+                    img[y * 96 + x] = 30;
                 }
             }
         }

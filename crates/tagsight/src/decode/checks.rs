@@ -158,21 +158,16 @@ pub(super) fn read_with(
         .filter(|&i| known(i / GRID, i % GRID))
         .map(|i| cells[i / GRID][i % GRID])
         .fold(f64::NEG_INFINITY, f64::max);
-    // Normalised cell values: 0 at the local black level, 1 at the local white level; `y`, the same
-    // from the darkest border cell (the crushed-blacks check); `yb`, as `y` but with the brightest cell
-    // as white where that is above the fitted white (the hidden-cell bound and the toe test).
-    let mut z = [[0.0; GRID]; GRID];
+    // Normalised cell values: `z`, 0 at the local black level, 1 at the local white level; `y`, the
+    // same from the darkest border cell (the crushed-blacks check); `yb`, as `y` but with the brightest
+    // cell as white where that is above the fitted white (the hidden-cell bound and the toe test).
+    let z = normalise(cells, &black, &white, params.min_contrast).ok_or(Reject::TooLittleContrast)?;
     let mut y = [[0.0; GRID]; GRID];
     let mut yb = [[0.0; GRID]; GRID];
     for r in 0..GRID {
         for c in 0..GRID {
             let (u, v) = cell_centre(r as f64, c as f64);
-            let b = black[0] + black[1] * u + black[2] * v;
-            let w = white[0] + white[1] * u + white[2] * v;
-            if w - b < params.min_contrast {
-                return Err(Reject::TooLittleContrast);
-            }
-            z[r][c] = (cells[r][c] - b) / (w - b);
+            let w = plane_at(&white, u, v);
             y[r][c] = (cells[r][c] - floor) / (w - floor).max(1e-9);
             yb[r][c] = (cells[r][c] - floor) / (w.max(top) - floor).max(1e-9);
         }
@@ -236,7 +231,7 @@ pub(super) fn read_with(
         let pos = (b + k) % 4;
         let (r, c) = ID_CELLS[pos];
         let (u, v) = cell_centre(r as f64, c as f64);
-        let contrast = (white[0] + white[1] * u + white[2] * v) - (black[0] + black[1] * u + black[2] * v);
+        let contrast = plane_at(&white, u, v) - plane_at(&black, u, v);
         (id >> b) & 1 == 1 && known(r, c) && grid.dips[pos] > params.max_dip * contrast
     });
     if dipped {

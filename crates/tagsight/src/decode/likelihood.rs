@@ -14,13 +14,7 @@ pub(super) fn cell_anomaly(
     unknown: &Unknown,
     floor: f64,
 ) -> f64 {
-    let mut r: Vec<f64> = (0..GRID * GRID)
-        .filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32))
-        .map(|i| {
-            let pred: f64 = (0..5).map(|j| th[j] * hyp.feats[i][j]).sum();
-            ((z[i / GRID][i % GRID] - pred) / th[1]).abs()
-        })
-        .collect();
+    let mut r: Vec<f64> = residuals(z, hyp, th, unknown).map(|e| (e / th[1]).abs()).collect();
     r.sort_by(f64::total_cmp);
     let sigma = (1.4826 * r[r.len() / 2]).max(floor);
     0.5 * (r[r.len() - 1] / sigma).powi(2)
@@ -54,21 +48,7 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
     for grid in g.grids.iter().flatten() {
         let black = fit_plane(&border_samples(&grid.cells, unknown));
         for white in grid.white_refs() {
-            let white = fit_plane(&white);
-            let mut z = [[0.0; GRID]; GRID];
-            let mut flat = false;
-            for (r, row) in z.iter_mut().enumerate() {
-                for (c, zc) in row.iter_mut().enumerate() {
-                    let (u, v) = cell_centre(r as f64, c as f64);
-                    let b = black[0] + black[1] * u + black[2] * v;
-                    let w = white[0] + white[1] * u + white[2] * v;
-                    flat |= w - b < params.min_contrast;
-                    *zc = (grid.cells[r][c] - b) / (w - b);
-                }
-            }
-            if flat {
-                continue;
-            }
+            let Some(z) = normalise(&grid.cells, &black, &fit_plane(&white), params.min_contrast) else { continue };
             let fits = fit_hypotheses(&z, unknown);
             let ll: Vec<f64> = fits
                 .iter()

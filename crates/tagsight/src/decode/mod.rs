@@ -33,7 +33,7 @@ use checks::*;
 pub(crate) use likelihood::soft_read;
 use model::*;
 use sampling::*;
-pub(crate) use sampling::{estimate_bloom, fit_plane, quick_check, read_cells, Grids};
+pub(crate) use sampling::{estimate_bloom, fit_plane, plane_at, quick_check, read_cells, Grids};
 
 crate::params! {
     /// Parameters of the decode stage.

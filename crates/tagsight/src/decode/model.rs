@@ -87,6 +87,20 @@ pub(super) fn fit_hypotheses(
         .collect()
 }
 
+/// The residuals (observed minus predicted, normalised cells) of hypothesis `hyp` with coefficients
+/// `th` over the known cells.
+pub(super) fn residuals<'a>(
+    z: &'a [[f64; GRID]; GRID],
+    hyp: &'a Hypothesis,
+    th: &'a nalgebra::SVector<f64, 5>,
+    unknown: &'a Unknown,
+) -> impl Iterator<Item = f64> + 'a {
+    (0..GRID * GRID).filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32)).map(move |i| {
+        let pred: f64 = (0..5).map(|j| th[j] * hyp.feats[i][j]).sum();
+        z[i / GRID][i % GRID] - pred
+    })
+}
+
 /// A reading's verdict: (id, rotation, margin) or why it failed.
 pub(super) type Reading = Result<(u32, usize, f64), Reject>;
 
@@ -105,7 +119,6 @@ pub(super) fn model_decode(
     unknown: &Unknown,
 ) -> (Option<(u32, usize)>, Reading) {
     use nalgebra::SVector;
-    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
     let fits = fit_hypotheses(z, unknown);
     let mut best: Option<(f64, usize, SVector<f64, 5>)> = None; // (sse, hypothesis index, theta)
     let mut second = f64::INFINITY;
@@ -124,11 +137,7 @@ pub(super) fn model_decode(
     let Some((sse, hi, th)) = best else { return (None, Err(Reject::NoHypothesisFits)) };
     let hyp = &hypotheses()[hi];
     let (id, k, b) = (hyp.id, hyp.k, th[1]);
-    let mut worst: f64 = 0.0;
-    for (i, f) in hyp.feats.iter().enumerate().filter(|(i, _)| known(*i)) {
-        let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
-        worst = worst.max((z[i / GRID][i % GRID] - pred).abs());
-    }
+    let worst = residuals(z, hyp, &th, unknown).map(f64::abs).fold(0.0, f64::max);
     let verdict = if b < 0.15 {
         Err(Reject::NoTagPattern)
     } else if worst > max_residual * b {

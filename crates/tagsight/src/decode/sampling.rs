@@ -29,21 +29,53 @@ pub(crate) fn fit_plane(pts: &[(f64, f64, f64)]) -> [f64; 3] {
     }
 }
 
+/// The plane `p` of [`fit_plane`] at (u, v).
+pub(crate) fn plane_at(p: &[f64; 3], u: f64, v: f64) -> f64 {
+    p[0] + p[1] * u + p[2] * v
+}
+
+/// The cells normalised between the black plane and the white plane: 0 at the local black level, 1 at
+/// the local white level. `None` where the two are less than `min_contrast` apart at some cell.
+pub(super) fn normalise(
+    cells: &[[f64; GRID]; GRID],
+    black: &[f64; 3],
+    white: &[f64; 3],
+    min_contrast: f64,
+) -> Option<[[f64; GRID]; GRID]> {
+    let mut z = [[0.0; GRID]; GRID];
+    for (r, row) in z.iter_mut().enumerate() {
+        for (c, zc) in row.iter_mut().enumerate() {
+            let (u, v) = cell_centre(r as f64, c as f64);
+            let (b, w) = (plane_at(black, u, v), plane_at(white, u, v));
+            if w - b < min_contrast {
+                return None;
+            }
+            *zc = (cells[r][c] - b) / (w - b);
+        }
+    }
+    Some(z)
+}
+
 /// Mean of 3x3 bilinear samples over the central 40% of cell (r, c) (r, c may lie outside 0..8: the
 /// paper around the tag), on the grid stretched by `bloom` (tag units, see [`estimate_bloom`]).
 pub(super) fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i32, c: i32) -> Option<f64> {
-    let g = GRID as f64;
-    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
     let mut acc = 0.0;
     for j in 0..3 {
         for i in 0..3 {
-            let u = -bloom[0] + su * (c as f64 + 0.3 + 0.2 * i as f64) / g;
-            let v = -bloom[1] + sv * (r as f64 + 0.3 + 0.2 * j as f64) / g;
-            let p = apply(h, [u, v])?;
-            acc += sample_bilinear(img, p[0], p[1])?;
+            acc += sample_on_grid(img, h, bloom, r as f64 + 0.3 + 0.2 * j as f64, c as f64 + 0.3 + 0.2 * i as f64)?;
         }
     }
     Some(acc / 9.0)
+}
+
+/// The image at grid position (row `r`, column `c`, in cells from the tag's top-left corner) on the
+/// grid stretched by `bloom`.
+fn sample_on_grid(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: f64, c: f64) -> Option<f64> {
+    let g = GRID as f64;
+    let u = -bloom[0] + (1.0 + 2.0 * bloom[0]) * c / g;
+    let v = -bloom[1] + (1.0 + 2.0 * bloom[1]) * r / g;
+    let p = apply(h, [u, v])?;
+    sample_bilinear(img, p[0], p[1])
 }
 
 /// How far the centre of cell (r, c) lies below the four points around it, at ±0.3 cell along each
@@ -52,14 +84,7 @@ pub(super) fn cell_mean(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: i
 /// darker than those four; a black cell that blur and clipping have turned white keeps its dip there
 /// (the light it lost is least at its centre), and a monotone tone curve, however steep, keeps the order.
 pub(super) fn centre_dip(img: &ImageView, h: &Matrix3<f64>, bloom: [f64; 2], r: usize, c: usize) -> Option<f64> {
-    let g = GRID as f64;
-    let (su, sv) = (1.0 + 2.0 * bloom[0], 1.0 + 2.0 * bloom[1]);
-    let at = |dc: f64, dr: f64| -> Option<f64> {
-        let u = -bloom[0] + su * (c as f64 + 0.5 + dc) / g;
-        let v = -bloom[1] + sv * (r as f64 + 0.5 + dr) / g;
-        let p = apply(h, [u, v])?;
-        sample_bilinear(img, p[0], p[1])
-    };
+    let at = |dc: f64, dr: f64| sample_on_grid(img, h, bloom, r as f64 + 0.5 + dr, c as f64 + 0.5 + dc);
     let centre = at(0.0, 0.0)?;
     let around = [at(-0.3, 0.0)?, at(0.3, 0.0)?, at(0.0, -0.3)?, at(0.0, 0.3)?];
     Some(around.iter().copied().fold(f64::INFINITY, f64::min) - centre)
