@@ -206,6 +206,22 @@ def _children(pid):
     return out
 
 
+def _live_in_group(pgid):
+    """The processes of process group `pgid` that are neither gone nor zombies."""
+    live = []
+    for d in pathlib.Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(d.name))
+    return live
+
+
 def _cmdline(pid):
     try:
         return pathlib.Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
@@ -289,9 +305,13 @@ def test_workers_die_with_a_killed_run(data, tmp_path):
         assert list(out.glob(".*.parquet.tmp")), "the worker never started writing"
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
-        time.sleep(2)
-        with pytest.raises(ProcessLookupError):
-            os.killpg(p.pid, 0)
+        # A killed worker stays a zombie until its new parent reaps it, and a container's init may never
+        # do so: a process counts as alive here unless it is gone or a zombie.
+        deadline = time.time() + 10
+        while _live_in_group(p.pid) and time.time() < deadline:
+            time.sleep(0.05)
+        assert not _live_in_group(p.pid), [_cmdline(q) for q in _live_in_group(p.pid)]
+        time.sleep(0.5)
         assert not list(out.glob("*.parquet"))
     finally:
         try:
