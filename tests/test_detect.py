@@ -256,6 +256,49 @@ def test_a_toe_in_the_tone_curve_stops_the_hidden_cell_bound(case):
     assert all(d.id == 7 for d in _certain(tagsight.detect(_s_curve(img, k, m)), 7))
 
 
+def _s_curve_stress_render(i):
+    """Render `i` of the S-curve stress set (bench/bench_stress.py, same seeds): a tag of 22-90 px,
+    Gaussian blur, motion blur in half of them, over-exposure, then a logistic tone curve."""
+    import zlib
+
+    rng = np.random.default_rng([zlib.crc32(b"S-shaped tone curve"), i, 7])
+    K = tagsight.default_camera(320, 240)
+    sheet = synth.random_sheet(rng, K, 320, 240, (22, 90), 45)
+    sheet["id"] = int(rng.integers(0, 16))
+    mb = (float(rng.uniform(4, 20)), float(rng.uniform(0, 180))) if rng.random() < 0.5 else None
+    img, truth = synth.render_scene(320, 240, K, [sheet], background=120, gaussian_blur=float(rng.uniform(0.5, 3.5)),
+                                    motion_blur=mb, exposure=float(rng.uniform(1.0, 2.5)), seed=rng)
+    return _s_curve(img, float(rng.uniform(5, 13)), float(rng.uniform(0.4, 0.65))), truth["tags"][0]["id"]
+
+
+# Renders of that set which the checks read, certain, with black ID cells lost (as ID 15): the S-curve
+# after blur squeezes the border's lifts back to black, so the image looks sharp to them. (Render 960,
+# ID 4 read 12 at the image's edge, stays wrong under the tone-free model too: 12 by 90 nats.)
+_S_CURVE_MISREAD = [124, 247, 298, 446, 467, 647, 673, 693, 798, 886, 1026]
+
+
+def test_the_tone_free_model_rules_out_hidden_cells_before_certainty():
+    # Opt-in (decode_tau_certain=20): under blur, a shift of the quad's edges and any monotone tone
+    # response (decode/tone.rs), an ID with those cells black explains each render better: the tag is
+    # reported unsure, the truth among its candidates.
+    det = tagsight.Detector(decode_tau_certain=20)
+    reported = 0
+    for i in _S_CURVE_MISREAD:
+        img, truth_id = _s_curve_stress_render(i)
+        dets = det.detect(img)
+        reported += len(dets)
+        assert all(d.id == truth_id for d in _certain(dets, truth_id)), i
+    assert reported >= 10  # reported unsure rather than dropped
+    # Off (the default): the checks alone misread them.
+    wrong = sum(d.id_certain and d.id != t for i in _S_CURVE_MISREAD[:4]
+                for img, t in [_s_curve_stress_render(i)] for d in tagsight.detect(img))
+    assert wrong >= 3
+    # A sharp tag stays certain: every alternative fits far worse.
+    img, _ = _over_exposed(7, blur=0, exposure=1.0)
+    d = det.detect(img)
+    assert [(x.id, x.id_certain) for x in d] == [(7, True)] and d[0].llr_margin > 100, d
+
+
 def test_expect_id_reads_degraded_tags_only_when_compatible():
     img, truth = _over_exposed(15)
     det = tagsight.Detector()

@@ -28,12 +28,14 @@ mod model;
 mod sampling;
 #[cfg(test)]
 mod tests;
+mod tone;
 
 use checks::*;
 pub(crate) use likelihood::soft_read;
 use model::*;
 use sampling::*;
 pub(crate) use sampling::{estimate_bloom, fit_plane, plane_at, quick_check, read_cells, Grids};
+pub(crate) use tone::tone_free_ll;
 
 crate::params! {
     /// Parameters of the decode stage.
@@ -99,6 +101,14 @@ crate::params! {
         /// Likelihood reading: the noise floor (fraction of the contrast) under the model's residuals, so
         /// that a crisp render's near-zero residuals do not make every ratio infinite.
         noise_floor: f64 = 0.02,
+        /// Opt-in (0 = off): a reading the checks accept is certain only when, under the tone-free
+        /// image-formation model (`tone::tone_free_ll`: blur, a shift of the quad's edges, then any
+        /// monotone tone response), every ID in use that it could be with black ID cells hidden fits
+        /// worse by at least this many nats; otherwise those IDs are its candidates and it is unsure.
+        /// 20 on the stress sets: 0 wrong certain IDs in 25,000 renders (28 with it off), 7 of 6,712
+        /// right ones made unsure; but about 2x the time per tag, and 59 of Tag0's 375 certain
+        /// readings made unsure (docs/detect.md, step 10).
+        tau_certain: f64 = 0.0,
     }
 }
 

@@ -1,0 +1,324 @@
+//! The tone-free image-formation model (step 10): could a black ID cell be hidden in what the checks
+//! read as a certain tag? Every hypothesis is rendered blurred and compared with the image through the
+//! best monotone tone response, whatever its shape.
+//!
+//! Model: the image at tag point (x, y) (in cells from the tag's top-left corner) is `T(L_H(x, y)) +
+//! noise`, where `L_H` is the pattern of hypothesis H (1 white, 0 black; white paper outside the tag)
+//! blurred by a Gaussian with standard deviations σx, σy along the tag's axes (defocus, and motion
+//! blur where it runs along an axis), and `T` is any non-decreasing function: gain, clipping at either
+//! end, gamma, an S-curve after blur. The checks cannot see through a steep S-curve applied after blur:
+//! it pushes the border's lifts back to black, so the image looks sharp, while a blurred lone black ID
+//! cell, lifted past the curve's midpoint, comes out white. Its trace is in the geometry instead: the
+//! rounded corners of the white interior, the shrunken black orientation corners, a faint shadow where
+//! the cell was. Under this model they are evidence: a sharp ID 15 cannot produce them, a blurred ID 15
+//! with an S-curve produces some, and the true ID with the same blur produces all.
+//!
+//! `T` is fitted by isotonic regression (pool-adjacent-violators on the samples binned by `L`); the
+//! blur and a shift of the quad's edges (blur and a tone curve move the edges the corners were fitted
+//! to: on a 37 px S-curve render the quad found was 5% small) by a search over grids, once under the
+//! reading and once under its best alternative. A hypothesis's score is its profile log-likelihood
+//! under Gaussian noise of unknown level, `−(n/2)·ln(SSE/n + σ0²)`, as in the likelihood reading.
+//!
+//! Off by default (`DecodeParams::tau_certain` = 0): at 20 nats it removes every wrong certain ID of
+//! the stress sets (28 in 25,000 renders), but it costs about 2x the detection time per tag and, on
+//! `Tag0.mp4`, 59 of the 375 certain readings, sharp frames that a person reads at once (a Gaussian
+//! blur along the tag's axes does not fit real footage's blur, glare and codec well enough); see
+//! docs/detect.md, step 10.
+
+use super::*;
+
+/// Samples per cell along each axis. Two resolve too little of the geometry: on Tag0 a blur of a cell
+/// and a step-like tone response then fit a sharp tag with one black ID cell as well as the truth.
+const PER_CELL: usize = 4;
+/// The samples cover the tag and half a cell of paper around it (without the paper and the outer half
+/// of the border, margins on Tag0 fell from a median of 55 nats to 47 and their 10th percentile from
+/// 29 to 3): positions per axis.
+const N_AXIS: usize = (GRID + 1) * PER_CELL;
+/// The blur standard deviations searched, per axis (cells).
+const SIGMAS: [f64; 7] = [0.08, 0.2, 0.33, 0.5, 0.7, 0.95, 1.3];
+/// The shifts of the quad's edges searched (cells; positive: the tag is smaller than the quad found).
+const DELTAS: [f64; 9] = [-0.4, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.4];
+/// Hypotheses further than this (nats) below the reading under its own registration are not
+/// registered again (see `tone_free_ll`, step 3): twice the largest bias a registration was seen to give.
+const REGISTRATION_BIAS: f64 = 110.0;
+/// Bins of `L` for the isotonic fit (64 were too coarse: under a steep tone curve the spread of `T`
+/// within a bin doubled a 37 px tag's SSE and hid the difference between two IDs).
+const BINS: usize = 512;
+
+/// Sample position `i` along an axis, in cells from the tag's top-left corner.
+fn pos(i: usize) -> f64 {
+    -0.5 + (i as f64 + 0.5) / PER_CELL as f64
+}
+
+/// Φ, the standard normal distribution function (Abramowitz and Stegun 7.1.26 for erf; error below
+/// 1.5e-7).
+fn phi(x: f64) -> f64 {
+    let z = x.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly =
+        t * (0.254_829_592 + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erf = 1.0 - poly * (-z * z).exp();
+    if x >= 0.0 {
+        0.5 * (1.0 + erf)
+    } else {
+        0.5 * (1.0 - erf)
+    }
+}
+
+/// The fraction of a 1-D Gaussian of standard deviation `s` centred at each sample position that falls
+/// in cell `c` (`[c, c + 1]`), for every position and cell.
+fn weights(s: f64) -> [[f64; GRID]; N_AXIS] {
+    let mut w = [[0.0; GRID]; N_AXIS];
+    for (i, row) in w.iter_mut().enumerate() {
+        let x = pos(i);
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = phi((x - c as f64) / s) - phi((x - c as f64 - 1.0) / s);
+        }
+    }
+    w
+}
+
+/// The least sum of squares of `o` about a non-decreasing function of `l` (both in 0..1): the
+/// samples binned by `l`, then pool-adjacent-violators on the bins' means, weighted by their counts.
+fn isotonic_sse(l: &[f64], o: &[f64]) -> f64 {
+    let mut n = [0.0f64; BINS];
+    let mut s = [0.0f64; BINS];
+    let mut ss = 0.0;
+    for (&li, &oi) in l.iter().zip(o) {
+        let b = ((li * BINS as f64) as usize).min(BINS - 1);
+        n[b] += 1.0;
+        s[b] += oi;
+        ss += oi * oi;
+    }
+    // Blocks of pooled bins: (count, sum). The fitted value of a block is its mean, and
+    // SSE = Σo² − Σ_blocks sum²/count.
+    let mut blocks: Vec<(f64, f64)> = Vec::with_capacity(BINS);
+    for b in 0..BINS {
+        if n[b] == 0.0 {
+            continue;
+        }
+        let (mut cn, mut cs) = (n[b], s[b]);
+        while let Some(&(pn, ps)) = blocks.last() {
+            if ps / pn <= cs / cn {
+                break;
+            }
+            cn += pn;
+            cs += ps;
+            blocks.pop();
+        }
+        blocks.push((cn, cs));
+    }
+    (ss - blocks.iter().map(|&(cn, cs)| cs * cs / cn).sum::<f64>()).max(0.0)
+}
+
+/// Under the tone-free model, the log-likelihood (nats) of every ID at rotation `k` (quarter turns
+/// clockwise, as [`Decoded::rotation`]) relative to the ID `id` (0 for it; −∞ for IDs not tried), for
+/// the IDs in `alternatives` (a bit per ID). The quad's corners are in image order, clockwise on
+/// screen, as the checks read them. Samples outside the image are left out. `None` when more than half
+/// are, or the samples show too little contrast.
+pub(crate) fn tone_free_ll(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    k: usize,
+    id: u32,
+    alternatives: u32,
+    params: &DecodeParams,
+    unknown: &Unknown,
+) -> Option<[f64; tag::NUM_IDS as usize]> {
+    let h = square_to_quad(corners)?;
+    let g = GRID as f64;
+    // The sample positions (by index), those in unknown cells left out.
+    let idx: Vec<(usize, usize)> = (0..N_AXIS * N_AXIS)
+        .map(|q| (q / N_AXIS, q % N_AXIS))
+        .filter(|&(j, i)| !unknown.has(pos(j).floor() as i32, pos(i).floor() as i32))
+        .filter(|&(j, i)| {
+            // Outside the image: not seen, left out like a cell under an occluder.
+            apply(&h, [pos(i) / g, pos(j) / g]).is_some_and(|p| sample_bilinear(img, p[0], p[1]).is_some())
+        })
+        .collect();
+    if idx.len() < N_AXIS * N_AXIS / 2 {
+        return None;
+    }
+    // The image at the samples with the quad's outer edges moved inwards by (dx, dy) cells (outwards
+    // when negative): blur and a tone curve move the edges the corners were fitted to.
+    let observe = |dx: f64, dy: f64, sel: &[usize]| -> Option<Vec<f64>> {
+        sel.iter()
+            .map(|&q| {
+                let (j, i) = idx[q];
+                let x = 0.5 * g + (pos(i) - 0.5 * g) * (1.0 - 2.0 * dx / g);
+                let y = 0.5 * g + (pos(j) - 0.5 * g) * (1.0 - 2.0 * dy / g);
+                let p = apply(&h, [x / g, y / g])?;
+                sample_bilinear(img, p[0], p[1])
+            })
+            .collect()
+    };
+    let all: Vec<usize> = (0..idx.len()).collect();
+    let raw = observe(0.0, 0.0, &all)?;
+    let lo = raw.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if hi - lo < params.min_contrast {
+        return None;
+    }
+    let norm = |v: Vec<f64>| -> Vec<f64> { v.into_iter().map(|o| (o - lo) / (hi - lo)).collect() };
+    let n = idx.len() as f64;
+    // The black cells common to every ID at rotation k (border, black orientation corners), and each
+    // hypothesis's black ID cells, in image order.
+    let white = tag::rotate_cw(&tag::pattern(15).expect("id in range"), k);
+    let ids: Vec<u32> = (0..tag::NUM_IDS).filter(|&x| x == id || alternatives >> x & 1 == 1).collect();
+    let up = |x: u32| tag::rotate_cw(&tag::pattern(x).expect("id in range"), k);
+    let black_id_cells: Vec<Vec<(usize, usize)>> = ids
+        .iter()
+        .map(|&x| {
+            let p = up(x);
+            ID_CELLS.iter().copied().filter(|&(r, c)| !p[r][c]).collect()
+        })
+        .collect();
+    let wts: Vec<[[f64; GRID]; N_AXIS]> = SIGMAS.iter().map(|&s| weights(s)).collect();
+    // L of the all-white-ID pattern (1 minus the blurred black cells) for blur (σx, σy) = (SIGMAS[a],
+    // SIGMAS[b]).
+    type W = [[f64; GRID]; N_AXIS];
+    let base_for = |wx: &W, wy: &W| -> Vec<f64> {
+        let mut rows = [[0.0; GRID]; N_AXIS];
+        for (i, ri) in rows.iter_mut().enumerate() {
+            for (r, v) in ri.iter_mut().enumerate() {
+                *v = (0..GRID).filter(|&c| !white[r][c]).map(|c| wx[i][c]).sum();
+            }
+        }
+        idx.iter().map(|&(j, i)| 1.0 - (0..GRID).map(|r| wy[j][r] * rows[i][r]).sum::<f64>()).collect()
+    };
+    // The SSE of hypothesis h_i (an index into `ids`) against observation `obs` at blur (wx, wy).
+    // The SSE of hypothesis h_i (an index into `ids`) against observation `obs` of the samples `sel`
+    // at blur (wx, wy) (`base` over all samples).
+    let sse_for = |wx: &W, wy: &W, base: &[f64], h_i: usize, obs: &[f64], sel: &[usize]| {
+        let cells = &black_id_cells[h_i];
+        let l: Vec<f64> = sel
+            .iter()
+            .map(|&q| {
+                let (j, i) = idx[q];
+                (base[q] - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0)
+            })
+            .collect();
+        isotonic_sse(&l, obs)
+    };
+    let me = ids.iter().position(|&x| x == id).expect("id among them");
+    let argmin = |v: &[f64]| (0..v.len()).min_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(0);
+    // 1. The registration under hypothesis h: blur and the edges' shift (isotropic, jointly: they trade
+    //    off along a diagonal valley), then the blur over the whole grid and the shift across x, then
+    //    across y. Returns the blur's grid indices and the observation on that grid.
+    let grid: Vec<(usize, usize)> = (0..SIGMAS.len()).flat_map(|a| (0..SIGMAS.len()).map(move |b| (a, b))).collect();
+    let bases: Vec<Vec<f64>> = grid.iter().map(|&(a, b)| base_for(&wts[a], &wts[b])).collect();
+    let obs0 = norm(raw);
+    let register = |h: usize| -> Option<(usize, usize, Vec<f64>)> {
+        let at = |g_i: usize, o: &Option<Vec<f64>>| match o {
+            Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o, &all),
+            None => f64::INFINITY, // a shifted sample outside the image: that shift is not tried
+        };
+        let shifted = |dx: f64, dy: f64| observe(dx, dy, &all).map(norm);
+        let (mut d0, mut e0) = (0.0, f64::INFINITY);
+        for &d in &DELTAS {
+            let o = if d == 0.0 { Some(obs0.clone()) } else { shifted(d, d) };
+            for a in 0..SIGMAS.len() {
+                let e = at(a * SIGMAS.len() + a, &o);
+                if e < e0 {
+                    (d0, e0) = (d, e);
+                }
+            }
+        }
+        let obs = shifted(d0, d0);
+        let e: Vec<f64> = (0..grid.len()).map(|g_i| at(g_i, &obs)).collect();
+        let g_best = argmin(&e);
+        let cands: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(d, d0)).collect();
+        let e: Vec<f64> = cands.iter().map(|o| at(g_best, o)).collect();
+        let dx = DELTAS[argmin(&e)];
+        let mut cands: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(dx, d)).collect();
+        let e: Vec<f64> = cands.iter().map(|o| at(g_best, o)).collect();
+        let j = argmin(&e);
+        Some((grid[g_best].0, grid[g_best].1, cands.swap_remove(j)?))
+    };
+    // 2. Every hypothesis at the blurs around a registration's, on its grid, each hypothesis's blur then
+    //    refined between the grid's values: the vertex of the parabola through its best grid value and
+    //    the two beside it, on each axis (the SSE is sensitive to the blur: on a 37 px tag, σ = 0.45
+    //    against the grid's 0.33 or 0.5 decided between two IDs).
+    let vertex = |x: [f64; 3], y: [f64; 3]| -> f64 {
+        // The minimum of the parabola through (x_i, y_i), kept within [x0, x2].
+        let (d1, d2) = ((y[1] - y[0]) / (x[1] - x[0]), (y[2] - y[1]) / (x[2] - x[1]));
+        let curv = (d2 - d1) / (x[2] - x[0]);
+        if curv <= 0.0 {
+            return if y[0] < y[2] { x[0] } else { x[2] };
+        }
+        (0.5 * (x[0] + x[1]) - d1 / (2.0 * curv)).clamp(x[0], x[2])
+    };
+    let evaluate = |sa: usize, sb: usize, obs: &[f64], which: &[usize]| -> Vec<f64> {
+        let (ra, rb) = (sa.clamp(1, SIGMAS.len() - 2), sb.clamp(1, SIGMAS.len() - 2));
+        // The blurs of a "+" around the registration's: the centre and one step either way on each axis.
+        const PLUS: [(usize, usize); 5] = [(1, 1), (0, 1), (2, 1), (1, 0), (1, 2)];
+        let mut table = vec![[[f64::INFINITY; 3]; 3]; ids.len()];
+        for &(da, db) in &PLUS {
+            let (a, b) = (ra + da - 1, rb + db - 1);
+            let base = &bases[a * SIGMAS.len() + b];
+            for &h_i in which {
+                table[h_i][da][db] = sse_for(&wts[a], &wts[b], base, h_i, obs, &all);
+            }
+        }
+        let xs = [SIGMAS[ra - 1], SIGMAS[ra], SIGMAS[ra + 1]];
+        let ys = [SIGMAS[rb - 1], SIGMAS[rb], SIGMAS[rb + 1]];
+        let mut out = vec![f64::INFINITY; ids.len()];
+        for &h_i in which {
+            let t = &table[h_i];
+            let s_a = vertex(xs, [t[0][1], t[1][1], t[2][1]]);
+            let s_b = vertex(ys, [t[1][0], t[1][1], t[1][2]]);
+            let (wa, wb) = (weights(s_a), weights(s_b));
+            let grid_best = PLUS.iter().map(|&(da, db)| t[da][db]).fold(f64::INFINITY, f64::min);
+            out[h_i] = grid_best.min(sse_for(&wa, &wb, &base_for(&wa, &wb), h_i, obs, &all));
+        }
+        out
+    };
+    // 3. Registered under the reading, then under its best alternative there, every hypothesis taking
+    //    the better of the two: a registration fitted under one hypothesis favours it (on a 37 px
+    //    S-curve render, true ID 11 read 15, the reading's kept the quad 5% small and 15 won by 54 nats),
+    //    so the two contenders get one each.
+    let ll = |sse: f64| -0.5 * n * (sse / n + params.noise_floor.powi(2)).ln();
+    let everyone: Vec<usize> = (0..ids.len()).collect();
+    let (sa, sb, obs) = register(me)?;
+    let mut best = evaluate(sa, sb, &obs, &everyone);
+    // The second registration for the hypotheses within REGISTRATION_BIAS nats of the reading (the
+    // bias one registration gave its hypothesis reached 54 nats on the stress sets; the rest are out
+    // of reach).
+    let near: Vec<usize> =
+        everyone.iter().copied().filter(|&h| h == me || ll(best[h]) > ll(best[me]) - REGISTRATION_BIAS).collect();
+    let alt = near.iter().copied().filter(|&h| h != me).min_by(|&a, &b| best[a].total_cmp(&best[b]));
+    if let Some(h) = alt {
+        let (sa2, sb2, obs2) = register(h)?;
+        let again = evaluate(sa2, sb2, &obs2, &near);
+        for &h_i in &near {
+            best[h_i] = best[h_i].min(again[h_i]);
+        }
+    }
+    let mut out = [f64::NEG_INFINITY; tag::NUM_IDS as usize];
+    for (h_i, &x) in ids.iter().enumerate() {
+        out[x as usize] = ll(best[h_i]) - ll(best[me]);
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tone_tests {
+    use super::*;
+
+    #[test]
+    fn phi_matches_known_values() {
+        assert!((phi(0.0) - 0.5).abs() < 1e-7);
+        assert!((phi(1.0) - 0.841_344_746).abs() < 1e-6);
+        assert!((phi(-1.96) - 0.024_997_895).abs() < 1e-6);
+    }
+
+    #[test]
+    fn isotonic_fit_is_exact_for_a_monotone_relation_and_pools_a_violation() {
+        let l = [0.0, 0.2, 0.4, 0.6, 0.8, 0.99];
+        let o: Vec<f64> = l.iter().map(|&x: &f64| x.powi(3)).collect();
+        assert!(isotonic_sse(&l, &o) < 1e-12);
+        // One pair out of order: pooled to its mean, SSE = (0.5 - 0.3)²/2.
+        let o2 = [0.0, 0.5, 0.3, 0.6, 0.8, 1.0];
+        assert!((isotonic_sse(&l, &o2) - 0.02).abs() < 1e-12);
+    }
+}
