@@ -49,36 +49,63 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
         let black = fit_plane(&border_samples(&grid.cells, unknown));
         for white in grid.white_refs() {
             let Some(z) = normalise(&grid.cells, &black, &fit_plane(&white), params.min_contrast) else { continue };
-            let fits = fit_hypotheses(&z, unknown);
-            let ll: Vec<f64> = fits
-                .iter()
-                .map(|f| match f {
-                    Some((sse, _)) => -0.5 * n * (sse / n + params.noise_floor.powi(2)).ln(),
-                    None => f64::NEG_INFINITY,
-                })
-                .collect();
-            let Some(bi) = (0..ll.len()).max_by(|&a, &b| ll[a].total_cmp(&ll[b])) else { continue };
-            let hyps = hypotheses();
-            let Some((_, th)) = fits[bi] else { continue };
-            if th[1] < 0.15 {
-                continue;
+            // Cells the sensor clipped are censored: their true value is at least what they read.
+            let clipped =
+                (0..GRID * GRID).filter(|&i| grid.cells[i / GRID][i % GRID] >= CLIPPED).fold(0u64, |m, i| m | 1 << i);
+            let mode = std::env::var("TS_CENSOR").unwrap_or_default();
+            let variants: &[u64] = match mode.as_str() {
+                "off" => &[0],
+                "only" => &[clipped],
+                _ if clipped == 0 => &[0],
+                _ => &[0, clipped],
+            };
+            for &clipped in variants {
+                let fits = fit_hypotheses_censored(&z, unknown, clipped);
+                let ll: Vec<f64> = fits
+                    .iter()
+                    .map(|f| match f {
+                        Some(f) => -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln(),
+                        None => f64::NEG_INFINITY,
+                    })
+                    .collect();
+                let Some(bi) = (0..ll.len()).max_by(|&a, &b| ll[a].total_cmp(&ll[b])) else { continue };
+                let hyps = hypotheses();
+                let Some(fit) = &fits[bi] else { continue };
+                let th = fit.th;
+                if th[1] < 0.15 {
+                    continue;
+                }
+                let k = hyps[bi].k;
+                let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
+                let llr_orientation = ll[bi] - other;
+                if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)
+                    || cell_anomaly(&z, &hyps[bi], &th, &with_cells(unknown, fit.completed), params.noise_floor)
+                        > params.max_outlier
+                {
+                    continue;
+                }
+                let mut ll_id = [f64::NEG_INFINITY; tag::NUM_IDS as usize];
+                for (i, hyp) in hyps.iter().enumerate().filter(|(_, hyp)| hyp.k == k) {
+                    ll_id[hyp.id as usize] = ll[i] - ll[bi];
+                }
+                // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
+                let corners = std::array::from_fn(|j| grid.corners[(j + k) % 4]);
+                best = Some(SoftReading { rotation: k, corners, llr_orientation, ll_id });
             }
-            let k = hyps[bi].k;
-            let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
-            let llr_orientation = ll[bi] - other;
-            if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)
-                || cell_anomaly(&z, &hyps[bi], &th, unknown, params.noise_floor) > params.max_outlier
-            {
-                continue;
-            }
-            let mut ll_id = [f64::NEG_INFINITY; tag::NUM_IDS as usize];
-            for (i, hyp) in hyps.iter().enumerate().filter(|(_, hyp)| hyp.k == k) {
-                ll_id[hyp.id as usize] = ll[i] - ll[bi];
-            }
-            // Upright corner j (TL, TR, BR, BL) is image corner (j + k) % 4.
-            let corners = std::array::from_fn(|j| grid.corners[(j + k) % 4]);
-            best = Some(SoftReading { rotation: k, corners, llr_orientation, ll_id });
         }
     }
     best
+}
+
+/// Raw cell level (8-bit) at or above which a cell is taken as clipped by the sensor (the level the
+/// decoder's bloom correction takes for clipped whites, `sampling::Grid::read`).
+pub(super) const CLIPPED: f64 = 250.0;
+
+/// `unknown` with the cells of `mask` (bit r * 8 + c) added.
+fn with_cells(unknown: &Unknown, mask: u64) -> Unknown {
+    let mut u = *unknown;
+    for i in (0..GRID * GRID).filter(|&i| mask >> i & 1 == 1) {
+        u.set((i / GRID) as i32, (i % GRID) as i32);
+    }
+    u
 }

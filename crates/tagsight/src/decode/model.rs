@@ -57,32 +57,102 @@ pub(super) fn fit_hypotheses(
     z: &[[f64; GRID]; GRID],
     unknown: &Unknown,
 ) -> Vec<Option<(f64, nalgebra::SVector<f64, 5>)>> {
+    let zz = sum_sq(z, unknown);
+    hypotheses().iter().map(|hyp| fit_one(z, zz, hyp, unknown)).collect()
+}
+
+/// Σ z² over the known cells.
+fn sum_sq(z: &[[f64; GRID]; GRID], unknown: &Unknown) -> f64 {
+    (0..GRID * GRID)
+        .filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32))
+        .map(|i| z[i / GRID][i % GRID].powi(2))
+        .sum()
+}
+
+/// The least-squares fit of one hypothesis to the known cells (`zz` = [`sum_sq`] of `z`).
+fn fit_one(
+    z: &[[f64; GRID]; GRID],
+    zz: f64,
+    hyp: &Hypothesis,
+    unknown: &Unknown,
+) -> Option<(f64, nalgebra::SVector<f64, 5>)> {
     use nalgebra::SVector;
     let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
     let masked = unknown.0 != 0;
-    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
+    let mut atb = SVector::<f64, 5>::zeros();
+    let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+    for (i, f) in hyp.feats.iter().enumerate() {
+        if !known(i) {
+            continue;
+        }
+        let zi = z[i / GRID][i % GRID];
+        for j in 0..5 {
+            atb[j] += f[j] * zi;
+        }
+        if masked {
+            let fv = SVector::<f64, 5>::from(*f);
+            ata += fv * fv.transpose();
+        }
+    }
+    let inv = if masked { ata.try_inverse()? } else { hyp.inv };
+    let th = inv * atb;
+    // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
+    Some(((zz - atb.dot(&th)).max(0.0), th))
+}
+
+/// A hypothesis fitted with clipped cells censored ([`fit_hypotheses_censored`]).
+pub(super) struct CensoredFit {
+    /// Residual sum of squares over the known cells (a censored cell the model predicts brighter than
+    /// it reads adds nothing).
+    pub(super) sse: f64,
+    /// The model's coefficients.
+    pub(super) th: nalgebra::SVector<f64, 5>,
+    /// The censored cells taken at their prediction (bit r * 8 + c): they carry no residual.
+    pub(super) completed: u64,
+}
+
+/// [`fit_hypotheses`] with the `clipped` cells (bit r * 8 + c: cells the sensor clipped) censored: the
+/// true value of a clipped cell is at least what it reads, so a prediction above the reading is no
+/// misfit. Fitted by iterating the least squares with those cells set to their prediction (at most 8
+/// rounds; each round can only lower the residual sum of squares). Without clipped cells, the plain fit.
+pub(super) fn fit_hypotheses_censored(
+    z: &[[f64; GRID]; GRID],
+    unknown: &Unknown,
+    clipped: u64,
+) -> Vec<Option<CensoredFit>> {
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let zz = sum_sq(z, unknown);
     hypotheses()
         .iter()
         .map(|hyp| {
-            let mut atb = SVector::<f64, 5>::zeros();
-            let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
-            for (i, f) in hyp.feats.iter().enumerate() {
-                if !known(i) {
-                    continue;
+            let (mut sse, mut th) = fit_one(z, zz, hyp, unknown)?;
+            let mut completed = 0u64;
+            let mut zc = *z;
+            for _ in 0..8 {
+                if clipped == 0 {
+                    break;
                 }
-                let zi = z[i / GRID][i % GRID];
-                for j in 0..5 {
-                    atb[j] += f[j] * zi;
+                let mut done = 0u64;
+                for i in (0..GRID * GRID).filter(|&i| clipped >> i & 1 == 1 && known(i)) {
+                    let pred: f64 = (0..5).map(|j| th[j] * hyp.feats[i][j]).sum();
+                    let zi = z[i / GRID][i % GRID];
+                    zc[i / GRID][i % GRID] = pred.max(zi);
+                    if pred > zi {
+                        done |= 1 << i;
+                    }
                 }
-                if masked {
-                    let fv = SVector::<f64, 5>::from(*f);
-                    ata += fv * fv.transpose();
+                if done == 0 && completed == 0 {
+                    break;
+                }
+                completed = done;
+                let (s2, t2) = fit_one(&zc, sum_sq(&zc, unknown), hyp, unknown)?;
+                let converged = (sse - s2).abs() < 1e-9;
+                (sse, th) = (s2, t2);
+                if converged {
+                    break;
                 }
             }
-            let inv = if masked { ata.try_inverse()? } else { hyp.inv };
-            let th = inv * atb;
-            // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
-            Some(((zz - atb.dot(&th)).max(0.0), th))
+            Some(CensoredFit { sse, th, completed })
         })
         .collect()
 }
