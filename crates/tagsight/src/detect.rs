@@ -565,16 +565,6 @@ impl Detector {
         };
         // Not read by the checks: reported, unsure, only when the likelihood says the orientation is
         // certain (see decode::soft_read).
-        if std::env::var("TS_TRACE").is_ok() {
-            let s = decode::soft_read(&grids, &p.decode, unknown);
-            eprintln!(
-                "TRACE {:?} {:?} llr {:?} e {:?}",
-                refined.map(|c| [c[0].round(), c[1].round()]),
-                s.as_ref().map(|s| s.rotation),
-                s.as_ref().map(|s| s.llr_orientation),
-                e
-            );
-        }
         let soft = match p.decode.likelihood.then(|| decode::soft_read(&grids, &p.decode, unknown)) {
             Some(Some(s)) if s.llr_orientation >= p.decode.tau_orientation => Some(s),
             Some(_) => return Err(e),

@@ -40,6 +40,9 @@ pub(crate) struct SoftReading {
 /// log-likelihood under Gaussian noise of unknown level, `−(n/2)·ln(SSE/n + σ0²)` over the n known
 /// cells (σ0 = [`DecodeParams::noise_floor`]): whatever the model does not explain (bloom, clipping,
 /// a codec) counts as noise, so a tag the model fits badly gets small ratios, never confident ones.
+/// Where the sensor clipped cells (raw ≥ [`CLIPPED`]), the hypotheses are also fitted with those cells
+/// censored ([`fit_hypotheses_censored`]: a clipped cell read below the model's prediction is no
+/// misfit, its true value being at least the reading), so that clipping alone does not count as noise.
 /// The reading kept is the one whose orientation is best supported. `None` without contrast, or when
 /// no hypothesis shows a tag pattern (the fitted contrast of the best below 0.15).
 pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> Option<SoftReading> {
@@ -49,18 +52,13 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
         let black = fit_plane(&border_samples(&grid.cells, unknown));
         for white in grid.white_refs() {
             let Some(z) = normalise(&grid.cells, &black, &fit_plane(&white), params.min_contrast) else { continue };
-            // Cells the sensor clipped are censored: their true value is at least what they read.
+            // Cells the sensor clipped are censored: their true value is at least what they read. Both
+            // fits are tried (plain and censored), and the reading kept is the best supported, as for
+            // the grids and the white references.
             let clipped =
                 (0..GRID * GRID).filter(|&i| grid.cells[i / GRID][i % GRID] >= CLIPPED).fold(0u64, |m, i| m | 1 << i);
-            let mode = std::env::var("TS_CENSOR").unwrap_or_default();
-            let variants: &[u64] = match mode.as_str() {
-                "off" => &[0],
-                "only" => &[clipped],
-                _ if clipped == 0 => &[0],
-                _ => &[0, clipped],
-            };
-            for &clipped in variants {
-                let fits = fit_hypotheses_censored(&z, unknown, clipped);
+            for censor in [0, clipped].into_iter().take(if clipped == 0 { 1 } else { 2 }) {
+                let fits = fit_hypotheses_censored(&z, unknown, censor);
                 let ll: Vec<f64> = fits
                     .iter()
                     .map(|f| match f {
