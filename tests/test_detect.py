@@ -386,6 +386,38 @@ def test_one_id_in_use_makes_every_reading_certain():
             assert all(d.id == 15 and d.id_certain for d in d15), (i, d15)
 
 
+# Tag0 frames where the tag is read only with the clipped cells censored in the likelihood reading
+# (docs/detect.md, step 9): motion blur and clipped paper, the checks reject them (mostly "a border cell
+# is not black") and the plain likelihood fit gave their orientation 14-18 nats, under tau_orientation.
+TAG0_CENSORED_FRAMES = (98, 99, 258, 261, 307, 312, 325, 329, 337, 338, 352, 354, 402, 419, 420, 431, 474,
+                        483, 491, 492, 493, 498, 500, 512, 513)
+
+
+def test_clipped_blurred_tag0_frames_read_with_censored_cells():
+    """The Tag0 frames the censored likelihood fit adds: each reports the tag, ID 15 certain or among the
+    candidates, in the orientation of the frame before (its corners within a fifth of a side of that
+    frame's, where a wrong orientation would move each corner by a side)."""
+    import av
+
+    want = set(TAG0_CENSORED_FRAMES) | {i - 1 for i in TAG0_CENSORED_FRAMES}
+    frames = {}
+    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if i in want:
+                frames[i] = f.to_ndarray(format="gray")
+            if i >= max(want):
+                break
+    det = tagsight.Detector()
+    for i in TAG0_CENSORED_FRAMES:
+        dets, before = det.detect(frames[i]), det.detect(frames[i - 1])
+        assert len(dets) == 1 and len(before) == 1, (i, dets, before)
+        d = dets[0]
+        assert d.id == 15 if d.id_certain else 15 in d.id_candidates, (i, d)
+        side = np.linalg.norm(before[0].corners[1] - before[0].corners[0])
+        moved = np.linalg.norm(d.corners - before[0].corners, axis=1).max()
+        assert moved < 0.2 * side, (i, moved, side)
+
+
 def _degrading_sequence(ids):
     """Frames of one tag drifting 3 px a frame to the right; frame i shows ID ids[i]. Frames 0-3 and
     10-11 are clean; 4-9 are over-exposed (2.5x) with 18 px motion blur, where a lone black ID cell

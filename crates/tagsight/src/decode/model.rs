@@ -57,35 +57,35 @@ pub(super) fn fit_hypotheses(
     z: &[[f64; GRID]; GRID],
     unknown: &Unknown,
 ) -> Vec<Option<(f64, nalgebra::SVector<f64, 5>)>> {
-    let zz = sum_sq(z, unknown);
-    hypotheses().iter().map(|hyp| fit_one(z, zz, hyp, unknown)).collect()
+    hypotheses()
+        .iter()
+        .map(|hyp| {
+            let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
+            let th = inv * atb;
+            // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
+            Some(((zz - atb.dot(&th)).max(0.0), th))
+        })
+        .collect()
 }
 
-/// Σ z² over the known cells.
-fn sum_sq(z: &[[f64; GRID]; GRID], unknown: &Unknown) -> f64 {
-    (0..GRID * GRID)
-        .filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32))
-        .map(|i| z[i / GRID][i % GRID].powi(2))
-        .sum()
-}
-
-/// The least-squares fit of one hypothesis to the known cells (`zz` = [`sum_sq`] of `z`).
-fn fit_one(
+/// The least-squares system of one hypothesis over the known cells: (AᵀA)⁻¹, Aᵀz and z·z.
+fn normal_equations(
     z: &[[f64; GRID]; GRID],
-    zz: f64,
     hyp: &Hypothesis,
     unknown: &Unknown,
-) -> Option<(f64, nalgebra::SVector<f64, 5>)> {
+) -> Option<(nalgebra::SMatrix<f64, 5, 5>, nalgebra::SVector<f64, 5>, f64)> {
     use nalgebra::SVector;
     let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
     let masked = unknown.0 != 0;
     let mut atb = SVector::<f64, 5>::zeros();
     let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+    let mut zz = 0.0;
     for (i, f) in hyp.feats.iter().enumerate() {
         if !known(i) {
             continue;
         }
         let zi = z[i / GRID][i % GRID];
+        zz += zi * zi;
         for j in 0..5 {
             atb[j] += f[j] * zi;
         }
@@ -95,9 +95,7 @@ fn fit_one(
         }
     }
     let inv = if masked { ata.try_inverse()? } else { hyp.inv };
-    let th = inv * atb;
-    // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
-    Some(((zz - atb.dot(&th)).max(0.0), th))
+    Some((inv, atb, zz))
 }
 
 /// A hypothesis fitted with clipped cells censored ([`fit_hypotheses_censored`]).
@@ -114,45 +112,50 @@ pub(super) struct CensoredFit {
 /// [`fit_hypotheses`] with the `clipped` cells (bit r * 8 + c: cells the sensor clipped) censored: the
 /// true value of a clipped cell is at least what it reads, so a prediction above the reading is no
 /// misfit. Fitted by iterating the least squares with those cells set to their prediction (at most 8
-/// rounds; each round can only lower the residual sum of squares). Without clipped cells, the plain fit.
+/// rounds, each of which can only lower the residual sum of squares; only the clipped cells' terms of
+/// the normal equations change). Without clipped cells, the plain fit.
 pub(super) fn fit_hypotheses_censored(
     z: &[[f64; GRID]; GRID],
     unknown: &Unknown,
     clipped: u64,
 ) -> Vec<Option<CensoredFit>> {
-    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
-    let zz = sum_sq(z, unknown);
+    let cells: Vec<usize> = (0..GRID * GRID)
+        .filter(|&i| clipped >> i & 1 == 1 && !unknown.has((i / GRID) as i32, (i % GRID) as i32))
+        .collect();
     hypotheses()
         .iter()
         .map(|hyp| {
-            let (mut sse, mut th) = fit_one(z, zz, hyp, unknown)?;
+            let (inv, mut atb, mut zz) = normal_equations(z, hyp, unknown)?;
+            let mut th = inv * atb;
             let mut completed = 0u64;
-            let mut zc = *z;
+            // The completed value of each clipped cell (the reading, or the prediction above it).
+            let mut zc: Vec<f64> = cells.iter().map(|&i| z[i / GRID][i % GRID]).collect();
             for _ in 0..8 {
-                if clipped == 0 {
-                    break;
-                }
-                let mut done = 0u64;
-                for i in (0..GRID * GRID).filter(|&i| clipped >> i & 1 == 1 && known(i)) {
-                    let pred: f64 = (0..5).map(|j| th[j] * hyp.feats[i][j]).sum();
+                let mut moved = false;
+                completed = 0;
+                for (&i, zci) in cells.iter().zip(zc.iter_mut()) {
+                    let f = &hyp.feats[i];
                     let zi = z[i / GRID][i % GRID];
-                    zc[i / GRID][i % GRID] = pred.max(zi);
+                    let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
+                    let v = pred.max(zi);
                     if pred > zi {
-                        done |= 1 << i;
+                        completed |= 1 << i;
+                    }
+                    if v != *zci {
+                        moved = true;
+                        for j in 0..5 {
+                            atb[j] += f[j] * (v - *zci);
+                        }
+                        zz += v * v - *zci * *zci;
+                        *zci = v;
                     }
                 }
-                if done == 0 && completed == 0 {
+                if !moved {
                     break;
                 }
-                completed = done;
-                let (s2, t2) = fit_one(&zc, sum_sq(&zc, unknown), hyp, unknown)?;
-                let converged = (sse - s2).abs() < 1e-9;
-                (sse, th) = (s2, t2);
-                if converged {
-                    break;
-                }
+                th = inv * atb;
             }
-            Some(CensoredFit { sse, th, completed })
+            Some(CensoredFit { sse: (zz - atb.dot(&th)).max(0.0), th, completed })
         })
         .collect()
 }
