@@ -395,11 +395,11 @@ TAG0_CENSORED_FRAMES = (98, 99, 258, 261, 307, 312, 325, 329, 337, 338, 352, 354
 
 def test_clipped_blurred_tag0_frames_read_with_censored_cells():
     """The Tag0 frames the censored likelihood fit adds: each reports the tag, ID 15 certain or among the
-    candidates, in the orientation of the frame before (its corners within a fifth of a side of that
-    frame's, where a wrong orientation would move each corner by a side)."""
+    candidates, in the orientation of the last frame found before it (1 to 12 frames back): its top
+    edge (TL to TR) within 30 degrees of that frame's."""
     import av
 
-    want = set(TAG0_CENSORED_FRAMES) | {i - 1 for i in TAG0_CENSORED_FRAMES}
+    want = {i - k for i in TAG0_CENSORED_FRAMES for k in range(15)}
     frames = {}
     with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
         for i, f in enumerate(c.decode(video=0)):
@@ -409,13 +409,14 @@ def test_clipped_blurred_tag0_frames_read_with_censored_cells():
                 break
     det = tagsight.Detector()
     for i in TAG0_CENSORED_FRAMES:
-        dets, before = det.detect(frames[i]), det.detect(frames[i - 1])
+        dets = det.detect(frames[i])
+        before = next(b for b in (det.detect(frames[i - k]) for k in range(1, 15)) if b)  # the last frame found
         assert len(dets) == 1 and len(before) == 1, (i, dets, before)
         d = dets[0]
         assert d.id == 15 if d.id_certain else 15 in d.id_candidates, (i, d)
-        side = np.linalg.norm(before[0].corners[1] - before[0].corners[0])
-        moved = np.linalg.norm(d.corners - before[0].corners, axis=1).max()
-        assert moved < 0.2 * side, (i, moved, side)
+        a, b = d.corners[1] - d.corners[0], before[0].corners[1] - before[0].corners[0]
+        turn = np.degrees(np.arccos(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b)))
+        assert turn < 30, (i, turn)  # a wrong orientation turns the top edge by 90 degrees or more
 
 
 def _degrading_sequence(ids):

@@ -111,9 +111,10 @@ pub(super) struct CensoredFit {
 
 /// [`fit_hypotheses`] with the `clipped` cells (bit r * 8 + c: cells the sensor clipped) censored: the
 /// true value of a clipped cell is at least what it reads, so a prediction above the reading is no
-/// misfit. Fitted by iterating the least squares with those cells set to their prediction (at most 8
-/// rounds, each of which can only lower the residual sum of squares; only the clipped cells' terms of
-/// the normal equations change). Without clipped cells, the plain fit.
+/// misfit. Solved by active sets: the clipped cells the fit predicts above their reading are left out
+/// and the rest refitted, until that set no longer changes (at most 8 rounds; 2–3 in practice). The
+/// fit is then exact: every cell left in is fitted by least squares, every one left out is predicted at
+/// least as bright as it reads. Without clipped cells, the plain fit.
 pub(super) fn fit_hypotheses_censored(
     z: &[[f64; GRID]; GRID],
     unknown: &Unknown,
@@ -125,37 +126,29 @@ pub(super) fn fit_hypotheses_censored(
     hypotheses()
         .iter()
         .map(|hyp| {
-            let (inv, mut atb, mut zz) = normal_equations(z, hyp, unknown)?;
+            let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
             let mut th = inv * atb;
+            let mut sse = (zz - atb.dot(&th)).max(0.0);
             let mut completed = 0u64;
-            // The completed value of each clipped cell (the reading, or the prediction above it).
-            let mut zc: Vec<f64> = cells.iter().map(|&i| z[i / GRID][i % GRID]).collect();
             for _ in 0..8 {
-                let mut moved = false;
-                completed = 0;
-                for (&i, zci) in cells.iter().zip(zc.iter_mut()) {
-                    let f = &hyp.feats[i];
-                    let zi = z[i / GRID][i % GRID];
-                    let pred: f64 = (0..5).map(|j| th[j] * f[j]).sum();
-                    let v = pred.max(zi);
-                    if pred > zi {
-                        completed |= 1 << i;
-                    }
-                    if v != *zci {
-                        moved = true;
-                        for j in 0..5 {
-                            atb[j] += f[j] * (v - *zci);
-                        }
-                        zz += v * v - *zci * *zci;
-                        *zci = v;
-                    }
-                }
-                if !moved {
+                let above = cells
+                    .iter()
+                    .filter(|&&i| (0..5).map(|j| th[j] * hyp.feats[i][j]).sum::<f64>() > z[i / GRID][i % GRID])
+                    .fold(0u64, |m, &i| m | 1 << i);
+                if above == completed {
                     break;
                 }
+                let mut left_out = *unknown;
+                for &i in cells.iter().filter(|&&i| above >> i & 1 == 1) {
+                    left_out.set((i / GRID) as i32, (i % GRID) as i32);
+                }
+                // Too few cells left to determine the model: keep the last fit.
+                let Some((inv, atb, zz)) = normal_equations(z, hyp, &left_out) else { break };
                 th = inv * atb;
+                sse = (zz - atb.dot(&th)).max(0.0);
+                completed = above;
             }
-            Some(CensoredFit { sse: (zz - atb.dot(&th)).max(0.0), th, completed })
+            Some(CensoredFit { sse, th, completed })
         })
         .collect()
 }

@@ -292,3 +292,32 @@ fn a_dark_centre_makes_a_white_reading_suspect() {
     }
     assert!(fooled >= 6 && wrong + 2 <= fooled, "fooled without the dip test {fooled}, wrong with it {wrong}");
 }
+
+#[test]
+fn censored_fit_explains_clipped_cells() {
+    // Cells of ID 15 (rotation 0) made by the cross-talk model with a gain that drives the white cells
+    // past the clip level, then clipped at 1: the plain fit counts the clipping as misfit, the censored
+    // fit (clipped cells a lower bound) explains the cells exactly, and still prefers the true rotation.
+    let hyps = model::hypotheses();
+    let truth = hyps.iter().position(|h| h.id == 15 && h.k == 0).unwrap();
+    let th = nalgebra::SVector::<f64, 5>::new(-0.2, 0.9, 0.3, 0.3, 0.2);
+    let mut z = [[0.0; GRID]; GRID];
+    let mut clipped = 0u64;
+    for (i, f) in hyps[truth].feats.iter().enumerate() {
+        let v: f64 = (0..5).map(|j| th[j] * f[j]).sum();
+        z[i / GRID][i % GRID] = v.min(1.0);
+        if v >= 1.0 {
+            clipped |= 1 << i;
+        }
+    }
+    assert!(clipped.count_ones() >= 10, "{} clipped", clipped.count_ones());
+    let plain = model::fit_hypotheses(&z, &Unknown::NONE);
+    let cens = model::fit_hypotheses_censored(&z, &Unknown::NONE, clipped);
+    let (plain_sse, cens_sse) = (plain[truth].unwrap().0, cens[truth].as_ref().unwrap().sse);
+    assert!(plain_sse > 0.01 && cens_sse < 1e-6 * plain_sse, "plain {plain_sse}, censored {cens_sse}");
+    let other_rotation = (0..hyps.len())
+        .filter(|&i| hyps[i].k != 0)
+        .filter_map(|i| cens[i].as_ref().map(|f| f.sse))
+        .fold(f64::INFINITY, f64::min);
+    assert!(other_rotation > 100.0 * cens_sse.max(1e-9), "{other_rotation}");
+}
