@@ -57,32 +57,98 @@ pub(super) fn fit_hypotheses(
     z: &[[f64; GRID]; GRID],
     unknown: &Unknown,
 ) -> Vec<Option<(f64, nalgebra::SVector<f64, 5>)>> {
-    use nalgebra::SVector;
-    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
-    let masked = unknown.0 != 0;
-    let zz: f64 = (0..GRID * GRID).filter(|&i| known(i)).map(|i| z[i / GRID][i % GRID].powi(2)).sum();
     hypotheses()
         .iter()
         .map(|hyp| {
-            let mut atb = SVector::<f64, 5>::zeros();
-            let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
-            for (i, f) in hyp.feats.iter().enumerate() {
-                if !known(i) {
-                    continue;
-                }
-                let zi = z[i / GRID][i % GRID];
-                for j in 0..5 {
-                    atb[j] += f[j] * zi;
-                }
-                if masked {
-                    let fv = SVector::<f64, 5>::from(*f);
-                    ata += fv * fv.transpose();
-                }
-            }
-            let inv = if masked { ata.try_inverse()? } else { hyp.inv };
+            let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
             let th = inv * atb;
             // Least squares: the residual sum of squares is z·z − (Aᵀz)·θ.
             Some(((zz - atb.dot(&th)).max(0.0), th))
+        })
+        .collect()
+}
+
+/// The least-squares system of one hypothesis over the known cells: (AᵀA)⁻¹, Aᵀz and z·z.
+fn normal_equations(
+    z: &[[f64; GRID]; GRID],
+    hyp: &Hypothesis,
+    unknown: &Unknown,
+) -> Option<(nalgebra::SMatrix<f64, 5, 5>, nalgebra::SVector<f64, 5>, f64)> {
+    use nalgebra::SVector;
+    let known = |i: usize| !unknown.has((i / GRID) as i32, (i % GRID) as i32);
+    let masked = unknown.0 != 0;
+    let mut atb = SVector::<f64, 5>::zeros();
+    let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+    let mut zz = 0.0;
+    for (i, f) in hyp.feats.iter().enumerate() {
+        if !known(i) {
+            continue;
+        }
+        let zi = z[i / GRID][i % GRID];
+        zz += zi * zi;
+        for j in 0..5 {
+            atb[j] += f[j] * zi;
+        }
+        if masked {
+            let fv = SVector::<f64, 5>::from(*f);
+            ata += fv * fv.transpose();
+        }
+    }
+    let inv = if masked { ata.try_inverse()? } else { hyp.inv };
+    Some((inv, atb, zz))
+}
+
+/// A hypothesis fitted with clipped cells censored ([`fit_hypotheses_censored`]).
+pub(super) struct CensoredFit {
+    /// Residual sum of squares over the known cells (a censored cell the model predicts brighter than
+    /// it reads adds nothing).
+    pub(super) sse: f64,
+    /// The model's coefficients.
+    pub(super) th: nalgebra::SVector<f64, 5>,
+    /// The censored cells taken at their prediction (bit r * 8 + c): they carry no residual.
+    pub(super) completed: u64,
+}
+
+/// [`fit_hypotheses`] with the `clipped` cells (bit r * 8 + c: cells the sensor clipped) censored: the
+/// true value of a clipped cell is at least what it reads, so a prediction above the reading is no
+/// misfit. Solved by active sets: the clipped cells the fit predicts above their reading are left out
+/// and the rest refitted, until that set no longer changes (at most 8 rounds; 2–3 in practice). The
+/// fit is then exact: every cell left in is fitted by least squares, every one left out is predicted at
+/// least as bright as it reads. Without clipped cells, the plain fit.
+pub(super) fn fit_hypotheses_censored(
+    z: &[[f64; GRID]; GRID],
+    unknown: &Unknown,
+    clipped: u64,
+) -> Vec<Option<CensoredFit>> {
+    let cells: Vec<usize> = (0..GRID * GRID)
+        .filter(|&i| clipped >> i & 1 == 1 && !unknown.has((i / GRID) as i32, (i % GRID) as i32))
+        .collect();
+    hypotheses()
+        .iter()
+        .map(|hyp| {
+            let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
+            let mut th = inv * atb;
+            let mut sse = (zz - atb.dot(&th)).max(0.0);
+            let mut completed = 0u64;
+            for _ in 0..8 {
+                let above = cells
+                    .iter()
+                    .filter(|&&i| (0..5).map(|j| th[j] * hyp.feats[i][j]).sum::<f64>() > z[i / GRID][i % GRID])
+                    .fold(0u64, |m, &i| m | 1 << i);
+                if above == completed {
+                    break;
+                }
+                let mut left_out = *unknown;
+                for &i in cells.iter().filter(|&&i| above >> i & 1 == 1) {
+                    left_out.set((i / GRID) as i32, (i % GRID) as i32);
+                }
+                // Too few cells left to determine the model: keep the last fit.
+                let Some((inv, atb, zz)) = normal_equations(z, hyp, &left_out) else { break };
+                th = inv * atb;
+                sse = (zz - atb.dot(&th)).max(0.0);
+                completed = above;
+            }
+            Some(CensoredFit { sse, th, completed })
         })
         .collect()
 }
