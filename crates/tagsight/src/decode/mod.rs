@@ -105,8 +105,8 @@ crate::params! {
         /// image-formation model (`tone::tone_free_ll`: blur, a shift of the quad's edges, then any
         /// monotone tone response), every ID in use that it could be with black ID cells hidden fits
         /// worse by at least this many nats; otherwise those IDs are its candidates and it is unsure.
-        /// 20 on the stress sets: 0 wrong certain IDs in 25,000 renders (28 with it off), 7 of 6,712
-        /// right ones made unsure; but about 2x the time per tag, and 59 of Tag0's 375 certain
+        /// At 20 on the stress sets: 1 wrong certain ID in 25,000 renders (28 with it off), 35 of 8,139
+        /// right ones made unsure; but about 2x the time per tag, and 63 of Tag0's 375 certain
         /// readings made unsure (docs/detect.md, step 10).
         tau_certain: f64 = 0.0,
     }

@@ -19,9 +19,9 @@
 //! reading and once under its best alternative. A hypothesis's score is its profile log-likelihood
 //! under Gaussian noise of unknown level, `−(n/2)·ln(SSE/n + σ0²)`, as in the likelihood reading.
 //!
-//! Off by default (`DecodeParams::tau_certain` = 0): at 20 nats it removes every wrong certain ID of
-//! the stress sets (28 in 25,000 renders), but it costs about 2x the detection time per tag and, on
-//! `Tag0.mp4`, 59 of the 375 certain readings, sharp frames that a person reads at once (a Gaussian
+//! Off by default (`DecodeParams::tau_certain` = 0): at 20 nats it removes 27 of the 28 wrong certain
+//! IDs of the stress sets (25,000 renders), but it costs about 2x the detection time per tag and, on
+//! `Tag0.mp4`, 63 of the 375 certain readings, sharp frames that a person reads at once (a Gaussian
 //! blur along the tag's axes does not fit real footage's blur, glare and codec well enough); see
 //! docs/detect.md, step 10.
 
