@@ -556,41 +556,7 @@ impl Detector {
         let expect = expect.filter(|&e| e < 16 && in_use(e));
         let grids = decode::Grids::read(gray, refined, &p.decode, unknown)?;
         let e = match decode::decode_grids(&grids, &p.decode, expect, unknown) {
-            Ok(d) if in_use(d.id) => {
-                let m = 1u32 << d.id;
-                // Certain only if no ID it could be with black cells hidden explains the image nearly as
-                // well under blur and any monotone tone response (a steep S-curve after blur hides
-                // them from the checks).
-                let hidden =
-                    (0..16u32).filter(|&x| x != d.id && in_use(x) && (x | d.id) == d.id).fold(0, |a, x| a | 1 << x);
-                if p.decode.tau_certain > 0.0 && hidden != 0 && !d.id_from_prior {
-                    // The reading's corners (those of its grid) back in the order the cells were read.
-                    let image_order: [[f64; 2]; 4] = std::array::from_fn(|i| d.corners[(i + 4 - d.rotation) % 4]);
-                    if let Some(ll) =
-                        decode::tone_free_ll(gray, &image_order, d.rotation, d.id, hidden, &p.decode, unknown)
-                    {
-                        let mask =
-                            (0..16u32).filter(|&x| ll[x as usize] > -p.decode.tau_certain).fold(m, |a, x| a | 1 << x);
-                        let top = (0..16u32)
-                            .filter(|&x| mask >> x & 1 == 1)
-                            .max_by(|&a, &b| ll[a as usize].total_cmp(&ll[b as usize]));
-                        let top = top.unwrap_or(d.id);
-                        // The reading's log-likelihood ratio to the best ID it could be with cells hidden.
-                        let llr = -(0..16u32)
-                            .filter(|&x| hidden >> x & 1 == 1)
-                            .map(|x| ll[x as usize])
-                            .fold(f64::NEG_INFINITY, f64::max);
-                        return Ok(match expect {
-                            // A prior among the candidates settles it.
-                            Some(x) if mask >> x & 1 == 1 => {
-                                (decode::Decoded { id: x, id_from_prior: x != d.id, ..d }, 1 << x, llr)
-                            }
-                            _ => (decode::Decoded { id: top, ..d }, mask, llr),
-                        });
-                    }
-                }
-                return Ok((d, m, f64::INFINITY));
-            }
+            Ok(d) if in_use(d.id) => return Ok(self.certify(gray, d, expect, unknown)),
             Ok(_) => return Err(Reject::IdNotInUse),
             Err(e) => e,
         };
@@ -655,6 +621,44 @@ impl Detector {
             // One candidate only when one ID is in use (`ids`): the reading is compatible with it, so
             // it is that tag, certain.
             _ => Ok((d(top, false), mask, llr)),
+        }
+    }
+
+    /// A reading the checks accept, with its candidates mask and log-likelihood ratio: certain unless
+    /// the opt-in tone-free test (`decode_tau_certain`, see `decode::tone_free_ll`) finds an ID in use it
+    /// could be with black cells hidden that explains the image within `tau_certain` nats (a steep
+    /// S-curve after blur hides them from the checks). Those IDs are then its candidates, the most
+    /// likely its `id`, unless a prior among them settles it.
+    fn certify(
+        &self,
+        gray: &ImageView,
+        d: decode::Decoded,
+        expect: Option<u32>,
+        unknown: &decode::Unknown,
+    ) -> (decode::Decoded, u32, f64) {
+        let p = &self.params;
+        let certain = (d.clone(), 1u32 << d.id, f64::INFINITY);
+        let hidden = (0..16u32)
+            .filter(|&x| x != d.id && p.ids >> x & 1 == 1 && (x | d.id) == d.id)
+            .fold(0u32, |a, x| a | 1 << x);
+        if p.decode.tau_certain <= 0.0 || hidden == 0 || d.id_from_prior {
+            return certain;
+        }
+        // The reading's corners (those of its grid) back in the order the cells were read.
+        let image_order: [[f64; 2]; 4] = std::array::from_fn(|i| d.corners[(i + 4 - d.rotation) % 4]);
+        let Some(ll) = decode::tone_free_ll(gray, &image_order, d.rotation, d.id, hidden, &p.decode, unknown) else {
+            return certain;
+        };
+        // ll is 0 for the reading, −∞ for every ID not among `hidden`.
+        let ids = |mask: u32| (0..16u32).filter(move |&x| mask >> x & 1 == 1);
+        let mask = ids(u32::MAX).filter(|&x| ll[x as usize] > -p.decode.tau_certain).fold(0, |a, x| a | 1 << x);
+        let top = ids(mask).max_by(|&a, &b| ll[a as usize].total_cmp(&ll[b as usize])).unwrap_or(d.id);
+        // The reading's log-likelihood ratio to the best ID it could be with cells hidden.
+        let llr = -ids(hidden).map(|x| ll[x as usize]).fold(f64::NEG_INFINITY, f64::max);
+        match expect {
+            // A prior among the candidates settles it.
+            Some(x) if mask >> x & 1 == 1 => (decode::Decoded { id: x, id_from_prior: x != d.id, ..d }, 1 << x, llr),
+            _ => (decode::Decoded { id: top, ..d }, mask, llr),
         }
     }
 

@@ -77,7 +77,7 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
                 let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
                 let llr_orientation = ll[bi] - other;
                 if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)
-                    || cell_anomaly(&z, &hyps[bi], &th, &with_cells(unknown, fit.completed), params.noise_floor)
+                    || cell_anomaly(&z, &hyps[bi], &th, &unknown.with_cells(fit.completed), params.noise_floor)
                         > params.max_outlier
                 {
                     continue;
@@ -93,17 +93,4 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
         }
     }
     best
-}
-
-/// Raw cell level (8-bit) at or above which a cell is taken as clipped by the sensor (the level the
-/// decoder's bloom correction takes for clipped whites, `sampling::Grid::read`).
-pub(super) const CLIPPED: f64 = 250.0;
-
-/// `unknown` with the cells of `mask` (bit r * 8 + c) added.
-fn with_cells(unknown: &Unknown, mask: u64) -> Unknown {
-    let mut u = *unknown;
-    for i in (0..GRID * GRID).filter(|&i| mask >> i & 1 == 1) {
-        u.set((i / GRID) as i32, (i % GRID) as i32);
-    }
-    u
 }

@@ -151,6 +151,15 @@ impl Unknown {
         }
     }
 
+    /// This set with the tag cells of `mask` added (bit r * 8 + c is cell (r, c) of the 8x8).
+    pub(crate) fn with_cells(&self, mask: u64) -> Unknown {
+        let mut u = *self;
+        for i in (0..GRID * GRID).filter(|&i| mask >> i & 1 == 1) {
+            u.set((i / GRID) as i32, (i % GRID) as i32);
+        }
+        u
+    }
+
     /// The cells under the hidden stretches of the quad's sides (side i from corner i to corner i + 1 of
     /// the quad as given to the decoder, stretch `[t0, t1]` in fractions of the side, grown by `grow`):
     /// the paper cell outside and the two border cells inside along each stretch (an occluder at most

@@ -138,12 +138,8 @@ pub(super) fn fit_hypotheses_censored(
                 if above == completed {
                     break;
                 }
-                let mut left_out = *unknown;
-                for &i in cells.iter().filter(|&&i| above >> i & 1 == 1) {
-                    left_out.set((i / GRID) as i32, (i % GRID) as i32);
-                }
                 // Too few cells left to determine the model: keep the last fit.
-                let Some((inv, atb, zz)) = normal_equations(z, hyp, &left_out) else { break };
+                let Some((inv, atb, zz)) = normal_equations(z, hyp, &unknown.with_cells(above)) else { break };
                 th = inv * atb;
                 sse = (zz - atb.dot(&th)).max(0.0);
                 completed = above;

@@ -190,6 +190,10 @@ pub(crate) fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast
     median(&mut ring) - median(&mut border[..nb]) > 0.8 * min_contrast
 }
 
+/// Raw cell level (8-bit) at or above which a cell is taken as clipped by the sensor (the bloom
+/// correction's clipped whites, [`Grid::read`], and the likelihood reading's censored cells).
+pub(super) const CLIPPED: f64 = 250.0;
+
 /// Bloom (measured-square units) below this is measurement noise: the grid and corners are left alone.
 pub(super) const BLOOM_SIGNIFICANT: f64 = 0.015;
 
@@ -247,7 +251,7 @@ impl Grid {
         // Bloom from clipped whites moves the visible outer edges inwards as much as the inner ones
         // outwards: there the tag's corners are those of the stretched grid, not the visible dark quad.
         // (Without clipping, blur leaves the edge centroids in place and the estimate is only a grid aid.)
-        let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= 250.0).count() >= 3;
+        let clipped = RING_CELLS.iter().filter(|&&(r, c)| cells[r][c] >= CLIPPED).count() >= 3;
         let b = bloom.map(|d| if clipped && d.abs() > BLOOM_SIGNIFICANT { d } else { 0.0 });
         let corners = if b == [0.0, 0.0] {
             *corners

@@ -141,10 +141,9 @@ pub(crate) fn tone_free_ll(
     }
     // The image at the samples with the quad's outer edges moved inwards by (dx, dy) cells (outwards
     // when negative): blur and a tone curve move the edges the corners were fitted to.
-    let observe = |dx: f64, dy: f64, sel: &[usize]| -> Option<Vec<f64>> {
-        sel.iter()
-            .map(|&q| {
-                let (j, i) = idx[q];
+    let observe = |dx: f64, dy: f64| -> Option<Vec<f64>> {
+        idx.iter()
+            .map(|&(j, i)| {
                 let x = 0.5 * g + (pos(i) - 0.5 * g) * (1.0 - 2.0 * dx / g);
                 let y = 0.5 * g + (pos(j) - 0.5 * g) * (1.0 - 2.0 * dy / g);
                 let p = apply(&h, [x / g, y / g])?;
@@ -152,8 +151,7 @@ pub(crate) fn tone_free_ll(
             })
             .collect()
     };
-    let all: Vec<usize> = (0..idx.len()).collect();
-    let raw = observe(0.0, 0.0, &all)?;
+    let raw = observe(0.0, 0.0)?;
     let lo = raw.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     if hi - lo < params.min_contrast {
@@ -187,16 +185,12 @@ pub(crate) fn tone_free_ll(
         idx.iter().map(|&(j, i)| 1.0 - (0..GRID).map(|r| wy[j][r] * rows[i][r]).sum::<f64>()).collect()
     };
     // The SSE of hypothesis h_i (an index into `ids`) against observation `obs` at blur (wx, wy).
-    // The SSE of hypothesis h_i (an index into `ids`) against observation `obs` of the samples `sel`
-    // at blur (wx, wy) (`base` over all samples).
-    let sse_for = |wx: &W, wy: &W, base: &[f64], h_i: usize, obs: &[f64], sel: &[usize]| {
+    let sse_for = |wx: &W, wy: &W, base: &[f64], h_i: usize, obs: &[f64]| {
         let cells = &black_id_cells[h_i];
-        let l: Vec<f64> = sel
+        let l: Vec<f64> = base
             .iter()
-            .map(|&q| {
-                let (j, i) = idx[q];
-                (base[q] - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0)
-            })
+            .zip(&idx)
+            .map(|(&b, &(j, i))| (b - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0))
             .collect();
         isotonic_sse(&l, obs)
     };
@@ -210,21 +204,18 @@ pub(crate) fn tone_free_ll(
     let obs0 = norm(raw);
     let register = |h: usize| -> Option<(usize, usize, Vec<f64>)> {
         let at = |g_i: usize, o: &Option<Vec<f64>>| match o {
-            Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o, &all),
+            Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o),
             None => f64::INFINITY, // a shifted sample outside the image: that shift is not tried
         };
-        let shifted = |dx: f64, dy: f64| observe(dx, dy, &all).map(norm);
-        let (mut d0, mut e0) = (0.0, f64::INFINITY);
+        let shifted = |dx: f64, dy: f64| observe(dx, dy).map(norm);
+        let (mut d0, mut e0, mut obs) = (0.0, f64::INFINITY, None);
         for &d in &DELTAS {
             let o = if d == 0.0 { Some(obs0.clone()) } else { shifted(d, d) };
-            for a in 0..SIGMAS.len() {
-                let e = at(a * SIGMAS.len() + a, &o);
-                if e < e0 {
-                    (d0, e0) = (d, e);
-                }
+            let e = (0..SIGMAS.len()).map(|a| at(a * SIGMAS.len() + a, &o)).fold(f64::INFINITY, f64::min);
+            if e < e0 {
+                (d0, e0, obs) = (d, e, o);
             }
         }
-        let obs = shifted(d0, d0);
         let e: Vec<f64> = (0..grid.len()).map(|g_i| at(g_i, &obs)).collect();
         let g_best = argmin(&e);
         let cands: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(d, d0)).collect();
@@ -257,7 +248,7 @@ pub(crate) fn tone_free_ll(
             let (a, b) = (ra + da - 1, rb + db - 1);
             let base = &bases[a * SIGMAS.len() + b];
             for &h_i in which {
-                table[h_i][da][db] = sse_for(&wts[a], &wts[b], base, h_i, obs, &all);
+                table[h_i][da][db] = sse_for(&wts[a], &wts[b], base, h_i, obs);
             }
         }
         let xs = [SIGMAS[ra - 1], SIGMAS[ra], SIGMAS[ra + 1]];
@@ -269,7 +260,7 @@ pub(crate) fn tone_free_ll(
             let s_b = vertex(ys, [t[1][0], t[1][1], t[1][2]]);
             let (wa, wb) = (weights(s_a), weights(s_b));
             let grid_best = PLUS.iter().map(|&(da, db)| t[da][db]).fold(f64::INFINITY, f64::min);
-            out[h_i] = grid_best.min(sse_for(&wa, &wb, &base_for(&wa, &wb), h_i, obs, &all));
+            out[h_i] = grid_best.min(sse_for(&wa, &wb, &base_for(&wa, &wb), h_i, obs));
         }
         out
     };
