@@ -35,7 +35,8 @@ def clip(name: str, spec: dict):
     """(mp4 path, truth list) of a clip, rendered and encoded on first use."""
     d = HERE / "out" / "clips"
     d.mkdir(parents=True, exist_ok=True)
-    stem = f"handheld_t{spec['tags']}_s{spec['seed']}_n{N_FRAMES}"
+    # v2: as many renders per frame as keep every tag's streak continuous (synth.handheld_clip)
+    stem = f"handheld_t{spec['tags']}_s{spec['seed']}_n{N_FRAMES}_v2"
     mp4, js = d / f"{stem}.mp4", d / f"{stem}.json"
     if not (mp4.exists() and js.exists()):
         print(f"rendering {name}: {N_FRAMES} frames ...", flush=True)

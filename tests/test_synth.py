@@ -339,6 +339,29 @@ def test_handheld_sequence_is_smooth_and_keeps_the_tag_in_view():
     assert np.abs(np.diff(t, 2, axis=0)).max() < 0.05  # smooth: small second differences
 
 
+def test_handheld_clip_renders_as_many_as_keep_every_streak_continuous():
+    """Each frame averages renders spread over the shutter; their number follows the fastest tag corner, so
+    that no corner steps more than max_substep px between two renders (a fixed 3 left the second tag, which
+    moves up to 54 px a frame on the 1080p two-tag clip, as three copies of each edge)."""
+    n, shutter = 6, 0.5
+    for max_substep in (1.0, 2.0):
+        out = list(synth.handheld_clip(n, 480, 270, seed=2, tags=2, max_substep=max_substep, noise_sigma=0.0))
+        corners = [np.array([t["corners"] for t in truth["tags"]]) for _, truth in out]
+        for i in range(1, n - 1):
+            renders = out[i][1]["renders"]
+            assert renders % 2 == 1 and 3 <= renders <= 17, renders
+            # The fastest corner's path over the shutter, from the truth of the frames on either side.
+            travel = shutter * np.linalg.norm(corners[i + 1] - corners[i - 1], axis=-1).max() / 2
+            assert travel > 2.5 * max_substep  # the premise: more than the minimum 3 renders are needed
+            assert travel / (renders - 1) <= 1.25 * max_substep, (max_substep, i, travel, renders)
+            assert renders <= travel / max_substep + 4  # and not many more than needed
+    # With steps allowed as large as the motion, the minimum number of renders.
+    out = list(synth.handheld_clip(2, 480, 270, seed=2, tags=2, max_substep=1000.0, noise_sigma=0.0))
+    assert [truth["renders"] for _, truth in out] == [3, 3]
+    with pytest.raises(ValueError, match="max_substep"):
+        next(synth.handheld_clip(1, 480, 270, max_substep=0))
+
+
 def test_template_image_has_an_up():
     tpl = synth.make_template_image(256)
     assert tpl.shape == (256, 256, 3) and tpl.dtype == np.uint8

@@ -1294,18 +1294,24 @@ def handheld_sequence(n_frames: int = 120, width: int = 1280, height: int = 720,
 
 def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *, fps: float = 30.0, seed: int = 0,
                   tags: int = 1, K=None, subframes: int = 3, shutter: float = 0.5, over_exposure=(1.3, 1.6),
-                  noise_sigma: float = 2.0, distance=(8.0, 28.0), max_view_deg: float = 55.0, shake: float = 1.5):
+                  noise_sigma: float = 2.0, distance=(8.0, 28.0), max_view_deg: float = 55.0, shake: float = 1.5,
+                  max_substep: float = 1.0):
     """Yields ``(frame, truth)`` of a hard hand-held clip like real course footage (issue 7's test clips):
     a camera with smooth drift and a 2-5 Hz tremor (``shake``) over one or two course tags (IDs 15 and
     7, 2.6 tag sides apart) printed on paper on a textured floor; tags of about 50-210 px at 1080p
     (``distance`` in tag sides, views up to ``max_view_deg`` off the normal); **motion blur from the real
-    motion by temporal supersampling**: each frame is the mean of ``subframes`` renders at poses spread
-    over the ``shutter`` (fraction of the frame interval), each smeared over its share of the motion; the
+    motion by temporal supersampling**: each frame is the mean of renders at poses spread evenly over the
+    ``shutter`` (fraction of the frame interval), at least ``subframes`` of them and as many more as keep
+    every tag corner's step between two renders within ``max_substep`` px (at most 17 at the default shutter), each smeared
+    over its share of the motion, so that every tag's streak is continuous (with a fixed number of
+    renders, a tag whose corners move faster than the one the smear follows showed as separate copies
+    of its edges: a staircase no real exposure makes); the
     paper **over-exposed** by a gain drifting through ``over_exposure`` (clipped at 255, after the blur,
     as a sensor does); Gaussian noise. Encode it (e.g. ``tagsight.video.open_sink``) for H.264 artefacts.
 
-    ``truth`` is render_scene's for the pose at the middle of the exposure, plus ``frame``, ``time`` and
-    ``exposure_gain``; a tag is in view when ``inside`` (all four corners in the frame)."""
+    ``truth`` is render_scene's for the pose at the middle of the exposure, plus ``frame``, ``time``,
+    ``exposure_gain`` and ``renders`` (how many were averaged); a tag is in view when ``inside`` (all four
+    corners in the frame)."""
     if tags not in (1, 2):
         raise ValueError(f"tags must be 1 or 2, got {tags!r}")
     if not isinstance(subframes, numbers.Integral) or not 1 <= subframes <= 16:
@@ -1315,8 +1321,13 @@ def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *,
     lo, hi = (float(v) for v in over_exposure)
     if not 0.1 <= lo <= hi <= 16:
         raise ValueError(f"over_exposure must be (low, high) gains with 0.1 <= low <= high <= 16, got {over_exposure!r}")
+    if not max_substep > 0:
+        raise ValueError(f"max_substep must be positive px, got {max_substep!r}")
     K = default_camera(width, height) if K is None else _check_K(K)
-    m = max(int(math.ceil(subframes / shutter)), subframes)  # path samples per frame interval
+    # The path is sampled densely: the shutter spans `span` + 1 samples (an odd number, so that one render
+    # sits at its middle, where the truth is), and each frame's renders are spread evenly over them.
+    span = 2 * max(int(round(16 * shutter)), (subframes + 1) // 2, 1)  # 16 at the default shutter 0.5: 17 renders at most
+    m = max(int(math.ceil(span / shutter)), span + 1)  # path samples per frame interval
     poses = camera_path(n_frames * m, fps * m, seed, distance=distance, max_view_deg=max_view_deg, shake=shake)
     floor = (_floor_texture(int(seed)) * 0.45).astype(np.uint8)  # a dark floor, as in the course videos
     rng = np.random.default_rng([int(seed), 2])
@@ -1331,12 +1342,26 @@ def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *,
         p = K @ (R @ centre + t)
         return p[:2] / p[2]
 
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+
+    def tag_corners(k):
+        R, t = poses[k]
+        p = (K @ (R @ (square[None] + np.array(offsets)[:, None]).reshape(-1, 3).T + t[:, None])).T
+        return p[:, :2] / p[:, 2:]
+
     sheet_gain = [_sheet_gain((0.9, 1.0), 0.6, rng) for _ in ids]
     for i in range(n_frames):
         acc = np.zeros((height, width, 3), np.float64)
         truth = None
-        for j in range(subframes):
-            k = i * m + j
+        # The longest path any tag corner travels over the shutter: as many renders as keep each step
+        # within max_substep (odd, so the middle one is the truth's).
+        pts = [tag_corners(i * m + j) for j in range(0, span + 1, 2)]
+        travel = max(float(np.linalg.norm(b - a, axis=1).max()) for a, b in zip(pts, pts[1:])) * (len(pts) - 1)
+        n_sub = min(max(subframes, int(math.ceil(travel / max_substep)) + 1), span + 1)
+        n_sub += 1 - n_sub % 2
+        at = [i * m + int(round(j * span / max(n_sub - 1, 1))) for j in range(n_sub)] if n_sub > 1 else [i * m + span // 2]
+        gap = span / max(n_sub - 1, 1) if n_sub > 1 else span
+        for j, k in enumerate(at):
             R, t = poses[k]
             img = np.full((height, width, 3), 40, np.uint8)
             try:
@@ -1345,7 +1370,7 @@ def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *,
                 _render.render_pattern(img, tag_homography(K, R, t, 1.0) @ S, floor, supersample=2, inplace=True)
             # Each sub-render smeared over its share of the motion, so the sum is a continuous streak.
             a, b = proj(*poses[max(k - 1, 0)]), proj(*poses[min(k + 1, len(poses) - 1)])
-            v = (b - a) / 2
+            v = (b - a) / 2 * gap
             length = float(min(np.linalg.norm(v), 40.0))
             angle = math.degrees(math.atan2(v[1], v[0]))
             specs = [dict(id=tid, R=R, t=t + R @ off, margin=0.6, black=25, white=225, gain=g)
@@ -1353,11 +1378,11 @@ def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *,
             frame, tr = render_scene(width, height, K, specs, background=img, supersample=2,
                                      motion_blur=(length, angle) if length >= 1 else None, seed=rng)
             acc += frame
-            if j == subframes // 2:
+            if j == n_sub // 2:
                 truth = tr
-        out = acc / subframes * gains[i] + rng.normal(0, noise_sigma, acc.shape)
+        out = acc / n_sub * gains[i] + rng.normal(0, noise_sigma, acc.shape)
         frame = np.clip(np.rint(out), 0, 255).astype(np.uint8)
-        truth.update(frame=i, time=i / fps, exposure_gain=float(gains[i]))
+        truth.update(frame=i, time=i / fps, exposure_gain=float(gains[i]), renders=n_sub)
         yield frame, truth
 
 

@@ -216,6 +216,9 @@ impl Detector {
         if !(params.refine.search_radius > 0.0 && params.refine.search_radius <= 16.0) {
             return invalid("refine search radius must be in (0, 16] px");
         }
+        if !(params.refine.max_radius > 0.0 && params.refine.max_radius <= 64.0) {
+            return invalid(format!("refine_max_radius must be in (0, 64] px, not {}", params.refine.max_radius));
+        }
         if !(0.0..0.5).contains(&params.decode.min_margin) {
             return invalid("decode min_margin must be in [0, 0.5)");
         }
@@ -417,7 +420,8 @@ impl Detector {
         let cells = cells.unwrap_or(crate::tag::GRID) as f64;
         let reach = if course { 1.5 } else { 1.0 };
         let radius = p.refine.search_radius.max(fs + 1.0).min(reach * side / cells).max(1.0);
-        let rp = RefineParams { search_radius: radius, ..p.refine.clone() };
+        let max_radius = p.refine.max_radius.min(reach * side / cells).max(radius);
+        let rp = RefineParams { search_radius: radius, max_radius, ..p.refine.clone() };
         // The border as a ruler (clipping bias undone) only where its geometry is the course tag's.
         let ruler = (course && fams.is_empty()).then_some(&refine::BorderRuler::COURSE);
         // An occluded border is measured only where it was seen: the hidden stretches of its sides, grown

@@ -40,6 +40,12 @@ crate::params! {
         iterations: usize = 2,
         /// Sampling step across the edge (px).
         step: f64 = 0.25,
+        /// Widest half-window (px) an edge is read in. A window that does not hold an edge's whole
+        /// spread cannot place it (a motion-blurred edge's derivative is a plateau as wide as the streak,
+        /// and a window inside it returns its own centre), so while the measured run reaches the window's
+        /// ends the window grows, up to this. The detector caps it by the tag's geometry (1.5 cells of
+        /// the course tag, one cell of the others: the next edge of the same sign is farther).
+        max_radius: f64 = 24.0,
         /// Upper bound on samples per edge.
         max_samples: usize = 64,
         /// Use the tag's own border as a ruler to undo the edge shift of clipping and blur (see
@@ -99,12 +105,14 @@ pub(crate) fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64)
 }
 
 fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64)> {
-    edge_run_ends(img, p, n, radius, step).map(|(o, m, h, _)| (o, m, h))
+    edge_run_ends(img, p, n, radius, step).map(|(o, m, h, _, _)| (o, m, h))
 }
 
 /// [`edge_run`], also returning the profile's two ends (the value at `-radius`, on the black side, and at
-/// `+radius`, on the white side): what the edge is between.
-fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64, [f64; 2])> {
+/// `+radius`, on the white side): what the edge is between; and whether the run is cut by the window (it
+/// reaches an end of the window with a derivative still over half its peak: the edge goes on past it, as
+/// a motion-blurred ramp does; a glare tail's derivative there is a small fraction of the peak).
+fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64, [f64; 2], bool)> {
     const MAX: usize = 160;
     let k = ((radius / step).ceil() as i32).min((MAX as i32 - 1) / 2);
     let mut vals = [0.0f64; MAX];
@@ -158,6 +166,7 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
     while hi + 1 < ng && grads[hi + 1] > floor {
         hi += 1;
     }
+    let cut = (lo == 0 && grads[0] > 0.5 * gmax) || (hi == ng - 1 && grads[ng - 1] > 0.5 * gmax);
     // One more interval on each side takes in the tails that fell below the floor (the closed form
     // below is exact whatever the run holds, so a flat extra interval adds nothing but its noise).
     lo = lo.saturating_sub(1);
@@ -174,7 +183,7 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
     let den = vals[r] - vals[l];
     let num = pos(r) * vals[r] - pos(l) * vals[l] - integral;
     let half = 0.5 * (hi - lo + 1) as f64 * step;
-    (den > 0.0).then(|| (num / den, den, half, [vals[0], vals[nv - 1]]))
+    (den > 0.0).then(|| (num / den, den, half, [vals[0], vals[nv - 1]], cut))
 }
 
 /// Robust TLS line through weighted points; normal oriented like `n_hint`.
@@ -236,7 +245,7 @@ fn measure_edge(
     params: &RefineParams,
     keep: &dyn Fn(P2) -> bool,
     profile: &mut Profile,
-) -> Option<(Line, f64, EdgeNoise)> {
+) -> Option<(Line, f64, EdgeNoise, bool)> {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len = (dx * dx + dy * dy).sqrt();
     if len < 2.0 {
@@ -253,6 +262,7 @@ fn measure_edge(
     let margin = (radius + 0.5).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
     let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
+    let mut n_cut = 0usize;
     for i in 0..n_samples {
         let t = margin + (len - 2.0 * margin) * (i as f64 + 0.5) / n_samples as f64;
         let mut p = [a[0] + t * u[0], a[1] + t * u[1]];
@@ -264,12 +274,13 @@ fn measure_edge(
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
             p = [p[0] - d * l.n[0], p[1] - d * l.n[1]];
         }
-        if let Some((off, mass, half, ends)) = edge_run_ends(img, p, n, radius, step) {
+        if let Some((off, mass, half, ends, cut)) = edge_run_ends(img, p, n, radius, step) {
             if !profile.admits(ends) {
                 continue;
             }
             pts.push(([p[0] + off * n[0], p[1] + off * n[1]], mass));
             halves.push(half);
+            n_cut += cut as usize;
         }
     }
     // A masked edge measured over too short a part of its length gives a poorly determined direction.
@@ -289,7 +300,8 @@ fn measure_edge(
     }
     halves.sort_unstable_by(|x, y| x.partial_cmp(y).unwrap());
     let used = if kept.len() >= 3 && kept.len() < pts.len() { &kept } else { &pts };
-    Some((l, halves[halves.len() / 2], EdgeNoise::of(&l, used)))
+    let cut = 2 * n_cut > pts.len();
+    Some((l, halves[halves.len() / 2], EdgeNoise::of(&l, used), cut))
 }
 
 /// The profile check of [`refine_visible`]: an edge sample counts only when its profile runs from about
@@ -432,7 +444,7 @@ pub fn model_corners(
         let l = Line { n, c: n[0] * a[0] + n[1] * a[1] };
         // The edge profile's half-width, in a window that holds the widest blur the refine stage reads.
         let radius = 2.0 * params.search_radius.max(2.0);
-        let (_, half, _) = measure_edge(img, a, b, Some(l), radius, params.step, params, &|_| true, &mut profile)?;
+        let (_, half, _, _) = measure_edge(img, a, b, Some(l), radius, params.step, params, &|_| true, &mut profile)?;
         lines[i] = Some(l);
         halves[i] = half;
     }
@@ -532,21 +544,37 @@ fn refine_full(
     // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
     // that holds the measured edge profile (half-width + 1.5 px) and a fine step.
     let mut radius = [params.search_radius; 4];
+    let max_radius = params.max_radius.max(params.search_radius);
+    let mut widest = params.search_radius;
     let mut halves = [0.0f64; 4];
     for it in 0..params.iterations.max(1) {
         let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
         let mut new_lines = [None; 4];
         for i in 0..4 {
             let (a, b) = (c[i], c[(i + 1) % 4]);
-            let (l, half, nz) =
-                match measure_edge(img, a, b, lines[i], radius[i], step, params, &|pt| keep(i, pt), &mut profile) {
-                    Some(m) => m,
-                    None => measure_edge(img, a, b, lines[i], radius[i], step, params, &|_| true, &mut profile)?,
-                };
+            let mut measure = |r: f64| {
+                // At most 128 samples across: the step grows with a wide window.
+                let st = step.max(r / 64.0);
+                match measure_edge(img, a, b, lines[i], r, st, params, &|pt| keep(i, pt), &mut profile) {
+                    Some(m) => Some(m),
+                    None => measure_edge(img, a, b, lines[i], r, st, params, &|_| true, &mut profile),
+                }
+            };
+            let (mut l, mut half, mut nz, mut cut) = measure(radius[i])?;
+            // Most of the edge's runs are cut by the window: the edge is wider than it (motion blur), so read
+            // it again in a window that holds it, up to `max_radius`.
+            while cut && radius[i] < max_radius {
+                radius[i] = (2.0 * radius[i]).min(max_radius);
+                widest = widest.max(radius[i]);
+                match measure(radius[i]) {
+                    Some(m) => (l, half, nz, cut) = m,
+                    None => break,
+                }
+            }
             halves[i] = half;
             noise[i] = nz;
             new_lines[i] = Some(l);
-            radius[i] = (half + 1.5).clamp(1.5, params.search_radius.max(2.0) * 2.0);
+            radius[i] = (half + 1.5).clamp(1.5, max_radius.max(params.search_radius.max(2.0) * 2.0));
         }
         let mut nc = c;
         for i in 0..4 {
@@ -564,7 +592,8 @@ fn refine_full(
             c = rc;
         }
     }
-    let limit = 2.0 * params.search_radius + 1.5;
+    // A corner moves from the coarse one by at most about the window it was measured in.
+    let limit = 2.0 * widest + 1.5;
     for i in 0..4 {
         let d = ((c[i][0] - corners[i][0]).powi(2) + (c[i][1] - corners[i][1]).powi(2)).sqrt();
         if !d.is_finite() || d > limit {
@@ -940,6 +969,40 @@ mod tests {
             let e = ((r[i][0] - poly[i][0]).powi(2) + (r[i][1] - poly[i][1]).powi(2)).sqrt();
             assert!(e < 0.03, "corner {i}: {:?} vs {:?} ({e})", r[i], poly[i]);
         }
+    }
+
+    #[test]
+    fn the_window_grows_to_hold_a_motion_blurred_edge() {
+        // A dark quad blurred along x by a 15 px box (linear motion): its left and right edges are ramps
+        // 15 px wide, three times the window the refine stage starts with. A window inside the ramp sees a
+        // flat derivative and returns its own centre (the coarse edge); grown to hold the ramp it finds the
+        // ramp's middle, the true edge (no clipping here, so the centroid is unbiased).
+        let poly = [[30.4, 20.3], [110.7, 22.6], [108.2, 101.9], [28.1, 99.5]];
+        let (w, h) = (140, 122);
+        let sharp = render_polygon(w, h, &poly);
+        let blur = 7i64; // offsets -7..=7: a 15 px box
+        let mut d = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0.0;
+                for o in -blur..=blur {
+                    let xx = (x as i64 + o).clamp(0, w as i64 - 1) as usize;
+                    acc += sharp[y * w + xx] as f64;
+                }
+                d[y * w + x] = (acc / (2 * blur + 1) as f64).round() as u8;
+            }
+        }
+        let img = ImageView::gray(&d, w, h).unwrap();
+        // Coarse corners 2 px inside on the blurred sides, as a threshold of the ramp might put them.
+        let coarse = [[32.4, 21.3], [108.7, 23.6], [106.2, 100.9], [30.1, 98.5]];
+        let err = |r: &[P2; 4]| {
+            (0..4).map(|i| ((r[i][0] - poly[i][0]).powi(2) + (r[i][1] - poly[i][1]).powi(2)).sqrt()).fold(0.0, f64::max)
+        };
+        let grown = refine(&img, &coarse, &RefineParams::default()).expect("refined");
+        assert!(err(&grown) < 0.2, "grown window: {grown:?} vs {poly:?} ({})", err(&grown));
+        // The window held at its old limit (5 px) cannot place the edge.
+        let held = refine(&img, &coarse, &RefineParams { max_radius: 5.0, ..RefineParams::default() });
+        assert!(held.is_none_or(|r| err(&r) > 1.0), "a 5 px window placed a 15 px ramp: {held:?}");
     }
 
     #[test]
