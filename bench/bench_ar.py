@@ -162,9 +162,51 @@ def whole_cli(path, cam_json, template_png, max_frames):
             cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
             if best is None or dt < best[0]:
                 best = (dt, cpu)
-        n = sum(1 for _ in open(os.path.join(d, "p.jsonl")))
+        recs = [json.loads(line) for line in open(os.path.join(d, "p.jsonl"))]
+    frames = [r for r in recs if "frame" in r]  # the first line is the header record
+    n = len(frames)
     dt, cpu = best
-    return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms": 1e3 * cpu / n}
+    return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms": 1e3 * cpu / n, **pose_smoothness(frames)}
+
+
+def pose_smoothness(frames):
+    """What a viewer of the output sees, from the poses file of `tagsight ar`: frames with a pose of the tag,
+    frames whose rotation is more than 5 degrees off the mean of its two neighbours' (a jump that comes
+    back), and the largest rotation step between consecutive frames."""
+    Rs = []
+    for f in frames:
+        d = [x for x in f["detections"] if x.get("pose")]
+        Rs.append(np.asarray(d[0]["pose"]["R"]) if d else None)
+    off = []
+    for i in range(1, len(Rs) - 1):
+        a, b, c = Rs[i - 1], Rs[i], Rs[i + 1]
+        if a is None or b is None or c is None:
+            continue
+        # The mean of the neighbours' rotations: the midpoint of the geodesic from a to c.
+        w, th = _log_so3(c @ a.T)
+        mid = _exp_so3(w * th / 2) @ a
+        off.append(_angle(b, mid))
+    steps = [_angle(a, b) for a, b in zip(Rs, Rs[1:]) if a is not None and b is not None]
+    return {"with_pose": sum(r is not None for r in Rs), "off5": sum(o > 5 for o in off),
+            "max_off": max(off, default=float("nan")), "max_step": max(steps, default=float("nan"))}
+
+
+def _log_so3(R):
+    """Unit axis and angle of a rotation."""
+    th = math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    if th < 1e-9:
+        return np.array([1.0, 0, 0]), 0.0
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(th))
+    return w, th
+
+
+def _exp_so3(v):
+    th = float(np.linalg.norm(v))
+    if th < 1e-12:
+        return np.eye(3)
+    k = v / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
 
 
 # ------------------------------------------------------------------------------------------ quality
@@ -335,6 +377,10 @@ def main() -> int:
     emit("\nCorner jitter: RMS residual of each corner coordinate from a local quadratic fit over 7 consecutive "
          "frames, on the same windows for every mode (those where the detector alone sees the tag in all 7); "
          "real hand-held motion that is not locally quadratic counts too, equally for every mode.\n")
+    emit(f"What the real command writes (`tagsight ar` on the file: tracking and the offline smoother, the poses "
+         f"file of the speed run above): a pose in **{whole['with_pose']} of {whole['frames']}** frames; "
+         f"**{whole['off5']}** frames more than 5° off the mean of their two neighbours' rotations (the largest "
+         f"{whole['max_off']:.2f}°); the largest rotation step between consecutive frames {whole['max_step']:.2f}°.\n")
 
     nf = 45 if args.quick else 90
     s = synthetic_lag(nf)
