@@ -205,7 +205,8 @@ class Detector:
         decimate: the search stages (threshold, components, quads) run on the image shrunk by this
             integer factor; corners and cells are always measured at full resolution. 2 (default) finds
             tags from about 14 px; 1 for tinier tags, 3-4 for speed on large frames with big tags.
-        min_tag_size: smallest tag side reported, in pixels.
+        min_tag_size: smallest tag reported, in pixels: the square root of its area in the image (its side
+            when seen square-on; a slanted tag's shortest side may be down to half of it).
         refine_edges: subpixel edge refinement (on by default; off gives the coarse quad corners).
         threads: worker threads for one frame (0 = all cores, 1 = the calling thread only).
         ids: the IDs in use (an iterable of IDs or a string like "0-3,9"; default all): only these are

@@ -32,7 +32,9 @@ crate::params! {
     pub struct DetectorParams {
         /// Integer decimation of the search stages (1 = full resolution). 2 finds tags from about 14 px.
         decimate: usize = 2,
-        /// Smallest tag side to report (full-resolution pixels).
+        /// Smallest tag to report (full-resolution pixels): the square root of its area in the image,
+        /// its side when seen square-on. A tag seen at a slant is as small as its area, not its shortest
+        /// side (AprilTag 3 bounds the area too): a side may be down to half this size.
         min_tag_size: f64 = 12.0,
         /// Subpixel edge refinement (off: corners straight from the decimated quad fit).
         refine_edges: bool = true,
@@ -340,10 +342,14 @@ impl Detector {
             let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
             threshold::threshold(&dec, &tp)
         };
-        let min_side_dec = (p.min_tag_size / f as f64 - 1.0).max(3.0);
+        // The quad stage's bounds (decimated pixels) from min_tag_size with the slack of `measure`'s:
+        // the quad's size (square root of its area) at least 0.8 min_tag_size, each side at least half of
+        // that (a slanted tag), on the quad through the boundary pixels (half a pixel inside the edges).
+        let min_size_dec = (0.8 * p.min_tag_size / f as f64).max(3.0);
+        let min_side_dec = (0.5 * min_size_dec - 1.0).max(3.0);
         let seg_params = SegmentParams {
-            min_area: ((min_side_dec * min_side_dec) * 0.4).max(8.0) as usize,
-            min_extent: (min_side_dec * 0.6).max(3.0) as usize,
+            min_area: ((min_size_dec * min_size_dec) * 0.4).max(8.0) as usize,
+            min_extent: min_side_dec as usize,
             drop_border: !at_border,
         };
         // The white components too when the quad stage searches from the insides of borders.
@@ -358,8 +364,12 @@ impl Detector {
             let (w, h) = (bin.width, bin.height);
             comps.retain(|c| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h);
         }
-        // The quad stage's own bound (decimated pixels) or the one min_tag_size implies, whichever is larger.
-        let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side), ..p.quad.clone() };
+        // The quad stage's own bounds or the ones min_tag_size implies, whichever are larger.
+        let qp = QuadParams {
+            min_side: min_side_dec.max(p.quad.min_side),
+            min_size: min_size_dec.max(p.quad.min_size),
+            ..p.quad.clone()
+        };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
@@ -401,7 +411,7 @@ impl Detector {
         let side = (0..4)
             .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
             .fold(f64::INFINITY, f64::min);
-        if side < p.min_tag_size * 0.8 {
+        if quad_size(&c) < p.min_tag_size * 0.8 || side < p.min_tag_size * 0.4 {
             return Err(Reject::TooSmall);
         }
         let fams = if light { &self.light } else { &self.dark };
@@ -738,6 +748,12 @@ pub fn crop_around(quad: &[[f64; 2]; 4], grow: f64, width: usize, height: usize)
     (roi.x1 >= roi.x0 + 16 && roi.y1 >= roi.y0 + 16).then_some(roi)
 }
 
+/// A quad's size: the square root of its area (its side when square).
+fn quad_size(c: &[[f64; 2]; 4]) -> f64 {
+    let twice: f64 = (0..4).map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1]).sum();
+    (0.5 * twice.abs()).sqrt()
+}
+
 fn centre(d: &Detection) -> [f64; 2] {
     let x = d.corners.iter().map(|p| p[0]).sum::<f64>() / 4.0;
     let y = d.corners.iter().map(|p| p[1]).sum::<f64>() / 4.0;
@@ -756,23 +772,29 @@ fn invert(gray: &ImageView) -> ImageBuf {
     out
 }
 
-/// Drops detections whose centre lies within another, better-margin detection of the same tag.
+/// Drops detections whose centre lies inside another, better-margin detection's quad: the same tag
+/// read twice (two tags never overlap; a distance bound from the centre would drop the neighbour of a
+/// slanted tag, whose diagonal is long and whose neighbours are close across it).
 fn dedupe(dets: &mut Vec<Detection>) {
     dets.sort_by(|a, b| b.margin.partial_cmp(&a.margin).unwrap());
     let mut keep: Vec<Detection> = Vec::with_capacity(dets.len());
     for d in dets.drain(..) {
         let c = centre(&d);
-        let dup = keep.iter().any(|k| {
-            let kc = centre(k);
-            let side =
-                ((k.corners[0][0] - k.corners[2][0]).powi(2) + (k.corners[0][1] - k.corners[2][1]).powi(2)).sqrt();
-            ((c[0] - kc[0]).powi(2) + (c[1] - kc[1]).powi(2)).sqrt() < 0.5 * side
-        });
-        if !dup {
+        if !keep.iter().any(|k| inside(&k.corners, c)) {
             keep.push(d);
         }
     }
     *dets = keep;
+}
+
+/// Whether `p` lies inside the convex quad `q` (either orientation).
+fn inside(q: &[[f64; 2]; 4], p: [f64; 2]) -> bool {
+    let side = |i: usize| {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+    };
+    let s: [f64; 4] = std::array::from_fn(side);
+    s.iter().all(|&v| v >= 0.0) || s.iter().all(|&v| v <= 0.0)
 }
 
 /// Detects with default parameters.
@@ -843,6 +865,37 @@ mod tests {
         let d = det.detect(&ImageView::gray(&img, w, h).unwrap());
         assert_eq!((d.len(), &*d[0].family, d[0].id), (1, "course", 9));
         assert!(Detector::with_families(DetectorParams::default(), &[fams[0].clone(), fams[0].clone()]).is_err());
+    }
+
+    #[test]
+    fn dedupe_keeps_close_slanted_neighbours_and_drops_a_second_reading() {
+        // Two tags on neighbouring cube tops seen at a grazing angle: long diagonals (about 50 px),
+        // centres 17 px apart across them (the old rule, a centre within half the diagonal, dropped one).
+        let det = |corners: [[f64; 2]; 4], margin: f64| Detection {
+            family: Arc::from("tag36h11"),
+            id: 0,
+            corners,
+            homography: Matrix3::identity(),
+            margin,
+            id_from_track: false,
+            hamming: 0,
+            decision_margin: 0.0,
+            llr_margin: 0.0,
+            corner_sigma: [0.0; 4],
+            id_candidates: 0,
+            occluded: false,
+            occluded_corners: [false; 4],
+        };
+        let a = [[280.0, 380.0], [318.0, 376.0], [325.0, 388.0], [284.0, 393.0]];
+        let b = a.map(|p| [p[0] + 8.0, p[1] - 15.0]);
+        let mut dets = vec![det(a, 0.3), det(b, 0.2)];
+        dedupe(&mut dets);
+        assert_eq!(dets.len(), 2);
+        // The same tag read twice (corners a pixel apart): the better margin stands.
+        let a2 = a.map(|p| [p[0] + 1.0, p[1] + 0.5]);
+        let mut dets = vec![det(a2, 0.2), det(a, 0.3)];
+        dedupe(&mut dets);
+        assert_eq!((dets.len(), dets[0].margin), (1, 0.3));
     }
 
     #[test]

@@ -31,6 +31,10 @@ crate::params! {
     pub struct QuadParams {
         /// Minimum side of the quad, in binary-image pixels.
         min_side: f64 = 4.0,
+        /// Minimum size of the quad, the square root of its area, in binary-image pixels (of the quad
+        /// through the boundary pixels grown by half a pixel: the edges; the detector raises it to what
+        /// `min_tag_size` implies): a slanted tag's short sides may be far below it.
+        min_size: f64 = 4.0,
         /// Minimum ratio of the quad's area to the hull's.
         min_fill: f64 = 0.85,
         /// Maximum RMS distance of boundary pixels to the quad's edges, in binary-image pixels, as
@@ -643,6 +647,10 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
         if cosang.acos().to_degrees() < params.min_angle_deg {
             return (None, big);
         }
+    }
+    // The quad through the boundary pixels lies half a pixel inside the edges: its area grown by that.
+    if qa + 0.5 * perim + 1.0 < params.min_size.powi(2) {
+        return (None, big);
     }
     // Boundary pixels must hug the quad.
     let mut sse = 0.0;

@@ -98,6 +98,10 @@ pub(crate) fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64)
     edge_run(img, p, n, radius, step).map(|(o, m, _)| (o, m))
 }
 
+/// How far (a fraction of the peak) the derivative must rise again after a valley for the valley to end
+/// an edge's run (see [`edge_run_ends`]).
+const LOBE_RISE: f64 = 1.0 / 3.0;
+
 fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64)> {
     edge_run_ends(img, p, n, radius, step).map(|(o, m, h, _)| (o, m, h))
 }
@@ -151,12 +155,31 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
         return None;
     }
     let floor = 0.1 * gmax;
+    // The run is the derivative's lobe around the peak: it ends below the floor, or at a valley the
+    // derivative rises from again by more than a third of the peak — a second edge of the same sign
+    // (a one-cell white ring between the black border and a brighter surface beyond it), which would
+    // pull the centroid outwards by up to a cell.
+    let rise = LOBE_RISE * gmax;
     let (mut lo, mut hi) = (peak, peak);
+    let mut valley = peak;
     while lo > 0 && grads[lo - 1] > floor {
         lo -= 1;
+        if grads[lo] < grads[valley] {
+            valley = lo;
+        } else if grads[lo] > grads[valley] + rise {
+            lo = valley;
+            break;
+        }
     }
+    valley = peak;
     while hi + 1 < ng && grads[hi + 1] > floor {
         hi += 1;
+        if grads[hi] < grads[valley] {
+            valley = hi;
+        } else if grads[hi] > grads[valley] + rise {
+            hi = valley;
+            break;
+        }
     }
     // One more interval on each side takes in the tails that fell below the floor (the closed form
     // below is exact whatever the run holds, so a flat extra interval adds nothing but its noise).
