@@ -86,6 +86,10 @@ crate::params! {
         /// Sharpening of the cell values before they are read: each cell plus this times the sum of its
         /// differences from its 4 neighbours (AprilTag 3's `decode_sharpening`, 0.25 there too).
         sharpening: f64 = 0.25,
+        /// Also read markers cut by the image's edge (the dark families): found from the lines of their
+        /// sides inside the image (each at least half seen; a corner outside is where its sides' lines
+        /// meet), the cells outside the image unknown: no evidence, as under a cover.
+        read_cut: bool = true,
     }
 }
 
@@ -292,13 +296,8 @@ impl FamilyDecoder {
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
         for &(u, v, wh, _) in &self.known {
-            // A white cell (paper) may be cut by the image's edge; the black ones and the data may not.
-            let Some(x) = value(u, v) else {
-                if wh {
-                    continue;
-                }
-                return false;
-            };
+            // Cells outside the image (a marker cut by its edge) say nothing; the decoder decides.
+            let Some(x) = value(u, v) else { continue };
             if wh {
                 white.push(x);
             } else {
@@ -357,10 +356,15 @@ impl FamilyDecoder {
             })
         };
         let (g, spread) = self.read_grid(img, &h, cell, params.sharpening);
+        // A marker with a stretch of its border unseen may be cut by the image's edge: its cells outside
+        // the image are unknown, as those under a cover (one seen whole has none outside: an error below).
+        let cut = hidden.iter().any(Option::is_some);
+        let outside: Vec<bool> = g.iter().map(|x| cut && x.is_none()).collect();
+        let covered = |u: f64, v: f64, gi: usize| covered(u, v) || outside[gi];
         // Known cells and quiet zone.
         let mut black = Vec::with_capacity(self.known.len());
         let mut white = Vec::with_capacity(self.known.len() + self.quiet.len());
-        for &(u, v, wh, gi) in self.known.iter().filter(|k| !covered(k.0, k.1)) {
+        for &(u, v, wh, gi) in self.known.iter().filter(|k| !covered(k.0, k.1, k.3)) {
             let Some(x) = g[gi] else {
                 if wh {
                     continue;
@@ -374,7 +378,7 @@ impl FamilyDecoder {
             }
         }
         let nknown = white.len();
-        for &(u, v, gi) in self.quiet.iter().filter(|q| !covered(q.0, q.1)) {
+        for &(u, v, gi) in self.quiet.iter().filter(|q| !covered(q.0, q.1, q.2)) {
             if let Some(x) = g[gi] {
                 white.push((u, v, x));
             }
@@ -422,7 +426,7 @@ impl FamilyDecoder {
         let mut weakest = f64::INFINITY;
         let mut known_bits = u64::MAX >> (64 - nb);
         for &(u, v, bit, gi) in &self.data {
-            if covered(u, v) {
+            if covered(u, v, gi) {
                 known_bits &= !(1u64 << (nb - 1 - bit as usize));
                 z[bit as usize] = f64::NAN;
                 continue;
@@ -519,7 +523,7 @@ impl FamilyDecoder {
             })
             .fold(f64::INFINITY, f64::min);
         if side / fam.quad_cells as f64 >= 4.0 {
-            let split = self.data.iter().filter(|d| !covered(d.0, d.1) && spread[d.3] > 0.5 * contrast).count();
+            let split = self.data.iter().filter(|d| !covered(d.0, d.1, d.3) && spread[d.3] > 0.5 * contrast).count();
             if split as f64 > params.max_cell_spread * nb as f64 {
                 return Err("cells split by edges: not this family's grid");
             }

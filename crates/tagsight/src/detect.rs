@@ -286,13 +286,14 @@ impl Detector {
         }
         let mut dets: Vec<Detection> = Vec::new();
         if self.course || !self.dark.is_empty() {
-            let (_, quads) = self.search(gray, parallel);
-            dets.extend(self.measure_all(gray, gray, &quads, false, parallel, expect));
+            let (_, quads, cut) = self.search_with(gray, parallel, false, self.read_cut());
+            dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
+            dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
         }
         if !self.light.is_empty() {
             let inv = invert(gray);
             let (_, quads) = self.search(&inv.view(), parallel);
-            dets.extend(self.measure_all(gray, &inv.view(), &quads, true, parallel, expect));
+            dets.extend(self.measure_all(gray, &inv.view(), &quads, true, false, parallel, expect));
         }
         dedupe(&mut dets);
         dets.sort_by(|a, b| {
@@ -301,30 +302,46 @@ impl Detector {
         dets
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn measure_all(
         &self,
         gray: &ImageView,
         search: &ImageView,
         quads: &[quad::Quad],
         light: bool,
+        cut: bool,
         parallel: bool,
         expect: Option<u32>,
     ) -> Vec<Detection> {
         if parallel {
-            quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+            quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, cut, expect).ok()).collect()
         } else {
-            quads.iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+            quads.iter().filter_map(|q| self.measure(gray, search, q, light, cut, expect).ok()).collect()
         }
+    }
+
+    /// Whether the search also fits the tags cut by the image's edge: for the dark families, with
+    /// `family_read_cut`.
+    fn read_cut(&self) -> bool {
+        !self.dark.is_empty() && self.params.family.read_cut
     }
 
     /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
     fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<quad::Quad>) {
-        self.search_with(gray, parallel, false)
+        let (bin, quads, _) = self.search_with(gray, parallel, false, false);
+        (bin, quads)
     }
 
     /// [`Self::search`]; with `at_border`, only the quads of the dark components that touch the image
-    /// border (which the search itself drops), for [`Self::debug`].
-    fn search_with(&self, gray: &ImageView, parallel: bool, at_border: bool) -> (ImageBuf, Vec<quad::Quad>) {
+    /// border (which the search itself drops), for [`Self::debug`]; with `cut`, also the quads of the
+    /// tags cut by the image's edge ([`quad::fit_cut`], from the components touching it), returned apart.
+    fn search_with(
+        &self,
+        gray: &ImageView,
+        parallel: bool,
+        at_border: bool,
+        cut: bool,
+    ) -> (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>) {
         let p = &self.params;
         let f = p.decimate;
         let dec_buf;
@@ -350,7 +367,7 @@ impl Detector {
         let seg_params = SegmentParams {
             min_area: ((min_size_dec * min_size_dec) * 0.4).max(8.0) as usize,
             min_extent: min_side_dec as usize,
-            drop_border: !at_border,
+            drop_border: !at_border && !cut,
         };
         // The white components too when the quad stage searches from the insides of borders.
         let hole_search = p.quad.occluded && p.quad.occluded_hole;
@@ -360,9 +377,14 @@ impl Detector {
         } else {
             (segment::segment(&bin, &seg_params), None)
         };
+        let (w, h) = (bin.width, bin.height);
+        let touches = |c: &segment::Component| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h;
+        let mut at_edge = Vec::new();
         if at_border {
-            let (w, h) = (bin.width, bin.height);
-            comps.retain(|c| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h);
+            comps.retain(touches);
+        } else if cut {
+            at_edge = comps.iter().filter(|c| touches(c)).cloned().collect();
+            comps.retain(|c| !touches(c));
         }
         // The quad stage's own bounds or the ones min_tag_size implies, whichever are larger.
         let qp = QuadParams {
@@ -371,38 +393,40 @@ impl Detector {
             ..p.quad.clone()
         };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
+        let cut_quads: Vec<quad::Quad> = at_edge.iter().filter_map(|c| quad::fit_cut(&bin, c, &qp)).collect();
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
-        let full = quads
-            .iter()
-            .map(|q| {
-                // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
-                // lie half a decimated pixel inside the edge, so push the corners out from the centre.
-                let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
-                let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
-                let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
-                for p in c.iter_mut() {
-                    let (dx, dy) = (p[0] - cx, p[1] - cy);
-                    let d = (dx * dx + dy * dy).sqrt().max(1e-9);
-                    let push = 0.5 * fs * std::f64::consts::SQRT_2;
-                    p[0] += dx / d * push;
-                    p[1] += dy / d * push;
-                }
-                quad::Quad { corners: c, ..q.clone() }
-            })
-            .collect();
-        (bin, full)
+        let to_full = |q: &quad::Quad| {
+            // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
+            // lie half a decimated pixel inside the edge, so push the corners out from the centre.
+            let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
+            let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+            let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+            for p in c.iter_mut() {
+                let (dx, dy) = (p[0] - cx, p[1] - cy);
+                let d = (dx * dx + dy * dy).sqrt().max(1e-9);
+                let push = 0.5 * fs * std::f64::consts::SQRT_2;
+                p[0] += dx / d * push;
+                p[1] += dy / d * push;
+            }
+            quad::Quad { corners: c, ..q.clone() }
+        };
+        let full = quads.iter().map(to_full).collect();
+        let cut_full = cut_quads.iter().map(to_full).collect();
+        (bin, full, cut_full)
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
     /// `gray` or its inverse for the `light` families), decode (on `gray`). The error says which stage
     /// rejected it.
+    /// `cut`: a quad of a tag cut by the image's edge ([`quad::fit_cut`]), read by the families only.
     fn measure(
         &self,
         gray: &ImageView,
         search: &ImageView,
         quad: &quad::Quad,
         light: bool,
+        cut: bool,
         expect: Option<u32>,
     ) -> std::result::Result<Detection, Reject> {
         let p = &self.params;
@@ -415,7 +439,7 @@ impl Detector {
             return Err(Reject::TooSmall);
         }
         let fams = if light { &self.light } else { &self.dark };
-        let course = self.course && !light && decode::quick_check(gray, &c, p.decode.min_contrast);
+        let course = self.course && !light && !cut && decode::quick_check(gray, &c, p.decode.min_contrast);
         let candidates: Vec<&FamilyDecoder> =
             fams.iter().filter(|f| f.quick_check(gray, &c, p.family.min_contrast)).collect();
         if !course && candidates.is_empty() {
@@ -683,8 +707,9 @@ impl Detector {
             let mut bin = None;
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
-                let (b, quads) = self.search(gray, false);
-                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, None))));
+                let (b, quads, cut) = self.search_with(gray, false, false, self.read_cut());
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
+                out.extend(cut.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, true, None))));
                 bin = Some(b);
             }
             if !self.light.is_empty() {
@@ -692,13 +717,13 @@ impl Detector {
                 // returned when no dark family is read).
                 let inv = invert(gray);
                 let (b, quads) = self.search(&inv.view(), false);
-                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, None))));
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, false, None))));
                 bin.get_or_insert(b);
             }
             // The quads the search skips because their blob touches the image border: said, so that a
             // user whose tag fills the picture (or is cut by its edge) learns why it is not found.
             if self.course || !self.dark.is_empty() {
-                let (_, quads) = self.search_with(gray, false, true);
+                let (_, quads, _) = self.search_with(gray, false, true, false);
                 out.extend(quads.iter().map(|q| (q.corners, Err(Reject::TouchesBorder))));
             }
             (bin.unwrap_or_else(|| ImageBuf::new(0, 0, 1)), out)

@@ -254,6 +254,28 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
     [fast, lines, inner]
 }
 
+/// A tag cut by the image's edge, from the black component `comp` touching it: the contour's points on
+/// the image's outermost rows and columns are the image's edge, not the tag's; of the rest, the four
+/// lines that explain most ([`border_lines`]), each side at least half seen, a corner outside the image
+/// (or not seen) the intersection of its sides' lines. The quad's centre must lie in the image. `None`
+/// when it is not such a tag, or when no stretch of its border is unseen (then it is no cut tag).
+pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
+    let boundary = trace_boundary(binary, comp.start, 4 * comp.area + 16);
+    let (w, h) = (binary.width as f64 - 1.0, binary.height as f64 - 1.0);
+    let off = |p: [f64; 2]| p[0] <= 0.0 || p[1] <= 0.0 || p[0] >= w || p[1] >= h;
+    let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
+    let inside: Vec<[f64; 2]> = pts.iter().copied().filter(|&p| !off(p)).collect();
+    if inside.len() < 4 * params.occluded_min_side as usize || inside.len() == pts.len() {
+        return None;
+    }
+    let (q, tol) = border_lines_masked(&pts, params, &off, true)?;
+    let c = [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0];
+    if off(c) {
+        return None;
+    }
+    visibility_of(&q, &inside, tol, true).filter(Quad::is_occluded)
+}
+
 /// Whether two quads are the same tag: every corner of `a` within `1 / per_side` of its shortest side
 /// of a corner of `b` (16: half a cell; two tags' corners are cells apart).
 fn same_tag(a: &Quad, b: &Quad, per_side: f64) -> bool {
@@ -762,6 +784,19 @@ const VIS_BINS: usize = 48;
 /// they make and the distance (px) within which a contour point counts as on a side; `None` when no
 /// four lines make a plausible quad, or the contour is a plain quad (the hull quad has it).
 fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4], f64)> {
+    border_lines_masked(pts, params, &|_| false, false)
+}
+
+/// [`border_lines`] where the contour points `off(p)` are not on the tag's border (the image's edge
+/// cutting the tag): no line is made of them and they count for no side; with `on_hull`, lines only of
+/// runs along the contour's convex hull (a tag seen whole but for what lies beyond the image is convex:
+/// its edges are on the hull, the inner side of a border the threshold leaves hollow is not).
+fn border_lines_masked(
+    pts: &[[f64; 2]],
+    params: &QuadParams,
+    off: &dyn Fn([f64; 2]) -> bool,
+    on_hull: bool,
+) -> Option<([[f64; 2]; 4], f64)> {
     let n = pts.len();
     let perim_px = n as f64;
     // Not past 3 px: a shallow cover on a corner of a big tag cuts it by only a few pixels.
@@ -784,6 +819,7 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
     let mut order: Vec<usize> = (0..m).collect();
     order.sort_by(|&a, &b| run_len(&runs[b]).total_cmp(&run_len(&runs[a])));
     let min_run = (0.08 * perim_px / 4.0).max(3.0);
+    let hull = if on_hull { convex_hull(pts) } else { Vec::new() };
     let mut groups: Vec<(Line2, Vec<usize>, f64)> = Vec::new(); // line of the longest run, runs, total length
     for &j in &order {
         let len = run_len(&runs[j]);
@@ -791,6 +827,10 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
             break;
         }
         let (a, b) = (at(runs[j].0), at(runs[j].1));
+        let mid = at((runs[j].0 + runs[j].1) / 2);
+        if off(mid) || (on_hull && !near_polygon(&hull, mid, 1.5)) {
+            continue;
+        }
         let dir = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
         let joined = groups.iter_mut().find(|(l, _, _)| {
             let along = -l.n[1] * dir[0] + l.n[0] * dir[1]; // same direction of travel
@@ -844,7 +884,7 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
                     if !plausible(&q, params) {
                         continue;
                     }
-                    let inl = pts.iter().filter(|&&p| near_sides(&q, p, tol)).count();
+                    let inl = pts.iter().filter(|&&p| !off(p) && near_sides(&q, p, tol)).count();
                     if best.as_ref().is_none_or(|(bi, _)| inl > *bi) {
                         best = Some((inl, lines));
                     }
@@ -859,8 +899,10 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
         let mut new = lines;
         for (i, l) in new.iter_mut().enumerate() {
             let (a, b) = (q[i], q[(i + 1) % 4]);
-            let mut it =
-                pts.iter().copied().filter(|&p| nearest_side(&q, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
+            let mut it = pts
+                .iter()
+                .copied()
+                .filter(|&p| !off(p) && nearest_side(&q, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
             if let Some(f) = tls_line(&mut it) {
                 *l = if f.n[0] * lines[i].n[0] + f.n[1] * lines[i].n[1] < 0.0 {
                     Line2 { n: [-f.n[0], -f.n[1]], c: -f.c }
@@ -882,6 +924,13 @@ fn border_lines(pts: &[[f64; 2]], params: &QuadParams) -> Option<([[f64; 2]; 4],
 /// follow within `tol`: the quad with its hidden stretches and covered corners, or `None` when too little
 /// of the border is seen to vouch for it (see the module doc).
 fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
+    visibility_of(q, pts, tol, false)
+}
+
+/// [`visibility`]; with `at_edge` (a tag cut by the image's edge, `pts` the contour inside the image), the
+/// bounds on how much of the perimeter is unseen do not apply (what lies beyond the image is no cover
+/// of unknown depth), only that every side is at least half seen.
+fn visibility_of(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64, at_edge: bool) -> Option<Quad> {
     let q = *q;
     let sides: [f64; 4] = std::array::from_fn(|i| {
         let (a, b) = (q[i], q[(i + 1) % 4]);
@@ -957,7 +1006,7 @@ fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
             hidden_len += d;
         }
     }
-    if seen_len < 0.7 * perim || hidden_len > 0.6 * perim / 4.0 {
+    if !at_edge && (seen_len < 0.7 * perim || hidden_len > 0.6 * perim / 4.0) {
         return None;
     }
     // A corner is occluded when a hidden stretch reaches it on either of its sides.
@@ -999,6 +1048,12 @@ fn plausible(q: &[[f64; 2]; 4], params: &QuadParams) -> bool {
         }
     }
     true
+}
+
+/// Whether `p` lies within `tol` of the closed polygon `poly`'s boundary.
+fn near_polygon(poly: &[[f64; 2]], p: [f64; 2], tol: f64) -> bool {
+    let n = poly.len();
+    (0..n).any(|i| point_segment_dist2(p, poly[i], poly[(i + 1) % n]) <= tol * tol)
 }
 
 fn nearest_side(q: &[[f64; 2]; 4], p: [f64; 2]) -> usize {

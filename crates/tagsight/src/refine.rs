@@ -276,12 +276,14 @@ fn measure_edge(
     let margin = (radius + 0.5).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
     let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
+    let mut tried = 0usize;
     for i in 0..n_samples {
         let t = margin + (len - 2.0 * margin) * (i as f64 + 0.5) / n_samples as f64;
         let mut p = [a[0] + t * u[0], a[1] + t * u[1]];
         if !keep(p) {
             continue;
         }
+        tried += 1;
         if let Some(l) = line {
             // Project onto the current line estimate.
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
@@ -295,8 +297,10 @@ fn measure_edge(
             halves.push(half);
         }
     }
-    // A masked edge measured over too short a part of its length gives a poorly determined direction.
-    if pts.len() < 3 || pts.len() * 5 < n_samples * 2 {
+    // A masked edge measured over too short a part of its length gives a poorly determined direction: at
+    // least 40% of the places tried must measure, and those a quarter of the edge (a side cut by the
+    // image's edge is at least half seen; a cover hides at most 0.6 of a side).
+    if pts.len() < 3 || pts.len() * 5 < tried * 2 || tried * 4 < n_samples {
         return None;
     }
     let mut l = fit_line(&pts, n)?;
