@@ -148,6 +148,72 @@ def test_warped_and_blurred(name):
         _check(det.detect(warped), wt, name, 0.05)
 
 
+def _cut_marker(edge, depth, angle=25.0):
+    """tag36h11 ID 5 (12 px cells) turned by `angle` degrees and blurred, the image cut `depth` of the
+    side past the marker's outermost corner towards `edge` (0 left, 1 top, 2 right, 3 bottom): the
+    image, our corners in it, and which of them lie outside it."""
+    img, truth = _sheet("tag36h11", [5], 0, 12)
+    img = np.pad(img, 60, constant_values=255)
+    c = truth[5] + 60
+    h, w = img.shape
+    A = cv2.getRotationMatrix2D((w / 2 - 0.5, h / 2 - 0.5), angle, 1.0)
+    img = cv2.GaussianBlur(cv2.warpAffine(img, A, (w, h), flags=cv2.INTER_LINEAR, borderValue=255), (0, 0), 0.8)
+    c = c @ A[:, :2].T + A[:, 2]
+    side = np.linalg.norm(c[0] - c[1])
+    x0, y0, x1, y1 = 0, 0, w, h
+    if edge == 0:
+        x0 = int(c[:, 0].min() + depth * side)
+    elif edge == 1:
+        y0 = int(c[:, 1].min() + depth * side)
+    elif edge == 2:
+        x1 = int(c[:, 0].max() - depth * side)
+    else:
+        y1 = int(c[:, 1].max() - depth * side)
+    crop = np.ascontiguousarray(img[y0:y1, x0:x1])
+    c = c - [x0, y0]
+    out = (c[:, 0] < -0.5) | (c[:, 1] < -0.5) | (c[:, 0] > crop.shape[1] - 0.5) | (c[:, 1] > crop.shape[0] - 0.5)
+    return crop, c, out
+
+
+@pytest.mark.parametrize("edge", range(4))
+def test_marker_cut_by_the_image_edge(edge):
+    """A marker whose corner lies outside the image (its two sides up to about 40% cut off): found from
+    its sides' lines inside the image, the cells outside unknown: the right ID, every corner (the one
+    outside too) within 0.1 px, the outside one flagged covered. Cut past half a side: not reported
+    (its lines cannot be vouched for). With family_read_cut=False (the old behaviour): not found."""
+    for depth in (0.08, 0.15):
+        img, c, out = _cut_marker(edge, depth)
+        assert out.sum() == 1
+        dets = tagsight.Detector(family="tag36h11").detect(img)
+        assert len(dets) == 1 and dets[0].id == 5, (edge, depth, dets)
+        d = dets[0]
+        assert np.abs(d.corners - c).max() < 0.1, (edge, depth, d.corners - c)
+        assert d.occluded and list(d.occluded_corners) == list(out), (d.occluded_corners, out)
+        assert not tagsight.Detector(family="tag36h11", family_read_cut=False).detect(img)
+    img, c, out = _cut_marker(edge, 0.55)
+    for d in tagsight.Detector(family="tag36h11").detect(img):
+        assert np.abs(d.corners - c).max() < 0.1
+
+
+def test_cut_set_reads_no_wrong_id():
+    """The tag36h11 renders of synth's `cut` preset (tags cut by the frame): some read (the benchmark's
+    30 frames: 6), every detection on the true tag has its ID and corners within 0.5 px."""
+    from tagsight import synth
+
+    det = tagsight.Detector(family="tag36h11")
+    found = 0
+    for im, truth in synth.make_dataset("cut", 12, seed=300, marker="tag36h11"):
+        t = truth["tags"][0]
+        tc = np.asarray(t["corners"])
+        for d in det.detect(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)):
+            if np.linalg.norm(d.corners.mean(axis=0) - tc.mean(axis=0)) < 0.3 * t["side_px"]:
+                # The render's corner order is the course tag's convention: any cyclic order.
+                err = min(np.abs(np.roll(d.corners, k, axis=0) - tc).max() for k in range(4))
+                assert d.id == t["id"] and err < 0.5, (d.id, t["id"], err)
+                found += 1
+    assert found >= 2, found
+
+
 @pytest.mark.parametrize("reader,drawn", [
     ("tag36h11", "aruco_6x6_250"), ("aruco_6x6_250", "tag36h11"), ("aruco_mip_36h12", "tag36h11"),
     ("tag25h9", "aruco_5x5_1000"), ("aruco_5x5_50", "tag25h9"), ("tag16h5", "aruco_5x5_100"),
@@ -320,8 +386,10 @@ def _apriltag_photos():
 @pytest.mark.skipif(not (DATA / "apriltag_test").is_dir(), reason="../shared/data/apriltag_test missing")
 def test_apriltag_test_slanted_small_tags():
     """The tags AprilTag lists whose shortest side is under 12 px but whose area is not (slanted: 10-11 px
-    by 16-28 px) are found: the minimum tag size bounds the tag's area (as AprilTag's does), not its
-    shortest side. Before, those 3 of the 47 were dropped by the quad stage's side bound."""
+    by 16-28 px, or 11.6 by 12.5) are found: the minimum tag size bounds the tag's area (as AprilTag's
+    does), not its shortest side. Before, 3 of these 5 were dropped by the quad stage's side bound; the
+    fifth (34085369442, at (701, 114)) is still missed: its border merges in the binary image with the
+    shaded ground below it (docs/families.md)."""
     slanted = []
     for _img, truth, dets in _apriltag_photos():
         for _tag_id, c in truth:
@@ -329,12 +397,12 @@ def test_apriltag_test_slanted_small_tags():
             area = 0.5 * abs(np.cross(c[2] - c[0], c[3] - c[1]))
             if sides.min() < 12 <= np.sqrt(area):
                 slanted.append(_nearest(dets, c)[1])
-    assert len(slanted) == 3 and max(slanted) < 1.5, slanted
+    assert len(slanted) == 5 and sorted(slanted)[3] < 1.5, slanted
 
 
 @pytest.mark.skipif(not (DATA / "apriltag_test").is_dir(), reason="../shared/data/apriltag_test missing")
 def test_apriltag_test_all_listed_and_unlisted_tags():
-    """All three photos: at least 44 of the 47 listed tags, and every other detection is a real tag: ID 0
+    """All three photos: at least 45 of the 47 listed tags, and every other detection is a real tag: ID 0
     (the only ID in the photos; a false positive would read any of 587) and not overlapping a listed tag.
     Looked at (bench/apriltag_test_others.py writes the crops): tags on the cubes' tops and sides seen
     at a grazing angle or partly shaded, which AprilTag does not list."""
@@ -343,7 +411,7 @@ def test_apriltag_test_all_listed_and_unlisted_tags():
         total += len(truth)
         found += sum(_nearest(dets, c)[1] < 3 for _tag_id, c in truth)
         assert all(d.id == 0 for d in dets)
-    assert total == 47 and found >= 44, (found, total)
+    assert total == 47 and found >= 45, (found, total)
 
 
 def _gold():

@@ -970,6 +970,25 @@ mod tests {
     }
 
     #[test]
+    fn a_second_edge_beyond_a_thin_ring_does_not_pull_the_edge() {
+        // Black border (20) | a 2.25 px ring (150) | a brighter surface (255), blurred (sigma 0.6 px, a
+        // logistic step, symmetric): the profile rises twice. The edge is the first rise, at x = 20.3; the
+        // centroid of both rises would sit about 1 px outwards. (At sigma 0.8 px the derivative rises again
+        // by only 0.26 of its peak after the valley: one run, as a blurred plateau.)
+        let (w, h) = (48, 16);
+        let step = |x: f64, at: f64| 1.0 / (1.0 + (-1.702 * (x - at) / 0.6).exp());
+        let d: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let x = (i % w) as f64;
+                (20.0 + 130.0 * step(x, 20.3) + 105.0 * step(x, 22.55)).round() as u8
+            })
+            .collect();
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let (off, _) = edge_offset(&img, [21.0, 8.0], [1.0, 0.0], 2.5, 0.25).unwrap();
+        assert!((21.0 + off - 20.3).abs() < 0.1, "edge at {}", 21.0 + off);
+    }
+
+    #[test]
     fn axis_aligned_edges_have_no_half_pixel_bias() {
         // Edges exactly at pixel boundaries (x.5) and at pixel centres (integers).
         for poly in [
