@@ -258,7 +258,8 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
 /// the image's outermost rows and columns are the image's edge, not the tag's; of the rest, the four
 /// lines that explain most ([`border_lines`]), each side at least half seen, a corner outside the image
 /// (or not seen) the intersection of its sides' lines. The quad's centre must lie in the image. `None`
-/// when it is not such a tag, or when no stretch of its border is unseen (then it is no cut tag).
+/// when it is not such a tag. A contour too simple for that (a corner a pixel or two outside) gives its
+/// hull quad, with the stretches it did not see when there are.
 pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
     let boundary = trace_boundary(binary, comp.start, 4 * comp.area + 16);
     let (w, h) = (binary.width as f64 - 1.0, binary.height as f64 - 1.0);
@@ -268,7 +269,12 @@ pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) 
     if inside.len() < 4 * params.occluded_min_side as usize || inside.len() == pts.len() {
         return None;
     }
-    let (q, tol) = border_lines_masked(&pts, params, &off, true)?;
+    let Some((q, tol)) = border_lines_masked(&pts, params, &off, true) else {
+        // A contour that simplifies to four vertices: the tag only grazes the image's edge (a corner a
+        // pixel or two outside), its hull quad stands, with what it did not see.
+        let q = fit_hull_quad(&pts, params).0?;
+        return Some(visibility_of(&q.corners, &inside, 1.5, true).unwrap_or(q));
+    };
     let c = [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0];
     if off(c) {
         return None;
