@@ -5,13 +5,14 @@ Writes bench/out/apriltag_test_others.png: one row per detection whose centre is
 listed tag (left: the photo, 5x; right: our corners, the first (TL) dotted), then one row per listed tag
 not found within 3 px (green: AprilTag's listed corners). Prints one line per crop.
 
-    .venv/bin/python bench/apriltag_test_others.py
+    .venv/bin/python bench/apriltag_test_others.py [DECIMATE]     (default 1)
 """
 
 from __future__ import annotations
 
 import pathlib
 import re
+import sys
 
 import cv2
 import numpy as np
@@ -38,7 +39,7 @@ def crop(g, centre, quads):
 
 
 def main() -> None:
-    det = tagsight.Detector(family="tag36h11", decimate=1, threads=1)
+    det = tagsight.Detector(family="tag36h11", decimate=int(sys.argv[1]) if len(sys.argv) > 1 else 1, threads=1)
     tiles = []
     for p in sorted(DATA.glob("*.jpg")):
         g = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)

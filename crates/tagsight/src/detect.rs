@@ -359,11 +359,12 @@ impl Detector {
             let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
             threshold::threshold(&dec, &tp)
         };
-        // The quad stage's bounds (decimated pixels) from min_tag_size with the slack of `measure`'s:
-        // the quad's size (square root of its area) at least 0.8 min_tag_size, each side at least half of
-        // that (a slanted tag), on the quad through the boundary pixels (half a pixel inside the edges).
-        let min_size_dec = (0.8 * p.min_tag_size / f as f64).max(3.0);
-        let min_side_dec = (0.5 * min_size_dec - 1.0).max(3.0);
+        // The quad stage's bounds (decimated pixels) from min_tag_size: the quad's size (square root of
+        // its area, of the quad through the boundary pixels grown by half a pixel to the edges) at least
+        // min_tag_size, each side (through the boundary pixels) at least 0.6 of that (a slanted tag; the
+        // slanted tags of apriltag_test are 0.65 of their size and more).
+        let min_size_dec = (p.min_tag_size / f as f64).max(3.0);
+        let min_side_dec = (0.6 * min_size_dec - 1.0).max(3.0);
         let seg_params = SegmentParams {
             min_area: ((min_size_dec * min_size_dec) * 0.4).max(8.0) as usize,
             min_extent: min_side_dec as usize,
@@ -435,7 +436,7 @@ impl Detector {
         let side = (0..4)
             .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
             .fold(f64::INFINITY, f64::min);
-        if quad_size(&c) < p.min_tag_size * 0.8 || side < p.min_tag_size * 0.4 {
+        if quad_size(&c) < p.min_tag_size * 0.8 || side < p.min_tag_size * 0.5 {
             return Err(Reject::TooSmall);
         }
         let fams = if light { &self.light } else { &self.dark };

@@ -29,8 +29,11 @@ use crate::threshold::BLACK;
 crate::params! {
     /// Parameters of the quad stage.
     pub struct QuadParams {
-        /// Minimum side of the quad, in binary-image pixels.
-        min_side: f64 = 4.0,
+        /// Minimum side of the quad, in binary-image pixels (the detector raises it to 0.6 of the size
+        /// `min_tag_size` implies). 5: at decimate 2 a side of 4 (a slanted tag's 8-10 px side) made
+        /// 15% more candidates on the tag36h11 standard set, 0.8 ms more per frame, for 2 of the 47
+        /// apriltag_test tags (34 -> 36; decimate 1 reads them).
+        min_side: f64 = 5.0,
         /// Minimum size of the quad, the square root of its area, in binary-image pixels (of the quad
         /// through the boundary pixels grown by half a pixel: the edges; the detector raises it to what
         /// `min_tag_size` implies): a slanted tag's short sides may be far below it.
@@ -261,7 +264,14 @@ pub(crate) fn fit_quad(binary: &ImageBuf, comp: &Component, params: &QuadParams)
 /// when it is not such a tag. A contour too simple for that (a corner a pixel or two outside) gives its
 /// hull quad, with the stretches it did not see when there are.
 pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) -> Option<Quad> {
-    let boundary = trace_boundary(binary, comp.start, 4 * comp.area + 16);
+    // A cut tag's outer contour runs around it once and, where the threshold left its border hollow and
+    // the image's edge opens it, back along the inside: at most about twice its hull's perimeter, which
+    // the bounding box's bounds (boundary pixels are 1 to 1.4 px apart). A longer one is not a tag.
+    let max_len = 4 * (comp.x1 - comp.x0 + comp.y1 - comp.y0);
+    let boundary = trace_boundary(binary, comp.start, max_len);
+    if boundary.len() > max_len {
+        return None;
+    }
     let (w, h) = (binary.width as f64 - 1.0, binary.height as f64 - 1.0);
     let off = |p: [f64; 2]| p[0] <= 0.0 || p[1] <= 0.0 || p[0] >= w || p[1] >= h;
     let pts: Vec<[f64; 2]> = boundary.iter().map(|&(x, y)| [x as f64, y as f64]).collect();
@@ -270,8 +280,11 @@ pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) 
         return None;
     }
     let Some((q, tol)) = border_lines_masked(&pts, params, &off, true) else {
-        // A contour that simplifies to four vertices: the tag only grazes the image's edge (a corner a
-        // pixel or two outside), its hull quad stands, with what it did not see.
+        // The tag only grazes the image's edge (a corner a pixel or two outside: a few contour points on
+        // the edge, the contour too plain for the lines' fit): its hull quad stands, with what it did not see.
+        if (pts.len() - inside.len()) * 20 > pts.len() {
+            return None;
+        }
         let q = fit_hull_quad(&pts, params).0?;
         return Some(visibility_of(&q.corners, &inside, 1.5, true).unwrap_or(q));
     };

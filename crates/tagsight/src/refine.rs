@@ -155,32 +155,48 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
         return None;
     }
     let floor = 0.1 * gmax;
-    // The run is the derivative's lobe around the peak: it ends below the floor, or at a valley the
-    // derivative rises from again by more than a third of the peak — a second edge of the same sign
-    // (a one-cell white ring between the black border and a brighter surface beyond it), which would
-    // pull the centroid outwards by up to a cell.
-    let rise = LOBE_RISE * gmax;
     let (mut lo, mut hi) = (peak, peak);
-    let mut valley = peak;
     while lo > 0 && grads[lo - 1] > floor {
         lo -= 1;
-        if grads[lo] < grads[valley] {
-            valley = lo;
-        } else if grads[lo] > grads[valley] + rise {
-            lo = valley;
-            break;
-        }
     }
-    valley = peak;
     while hi + 1 < ng && grads[hi + 1] > floor {
         hi += 1;
-        if grads[hi] < grads[valley] {
-            valley = hi;
-        } else if grads[hi] > grads[valley] + rise {
-            hi = valley;
-            break;
+    }
+    // Two edges of the same sign in the run (a one-cell white ring between the black border and a
+    // brighter surface beyond it) make two lobes of the derivative, and the centroid of both would sit up
+    // to a cell outwards. The run is cut at every valley the derivative falls into and rises from again
+    // by a third of the peak; the edge is the first lobe from the black side that holds a third of the
+    // run's rise (the border's outer edge is the first rise from black; a noise bump in the black holds
+    // little), else the lobe of the peak. A blurred plateau (motion blur) is one lobe.
+    let rise = LOBE_RISE * gmax;
+    let total = vals[hi + 1] - vals[lo];
+    let (mut start, mut top, mut valley) = (lo, lo, lo);
+    let mut chosen: Option<(usize, usize)> = None;
+    let mut of_peak = (lo, hi);
+    for i in lo..=hi + 1 {
+        let end_of_lobe = if i > hi {
+            Some(hi)
+        } else {
+            if grads[i] > grads[top] {
+                top = i;
+            }
+            if grads[i] < grads[valley] {
+                valley = i;
+            }
+            (valley > top && grads[top] > grads[valley] + rise && grads[i] > grads[valley] + rise).then_some(valley)
+        };
+        let Some(end) = end_of_lobe else { continue };
+        if (start..=end).contains(&peak) {
+            of_peak = (start, end);
+        }
+        if chosen.is_none() && vals[end + 1] - vals[start] >= total / 3.0 {
+            chosen = Some((start, end));
+        }
+        if i <= hi {
+            (start, top, valley) = (end, i, i);
         }
     }
+    let (mut lo, mut hi) = chosen.unwrap_or(of_peak);
     // One more interval on each side takes in the tails that fell below the floor (the closed form
     // below is exact whatever the run holds, so a flat extra interval adds nothing but its noise).
     lo = lo.saturating_sub(1);
