@@ -394,7 +394,8 @@ def test_apriltag_test_slanted_small_tags():
     for _img, truth, dets in _apriltag_photos():
         for _tag_id, c in truth:
             sides = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
-            area = 0.5 * abs(np.cross(c[2] - c[0], c[3] - c[1]))
+            (ax, ay), (bx, by) = c[2] - c[0], c[3] - c[1]
+            area = 0.5 * abs(ax * by - ay * bx)
             if sides.min() < 12 <= np.sqrt(area):
                 slanted.append(_nearest(dets, c)[1])
     assert len(slanted) == 5 and sorted(slanted)[3] < 1.5, slanted
