@@ -32,7 +32,9 @@ crate::params! {
     pub struct DetectorParams {
         /// Integer decimation of the search stages (1 = full resolution). 2 finds tags from about 14 px.
         decimate: usize = 2,
-        /// Smallest tag side to report (full-resolution pixels).
+        /// Smallest tag to report (full-resolution pixels): the square root of its area in the image,
+        /// its side when seen square-on. A tag seen at a slant is as small as its area, not its shortest
+        /// side (AprilTag 3 bounds the area too): a side may be down to half this size.
         min_tag_size: f64 = 12.0,
         /// Subpixel edge refinement (off: corners straight from the decimated quad fit).
         refine_edges: bool = true,
@@ -287,13 +289,14 @@ impl Detector {
         }
         let mut dets: Vec<Detection> = Vec::new();
         if self.course || !self.dark.is_empty() {
-            let (_, quads) = self.search(gray, parallel);
-            dets.extend(self.measure_all(gray, gray, &quads, false, parallel, expect));
+            let (_, quads, cut) = self.search_with(gray, parallel, false, self.read_cut());
+            dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
+            dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
         }
         if !self.light.is_empty() {
             let inv = invert(gray);
             let (_, quads) = self.search(&inv.view(), parallel);
-            dets.extend(self.measure_all(gray, &inv.view(), &quads, true, parallel, expect));
+            dets.extend(self.measure_all(gray, &inv.view(), &quads, true, false, parallel, expect));
         }
         dedupe(&mut dets);
         dets.sort_by(|a, b| {
@@ -302,30 +305,46 @@ impl Detector {
         dets
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn measure_all(
         &self,
         gray: &ImageView,
         search: &ImageView,
         quads: &[quad::Quad],
         light: bool,
+        cut: bool,
         parallel: bool,
         expect: Option<u32>,
     ) -> Vec<Detection> {
         if parallel {
-            quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+            quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, cut, expect).ok()).collect()
         } else {
-            quads.iter().filter_map(|q| self.measure(gray, search, q, light, expect).ok()).collect()
+            quads.iter().filter_map(|q| self.measure(gray, search, q, light, cut, expect).ok()).collect()
         }
+    }
+
+    /// Whether the search also fits the tags cut by the image's edge: for the dark families, with
+    /// `family_read_cut`.
+    fn read_cut(&self) -> bool {
+        !self.dark.is_empty() && self.params.family.read_cut
     }
 
     /// Search stages on the decimated image: binary image and candidate quads (full-res coordinates).
     fn search(&self, gray: &ImageView, parallel: bool) -> (ImageBuf, Vec<quad::Quad>) {
-        self.search_with(gray, parallel, false)
+        let (bin, quads, _) = self.search_with(gray, parallel, false, false);
+        (bin, quads)
     }
 
     /// [`Self::search`]; with `at_border`, only the quads of the dark components that touch the image
-    /// border (which the search itself drops), for [`Self::debug`].
-    fn search_with(&self, gray: &ImageView, parallel: bool, at_border: bool) -> (ImageBuf, Vec<quad::Quad>) {
+    /// border (which the search itself drops), for [`Self::debug`]; with `cut`, also the quads of the
+    /// tags cut by the image's edge ([`quad::fit_cut`], from the components touching it), returned apart.
+    fn search_with(
+        &self,
+        gray: &ImageView,
+        parallel: bool,
+        at_border: bool,
+        cut: bool,
+    ) -> (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>) {
         let p = &self.params;
         let f = p.decimate;
         let dec_buf;
@@ -343,11 +362,16 @@ impl Detector {
             let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
             threshold::threshold(&dec, &tp)
         };
-        let min_side_dec = (p.min_tag_size / f as f64 - 1.0).max(3.0);
+        // The quad stage's bounds (decimated pixels) from min_tag_size: the quad's size (square root of
+        // its area, of the quad through the boundary pixels grown by half a pixel to the edges) at least
+        // min_tag_size, each side (through the boundary pixels) at least 0.6 of that (a slanted tag; the
+        // slanted tags of apriltag_test are 0.65 of their size and more).
+        let min_size_dec = (p.min_tag_size / f as f64).max(3.0);
+        let min_side_dec = (0.6 * min_size_dec - 1.0).max(3.0);
         let seg_params = SegmentParams {
-            min_area: ((min_side_dec * min_side_dec) * 0.4).max(8.0) as usize,
-            min_extent: (min_side_dec * 0.6).max(3.0) as usize,
-            drop_border: !at_border,
+            min_area: ((min_size_dec * min_size_dec) * 0.4).max(8.0) as usize,
+            min_extent: min_side_dec as usize,
+            drop_border: !at_border && !cut,
         };
         // The white components too when the quad stage searches from the insides of borders.
         let hole_search = p.quad.occluded && p.quad.occluded_hole;
@@ -357,45 +381,56 @@ impl Detector {
         } else {
             (segment::segment(&bin, &seg_params), None)
         };
+        let (w, h) = (bin.width, bin.height);
+        let touches = |c: &segment::Component| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h;
+        let mut at_edge = Vec::new();
         if at_border {
-            let (w, h) = (bin.width, bin.height);
-            comps.retain(|c| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h);
+            comps.retain(touches);
+        } else if cut {
+            at_edge = comps.iter().filter(|c| touches(c)).cloned().collect();
+            comps.retain(|c| !touches(c));
         }
-        // The quad stage's own bound (decimated pixels) or the one min_tag_size implies, whichever is larger.
-        let qp = QuadParams { min_side: min_side_dec.max(p.quad.min_side), ..p.quad.clone() };
+        // The quad stage's own bounds or the ones min_tag_size implies, whichever are larger.
+        let qp = QuadParams {
+            min_side: min_side_dec.max(p.quad.min_side),
+            min_size: min_size_dec.max(p.quad.min_size),
+            ..p.quad.clone()
+        };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
+        let cut_quads: Vec<quad::Quad> = at_edge.iter().filter_map(|c| quad::fit_cut(&bin, c, &qp)).collect();
         let fs = f as f64;
         let off = (fs - 1.0) / 2.0;
-        let full = quads
-            .iter()
-            .map(|q| {
-                // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
-                // lie half a decimated pixel inside the edge, so push the corners out from the centre.
-                let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
-                let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
-                let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
-                for p in c.iter_mut() {
-                    let (dx, dy) = (p[0] - cx, p[1] - cy);
-                    let d = (dx * dx + dy * dy).sqrt().max(1e-9);
-                    let push = 0.5 * fs * std::f64::consts::SQRT_2;
-                    p[0] += dx / d * push;
-                    p[1] += dy / d * push;
-                }
-                quad::Quad { corners: c, ..q.clone() }
-            })
-            .collect();
-        (bin, full)
+        let to_full = |q: &quad::Quad| {
+            // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
+            // lie half a decimated pixel inside the edge, so push the corners out from the centre.
+            let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
+            let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
+            let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+            for p in c.iter_mut() {
+                let (dx, dy) = (p[0] - cx, p[1] - cy);
+                let d = (dx * dx + dy * dy).sqrt().max(1e-9);
+                let push = 0.5 * fs * std::f64::consts::SQRT_2;
+                p[0] += dx / d * push;
+                p[1] += dy / d * push;
+            }
+            quad::Quad { corners: c, ..q.clone() }
+        };
+        let full = quads.iter().map(to_full).collect();
+        let cut_full = cut_quads.iter().map(to_full).collect();
+        (bin, full, cut_full)
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
     /// `gray` or its inverse for the `light` families), decode (on `gray`). The error says which stage
     /// rejected it.
+    /// `cut`: a quad of a tag cut by the image's edge ([`quad::fit_cut`]), read by the families only.
     fn measure(
         &self,
         gray: &ImageView,
         search: &ImageView,
         quad: &quad::Quad,
         light: bool,
+        cut: bool,
         expect: Option<u32>,
     ) -> std::result::Result<Detection, Reject> {
         let p = &self.params;
@@ -404,11 +439,11 @@ impl Detector {
         let side = (0..4)
             .map(|i| ((c[i][0] - c[(i + 1) % 4][0]).powi(2) + (c[i][1] - c[(i + 1) % 4][1]).powi(2)).sqrt())
             .fold(f64::INFINITY, f64::min);
-        if side < p.min_tag_size * 0.8 {
+        if quad_size(&c) < p.min_tag_size * 0.8 || side < p.min_tag_size * 0.5 {
             return Err(Reject::TooSmall);
         }
         let fams = if light { &self.light } else { &self.dark };
-        let course = self.course && !light && decode::quick_check(gray, &c, p.decode.min_contrast);
+        let course = self.course && !light && !cut && decode::quick_check(gray, &c, p.decode.min_contrast);
         let candidates: Vec<&FamilyDecoder> =
             fams.iter().filter(|f| f.quick_check(gray, &c, p.family.min_contrast)).collect();
         if !course && candidates.is_empty() {
@@ -677,8 +712,9 @@ impl Detector {
             let mut bin = None;
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
-                let (b, quads) = self.search(gray, false);
-                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, None))));
+                let (b, quads, cut) = self.search_with(gray, false, false, self.read_cut());
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
+                out.extend(cut.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, true, None))));
                 bin = Some(b);
             }
             if !self.light.is_empty() {
@@ -686,13 +722,13 @@ impl Detector {
                 // returned when no dark family is read).
                 let inv = invert(gray);
                 let (b, quads) = self.search(&inv.view(), false);
-                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, None))));
+                out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, &inv.view(), q, true, false, None))));
                 bin.get_or_insert(b);
             }
             // The quads the search skips because their blob touches the image border: said, so that a
             // user whose tag fills the picture (or is cut by its edge) learns why it is not found.
             if self.course || !self.dark.is_empty() {
-                let (_, quads) = self.search_with(gray, false, true);
+                let (_, quads, _) = self.search_with(gray, false, true, false);
                 out.extend(quads.iter().map(|q| (q.corners, Err(Reject::TouchesBorder))));
             }
             (bin.unwrap_or_else(|| ImageBuf::new(0, 0, 1)), out)
@@ -742,6 +778,12 @@ pub fn crop_around(quad: &[[f64; 2]; 4], grow: f64, width: usize, height: usize)
     (roi.x1 >= roi.x0 + 16 && roi.y1 >= roi.y0 + 16).then_some(roi)
 }
 
+/// A quad's size: the square root of its area (its side when square).
+fn quad_size(c: &[[f64; 2]; 4]) -> f64 {
+    let twice: f64 = (0..4).map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1]).sum();
+    (0.5 * twice.abs()).sqrt()
+}
+
 fn centre(d: &Detection) -> [f64; 2] {
     let x = d.corners.iter().map(|p| p[0]).sum::<f64>() / 4.0;
     let y = d.corners.iter().map(|p| p[1]).sum::<f64>() / 4.0;
@@ -760,23 +802,29 @@ fn invert(gray: &ImageView) -> ImageBuf {
     out
 }
 
-/// Drops detections whose centre lies within another, better-margin detection of the same tag.
+/// Drops detections whose centre lies inside another, better-margin detection's quad: the same tag
+/// read twice (two tags never overlap; a distance bound from the centre would drop the neighbour of a
+/// slanted tag, whose diagonal is long and whose neighbours are close across it).
 fn dedupe(dets: &mut Vec<Detection>) {
     dets.sort_by(|a, b| b.margin.partial_cmp(&a.margin).unwrap());
     let mut keep: Vec<Detection> = Vec::with_capacity(dets.len());
     for d in dets.drain(..) {
         let c = centre(&d);
-        let dup = keep.iter().any(|k| {
-            let kc = centre(k);
-            let side =
-                ((k.corners[0][0] - k.corners[2][0]).powi(2) + (k.corners[0][1] - k.corners[2][1]).powi(2)).sqrt();
-            ((c[0] - kc[0]).powi(2) + (c[1] - kc[1]).powi(2)).sqrt() < 0.5 * side
-        });
-        if !dup {
+        if !keep.iter().any(|k| inside(&k.corners, c)) {
             keep.push(d);
         }
     }
     *dets = keep;
+}
+
+/// Whether `p` lies inside the convex quad `q` (either orientation).
+fn inside(q: &[[f64; 2]; 4], p: [f64; 2]) -> bool {
+    let side = |i: usize| {
+        let (a, b) = (q[i], q[(i + 1) % 4]);
+        (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+    };
+    let s: [f64; 4] = std::array::from_fn(side);
+    s.iter().all(|&v| v >= 0.0) || s.iter().all(|&v| v <= 0.0)
 }
 
 /// Detects with default parameters.
@@ -847,6 +895,37 @@ mod tests {
         let d = det.detect(&ImageView::gray(&img, w, h).unwrap());
         assert_eq!((d.len(), &*d[0].family, d[0].id), (1, "course", 9));
         assert!(Detector::with_families(DetectorParams::default(), &[fams[0].clone(), fams[0].clone()]).is_err());
+    }
+
+    #[test]
+    fn dedupe_keeps_close_slanted_neighbours_and_drops_a_second_reading() {
+        // Two tags on neighbouring cube tops seen at a grazing angle: long diagonals (about 50 px),
+        // centres 17 px apart across them (the old rule, a centre within half the diagonal, dropped one).
+        let det = |corners: [[f64; 2]; 4], margin: f64| Detection {
+            family: Arc::from("tag36h11"),
+            id: 0,
+            corners,
+            homography: Matrix3::identity(),
+            margin,
+            id_from_track: false,
+            hamming: 0,
+            decision_margin: 0.0,
+            llr_margin: 0.0,
+            corner_sigma: [0.0; 4],
+            id_candidates: 0,
+            occluded: false,
+            occluded_corners: [false; 4],
+        };
+        let a = [[280.0, 380.0], [318.0, 376.0], [325.0, 388.0], [284.0, 393.0]];
+        let b = a.map(|p| [p[0] + 8.0, p[1] - 15.0]);
+        let mut dets = vec![det(a, 0.3), det(b, 0.2)];
+        dedupe(&mut dets);
+        assert_eq!(dets.len(), 2);
+        // The same tag read twice (corners a pixel apart): the better margin stands.
+        let a2 = a.map(|p| [p[0] + 1.0, p[1] + 0.5]);
+        let mut dets = vec![det(a2, 0.2), det(a, 0.3)];
+        dedupe(&mut dets);
+        assert_eq!((dets.len(), dets[0].margin), (1, 0.3));
     }
 
     #[test]

@@ -104,6 +104,10 @@ pub(crate) fn edge_offset(img: &ImageView, p: P2, n: P2, radius: f64, step: f64)
     edge_run(img, p, n, radius, step).map(|(o, m, _)| (o, m))
 }
 
+/// How far (a fraction of the peak) the derivative must rise again after a valley for the valley to end
+/// an edge's run (see [`edge_run_ends`]).
+const LOBE_RISE: f64 = 1.0 / 3.0;
+
 fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64)> {
     edge_run_ends(img, p, n, radius, step).map(|(o, m, h, _, _)| (o, m, h))
 }
@@ -167,6 +171,41 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
         hi += 1;
     }
     let cut = (lo == 0 && grads[0] > 0.5 * gmax) || (hi == ng - 1 && grads[ng - 1] > 0.5 * gmax);
+    // Two edges of the same sign in the run (a one-cell white ring between the black border and a
+    // brighter surface beyond it) make two lobes of the derivative, and the centroid of both would sit up
+    // to a cell outwards. The run is cut at every valley the derivative falls into and rises from again
+    // by a third of the peak; the edge is the first lobe from the black side that holds a third of the
+    // run's rise (the border's outer edge is the first rise from black; a noise bump in the black holds
+    // little), else the lobe of the peak. A blurred plateau (motion blur) is one lobe.
+    let rise = LOBE_RISE * gmax;
+    let total = vals[hi + 1] - vals[lo];
+    let (mut start, mut top, mut valley) = (lo, lo, lo);
+    let mut chosen: Option<(usize, usize)> = None;
+    let mut of_peak = (lo, hi);
+    for i in lo..=hi + 1 {
+        let end_of_lobe = if i > hi {
+            Some(hi)
+        } else {
+            if grads[i] > grads[top] {
+                top = i;
+            }
+            if grads[i] < grads[valley] {
+                valley = i;
+            }
+            (valley > top && grads[top] > grads[valley] + rise && grads[i] > grads[valley] + rise).then_some(valley)
+        };
+        let Some(end) = end_of_lobe else { continue };
+        if (start..=end).contains(&peak) {
+            of_peak = (start, end);
+        }
+        if chosen.is_none() && vals[end + 1] - vals[start] >= total / 3.0 {
+            chosen = Some((start, end));
+        }
+        if i <= hi {
+            (start, top, valley) = (end, i, i);
+        }
+    }
+    let (mut lo, mut hi) = chosen.unwrap_or(of_peak);
     // One more interval on each side takes in the tails that fell below the floor (the closed form
     // below is exact whatever the run holds, so a flat extra interval adds nothing but its noise).
     lo = lo.saturating_sub(1);
@@ -263,12 +302,14 @@ fn measure_edge(
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
     let mut halves: Vec<f64> = Vec::with_capacity(n_samples);
     let mut n_cut = 0usize;
+    let mut tried = 0usize;
     for i in 0..n_samples {
         let t = margin + (len - 2.0 * margin) * (i as f64 + 0.5) / n_samples as f64;
         let mut p = [a[0] + t * u[0], a[1] + t * u[1]];
         if !keep(p) {
             continue;
         }
+        tried += 1;
         if let Some(l) = line {
             // Project onto the current line estimate.
             let d = l.n[0] * p[0] + l.n[1] * p[1] - l.c;
@@ -283,8 +324,10 @@ fn measure_edge(
             n_cut += cut as usize;
         }
     }
-    // A masked edge measured over too short a part of its length gives a poorly determined direction.
-    if pts.len() < 3 || pts.len() * 5 < n_samples * 2 {
+    // A masked edge measured over too short a part of its length gives a poorly determined direction: at
+    // least 40% of the places tried must measure, and those a quarter of the edge (a side cut by the
+    // image's edge is at least half seen; a cover hides at most 0.6 of a side).
+    if pts.len() < 3 || pts.len() * 5 < tried * 2 || tried * 4 < n_samples {
         return None;
     }
     let mut l = fit_line(&pts, n)?;
@@ -1003,6 +1046,25 @@ mod tests {
         // The window held at its old limit (5 px) cannot place the edge.
         let held = refine(&img, &coarse, &RefineParams { max_radius: 5.0, ..RefineParams::default() });
         assert!(held.is_none_or(|r| err(&r) > 1.0), "a 5 px window placed a 15 px ramp: {held:?}");
+    }
+
+    #[test]
+    fn a_second_edge_beyond_a_thin_ring_does_not_pull_the_edge() {
+        // Black border (20) | a 2.25 px ring (150) | a brighter surface (255), blurred (sigma 0.6 px, a
+        // logistic step, symmetric): the profile rises twice. The edge is the first rise, at x = 20.3; the
+        // centroid of both rises would sit about 1 px outwards. (At sigma 0.8 px the derivative rises again
+        // by only 0.26 of its peak after the valley: one run, as a blurred plateau.)
+        let (w, h) = (48, 16);
+        let step = |x: f64, at: f64| 1.0 / (1.0 + (-1.702 * (x - at) / 0.6).exp());
+        let d: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let x = (i % w) as f64;
+                (20.0 + 130.0 * step(x, 20.3) + 105.0 * step(x, 22.55)).round() as u8
+            })
+            .collect();
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let (off, _) = edge_offset(&img, [21.0, 8.0], [1.0, 0.0], 2.5, 0.25).unwrap();
+        assert!((21.0 + off - 20.3).abs() < 0.1, "edge at {}", 21.0 + off);
     }
 
     #[test]
