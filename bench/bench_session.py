@@ -1,4 +1,4 @@
-"""The video session on hard hand-held clips with exact truth (issue 7's measure): `tagsight.synth.handheld_clip`
+"""The video session on hard hand-held clips with exact truth (issue #11's measure): `tagsight.synth.handheld_clip`
 (1080p, 300 frames, tremor, motion blur by temporal supersampling, paper over-exposed 1.3-1.6x, tags of
 50-210 px, one and two tags), encoded to H.264 and decoded back, then run through `tagsight.ARPipeline`
 (the Rust session): frames with a pose of the right tag among those where it is in view, rotation error
@@ -129,7 +129,7 @@ def main() -> int:
                 emit(f"| {name} | {lab} | {r['with_pose']}/{r['in_view']} ({100 * r['with_pose'] / r['in_view']:.1f}%) | "
                      f"{r['med']:.2f}° | {r['p95']:.2f}° | {r['off5']} | {r['jit95']:.2f}° | {speed} |")
     emit()
-    emit("Targets (issue 7): a pose in ≥ 99.5% of the frames in view, rotation error p95 ≤ 1.0°, no frame off "
+    emit("Targets (issue #11): a pose in ≥ 99.5% of the frames in view, rotation error p95 ≤ 1.0°, no frame off "
          "by more than 5°, jitter p95 ≤ 0.8° causal, ≤ 0.4° offline.")
     (HERE / "out").mkdir(exist_ok=True)
     (HERE / "out" / "bench_session.md").write_text("\n".join(lines) + "\n")
