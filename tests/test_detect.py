@@ -462,6 +462,40 @@ def test_clipped_blurred_tag0_frames_read_with_censored_cells():
         assert turn < 30, (i, turn)  # a wrong orientation turns the top edge by 90 degrees or more
 
 
+TAG0_CLIPPED_SEARCH_FRAMES = [223, 224, 330, 400, 515, 516]
+
+
+def test_the_second_search_finds_tag0_borders_washed_out_by_clipped_paper():
+    """Frames where bloom and blur wash one side of the border to gray over paper clipped at 255: the first
+    binary (44% of the clipped range) breaks the border into pieces that form no quad; the second search,
+    at 72% in the clipped neighbourhoods only, closes it. Each frame reports the tag, 15 among the
+    candidates, in the orientation of the last frame found before it; without the second search none is
+    found."""
+    import av
+
+    want = {i - k for i in TAG0_CLIPPED_SEARCH_FRAMES for k in range(15)}
+    frames = {}
+    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if i in want:
+                frames[i] = f.to_ndarray(format="gray")
+            if i >= max(want):
+                break
+    det, first_only = tagsight.Detector(), tagsight.Detector(threshold_level_clipped_256=0)
+    for i in TAG0_CLIPPED_SEARCH_FRAMES:
+        assert first_only.detect(frames[i]) == [], i
+        dets = det.detect(frames[i])
+        before = next(b for b in (det.detect(frames[i - k]) for k in range(1, 15)) if b)
+        assert len(dets) == 1 and len(before) == 1, (i, dets, before)
+        d = dets[0]
+        assert d.id == 15 if d.id_certain else 15 in d.id_candidates, (i, d)
+        a, b = d.corners[1] - d.corners[0], before[0].corners[1] - before[0].corners[0]
+        turn = np.degrees(np.arccos(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b)))
+        assert turn < 30, (i, turn)
+    with pytest.raises(ValueError, match="threshold_level_clipped_256"):
+        tagsight.Detector(threshold_level_clipped_256=300)
+
+
 def _degrading_sequence(ids):
     """Frames of one tag drifting 3 px a frame to the right; frame i shows ID ids[i]. Frames 0-3 and
     10-11 are clean; 4-9 are over-exposed (2.5x) with 18 px motion blur, where a lone black ID cell

@@ -25,6 +25,7 @@ use crate::segment::{self, SegmentParams};
 use crate::threshold::{self, ThresholdParams};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
+use std::collections::HashSet;
 use std::sync::Arc;
 crate::params! {
     /// Parameters of the whole detector: its own and each stage's (flattened for Python as
@@ -186,6 +187,9 @@ impl Detector {
                 }
             }
         }
+        if !(0..=255).contains(&det.params.threshold.level_clipped_256) {
+            return invalid("threshold_level_clipped_256 must be 0..=255 (0: no second search)");
+        }
         if !(1..=255).contains(&det.params.family.threshold_level_256) {
             return invalid("family threshold_level_256 must be 1..=255");
         }
@@ -288,10 +292,35 @@ impl Detector {
             return Vec::new();
         }
         let mut dets: Vec<Detection> = Vec::new();
+        let mut first: Vec<quad::Quad> = Vec::new();
+        let mut sigs = HashSet::new();
+        // Decimated once for both searches.
+        let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
+        let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
         if self.course || !self.dark.is_empty() {
-            let (_, quads, cut) = self.search_with(gray, parallel, false, self.read_cut());
+            let (_, quads, cut, s) =
+                self.search_binary(&dec, parallel, false, self.read_cut(), None).expect("the first search always runs");
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
             dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
+            (first, sigs) = (quads, s);
+        }
+        if self.course {
+            // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): only its
+            // new quads are measured, those where the first found no tag and did not already try the same
+            // quad (each corner within a decimated pixel and a half of one of its corners).
+            let near = 1.5 * self.params.decimate as f64;
+            let same = |a: &quad::Quad, b: &quad::Quad| {
+                a.corners.iter().all(|p| b.corners.iter().any(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < near))
+            };
+            let quads: Vec<quad::Quad> = self
+                .search_clipped(&dec, parallel, &sigs)
+                .into_iter()
+                .filter(|q| {
+                    let c = [0, 1].map(|k| q.corners.iter().map(|p| p[k]).sum::<f64>() / 4.0);
+                    !dets.iter().any(|d| inside(&d.corners, c)) && !first.iter().any(|f| same(f, q))
+                })
+                .collect();
+            dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
         }
         if !self.light.is_empty() {
             let inv = invert(gray);
@@ -345,18 +374,40 @@ impl Detector {
         at_border: bool,
         cut: bool,
     ) -> (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>) {
+        let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
+        let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
+        let (bin, quads, cut, _) =
+            self.search_binary(&dec, parallel, at_border, cut, None).expect("the first search always runs");
+        (bin, quads, cut)
+    }
+
+    /// The course tag's second search ([`threshold::threshold_clipped`]): the quads of its components
+    /// that are not in `first` (the first search's: [`Self::search_binary`]), none when no
+    /// neighbourhood of the image is clipped.
+    fn search_clipped(&self, dec: &ImageView, parallel: bool, first: &HashSet<Sig>) -> Vec<quad::Quad> {
+        self.search_binary(dec, parallel, false, false, Some(first)).map_or_else(Vec::new, |(_, q, _, _)| q)
+    }
+
+    /// [`Self::search_with`] on the first binary, also returning its components' signatures; with
+    /// `second`, on the second binary, fitting only the components whose signature is not among those
+    /// (`None` when there is no second binary).
+    fn search_binary(
+        &self,
+        dec: &ImageView,
+        parallel: bool,
+        at_border: bool,
+        cut: bool,
+        second: Option<&HashSet<Sig>>,
+    ) -> Option<Search> {
+        let clipped = second.is_some();
         let p = &self.params;
         let f = p.decimate;
-        let dec_buf;
-        let dec = if f == 1 {
-            *gray
-        } else {
-            dec_buf = threshold::decimate(gray, f);
-            dec_buf.view()
-        };
+        let dec = *dec;
         // Without the course tag, the other families' threshold level (their one-cell borders fade into
         // the paper at 44% when decimated; see `FamilyDecodeParams::threshold_level_256`).
-        let bin = if self.course {
+        let bin = if clipped {
+            threshold::threshold_clipped(&dec, &p.threshold)?
+        } else if self.course {
             threshold::threshold(&dec, &p.threshold)
         } else {
             let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
@@ -374,13 +425,19 @@ impl Detector {
             drop_border: !at_border && !cut,
         };
         // The white components too when the quad stage searches from the insides of borders.
-        let hole_search = p.quad.occluded && p.quad.occluded_hole;
+        let hole_search = p.quad.occluded && p.quad.occluded_hole && !clipped;
         let (mut comps, holes) = if hole_search {
             let (c, h) = segment::segment_with_holes(&bin, &seg_params, quad::hole_max_extent(&bin));
             (c, Some(h))
         } else {
             (segment::segment(&bin, &seg_params), None)
         };
+        let sig = |c: &segment::Component| (c.area, c.x0, c.y0, c.x1, c.y1);
+        let sigs: HashSet<Sig> = if clipped { HashSet::new() } else { comps.iter().map(sig).collect() };
+        if let Some(first) = second {
+            // A component of the second binary with no new black pixel is one of the first's, already fitted.
+            comps.retain(|c| !first.contains(&sig(c)));
+        }
         let (w, h) = (bin.width, bin.height);
         let touches = |c: &segment::Component| c.x0 == 0 || c.y0 == 0 || c.x1 == w || c.y1 == h;
         let mut at_edge = Vec::new();
@@ -417,7 +474,7 @@ impl Detector {
         };
         let full = quads.iter().map(to_full).collect();
         let cut_full = cut_quads.iter().map(to_full).collect();
-        (bin, full, cut_full)
+        Some((bin, full, cut_full, sigs))
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
@@ -826,6 +883,13 @@ fn inside(q: &[[f64; 2]; 4], p: [f64; 2]) -> bool {
     let s: [f64; 4] = std::array::from_fn(side);
     s.iter().all(|&v| v >= 0.0) || s.iter().all(|&v| v <= 0.0)
 }
+
+/// A component's signature (area and bounding box): equal in both binaries when it has no new pixel.
+type Sig = (usize, usize, usize, usize, usize);
+
+/// What a search returns: its binary image, the candidate quads, the quads of tags cut by the image's
+/// edge, and its components' signatures.
+type Search = (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>, HashSet<Sig>);
 
 /// Detects with default parameters.
 pub fn detect(img: &ImageView) -> Vec<Detection> {

@@ -25,8 +25,51 @@ crate::params! {
         /// so the tag's border does not merge with it (it did at 50% on the lighting set); the border itself
         /// is far darker. Only the search uses this image: it moves no measured edge.
         level_256: u32 = 112,
+        /// The level of the detector's second search, over the neighbourhoods whose maximum is clipped
+        /// (>= 250; 0 = no second search): where the paper saturates, its true white is above what the
+        /// image shows, and a border side washed to gray by bloom and blur (Tag0's paper at 1.3-2x) is
+        /// darker than the ink-to-paper midpoint but lighter than 44% of the clipped range, so the first
+        /// binary breaks the border into pieces that form no quad. One level cannot serve both: 184
+        /// everywhere found 6 more Tag0 frames but cost `hard` 0.98 -> 0.90 and `lighting` 1 -> 0.97
+        /// (the white ring of small blurred tags and shaded paper turn black), and 184 in the clipped
+        /// neighbourhoods alone still cost `hard` 3 tags; as a second search, whose components already in
+        /// the first are skipped and whose quads are measured only where the first found no tag, it costs
+        /// neither (Tag0 frame by frame 526 -> 532, `overexposed` 0.68 -> 0.70, every other set and the
+        /// decoys unchanged) but about 1.2x the detection time on `standard`, 1.3x on Tag0 frames.
+        /// Chosen on Tag0 (level 160: +4 frames, 184: +6, 208: +6).
+        level_clipped_256: u32 = 184,
     }
 }
+
+/// The second binary of the search (see [`ThresholdParams::level_clipped_256`]): [`threshold`]'s, with
+/// the level `level_clipped_256` in the neighbourhoods whose maximum is clipped — so it holds every black
+/// pixel of the first and a component without new ones is one of the first's; `None` when no
+/// neighbourhood is clipped or the level is 0 (nothing new to search).
+pub fn threshold_clipped(img: &ImageView, params: &ThresholdParams) -> Option<ImageBuf> {
+    if params.level_clipped_256 == 0 {
+        return None;
+    }
+    let (lo, hi, tw, ts) = neighbourhoods(img, params)?;
+    let mut any = false;
+    let thr: Vec<u8> = lo
+        .iter()
+        .zip(hi.iter())
+        .map(|(&a, &b)| {
+            if b - a < params.min_contrast {
+                0
+            } else {
+                let clipped = b >= CLIPPED;
+                any |= clipped;
+                let level = if clipped { params.level_clipped_256.max(params.level_256) } else { params.level_256 };
+                (a as u32 + ((b - a) as u32 * level + 128) / 256).min(255) as u8
+            }
+        })
+        .collect();
+    any.then(|| binarize(img, &thr, tw, ts))
+}
+
+/// A neighbourhood's maximum at or above this is clipped (the sensor saturated there).
+const CLIPPED: u8 = 250;
 
 /// Box-filter decimation by an integer factor (1 = copy). Output pixel (i, j) averages the input
 /// pixels [f*i, f*i+f) x [f*j, f*j+f); its centre is at input coordinate f*i + (f-1)/2.
@@ -74,13 +117,33 @@ pub fn decimate(img: &ImageView, factor: usize) -> ImageBuf {
 /// Binarises a gray image: [`BLACK`] where the pixel is darker than its neighbourhood's midpoint
 /// (and the neighbourhood has enough contrast), [`WHITE`] elsewhere.
 pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
+    let Some((lo, hi, tw, ts)) = neighbourhoods(img, params) else {
+        return ImageBuf::filled(img.width, img.height, 1, WHITE);
+    };
+    // Per-tile threshold, 0 = "no decision" (never black).
+    let thr: Vec<u8> = lo
+        .iter()
+        .zip(hi.iter())
+        .map(|(&a, &b)| {
+            if b - a < params.min_contrast {
+                0
+            } else {
+                (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8
+            }
+        })
+        .collect();
+    binarize(img, &thr, tw, ts)
+}
+
+/// Each tile's neighbourhood minimum and maximum (the tile's own spread over its 3x3 neighbours), the
+/// number of tiles per row and the tile side; `None` for an empty image.
+fn neighbourhoods(img: &ImageView, params: &ThresholdParams) -> Option<(Vec<u8>, Vec<u8>, usize, usize)> {
     let (w, h) = (img.width, img.height);
     let ts = params.tile_size.max(1);
     let tw = w.div_ceil(ts);
     let th = h.div_ceil(ts);
-    let mut out = ImageBuf::filled(w, h, 1, WHITE);
     if w == 0 || h == 0 {
-        return out;
+        return None;
     }
     // Tile min/max.
     let mut tmin = vec![255u8; tw * th];
@@ -133,18 +196,13 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
     };
     let lo = spread(&tmin, true);
     let hi = spread(&tmax, false);
-    // Per-tile threshold (midpoint), 0 = "no decision" (never black).
-    let thr: Vec<u8> = lo
-        .iter()
-        .zip(hi.iter())
-        .map(|(&a, &b)| {
-            if b - a < params.min_contrast {
-                0
-            } else {
-                (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8
-            }
-        })
-        .collect();
+    Some((lo, hi, tw, ts))
+}
+
+/// The binary image of per-tile thresholds `thr` (0: never black).
+fn binarize(img: &ImageView, thr: &[u8], tw: usize, ts: usize) -> ImageBuf {
+    let (w, h) = (img.width, img.height);
+    let mut out = ImageBuf::filled(w, h, 1, WHITE);
     // Per-pixel thresholds of the current tile row, so the inner loop is a plain compare.
     let mut thr_row = vec![0u8; w];
     for y in 0..h {
@@ -166,6 +224,41 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_second_binary_closes_a_washed_border_only_where_the_paper_clips() {
+        // Left half: paper clipped at 255, a black stripe (40) and a washed-out one (190) beside it. Right
+        // half: the same scene 0.85x as bright (paper 217, not clipped).
+        let (w, h) = (48, 12);
+        let px = |x: usize| -> u8 {
+            let v = match x % 24 {
+                8..=10 => 40.0,
+                11..=13 => 190.0,
+                _ => 255.0,
+            };
+            if x < 24 {
+                v as u8
+            } else {
+                (v * 0.85) as u8
+            }
+        };
+        let d: Vec<u8> = (0..w * h).map(|i| px(i % w)).collect();
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let p = ThresholdParams::default();
+        let first = threshold(&img, &p);
+        let second = threshold_clipped(&img, &p).expect("a clipped neighbourhood");
+        let at = |b: &ImageBuf, x: usize| b.data[6 * w + x];
+        // The first binary: the black stripe only, in both halves.
+        assert_eq!((at(&first, 9), at(&first, 12)), (BLACK, WHITE));
+        assert_eq!((at(&first, 33), at(&first, 36)), (BLACK, WHITE));
+        // The second: the washed stripe joins the black one where the paper clips; elsewhere the first's.
+        assert_eq!((at(&second, 9), at(&second, 12), at(&second, 2)), (BLACK, BLACK, WHITE));
+        assert_eq!((at(&second, 33), at(&second, 36)), (BLACK, WHITE));
+        // Off, or no clipped neighbourhood: no second binary.
+        assert!(threshold_clipped(&img, &ThresholdParams { level_clipped_256: 0, ..p.clone() }).is_none());
+        let dim: Vec<u8> = (0..w * h).map(|i| px(24 + i % 24)).collect();
+        assert!(threshold_clipped(&ImageView::gray(&dim, w, h).unwrap(), &p).is_none());
+    }
 
     #[test]
     fn decimate_averages_blocks() {
