@@ -930,7 +930,10 @@ def test_debug_shows_each_candidate_and_why_it_was_rejected(tmp_path):
 
     img, _ = _over_exposed(0)
     cands = tagsight.Detector(ids=[15]).debug(img)  # ID 0's black cells contradict 15
-    (c,) = [c for c, o in cands if o == "an ID not in use"]
+    # The tag's quad from the first search, and where its paper clips, the second search's too (each listed).
+    not_in_use = [c for c, o in cands if o == "an ID not in use"]
+    assert 1 <= len(not_in_use) <= 2 and np.ptp([q.mean(axis=0) for q in not_in_use], axis=0).max() < 3
+    c = not_in_use[0]
     assert c.shape == (4, 2) and all(isinstance(o, str) for _, o in cands)
     assert [o for _, o in tagsight.Detector().debug(img) if not isinstance(o, str)] == [0]
     clean, _ = _scene(6)

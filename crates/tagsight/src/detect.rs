@@ -292,7 +292,6 @@ impl Detector {
             return Vec::new();
         }
         let mut dets: Vec<Detection> = Vec::new();
-        let mut first: Vec<quad::Quad> = Vec::new();
         let mut sigs = HashSet::new();
         // Decimated once for both searches.
         let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
@@ -302,24 +301,14 @@ impl Detector {
                 self.search_binary(&dec, parallel, false, self.read_cut(), None).expect("the first search always runs");
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
             dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
-            (first, sigs) = (quads, s);
+            sigs = s;
         }
         if self.course {
-            // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): only its
-            // new quads are measured, those where the first found no tag and did not already try the same
-            // quad (each corner within a decimated pixel and a half of one of its corners).
-            let near = 1.5 * self.params.decimate as f64;
-            let same = |a: &quad::Quad, b: &quad::Quad| {
-                a.corners.iter().all(|p| b.corners.iter().any(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < near))
-            };
-            let quads: Vec<quad::Quad> = self
-                .search_clipped(&dec, parallel, &sigs)
-                .into_iter()
-                .filter(|q| {
-                    let c = [0, 1].map(|k| q.corners.iter().map(|p| p[k]).sum::<f64>() / 4.0);
-                    !dets.iter().any(|d| inside(&d.corners, c)) && !first.iter().any(|f| same(f, q))
-                })
-                .collect();
+            // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): its quads
+            // are measured only where the first found no tag. (Skipping those within 1.5 decimated pixels of
+            // a quad the first already tried saved little time and lost Tag0 frame 338, whose second quad,
+            // 1-3 px larger, reads.)
+            let quads = self.second_quads(&dec, parallel, &sigs, &dets);
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
         }
         if !self.light.is_empty() {
@@ -386,6 +375,23 @@ impl Detector {
     /// neighbourhood of the image is clipped.
     fn search_clipped(&self, dec: &ImageView, parallel: bool, first: &HashSet<Sig>) -> Vec<quad::Quad> {
         self.search_binary(dec, parallel, false, false, Some(first)).map_or_else(Vec::new, |(_, q, _, _)| q)
+    }
+
+    /// The second search's quads ([`Self::search_clipped`]) whose centre lies inside none of `found` (the
+    /// first search's detections).
+    fn second_quads(
+        &self,
+        dec: &ImageView,
+        parallel: bool,
+        sigs: &HashSet<Sig>,
+        found: &[Detection],
+    ) -> Vec<quad::Quad> {
+        let mut quads = self.search_clipped(dec, parallel, sigs);
+        quads.retain(|q| {
+            let c = [0, 1].map(|k| q.corners.iter().map(|p| p[k]).sum::<f64>() / 4.0);
+            !found.iter().any(|d| inside(&d.corners, c))
+        });
+        quads
     }
 
     /// [`Self::search_with`] on the first binary, also returning its components' signatures; with
@@ -769,9 +775,19 @@ impl Detector {
             let mut bin = None;
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
-                let (b, quads, cut) = self.search_with(gray, false, false, self.read_cut());
+                let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
+                let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
+                let (b, quads, cut, sigs) = self
+                    .search_binary(&dec, false, false, self.read_cut(), None)
+                    .expect("the first search always runs");
                 out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
                 out.extend(cut.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, true, None))));
+                if self.course {
+                    // The second search's own quads (where the paper clips), those `run` measures.
+                    let found: Vec<Detection> = out.iter().filter_map(|(_, r)| r.as_ref().ok().cloned()).collect();
+                    let second = self.second_quads(&dec, false, &sigs, &found);
+                    out.extend(second.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
+                }
                 bin = Some(b);
             }
             if !self.light.is_empty() {
