@@ -432,6 +432,20 @@ def test_one_id_in_use_makes_every_reading_certain():
 # Tag0 frames where the tag is read only with the clipped cells censored in the likelihood reading
 # (docs/detect.md, step 9): motion blur and clipped paper, the checks reject them (mostly "a border cell
 # is not black") and the plain likelihood fit gave their orientation 14-18 nats, under tau_orientation.
+def _tag0_gray(want):
+    """{frame index: gray frame} of Tag0.mp4 for the indices in `want`."""
+    import av
+
+    frames = {}
+    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if i in want:
+                frames[i] = f.to_ndarray(format="gray")
+            if i >= max(want):
+                break
+    return frames
+
+
 TAG0_CENSORED_FRAMES = (98, 99, 258, 261, 307, 312, 325, 329, 337, 338, 352, 354, 402, 419, 420, 431, 474,
                         483, 491, 492, 493, 498, 500, 512, 513)
 
@@ -440,16 +454,7 @@ def test_clipped_blurred_tag0_frames_read_with_censored_cells():
     """The Tag0 frames the censored likelihood fit adds: each reports the tag, ID 15 certain or among the
     candidates, in the orientation of the last frame found before it (1 to 12 frames back): its top
     edge (TL to TR) within 30 degrees of that frame's."""
-    import av
-
-    want = {i - k for i in TAG0_CENSORED_FRAMES for k in range(15)}
-    frames = {}
-    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
-        for i, f in enumerate(c.decode(video=0)):
-            if i in want:
-                frames[i] = f.to_ndarray(format="gray")
-            if i >= max(want):
-                break
+    frames = _tag0_gray({i - k for i in TAG0_CENSORED_FRAMES for k in range(15)})
     det = tagsight.Detector()
     for i in TAG0_CENSORED_FRAMES:
         dets = det.detect(frames[i])
@@ -471,16 +476,7 @@ def test_the_second_search_finds_tag0_borders_washed_out_by_clipped_paper():
     at 72% in the clipped neighbourhoods only, closes it. Each frame reports the tag, 15 among the
     candidates, in the orientation of the last frame found before it; without the second search none is
     found."""
-    import av
-
-    want = {i - k for i in TAG0_CLIPPED_SEARCH_FRAMES for k in range(15)}
-    frames = {}
-    with av.open(str(DATA / "course_artag" / "Tag0.mp4")) as c:
-        for i, f in enumerate(c.decode(video=0)):
-            if i in want:
-                frames[i] = f.to_ndarray(format="gray")
-            if i >= max(want):
-                break
+    frames = _tag0_gray({i - k for i in TAG0_CLIPPED_SEARCH_FRAMES for k in range(15)})
     det, first_only = tagsight.Detector(), tagsight.Detector(threshold_level_clipped_256=0)
     for i in TAG0_CLIPPED_SEARCH_FRAMES:
         assert first_only.detect(frames[i]) == [], i

@@ -50,22 +50,29 @@ pub fn threshold_clipped(img: &ImageView, params: &ThresholdParams) -> Option<Im
         return None;
     }
     let (lo, hi, tw, ts) = neighbourhoods(img, params)?;
-    let mut any = false;
-    let thr: Vec<u8> = lo
-        .iter()
-        .zip(hi.iter())
-        .map(|(&a, &b)| {
-            if b - a < params.min_contrast {
-                0
-            } else {
-                let clipped = b >= CLIPPED;
-                any |= clipped;
-                let level = if clipped { params.level_clipped_256.max(params.level_256) } else { params.level_256 };
-                (a as u32 + ((b - a) as u32 * level + 128) / 256).min(255) as u8
-            }
-        })
-        .collect();
-    any.then(|| binarize(img, &thr, tw, ts))
+    if !hi.iter().zip(&lo).any(|(&b, &a)| b >= CLIPPED && b - a >= params.min_contrast) {
+        return None;
+    }
+    let level =
+        |max: u8| if max >= CLIPPED { params.level_clipped_256.max(params.level_256) } else { params.level_256 };
+    Some(binarize(img, &tile_thresholds(&lo, &hi, params.min_contrast, level), tw, ts))
+}
+
+/// Per-tile thresholds: `level(max)` (in 1/256) of the way from the neighbourhood's min to its max, 0
+/// ("no decision": never black) where its contrast is under `min_contrast`.
+fn tile_thresholds(lo: &[u8], hi: &[u8], min_contrast: u8, level: impl Fn(u8) -> u32) -> Vec<u8> {
+    lo.iter()
+        .zip(hi)
+        .map(
+            |(&a, &b)| {
+                if b - a < min_contrast {
+                    0
+                } else {
+                    (a as u32 + ((b - a) as u32 * level(b) + 128) / 256).min(255) as u8
+                }
+            },
+        )
+        .collect()
 }
 
 /// A neighbourhood's maximum at or above this is clipped (the sensor saturated there).
@@ -120,19 +127,7 @@ pub fn threshold(img: &ImageView, params: &ThresholdParams) -> ImageBuf {
     let Some((lo, hi, tw, ts)) = neighbourhoods(img, params) else {
         return ImageBuf::filled(img.width, img.height, 1, WHITE);
     };
-    // Per-tile threshold, 0 = "no decision" (never black).
-    let thr: Vec<u8> = lo
-        .iter()
-        .zip(hi.iter())
-        .map(|(&a, &b)| {
-            if b - a < params.min_contrast {
-                0
-            } else {
-                (a as u32 + ((b - a) as u32 * params.level_256 + 128) / 256) as u8
-            }
-        })
-        .collect();
-    binarize(img, &thr, tw, ts)
+    binarize(img, &tile_thresholds(&lo, &hi, params.min_contrast, |_| params.level_256), tw, ts)
 }
 
 /// Each tile's neighbourhood minimum and maximum (the tile's own spread over its 3x3 neighbours), the
