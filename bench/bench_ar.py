@@ -183,30 +183,11 @@ def pose_smoothness(frames):
         if a is None or b is None or c is None:
             continue
         # The mean of the neighbours' rotations: the midpoint of the geodesic from a to c.
-        w, th = _log_so3(c @ a.T)
-        mid = _exp_so3(w * th / 2) @ a
+        mid = tagsight.rodrigues(tagsight.rvec_from_matrix(c @ a.T) / 2) @ a
         off.append(_angle(b, mid))
     steps = [_angle(a, b) for a, b in zip(Rs, Rs[1:]) if a is not None and b is not None]
     return {"with_pose": sum(r is not None for r in Rs), "off5": sum(o > 5 for o in off),
             "max_off": max(off, default=float("nan")), "max_step": max(steps, default=float("nan"))}
-
-
-def _log_so3(R):
-    """Unit axis and angle of a rotation."""
-    th = math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-    if th < 1e-9:
-        return np.array([1.0, 0, 0]), 0.0
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(th))
-    return w, th
-
-
-def _exp_so3(v):
-    th = float(np.linalg.norm(v))
-    if th < 1e-12:
-        return np.eye(3)
-    k = v / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
 
 
 # ------------------------------------------------------------------------------------------ quality

@@ -1353,14 +1353,15 @@ def handheld_clip(n_frames: int = 300, width: int = 1920, height: int = 1080, *,
     for i in range(n_frames):
         acc = np.zeros((height, width, 3), np.float64)
         truth = None
-        # The longest path any tag corner travels over the shutter: as many renders as keep each step
-        # within max_substep (odd, so the middle one is the truth's).
+        # How far any tag corner travels over the shutter (at most: its largest step on the path times the
+        # number of steps): as many renders as keep each step within max_substep (odd, so the middle one
+        # is the truth's), `gap` path samples apart, centred on the shutter's middle.
         pts = [tag_corners(i * m + j) for j in range(0, span + 1, 2)]
         travel = max(float(np.linalg.norm(b - a, axis=1).max()) for a, b in zip(pts, pts[1:])) * (len(pts) - 1)
         n_sub = min(max(subframes, int(math.ceil(travel / max_substep)) + 1), span + 1)
         n_sub += 1 - n_sub % 2
-        at = [i * m + int(round(j * span / max(n_sub - 1, 1))) for j in range(n_sub)] if n_sub > 1 else [i * m + span // 2]
-        gap = span / max(n_sub - 1, 1) if n_sub > 1 else span
+        gap = span / max(n_sub - 1, 1)
+        at = [i * m + int(round(span / 2 + (j - n_sub // 2) * gap)) for j in range(n_sub)]
         for j, k in enumerate(at):
             R, t = poses[k]
             img = np.full((height, width, 3), 40, np.uint8)

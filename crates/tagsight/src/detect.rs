@@ -292,24 +292,21 @@ impl Detector {
             return Vec::new();
         }
         let mut dets: Vec<Detection> = Vec::new();
-        let mut sigs = HashSet::new();
-        // Decimated once for both searches.
-        let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
-        let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
         if self.course || !self.dark.is_empty() {
-            let (_, quads, cut, s) =
-                self.search_binary(&dec, parallel, false, self.read_cut(), None).expect("the first search always runs");
+            let dec_buf = self.decimated(gray);
+            let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
+            let (first, second) = self.binaries(&dec, self.course);
+            let (_, quads, cut, sigs) = self.search_binary(first, parallel, false, self.read_cut(), None);
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
             dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
-            sigs = s;
-        }
-        if self.course {
-            // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): its quads
-            // are measured only where the first found no tag. (Skipping those within 1.5 decimated pixels of
-            // a quad the first already tried saved little time and lost Tag0 frame 338, whose second quad,
-            // 1-3 px larger, reads.)
-            let quads = self.second_quads(&dec, parallel, &sigs, &dets);
-            dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
+            if let Some(second) = second {
+                // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): its
+                // quads are measured only where the first found no tag. (Skipping those within 1.5
+                // decimated pixels of a quad the first already tried saved little time and lost Tag0 frame
+                // 338, whose second quad, 1-3 px larger, reads.)
+                let quads = self.second_quads(second, parallel, &sigs, &dets);
+                dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
+            }
         }
         if !self.light.is_empty() {
             let inv = invert(gray);
@@ -363,62 +360,55 @@ impl Detector {
         at_border: bool,
         cut: bool,
     ) -> (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>) {
-        let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
+        let dec_buf = self.decimated(gray);
         let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
-        let (bin, quads, cut, _) =
-            self.search_binary(&dec, parallel, at_border, cut, None).expect("the first search always runs");
+        let (bin, quads, cut, _) = self.search_binary(self.binaries(&dec, false).0, parallel, at_border, cut, None);
         (bin, quads, cut)
     }
 
-    /// The course tag's second search ([`threshold::threshold_clipped`]): the quads of its components
-    /// that are not in `first` (the first search's: [`Self::search_binary`]), none when no
-    /// neighbourhood of the image is clipped.
-    fn search_clipped(&self, dec: &ImageView, parallel: bool, first: &HashSet<Sig>) -> Vec<quad::Quad> {
-        self.search_binary(dec, parallel, false, false, Some(first)).map_or_else(Vec::new, |(_, q, _, _)| q)
+    /// The search's decimated image (`None` at decimate 1: the image itself).
+    fn decimated(&self, gray: &ImageView) -> Option<ImageBuf> {
+        (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate))
     }
 
-    /// The second search's quads ([`Self::search_clipped`]) whose centre lies inside none of `found` (the
-    /// first search's detections).
-    fn second_quads(
-        &self,
-        dec: &ImageView,
-        parallel: bool,
-        sigs: &HashSet<Sig>,
-        found: &[Detection],
-    ) -> Vec<quad::Quad> {
-        let mut quads = self.search_clipped(dec, parallel, sigs);
-        quads.retain(|q| {
-            let c = [0, 1].map(|k| q.corners.iter().map(|p| p[k]).sum::<f64>() / 4.0);
-            !found.iter().any(|d| inside(&d.corners, c))
-        });
+    /// The binary images of the decimated image `dec`: the first, and with `second` the course tag's
+    /// second ([`threshold::threshold_pair`]; `None` when no neighbourhood of the image is clipped).
+    /// Without the course tag, the other families' threshold level (their one-cell borders fade into the
+    /// paper at 44% when decimated; see `FamilyDecodeParams::threshold_level_256`).
+    fn binaries(&self, dec: &ImageView, second: bool) -> (ImageBuf, Option<ImageBuf>) {
+        let p = &self.params;
+        if second {
+            threshold::threshold_pair(dec, &p.threshold)
+        } else if self.course {
+            (threshold::threshold(dec, &p.threshold), None)
+        } else {
+            let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
+            (threshold::threshold(dec, &tp), None)
+        }
+    }
+
+    /// The second search's quads, on its binary `bin`: of its components not among `sigs` (the first
+    /// search's), those whose centre lies inside none of `found` (the first search's detections).
+    fn second_quads(&self, bin: ImageBuf, parallel: bool, sigs: &HashSet<Sig>, found: &[Detection]) -> Vec<quad::Quad> {
+        let (_, mut quads, _, _) = self.search_binary(bin, parallel, false, false, Some(sigs));
+        quads.retain(|q| !found.iter().any(|d| inside(&d.corners, quad::centre(&q.corners))));
         quads
     }
 
-    /// [`Self::search_with`] on the first binary, also returning its components' signatures; with
-    /// `second`, on the second binary, fitting only the components whose signature is not among those
-    /// (`None` when there is no second binary).
+    /// The segment and quad stages on the binary image `bin` of the decimated image (see
+    /// [`Self::search_with`]), also returning its components' signatures; with `skip` (the second
+    /// search), fitting only the components whose signature is not among those.
     fn search_binary(
         &self,
-        dec: &ImageView,
+        bin: ImageBuf,
         parallel: bool,
         at_border: bool,
         cut: bool,
-        second: Option<&HashSet<Sig>>,
-    ) -> Option<Search> {
-        let clipped = second.is_some();
+        skip: Option<&HashSet<Sig>>,
+    ) -> Search {
+        let clipped = skip.is_some();
         let p = &self.params;
         let f = p.decimate;
-        let dec = *dec;
-        // Without the course tag, the other families' threshold level (their one-cell borders fade into
-        // the paper at 44% when decimated; see `FamilyDecodeParams::threshold_level_256`).
-        let bin = if clipped {
-            threshold::threshold_clipped(&dec, &p.threshold)?
-        } else if self.course {
-            threshold::threshold(&dec, &p.threshold)
-        } else {
-            let tp = ThresholdParams { level_256: p.family.threshold_level_256, ..p.threshold.clone() };
-            threshold::threshold(&dec, &tp)
-        };
         // The quad stage's bounds (decimated pixels) from min_tag_size: the quad's size (square root of
         // its area, of the quad through the boundary pixels grown by half a pixel to the edges) at least
         // min_tag_size, each side (through the boundary pixels) at least 0.6 of that (a slanted tag; the
@@ -440,7 +430,7 @@ impl Detector {
         };
         let sig = |c: &segment::Component| (c.area, c.x0, c.y0, c.x1, c.y1);
         let sigs: HashSet<Sig> = if clipped { HashSet::new() } else { comps.iter().map(sig).collect() };
-        if let Some(first) = second {
+        if let Some(first) = skip {
             // A component of the second binary with no new black pixel is one of the first's, already fitted.
             comps.retain(|c| !first.contains(&sig(c)));
         }
@@ -467,8 +457,7 @@ impl Detector {
             // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
             // lie half a decimated pixel inside the edge, so push the corners out from the centre.
             let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
-            let cx = c.iter().map(|p| p[0]).sum::<f64>() / 4.0;
-            let cy = c.iter().map(|p| p[1]).sum::<f64>() / 4.0;
+            let [cx, cy] = quad::centre(&c);
             for p in c.iter_mut() {
                 let (dx, dy) = (p[0] - cx, p[1] - cy);
                 let d = (dx * dx + dy * dy).sqrt().max(1e-9);
@@ -480,7 +469,7 @@ impl Detector {
         };
         let full = quads.iter().map(to_full).collect();
         let cut_full = cut_quads.iter().map(to_full).collect();
-        Some((bin, full, cut_full, sigs))
+        (bin, full, cut_full, sigs)
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
@@ -775,18 +764,17 @@ impl Detector {
             let mut bin = None;
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
-                let dec_buf = (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate));
+                let dec_buf = self.decimated(gray);
                 let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
-                let (b, quads, cut, sigs) = self
-                    .search_binary(&dec, false, false, self.read_cut(), None)
-                    .expect("the first search always runs");
+                let (first, second) = self.binaries(&dec, self.course);
+                let (b, quads, cut, sigs) = self.search_binary(first, false, false, self.read_cut(), None);
                 out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
                 out.extend(cut.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, true, None))));
-                if self.course {
+                if let Some(second) = second {
                     // The second search's own quads (where the paper clips), those `run` measures.
                     let found: Vec<Detection> = out.iter().filter_map(|(_, r)| r.as_ref().ok().cloned()).collect();
-                    let second = self.second_quads(&dec, false, &sigs, &found);
-                    out.extend(second.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
+                    let quads = self.second_quads(second, false, &sigs, &found);
+                    out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
                 }
                 bin = Some(b);
             }
@@ -853,14 +841,7 @@ pub fn crop_around(quad: &[[f64; 2]; 4], grow: f64, width: usize, height: usize)
 
 /// A quad's size: the square root of its area (its side when square).
 fn quad_size(c: &[[f64; 2]; 4]) -> f64 {
-    let twice: f64 = (0..4).map(|i| c[i][0] * c[(i + 1) % 4][1] - c[(i + 1) % 4][0] * c[i][1]).sum();
-    (0.5 * twice.abs()).sqrt()
-}
-
-fn centre(d: &Detection) -> [f64; 2] {
-    let x = d.corners.iter().map(|p| p[0]).sum::<f64>() / 4.0;
-    let y = d.corners.iter().map(|p| p[1]).sum::<f64>() / 4.0;
-    [x, y]
+    quad::polygon_area(c).abs().sqrt()
 }
 
 /// The photographic negative of a gray image.
@@ -882,7 +863,7 @@ fn dedupe(dets: &mut Vec<Detection>) {
     dets.sort_by(|a, b| b.margin.partial_cmp(&a.margin).unwrap());
     let mut keep: Vec<Detection> = Vec::with_capacity(dets.len());
     for d in dets.drain(..) {
-        let c = centre(&d);
+        let c = quad::centre(&d.corners);
         if !keep.iter().any(|k| inside(&k.corners, c)) {
             keep.push(d);
         }

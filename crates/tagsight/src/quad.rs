@@ -163,6 +163,11 @@ pub(crate) fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     hull
 }
 
+/// A quad's centre (the mean of its corners).
+pub(crate) fn centre(q: &[[f64; 2]; 4]) -> [f64; 2] {
+    [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0]
+}
+
 /// Shoelace area (positive for clockwise-on-screen order in y-down coordinates).
 pub(crate) fn polygon_area(p: &[[f64; 2]]) -> f64 {
     let n = p.len();
@@ -288,8 +293,7 @@ pub(crate) fn fit_cut(binary: &ImageBuf, comp: &Component, params: &QuadParams) 
         let q = fit_hull_quad(&pts, params).0?;
         return Some(visibility_of(&q.corners, &inside, 1.5, true).unwrap_or(q));
     };
-    let c = [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0];
-    if off(c) {
+    if off(centre(&q)) {
         return None;
     }
     visibility_of(&q, &inside, tol, true).filter(Quad::is_occluded)

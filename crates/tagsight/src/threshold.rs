@@ -41,21 +41,24 @@ crate::params! {
     }
 }
 
-/// The second binary of the search (see [`ThresholdParams::level_clipped_256`]): [`threshold`]'s, with
-/// the level `level_clipped_256` in the neighbourhoods whose maximum is clipped — so it holds every black
-/// pixel of the first and a component without new ones is one of the first's; `None` when no
+/// Both binary images of the course tag's search, from one pass over the neighbourhoods: [`threshold`]'s,
+/// and the second (see [`ThresholdParams::level_clipped_256`]): the first with the level
+/// `level_clipped_256` in the neighbourhoods whose maximum is clipped — so it holds every black pixel of
+/// the first, and a component without new ones is one of the first's. The second is `None` when no
 /// neighbourhood is clipped or the level is 0 (nothing new to search).
-pub fn threshold_clipped(img: &ImageView, params: &ThresholdParams) -> Option<ImageBuf> {
-    if params.level_clipped_256 == 0 {
-        return None;
-    }
-    let (lo, hi, tw, ts) = neighbourhoods(img, params)?;
-    if !hi.iter().zip(&lo).any(|(&b, &a)| b >= CLIPPED && b - a >= params.min_contrast) {
-        return None;
-    }
-    let level =
-        |max: u8| if max >= CLIPPED { params.level_clipped_256.max(params.level_256) } else { params.level_256 };
-    Some(binarize(img, &tile_thresholds(&lo, &hi, params.min_contrast, level), tw, ts))
+pub fn threshold_pair(img: &ImageView, params: &ThresholdParams) -> (ImageBuf, Option<ImageBuf>) {
+    let Some((lo, hi, tw, ts)) = neighbourhoods(img, params) else {
+        return (ImageBuf::filled(img.width, img.height, 1, WHITE), None);
+    };
+    let first = binarize(img, &tile_thresholds(&lo, &hi, params.min_contrast, |_| params.level_256), tw, ts);
+    let clipped =
+        params.level_clipped_256 > 0 && hi.iter().zip(&lo).any(|(&b, &a)| b >= CLIPPED && b - a >= params.min_contrast);
+    let second = clipped.then(|| {
+        let level =
+            |max: u8| if max >= CLIPPED { params.level_clipped_256.max(params.level_256) } else { params.level_256 };
+        binarize(img, &tile_thresholds(&lo, &hi, params.min_contrast, level), tw, ts)
+    });
+    (first, second)
 }
 
 /// Per-tile thresholds: `level(max)` (in 1/256) of the way from the neighbourhood's min to its max, 0
@@ -241,7 +244,9 @@ mod tests {
         let img = ImageView::gray(&d, w, h).unwrap();
         let p = ThresholdParams::default();
         let first = threshold(&img, &p);
-        let second = threshold_clipped(&img, &p).expect("a clipped neighbourhood");
+        let (pair_first, second) = threshold_pair(&img, &p);
+        let second = second.expect("a clipped neighbourhood");
+        assert_eq!(pair_first.data, first.data, "the pair's first binary is threshold()'s");
         let at = |b: &ImageBuf, x: usize| b.data[6 * w + x];
         // The first binary: the black stripe only, in both halves.
         assert_eq!((at(&first, 9), at(&first, 12)), (BLACK, WHITE));
@@ -250,9 +255,9 @@ mod tests {
         assert_eq!((at(&second, 9), at(&second, 12), at(&second, 2)), (BLACK, BLACK, WHITE));
         assert_eq!((at(&second, 33), at(&second, 36)), (BLACK, WHITE));
         // Off, or no clipped neighbourhood: no second binary.
-        assert!(threshold_clipped(&img, &ThresholdParams { level_clipped_256: 0, ..p.clone() }).is_none());
+        assert!(threshold_pair(&img, &ThresholdParams { level_clipped_256: 0, ..p.clone() }).1.is_none());
         let dim: Vec<u8> = (0..w * h).map(|i| px(24 + i % 24)).collect();
-        assert!(threshold_clipped(&ImageView::gray(&dim, w, h).unwrap(), &p).is_none());
+        assert!(threshold_pair(&ImageView::gray(&dim, w, h).unwrap(), &p).1.is_none());
     }
 
     #[test]

@@ -60,10 +60,7 @@ pub fn quad_size(q: &Quad) -> f64 {
         / 4.0
 }
 
-/// The quad's centre (mean of its corners).
-fn centre(q: &Quad) -> [f64; 2] {
-    [q.iter().map(|p| p[0]).sum::<f64>() / 4.0, q.iter().map(|p| p[1]).sum::<f64>() / 4.0]
-}
+use crate::quad::centre;
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
