@@ -495,7 +495,10 @@ impl Detector {
             return Err(Reject::TooSmall);
         }
         let fams = if light { &self.light } else { &self.dark };
-        let course = self.course && !light && !cut && decode::quick_check(gray, &c, p.decode.min_contrast);
+        let course = self.course
+            && !light
+            && !cut
+            && decode::quick_check(gray, &c, p.decode.min_contrast, p.decode.quick_min_ring, p.decode.quick_reach * fs);
         let candidates: Vec<&FamilyDecoder> =
             fams.iter().filter(|f| f.quick_check(gray, &c, p.family.min_contrast)).collect();
         if !course && candidates.is_empty() {

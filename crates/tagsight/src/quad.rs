@@ -138,9 +138,23 @@ fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 
 /// Convex hull (Andrew's monotone chain), counter-clockwise in y-up terms = clockwise on screen is
 /// not assumed: the result is in order of positive cross products (positive shoelace area).
+///
+/// Contour pixels (integer coordinates over a span of columns no wider than the number of points) take
+/// a linear path: only the top and bottom point of each column can be a hull vertex (the others lie on
+/// the segment between them, which the chain drops as collinear anyway), so those, in column order, are
+/// the sorted input; the hull is the same as the sort's.
 pub(crate) fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    monotone_chain(column_extremes(points).unwrap_or_else(|| sorted(points)))
+}
+
+fn sorted(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let mut p = points.to_vec();
-    p.sort_unstable_by(|a, b| a[0].partial_cmp(&b[0]).unwrap().then(a[1].partial_cmp(&b[1]).unwrap()));
+    p.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    p
+}
+
+/// Andrew's monotone chain over points sorted by (x, y).
+fn monotone_chain(mut p: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
     p.dedup();
     if p.len() < 3 {
         return p;
@@ -161,6 +175,41 @@ pub(crate) fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     }
     hull.pop();
     hull
+}
+
+/// The top and bottom point of each column, in (x, y) order, when `points` are integral and span at
+/// most `points.len()` columns; `None` otherwise.
+fn column_extremes(points: &[[f64; 2]]) -> Option<Vec<[f64; 2]>> {
+    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+    for p in points {
+        if p[0].fract() != 0.0 || p[1].fract() != 0.0 {
+            return None;
+        }
+        x0 = x0.min(p[0]);
+        x1 = x1.max(p[0]);
+    }
+    if points.is_empty() || x1 - x0 > points.len() as f64 {
+        return None;
+    }
+    let w = (x1 - x0) as usize + 1;
+    let mut lo = vec![f64::INFINITY; w];
+    let mut hi = vec![f64::NEG_INFINITY; w];
+    for p in points {
+        let i = (p[0] - x0) as usize;
+        lo[i] = lo[i].min(p[1]);
+        hi[i] = hi[i].max(p[1]);
+    }
+    let mut out = Vec::with_capacity(2 * w);
+    for i in 0..w {
+        if lo[i] <= hi[i] {
+            let x = x0 + i as f64;
+            out.push([x, lo[i]]);
+            if hi[i] > lo[i] {
+                out.push([x, hi[i]]);
+            }
+        }
+    }
+    Some(out)
 }
 
 /// A quad's centre (the mean of its corners).
@@ -920,12 +969,10 @@ fn border_lines_masked(
     let mut q = corners_of(&lines)?;
     for _ in 0..2 {
         let mut new = lines;
+        let near: Vec<(usize, f64)> = pts.iter().map(|&p| nearest_side(&q, p)).collect();
         for (i, l) in new.iter_mut().enumerate() {
-            let (a, b) = (q[i], q[(i + 1) % 4]);
-            let mut it = pts
-                .iter()
-                .copied()
-                .filter(|&p| !off(p) && nearest_side(&q, p) == i && point_segment_dist2(p, a, b) <= tol * tol);
+            let mut it =
+                pts.iter().zip(&near).filter(|&(&p, &(j, d2))| j == i && d2 <= tol * tol && !off(p)).map(|(&p, _)| p);
             if let Some(f) = tls_line(&mut it) {
                 *l = if f.n[0] * lines[i].n[0] + f.n[1] * lines[i].n[1] < 0.0 {
                     Line2 { n: [-f.n[0], -f.n[1]], c: -f.c }
@@ -963,9 +1010,9 @@ fn visibility_of(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64, at_edge: bool) -
     let nbins: [usize; 4] = sides.map(|l| ((l / 2.0) as usize).clamp(8, VIS_BINS));
     let mut seen = [[false; VIS_BINS]; 4];
     for &p in pts {
-        let i = nearest_side(&q, p);
+        let (i, d2) = nearest_side(&q, p);
         let (a, b) = (q[i], q[(i + 1) % 4]);
-        if point_segment_dist2(p, a, b) > tol * tol {
+        if d2 > tol * tol {
             continue;
         }
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
@@ -1079,12 +1126,16 @@ fn near_polygon(poly: &[[f64; 2]], p: [f64; 2], tol: f64) -> bool {
     (0..n).any(|i| point_segment_dist2(p, poly[i], poly[(i + 1) % n]) <= tol * tol)
 }
 
-fn nearest_side(q: &[[f64; 2]; 4], p: [f64; 2]) -> usize {
-    (0..4)
-        .min_by(|&a, &b| {
-            point_segment_dist2(p, q[a], q[(a + 1) % 4]).total_cmp(&point_segment_dist2(p, q[b], q[(b + 1) % 4]))
-        })
-        .unwrap_or(0)
+/// The side of `q` nearest `p` (the first of equals) and its squared distance.
+fn nearest_side(q: &[[f64; 2]; 4], p: [f64; 2]) -> (usize, f64) {
+    let mut best = (0, point_segment_dist2(p, q[0], q[1]));
+    for i in 1..4 {
+        let d = point_segment_dist2(p, q[i], q[(i + 1) % 4]);
+        if d < best.1 {
+            best = (i, d);
+        }
+    }
+    best
 }
 
 fn near_sides(q: &[[f64; 2]; 4], p: [f64; 2], tol: f64) -> bool {
@@ -1165,6 +1216,31 @@ mod tests {
             }
         }
         b
+    }
+
+    #[test]
+    fn the_column_extremes_give_the_sorted_hull() {
+        // Pseudo-random integer point sets (contour-like and scattered): the linear path's hull is the
+        // sort's, vertex for vertex.
+        let mut state = 12345u64;
+        let mut next = |m: u64| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for trial in 0..200 {
+            let n = 3 + next(300) as usize;
+            let span = 1 + next(if trial % 2 == 0 { 40 } else { 400 });
+            let pts: Vec<[f64; 2]> = (0..n).map(|_| [(next(span) + 7) as f64, next(span) as f64]).collect();
+            let fast = column_extremes(&pts);
+            if (span as usize) <= n {
+                assert!(fast.is_some(), "trial {trial}: span {span} over {n} points takes the linear path");
+            }
+            if let Some(fast) = fast {
+                assert_eq!(monotone_chain(fast), monotone_chain(sorted(&pts)), "trial {trial}");
+            }
+        }
+        // Non-integral points take the sort.
+        assert!(column_extremes(&[[0.5, 0.0], [1.0, 1.0], [2.0, 0.0]]).is_none());
     }
 
     #[test]

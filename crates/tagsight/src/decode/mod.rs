@@ -42,6 +42,21 @@ crate::params! {
     pub struct DecodeParams {
         /// Minimum local white-minus-black contrast (gray levels) at the tag.
         min_contrast: f64 = 20.0,
+        /// The quick test before the refine stage (`sampling::quick_check`, on the search's coarse
+        /// corners): every one of the 8 always-white ring cells must have a point within `quick_reach`
+        /// of its centre that reads at least this far from the border's level towards the ring's (0 ..
+        /// 1, medians of one sample per cell). A dark patch where the white ring must be is no course
+        /// tag, and most dark texture blobs the search returns have one: on the synthetic sets it
+        /// rejects about half of the quads that passed the contrast test, before their edge fit and
+        /// reading (which are most of the time spent on them). Chosen on data: the lowest value any tag
+        /// found reached on the synthetic sets was 0.5 (an over-exposed one; 0.74 on `hard_tilted`), so
+        /// 0.3 leaves room; every set, Tag0.mp4 and the stress sets read exactly as without it
+        /// (docs/detect.md).
+        quick_min_ring: f64 = 0.3,
+        /// How far from a ring cell's centre (decimated pixels of the search: the coarse corners' error)
+        /// the quick test looks for its white (a 3x3 pattern at this spacing). With centre samples alone
+        /// (0), 14 px tilted tags' ring cells read the border (lowest value -0.15 on `hard_tilted`).
+        quick_reach: f64 = 0.5,
         /// Minimum distance of every orientation and ID cell from the threshold, in units of the local
         /// black-to-white contrast.
         min_margin: f64 = 0.12,

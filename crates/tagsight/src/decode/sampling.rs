@@ -156,38 +156,64 @@ pub(super) fn estimate_bloom_axis(img: &ImageView, h: &Matrix3<f64>, sides: [usi
     ((nominal - med) / 1.5).clamp(-0.03, 0.15)
 }
 
-/// A cheap test before the refine stage: with one sample per cell centre on the coarse corners,
-/// the 8 ring cells must be clearly brighter than the 48 border cells (medians compared). Rejects
-/// the solid dark blobs that most textures produce without spending an edge fit on them; lenient
-/// enough for corners a pixel or two off.
-pub(crate) fn quick_check(img: &ImageView, corners: &[[f64; 2]; 4], min_contrast: f64) -> bool {
+/// A cheap test before the refine stage, with one sample per cell centre on the coarse corners: the 8
+/// ring cells must be clearly brighter than the 48 border cells (medians compared), and each ring cell
+/// must have a point within `reach` px of its centre (the coarse corners' error) that reads at least
+/// `min_ring` of the way from the border's level to the ring's (the brightest of a 3x3 pattern at
+/// `reach` spacing). Rejects the solid dark blobs and the dark shapes with a dark patch where the white
+/// ring should be, which most textures produce, without spending an edge fit on them.
+pub(crate) fn quick_check(
+    img: &ImageView,
+    corners: &[[f64; 2]; 4],
+    min_contrast: f64,
+    min_ring: f64,
+    reach: f64,
+) -> bool {
     let Some(h) = square_to_quad(corners) else { return false };
     let g = GRID as f64;
     let mut border = [0.0f64; 48];
     let mut nb = 0;
     let mut ring = [0.0f64; 8];
-    let value = |r: usize, c: usize| -> Option<f64> {
-        let p = apply(&h, [(c as f64 + 0.5) / g, (r as f64 + 0.5) / g])?;
-        sample_bilinear(img, p[0], p[1])
-    };
+    let mut ring_best = [0.0f64; 8];
+    let centre = |r: usize, c: usize| apply(&h, [(c as f64 + 0.5) / g, (r as f64 + 0.5) / g]);
     for r in 0..GRID {
         for c in 0..GRID {
             if tag::is_border(r, c) {
-                let Some(v) = value(r, c) else { return false };
+                let Some(v) = centre(r, c).and_then(|p| sample_bilinear(img, p[0], p[1])) else { return false };
                 border[nb] = v;
                 nb += 1;
             }
         }
     }
     for (k, &(r, c)) in RING_CELLS.iter().enumerate() {
-        let Some(v) = value(r, c) else { return false };
-        ring[k] = v;
+        let Some(p) = centre(r, c) else { return false };
+        let mut best = f64::NEG_INFINITY;
+        for (dx, dy) in [
+            (0.0, 0.0),
+            (-1.0, -1.0),
+            (0.0, -1.0),
+            (1.0, -1.0),
+            (-1.0, 0.0),
+            (1.0, 0.0),
+            (-1.0, 1.0),
+            (0.0, 1.0),
+            (1.0, 1.0),
+        ] {
+            let Some(v) = sample_bilinear(img, p[0] + dx * reach, p[1] + dy * reach) else { return false };
+            if dx == 0.0 && dy == 0.0 {
+                ring[k] = v;
+            }
+            best = best.max(v);
+        }
+        ring_best[k] = best;
     }
     let median = |a: &mut [f64]| {
         a.sort_by(|x, y| x.partial_cmp(y).unwrap());
         a[a.len() / 2]
     };
-    median(&mut ring) - median(&mut border[..nb]) > 0.8 * min_contrast
+    let (b, w) = (median(&mut border[..nb]), median(&mut ring));
+    let lowest = ring_best.iter().copied().fold(f64::INFINITY, f64::min);
+    w - b > 0.8 * min_contrast && lowest - b >= min_ring * (w - b)
 }
 
 /// Raw cell level (8-bit) at or above which a cell is taken as clipped by the sensor (the bloom

@@ -321,3 +321,47 @@ fn censored_fit_explains_clipped_cells() {
         .fold(f64::INFINITY, f64::min);
     assert!(other_rotation > 100.0 * cens_sse.max(1e-9), "{other_rotation}");
 }
+
+#[test]
+fn the_quick_check_allows_the_coarse_corners_error_and_rejects_a_dark_ring_cell() {
+    let p = DecodeParams::default();
+    // A 12 px tag: its cells are 1.5 px wide, so coarse corners a pixel off (here the whole quad a pixel
+    // up and left) put the top and left ring cells' centre samples on the border.
+    let base = [[10.0, 10.0], [22.0, 10.3], [21.7, 22.0], [9.8, 21.8]];
+    let coarse: [[f64; 2]; 4] = std::array::from_fn(|i| [base[i][0] - 1.0, base[i][1] - 1.0]);
+    let h = square_to_quad(&base).unwrap();
+    let mut first_rejected = f64::INFINITY;
+    let mut without_reach = 0;
+    for id in 0..16 {
+        let img = render_tag(32, 32, id, &h);
+        let view = ImageView::gray(&img, 32, 32).unwrap();
+        // The search's error at decimate 2 (quick_reach 0.5 of a decimated pixel = 1 px) is allowed.
+        assert!(quick_check(&view, &coarse, p.min_contrast, p.quick_min_ring, 1.0), "id {id}");
+        without_reach += !quick_check(&view, &coarse, p.min_contrast, p.quick_min_ring, 0.0) as usize;
+        let rejected_at =
+            (0..=10).map(|k| k as f64 / 10.0).find(|&m| !quick_check(&view, &coarse, p.min_contrast, m, 1.0));
+        first_rejected = first_rejected.min(rejected_at.unwrap_or(1.1));
+    }
+    assert!(first_rejected > p.quick_min_ring + 0.1, "margin: first rejected at {first_rejected}");
+    assert_eq!(without_reach, 16, "with centre samples alone, every ID would be rejected");
+    // A 48 px tag with one always-white ring cell painted dark (a dark shape that is no tag): rejected on
+    // its true corners, while the tag itself passes.
+    let base = [[10.0, 10.0], [58.0, 11.0], [57.0, 58.0], [9.0, 57.0]];
+    let h = square_to_quad(&base).unwrap();
+    let mut img = render_tag(68, 68, 5, &h);
+    let view = ImageView::gray(&img, 68, 68).unwrap();
+    assert!(quick_check(&view, &base, p.min_contrast, p.quick_min_ring, 1.0));
+    let (r, c) = tag::RING_CELLS[0];
+    let hi = h.try_inverse().unwrap();
+    for y in 0..68 {
+        for x in 0..68 {
+            let q = hi * Vector3::new(x as f64, y as f64, 1.0);
+            let (u, v) = (q[0] / q[2] * 8.0, q[1] / q[2] * 8.0);
+            if (c as f64 - 0.3..c as f64 + 1.3).contains(&u) && (r as f64 - 0.3..r as f64 + 1.3).contains(&v) {
+                img[y * 68 + x] = 30;
+            }
+        }
+    }
+    let view = ImageView::gray(&img, 68, 68).unwrap();
+    assert!(!quick_check(&view, &base, p.min_contrast, p.quick_min_ring, 1.0));
+}
