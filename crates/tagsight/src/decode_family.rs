@@ -60,6 +60,14 @@ crate::params! {
         min_noise: f64 = 0.15,
         /// Minimum white-minus-black contrast (gray levels) of the known cells.
         min_contrast: f64 = 20.0,
+        /// The refine stage stops after its first pass for a quad whose reading there is more than the
+        /// maximum correction plus this many data cells, each reading clearly the other colour, from
+        /// every code (`FamilyDecoder::could_read`): refining further cannot make it read. Chosen on the
+        /// bench sets: at 0 or 1, one 29 px marker of the hard set's background (read with one
+        /// corrected bit after the full refinement) was lost; at 2 every set and photo reads as without
+        /// the gate, and the detector takes 0.82-0.85x the time on the tag36h11 sets (most quads are
+        /// texture, and the later passes were most of their time).
+        first_pass_bits: u32 = 2,
         /// Largest fraction of the known cells (border, white ring) allowed to read the wrong colour.
         max_structure_errors: f64 = 0.15,
         /// Largest mean distance of the data cells from the level their code gives them (0 black .. 1
@@ -133,6 +141,10 @@ pub struct FamilyDecoded {
     /// 0..1 (1 = every cell as black or white as the known cells), as the course decoder's margin.
     pub margin: f64,
 }
+
+/// A data cell reads clearly one colour below this (0 black .. 1 white) or above one minus it (see
+/// [`FamilyDecoder::could_read`]).
+const CLEAR_LO: f64 = 0.25;
 
 /// Mean and spread (max - min) of 3x3 bilinear samples over the central 40% of the cell centred at
 /// quad coordinates (u, v), cells `cell` wide (quad units).
@@ -340,8 +352,38 @@ impl FamilyDecoder {
         hidden: &[Option<[f64; 2]>; 4],
         params: &FamilyDecodeParams,
     ) -> Result<FamilyDecoded, &'static str> {
+        self.read(img, corners, hidden, params).map_err(|e| e.0)
+    }
+
+    /// Whether refining `corners` further could make the quad read: false only when its reading is far
+    /// from every code — more than the maximum correction even counting only the data cells that read
+    /// clearly one colour (in the outer quarters of the black-to-white range), which corners moved by a
+    /// fraction of a pixel do not turn; the error is then the reading's reason. The detector asks this
+    /// of the refine stage's first pass.
+    pub fn could_read(
+        &self,
+        img: &ImageView,
+        corners: &[[f64; 2]; 4],
+        hidden: &[Option<[f64; 2]>; 4],
+        params: &FamilyDecodeParams,
+    ) -> Result<(), &'static str> {
+        match self.read(img, corners, hidden, params) {
+            Err((e, Some(clear))) if clear > self.max_hamming(params) + params.first_pass_bits => Err(e),
+            _ => Ok(()),
+        }
+    }
+
+    /// [`FamilyDecoder::decode_hidden`]; a rejection also carries, once the data cells were read, the
+    /// fewest data cells that read clearly the other colour than some code's (see [`Self::could_read`]).
+    fn read(
+        &self,
+        img: &ImageView,
+        corners: &[[f64; 2]; 4],
+        hidden: &[Option<[f64; 2]>; 4],
+        params: &FamilyDecodeParams,
+    ) -> Result<FamilyDecoded, (&'static str, Option<u32>)> {
         let fam = &*self.family;
-        let h = square_to_quad(corners).ok_or("degenerate quad")?;
+        let h = square_to_quad(corners).ok_or(("degenerate quad", None))?;
         let cell = 1.0 / fam.quad_cells as f64;
         let covered = |u: f64, v: f64| -> bool {
             hidden.iter().enumerate().any(|(side, st)| {
@@ -369,7 +411,7 @@ impl FamilyDecoder {
                 if wh {
                     continue;
                 }
-                return Err("marker cells outside the image");
+                return Err(("marker cells outside the image", None));
             };
             if wh {
                 white.push((u, v, x));
@@ -384,7 +426,7 @@ impl FamilyDecoder {
             }
         }
         if black.len() < 3 || white.len() < 3 {
-            return Err("too few cells of known colour in the image");
+            return Err(("too few cells of known colour in the image", None));
         }
         let bp = fit_plane(&black);
         let wp = fit_plane(&white);
@@ -393,7 +435,7 @@ impl FamilyDecoder {
         let contrast =
             0.5 * (plane_at(&wp, bu, bv) - plane_at(&bp, bu, bv) + plane_at(&wp, wu, wv) - plane_at(&bp, wu, wv));
         if !(contrast >= params.min_contrast) {
-            return Err("too little contrast");
+            return Err(("too little contrast", None));
         }
         // Structure: the layout's own known cells on the right side of the local threshold.
         let mut wrong = 0usize;
@@ -412,7 +454,7 @@ impl FamilyDecoder {
         }
         let nk = black.len() + nknown;
         if wrong as f64 > params.max_structure_errors * nk as f64 {
-            return Err("the border does not read as the family's");
+            return Err(("the border does not read as the family's", None));
         }
         let dof = (black.len() + white.len()).saturating_sub(6).max(1) as f64;
         let sigma = (ss / dof).sqrt().max(params.min_noise * contrast).max(1.0);
@@ -425,13 +467,14 @@ impl FamilyDecoder {
         let (mut wsum, mut wn, mut bsum, mut bn) = (0.0, 0usize, 0.0, 0usize);
         let mut weakest = f64::INFINITY;
         let mut known_bits = u64::MAX >> (64 - nb);
+        let mut clear_bits = 0u64;
         for &(u, v, bit, gi) in &self.data {
             if covered(u, v, gi) {
                 known_bits &= !(1u64 << (nb - 1 - bit as usize));
                 z[bit as usize] = f64::NAN;
                 continue;
             }
-            let x = g[gi].ok_or("marker cells outside the image")?;
+            let x = g[gi].ok_or(("marker cells outside the image", None))?;
             let (b, w) = (plane_at(&bp, u, v), plane_at(&wp, u, v));
             let d = x - 0.5 * (b + w);
             let l = ((w - b) * d * inv_var).clamp(-params.max_cell_llr, params.max_cell_llr);
@@ -446,6 +489,10 @@ impl FamilyDecoder {
                 bn += 1;
             }
             weakest = weakest.min(d.abs() / (w - b).max(1e-9));
+            let zc = z[bit as usize];
+            if !(CLEAR_LO..=1.0 - CLEAR_LO).contains(&zc) {
+                clear_bits |= 1u64 << (nb - 1 - bit as usize);
+            }
         }
         let decision_margin = match (wn, bn) {
             (0, 0) => 0.0,
@@ -469,10 +516,12 @@ impl FamilyDecoder {
         let mut best: Option<(f64, usize, u32)> = None; // (penalty, table index, hamming)
         let mut second = f64::INFINITY;
         let mut min_hard = u32::MAX;
+        let mut min_clear = u32::MAX;
         for (t, &(code, _, _)) in self.table.iter().enumerate() {
             let mask = (hard ^ code) & known_bits;
             let d = mask.count_ones();
             min_hard = min_hard.min(d);
+            min_clear = min_clear.min((mask & clear_bits).count_ones());
             if d > cut {
                 continue;
             }
@@ -488,14 +537,14 @@ impl FamilyDecoder {
             }
         }
         if min_hard > max_h {
-            return Err("no code within the maximum correction");
+            return Err(("no code within the maximum correction", Some(min_clear)));
         }
-        let (p1, t, d1) = best.ok_or("no code within the maximum correction")?;
+        let (p1, t, d1) = best.ok_or(("no code within the maximum correction", Some(min_clear)))?;
         if d1 > max_h {
-            return Err("the most likely code needs more than the maximum correction");
+            return Err(("the most likely code needs more than the maximum correction", Some(min_clear)));
         }
         if p1 > params.max_correction_llr {
-            return Err("the corrected cells read clearly the other colour");
+            return Err(("the corrected cells read clearly the other colour", Some(min_clear)));
         }
         // Hypotheses farther than `cut` bits: at least the cut + 1 smallest |LLR|.
         let mut mags: Vec<f64> = self.data.iter().map(|&(_, _, b, _)| llr[b as usize].abs()).collect();
@@ -503,7 +552,7 @@ impl FamilyDecoder {
         let bound: f64 = mags.iter().take(cut as usize + 1).sum();
         let llr_margin = second.min(bound) - p1;
         if !(llr_margin >= params.min_llr_margin) {
-            return Err("the runner-up code is too likely");
+            return Err(("the runner-up code is too likely", Some(min_clear)));
         }
         let (code, id, k) = self.table[t];
         let k = k as usize;
@@ -512,7 +561,7 @@ impl FamilyDecoder {
             seen.clone().map(|i| (z[i].clamp(0.0, 1.0) - ((code >> (nb - 1 - i)) & 1) as f64).abs()).sum::<f64>()
                 / seen.count().max(1) as f64;
         if misfit > params.max_misfit {
-            return Err("the data cells fit neither level");
+            return Err(("the data cells fit neither level", Some(min_clear)));
         }
         // Cells of at least 4 px: their central 40% is uniform on a marker of this grid, whatever the
         // blur; smaller cells are not tested (blur alone makes their samples spread).
@@ -525,7 +574,7 @@ impl FamilyDecoder {
         if side / fam.quad_cells as f64 >= 4.0 {
             let split = self.data.iter().filter(|d| !covered(d.0, d.1, d.3) && spread[d.3] > 0.5 * contrast).count();
             if split as f64 > params.max_cell_spread * nb as f64 {
-                return Err("cells split by edges: not this family's grid");
+                return Err(("cells split by edges: not this family's grid", Some(min_clear)));
             }
         }
         let mut out = *corners;
@@ -748,5 +797,54 @@ mod tests {
             fp += dec.decode(&view, &base, &FamilyDecodeParams::default()).is_ok() as usize;
         }
         assert_eq!(fp, 0);
+    }
+
+    #[test]
+    fn could_read_stops_only_readings_far_from_every_code() {
+        let base = [[20.0, 18.0], [78.0, 22.0], [75.0, 80.0], [17.0, 75.0]];
+        let h = square_to_quad(&base).unwrap();
+        let dec = decoder("tag36h11");
+        let fam = dec.family.clone();
+        let p = FamilyDecodeParams::default();
+        let paint = |img: &mut Vec<u8>, r: usize, c: usize, val: u8| {
+            let (u, v) = fam.cell_centre(r, c);
+            let q = apply(&h, [u, v]).unwrap();
+            for dy in -3i32..=3 {
+                for dx in -3i32..=3 {
+                    img[(q[1].round() as i32 + dy) as usize * 96 + (q[0].round() as i32 + dx) as usize] = val;
+                }
+            }
+        };
+        // Marker 7 with k data cells turned the other colour: up to the maximum correction plus
+        // first_pass_bits, refining on could still make it read.
+        let cells = [(2usize, 2usize), (4, 5), (6, 3), (3, 7), (7, 6), (5, 2)];
+        let limit = (dec.max_hamming(&p) + p.first_pass_bits) as usize;
+        for k in 0..cells.len() {
+            let mut img = render_marker(96, 96, &fam, 7, 0, &h);
+            for &(r, c) in &cells[..k] {
+                let (u, v) = fam.cell_centre(r, c);
+                let q = apply(&h, [u, v]).unwrap();
+                let white = img[q[1].round() as usize * 96 + q[0].round() as usize] > 128;
+                paint(&mut img, r, c, if white { 30 } else { 220 });
+            }
+            let view = ImageView::gray(&img, 96, 96).unwrap();
+            let hidden = [None; 4];
+            assert_eq!(dec.could_read(&view, &base, &hidden, &p).is_ok(), k <= limit, "{k} cells turned");
+        }
+        // Random clear cells inside a black border (texture): almost always far from every code (a
+        // random 36-bit word lies within 4 bits of one of the 2,348 rotated codes with probability 0.002).
+        let mut rng = crate::testutil::Rng(7);
+        let mut stopped = 0;
+        for _ in 0..300 {
+            let mut img = render_marker(96, 96, &fam, 0, 0, &h);
+            for r in 2..8 {
+                for c in 2..8 {
+                    paint(&mut img, r, c, if rng.uniform() < 0.5 { 30 } else { 220 });
+                }
+            }
+            let view = ImageView::gray(&img, 96, 96).unwrap();
+            stopped += dec.could_read(&view, &base, &[None; 4], &p).is_err() as usize;
+        }
+        assert!(stopped >= 295, "{stopped} of 300 stopped");
     }
 }

@@ -525,10 +525,31 @@ impl Detector {
             let t = ((pt[0] - a[0]) * dx + (pt[1] - a[1]) * dy) / (dx * dx + dy * dy).max(1e-9);
             t < h[0] - grow || t > h[1] + grow
         };
+        // The families' reading gates the refine stage after its first pass (corners then within a
+        // fraction of a pixel): a quad whose reading there is far from every code of every family
+        // (`FamilyDecoder::could_read`) is not refined further — most quads are texture, and the later
+        // passes were most of their time.
+        let mut gated: Option<Reject> = None;
+        let mut gate = |q: &[[f64; 2]; 4]| {
+            if course || candidates.is_empty() {
+                return true;
+            }
+            let mut err = "no family reads it";
+            for f in &candidates {
+                match f.could_read(gray, q, &quad.hidden, &p.family) {
+                    Ok(()) => return true,
+                    Err(e) => err = e,
+                }
+            }
+            gated = Some(Reject::Family(err));
+            false
+        };
         let refined = if p.refine_edges && quad.is_occluded() {
-            refine::refine_visible(search, &c, &rp, ruler, &visible).ok_or(Reject::RefineFailed)?
+            let r = refine::refine_gated(search, &c, &rp, ruler, Some(&visible), &mut gate);
+            r.ok_or_else(|| gated.take().unwrap_or(Reject::RefineFailed))?
         } else if p.refine_edges {
-            refine::refine_ruled(search, &c, &rp, ruler).ok_or(Reject::RefineFailed)?
+            let r = refine::refine_gated(search, &c, &rp, ruler, None, &mut gate);
+            r.ok_or_else(|| gated.take().unwrap_or(Reject::RefineFailed))?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
             refine::Refined::unrefined(c, [0.5 * fs; 4])

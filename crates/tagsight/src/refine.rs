@@ -554,7 +554,7 @@ pub fn refine_with(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
 ) -> Option<Refined> {
-    refine_full(img, corners, params, border, keep, false)
+    refine_full(img, corners, params, border, keep, false, &mut |_| true)
 }
 
 /// [`refine_with`] for a partly covered border (see [`crate::quad`]): edges measured where `keep` holds
@@ -568,8 +568,27 @@ pub fn refine_visible(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
 ) -> Option<Refined> {
-    let p = RefineParams { iterations: params.iterations.max(3), ..params.clone() };
-    refine_full(img, corners, &p, border, keep, true)
+    refine_gated(img, corners, params, border, Some(keep), &mut |_| true)
+}
+
+/// The detector's refine stage: [`refine_ruled`], or with `visible` [`refine_visible`]; and `gate`, a test
+/// of the first pass's corners (already within a fraction of a pixel) that the caller can use to stop
+/// there: when it returns false, the later passes and the ruler are not run and the result is `None`.
+pub fn refine_gated(
+    img: &ImageView,
+    corners: &[P2; 4],
+    params: &RefineParams,
+    border: Option<&BorderRuler>,
+    visible: Option<&dyn Fn(usize, P2) -> bool>,
+    gate: &mut dyn FnMut(&[P2; 4]) -> bool,
+) -> Option<Refined> {
+    match visible {
+        Some(keep) => {
+            let p = RefineParams { iterations: params.iterations.max(3), ..params.clone() };
+            refine_full(img, corners, &p, border, keep, true, gate)
+        }
+        None => refine_full(img, corners, params, border, &|_, _| true, false, gate),
+    }
 }
 
 fn refine_full(
@@ -579,6 +598,7 @@ fn refine_full(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
     check_profile: bool,
+    gate: &mut dyn FnMut(&[P2; 4]) -> bool,
 ) -> Option<Refined> {
     let mut profile = Profile { on: check_profile, ..Default::default() };
     let mut lines: [Option<Line>; 4] = [None; 4];
@@ -627,6 +647,9 @@ fn refine_full(
         lines = new_lines;
         c = nc;
         profile.learn();
+        if it == 0 && params.iterations > 1 && !gate(&c) {
+            return None;
+        }
     }
     let centroid = c;
     let mut blur_wide = false;
