@@ -421,7 +421,13 @@ impl Detector {
             drop_border: !at_border && !cut,
         };
         // The white components too when the quad stage searches from the insides of borders.
-        let hole_search = p.quad.occluded && p.quad.occluded_hole && !clipped;
+        // The white inside of a border as the seed of the outwards search (`QuadParams::occluded_hole`) is
+        // the course tag's: 9 to 13 white cells of its 4x4 inside, three black orientation corners. The
+        // other families' one-cell borders hold data, so without the course tag it is not tried (on the
+        // tag36h11 sets it found nothing and cost 15% of the time; the inner-edge seed, which stops at
+        // the first edge outwards, found one `overexposed` marker more and stays).
+        let course_seeds = self.course;
+        let hole_search = p.quad.occluded && p.quad.occluded_hole && !clipped && course_seeds;
         let (mut comps, holes) = if hole_search {
             let (c, h) = segment::segment_with_holes(&bin, &seg_params, quad::hole_max_extent(&bin));
             (c, Some(h))
@@ -447,6 +453,7 @@ impl Detector {
         let qp = QuadParams {
             min_side: min_side_dec.max(p.quad.min_side),
             min_size: min_size_dec.max(p.quad.min_size),
+            occluded_hole: p.quad.occluded_hole && course_seeds,
             ..p.quad.clone()
         };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);

@@ -46,13 +46,14 @@ crate::params! {
         /// corners): every one of the 8 always-white ring cells must have a point within `quick_reach`
         /// of its centre that reads at least this far from the border's level towards the ring's (0 ..
         /// 1, medians of one sample per cell). A dark patch where the white ring must be is no course
-        /// tag, and most dark texture blobs the search returns have one: on the synthetic sets it
-        /// rejects about half of the quads that passed the contrast test, before their edge fit and
-        /// reading (which are most of the time spent on them). Chosen on data: the lowest value any tag
-        /// found reached on the synthetic sets was 0.5 (an over-exposed one; 0.74 on `hard_tilted`), so
-        /// 0.3 leaves room; every set, Tag0.mp4 and the stress sets read exactly as without it
-        /// (docs/detect.md).
-        quick_min_ring: f64 = 0.3,
+        /// tag, and most dark texture blobs the search returns have one: at 0.1 it rejects about a third
+        /// of the quads that passed the contrast test (at 0.3 half), before their edge fit and reading,
+        /// which were most of the time spent on them. Chosen on data: the found tags of the synthetic
+        /// sets read 0.5 and more (0.74 and more on `hard_tilted`), but blurred and clipped stress
+        /// renders that are still read, unsure, go lower: at 0.3, 19 of the stress sets' 11,357 unsure
+        /// readings were lost, at 0.15 2, at 0.1 none; every synthetic set and Tag0.mp4 read the same at
+        /// all three (docs/detect.md).
+        quick_min_ring: f64 = 0.1,
         /// How far from a ring cell's centre (decimated pixels of the search: the coarse corners' error)
         /// the quick test looks for its white (a 3x3 pattern at this spacing). With centre samples alone
         /// (0), 14 px tilted tags' ring cells read the border (lowest value -0.15 on `hard_tilted`).
