@@ -143,51 +143,56 @@ fn neighbourhoods(img: &ImageView, params: &ThresholdParams) -> Option<(Vec<u8>,
     if w == 0 || h == 0 {
         return None;
     }
-    // Tile min/max.
+    // Tile min/max: down each tile row's columns first (whole rows at a time, which vectorises), then
+    // across each tile's columns.
     let mut tmin = vec![255u8; tw * th];
     let mut tmax = vec![0u8; tw * th];
-    for y in 0..h {
-        let row = img.row(y);
-        let ty = y / ts;
-        for tx in 0..tw {
-            let x0 = tx * ts;
-            let x1 = (x0 + ts).min(w);
-            let (mut lo, mut hi) = (tmin[ty * tw + tx], tmax[ty * tw + tx]);
-            for &v in &row[x0..x1] {
-                lo = lo.min(v);
-                hi = hi.max(v);
+    let (mut col_lo, mut col_hi) = (vec![0u8; w], vec![0u8; w]);
+    for ty in 0..th {
+        let (y0, y1) = (ty * ts, ((ty + 1) * ts).min(h));
+        col_lo.copy_from_slice(&img.row(y0)[..w]);
+        col_hi.copy_from_slice(&img.row(y0)[..w]);
+        for y in y0 + 1..y1 {
+            for ((lo, hi), &v) in col_lo.iter_mut().zip(col_hi.iter_mut()).zip(&img.row(y)[..w]) {
+                *lo = (*lo).min(v);
+                *hi = (*hi).max(v);
             }
-            tmin[ty * tw + tx] = lo;
-            tmax[ty * tw + tx] = hi;
+        }
+        let (lo_row, hi_row) = (&mut tmin[ty * tw..(ty + 1) * tw], &mut tmax[ty * tw..(ty + 1) * tw]);
+        for (((lo, hi), cl), ch) in
+            lo_row.iter_mut().zip(hi_row.iter_mut()).zip(col_lo.chunks(ts)).zip(col_hi.chunks(ts))
+        {
+            *lo = cl.iter().copied().fold(255, u8::min);
+            *hi = ch.iter().copied().fold(0, u8::max);
         }
     }
-    // Spread over 3x3 tiles (separable: rows then columns).
+    // Spread over 3x3 tiles (separable: along the rows, then down the columns; each an element-wise
+    // pick over shifted slices, which vectorises).
     let spread = |src: &[u8], take_min: bool| -> Vec<u8> {
         let pick = |a: u8, b: u8| if take_min { a.min(b) } else { a.max(b) };
         let mut tmp = src.to_vec();
-        for ty in 0..th {
-            for tx in 0..tw {
-                let mut v = src[ty * tw + tx];
-                if tx > 0 {
-                    v = pick(v, src[ty * tw + tx - 1]);
+        if tw > 1 {
+            for (row, out) in src.chunks_exact(tw).zip(tmp.chunks_exact_mut(tw)) {
+                for (o, (&l, &r)) in out[1..].iter_mut().zip(row.iter().zip(&row[1..])) {
+                    *o = pick(l, r); // tile x and x - 1
                 }
-                if tx + 1 < tw {
-                    v = pick(v, src[ty * tw + tx + 1]);
+                for (o, &r) in out[..tw - 1].iter_mut().zip(&row[1..]) {
+                    *o = pick(*o, r); // and x + 1
                 }
-                tmp[ty * tw + tx] = v;
             }
         }
         let mut res = tmp.clone();
         for ty in 0..th {
-            for tx in 0..tw {
-                let mut v = tmp[ty * tw + tx];
-                if ty > 0 {
-                    v = pick(v, tmp[(ty - 1) * tw + tx]);
+            let out = &mut res[ty * tw..(ty + 1) * tw];
+            if ty > 0 {
+                for (o, &v) in out.iter_mut().zip(&tmp[(ty - 1) * tw..ty * tw]) {
+                    *o = pick(*o, v);
                 }
-                if ty + 1 < th {
-                    v = pick(v, tmp[(ty + 1) * tw + tx]);
+            }
+            if ty + 1 < th {
+                for (o, &v) in out.iter_mut().zip(&tmp[(ty + 1) * tw..(ty + 2) * tw]) {
+                    *o = pick(*o, v);
                 }
-                res[ty * tw + tx] = v;
             }
         }
         res
@@ -258,6 +263,35 @@ mod tests {
         assert!(threshold_pair(&img, &ThresholdParams { level_clipped_256: 0, ..p.clone() }).1.is_none());
         let dim: Vec<u8> = (0..w * h).map(|i| px(24 + i % 24)).collect();
         assert!(threshold_pair(&ImageView::gray(&dim, w, h).unwrap(), &p).1.is_none());
+    }
+
+    #[test]
+    fn neighbourhoods_are_the_min_and_max_over_3x3_tiles() {
+        // Odd sizes, so the last tile row and column are partial.
+        let (w, h) = (37, 29);
+        let mut state = 9u32;
+        let d: Vec<u8> = (0..w * h)
+            .map(|_| {
+                state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                (state >> 24) as u8
+            })
+            .collect();
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let p = ThresholdParams::default();
+        let (lo, hi, tw, ts) = neighbourhoods(&img, &p).unwrap();
+        let th = h.div_ceil(ts);
+        for ty in 0..th {
+            for tx in 0..tw {
+                let (mut l, mut u) = (255u8, 0u8);
+                for y in (ty.saturating_sub(1) * ts)..((ty + 2) * ts).min(h) {
+                    for x in (tx.saturating_sub(1) * ts)..((tx + 2) * ts).min(w) {
+                        l = l.min(d[y * w + x]);
+                        u = u.max(d[y * w + x]);
+                    }
+                }
+                assert_eq!((lo[ty * tw + tx], hi[ty * tw + tx]), (l, u), "tile ({tx}, {ty})");
+            }
+        }
     }
 
     #[test]
