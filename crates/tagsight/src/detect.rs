@@ -293,10 +293,8 @@ impl Detector {
         }
         let mut dets: Vec<Detection> = Vec::new();
         if self.course || !self.dark.is_empty() {
-            let dec_buf = self.decimated(gray);
-            let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
-            let (first, second) = self.binaries(&dec, self.course);
-            let (_, quads, cut, sigs) = self.search_binary(first, parallel, false, self.read_cut(), None);
+            let ((_, quads, cut, sigs), second) =
+                self.first_search(gray, parallel, false, self.read_cut(), self.course);
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
             dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
             if let Some(second) = second {
@@ -360,15 +358,26 @@ impl Detector {
         at_border: bool,
         cut: bool,
     ) -> (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>) {
-        let dec_buf = self.decimated(gray);
-        let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
-        let (bin, quads, cut, _) = self.search_binary(self.binaries(&dec, false).0, parallel, at_border, cut, None);
+        let ((bin, quads, cut, _), _) = self.first_search(gray, parallel, at_border, cut, false);
         (bin, quads, cut)
     }
 
-    /// The search's decimated image (`None` at decimate 1: the image itself).
-    fn decimated(&self, gray: &ImageView) -> Option<ImageBuf> {
-        (self.params.decimate > 1).then(|| threshold::decimate(gray, self.params.decimate))
+    /// The first search on `gray` (decimated, then its first binary; see [`Self::search_binary`] for
+    /// `at_border` and `cut`), and with `second` the second search's binary ([`Self::binaries`]), which
+    /// the caller searches once it knows what the first search found ([`Self::second_quads`]).
+    fn first_search(
+        &self,
+        gray: &ImageView,
+        parallel: bool,
+        at_border: bool,
+        cut: bool,
+        second: bool,
+    ) -> (Search, Option<ImageBuf>) {
+        let f = self.params.decimate;
+        let dec_buf = (f > 1).then(|| threshold::decimate(gray, f));
+        let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
+        let (first, second) = self.binaries(&dec, second);
+        (self.search_binary(first, parallel, at_border, cut, None), second)
     }
 
     /// The binary images of the decimated image `dec`: the first, and with `second` the course tag's
@@ -426,8 +435,8 @@ impl Detector {
         // other families' one-cell borders hold data, so without the course tag it is not tried (on the
         // tag36h11 sets it found nothing and cost 15% of the time; the inner-edge seed, which stops at
         // the first edge outwards, found one `overexposed` marker more and stays).
-        let course_seeds = self.course;
-        let hole_search = p.quad.occluded && p.quad.occluded_hole && !clipped && course_seeds;
+        let hole_seed = p.quad.occluded_hole && self.course;
+        let hole_search = p.quad.occluded && hole_seed && !clipped;
         let (mut comps, holes) = if hole_search {
             let (c, h) = segment::segment_with_holes(&bin, &seg_params, quad::hole_max_extent(&bin));
             (c, Some(h))
@@ -453,7 +462,7 @@ impl Detector {
         let qp = QuadParams {
             min_side: min_side_dec.max(p.quad.min_side),
             min_size: min_size_dec.max(p.quad.min_size),
-            occluded_hole: p.quad.occluded_hole && course_seeds,
+            occluded_hole: hole_seed,
             ..p.quad.clone()
         };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
@@ -551,11 +560,9 @@ impl Detector {
             gated = Some(Reject::Family(err));
             false
         };
-        let refined = if p.refine_edges && quad.is_occluded() {
-            let r = refine::refine_gated(search, &c, &rp, ruler, Some(&visible), &mut gate);
-            r.ok_or_else(|| gated.take().unwrap_or(Reject::RefineFailed))?
-        } else if p.refine_edges {
-            let r = refine::refine_gated(search, &c, &rp, ruler, None, &mut gate);
+        let refined = if p.refine_edges {
+            let visible: Option<&dyn Fn(usize, [f64; 2]) -> bool> = quad.is_occluded().then_some(&visible);
+            let r = refine::refine_gated(search, &c, &rp, ruler, visible, &mut gate);
             r.ok_or_else(|| gated.take().unwrap_or(Reject::RefineFailed))?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.
@@ -795,10 +802,8 @@ impl Detector {
             let mut bin = None;
             let mut out: Vec<Candidate> = Vec::new();
             if self.course || !self.dark.is_empty() {
-                let dec_buf = self.decimated(gray);
-                let dec = dec_buf.as_ref().map_or(*gray, |b| b.view());
-                let (first, second) = self.binaries(&dec, self.course);
-                let (b, quads, cut, sigs) = self.search_binary(first, false, false, self.read_cut(), None);
+                let ((b, quads, cut, sigs), second) =
+                    self.first_search(gray, false, false, self.read_cut(), self.course);
                 out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
                 out.extend(cut.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, true, None))));
                 if let Some(second) = second {

@@ -145,8 +145,7 @@ fn neighbourhoods(img: &ImageView, params: &ThresholdParams) -> Option<(Vec<u8>,
     }
     // Tile min/max: down each tile row's columns first (whole rows at a time, which vectorises), then
     // across each tile's columns.
-    let mut tmin = vec![255u8; tw * th];
-    let mut tmax = vec![0u8; tw * th];
+    let (mut tmin, mut tmax) = (vec![0u8; tw * th], vec![0u8; tw * th]);
     let (mut col_lo, mut col_hi) = (vec![0u8; w], vec![0u8; w]);
     for ty in 0..th {
         let (y0, y1) = (ty * ts, ((ty + 1) * ts).min(h));

@@ -187,25 +187,15 @@ pub(crate) fn quick_check(
     }
     for (k, &(r, c)) in RING_CELLS.iter().enumerate() {
         let Some(p) = centre(r, c) else { return false };
-        let mut best = f64::NEG_INFINITY;
-        for (dx, dy) in [
-            (0.0, 0.0),
-            (-1.0, -1.0),
-            (0.0, -1.0),
-            (1.0, -1.0),
-            (-1.0, 0.0),
-            (1.0, 0.0),
-            (-1.0, 1.0),
-            (0.0, 1.0),
-            (1.0, 1.0),
-        ] {
+        let Some(v) = sample_bilinear(img, p[0], p[1]) else { return false };
+        ring[k] = v;
+        ring_best[k] = v;
+        for (dx, dy) in
+            [(-1.0, -1.0), (0.0, -1.0), (1.0, -1.0), (-1.0, 0.0), (1.0, 0.0), (-1.0, 1.0), (0.0, 1.0), (1.0, 1.0)]
+        {
             let Some(v) = sample_bilinear(img, p[0] + dx * reach, p[1] + dy * reach) else { return false };
-            if dx == 0.0 && dy == 0.0 {
-                ring[k] = v;
-            }
-            best = best.max(v);
+            ring_best[k] = ring_best[k].max(v);
         }
-        ring_best[k] = best;
     }
     let median = |a: &mut [f64]| {
         a.sort_by(|x, y| x.partial_cmp(y).unwrap());
