@@ -49,7 +49,8 @@ class Detection:
             and pose are still as good as any; ``id`` is then the reading as read (the most likely).
         id_candidates: when not certain, the IDs the tag could be, most likely first (else None).
         corner_sigma: (4,) per-corner standard deviation of each coordinate (px) from the scatter of the
-            edge points about the fitted edges; ``pose.ambiguous`` is judged against it.
+            edge points about the fitted edges, or, where the pattern fit placed the corners
+            (``refine_pattern_fit``), from that fit's covariance; ``pose.ambiguous`` is judged against it.
         family: the marker family's canonical name ("course", "tag36h11", "aruco_4x4_50", ...).
         hamming: bits of the reading that disagree with the decoded code (always 0 for the course tag).
         decision_margin: AprilTag's decision margin, in gray levels: the smaller of the mean distance of

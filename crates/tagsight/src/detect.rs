@@ -86,7 +86,8 @@ pub struct Detection {
     /// for the course tag (its decoder does not compute it).
     pub llr_margin: f64,
     /// Per-corner standard deviation of each coordinate (px), from the edge fits (see
-    /// [`refine::Refined`]): the noise level a pose from these corners is judged against.
+    /// [`refine::Refined`]), or from the pattern fit's covariance where it placed the corners
+    /// ([`refine::PatternFit`]): the noise level a pose from these corners is judged against.
     pub corner_sigma: [f64; 4],
     /// The course tag's IDs this tag could be, as a bit mask (bit i = ID i): just `id` when the reading
     /// is certain; several when blur and clipping could have hidden black ID cells and no prior settles
@@ -583,9 +584,17 @@ impl Detector {
                             d.corners = std::array::from_fn(|j| m[(j + d.rotation) % 4]);
                         }
                     }
-                    let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
-                    let corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
+                    let mut corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
+                    if candidates == 1 << d.id {
+                        let fit = crate::family::lookup(COURSE)
+                            .ok()
+                            .and_then(|fam| self.pattern_fit(gray, fam, d.id, &d.corners, &sigma, quad));
+                        if let Some(f) = fit {
+                            (d.corners, corner_sigma) = (f.corners, f.sigma);
+                        }
+                    }
+                    let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
                     let occluded_corners = std::array::from_fn(|j| quad.occluded[(j + d.rotation) % 4]);
                     return Ok(Detection {
                         family: Arc::from(COURSE),
@@ -637,6 +646,10 @@ impl Detector {
                 }
             }
         }
+        let fitted = self.pattern_fit(gray, &f.family, d.id, &d.corners, &sigma, quad);
+        if let Some(fit) = &fitted {
+            d.corners = fit.corners;
+        }
         let homography = crate::homography::square_to_quad(&d.corners).ok_or(Reject::DegenerateQuad)?;
         // The family decoder returns the corners upright; the refined sigmas follow them where they
         // moved to (nearest refined corner).
@@ -649,7 +662,7 @@ impl Detector {
                 })
                 .unwrap_or(j)
         };
-        let corner_sigma = std::array::from_fn(|j| sigma[near(j)]);
+        let corner_sigma = fitted.map_or_else(|| std::array::from_fn(|j| sigma[near(j)]), |f| f.sigma);
         // The covered corners follow the same way (the family decoder's cells under the cover are still
         // read as evidence: see docs/detect.md).
         let occluded_corners = std::array::from_fn(|j| quad.occluded[near(j)]);
@@ -668,6 +681,37 @@ impl Detector {
             occluded: quad.is_occluded(),
             occluded_corners,
         })
+    }
+
+    /// With `refine_pattern_fit` on and the corners refined, marker `id` of `fam`'s corners
+    /// fitted under its whole pattern ([`refine::pattern_fit`]); `None` when off, when the tag is covered,
+    /// when the edges' own `sigma` is already below `refine_pattern_min_sigma`, when the fit declines, or
+    /// when its misfit is above `refine_pattern_max_misfit`.
+    fn pattern_fit(
+        &self,
+        gray: &ImageView,
+        fam: &crate::family::Family,
+        id: u32,
+        corners: &[[f64; 2]; 4],
+        sigma: &[f64; 4],
+        quad: &quad::Quad,
+    ) -> Option<refine::PatternFit> {
+        let p = &self.params;
+        // A covered tag's pixels under the cover are not its pattern; sharp edges need no help.
+        let edges_sigma = sigma.iter().sum::<f64>() / 4.0;
+        if !(p.refine_edges && p.refine.pattern_fit) || quad.is_occluded() || edges_sigma <= p.refine.pattern_min_sigma
+        {
+            return None;
+        }
+        let (side, white) = fam.printable(id as usize, 0).ok()?;
+        let pattern = refine::Pattern {
+            side,
+            white,
+            offset: (fam.quiet_zone() + fam.quad_offset) as f64,
+            quad_cells: fam.quad_cells as f64,
+        };
+        refine::pattern_fit(gray, corners, &pattern, p.refine.pattern_max_pixels, p.refine.pattern_max_clipped)
+            .filter(|f| f.misfit <= p.refine.pattern_max_misfit)
     }
 
     /// The course tag's reading of refined corners, with the IDs in use (`ids`) as the hypotheses: the

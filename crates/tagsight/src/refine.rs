@@ -30,6 +30,8 @@
 
 use crate::image::ImageView;
 mod border_model;
+pub mod pattern;
+pub use pattern::{pattern_fit, Pattern, PatternFit};
 crate::params! {
     /// Parameters of the refine stage.
     pub struct RefineParams {
@@ -62,6 +64,25 @@ crate::params! {
         /// estimate (from the scatter of the inner-edge points), so an unclipped tag keeps corners that
         /// the inner edges' noise would only blur.
         ruler_min_z: f64 = 3.0,
+        /// Once a tag has read, fit its corners under the whole marker's forward model ([`pattern_fit`]:
+        /// every cell known, every edge inside the tag a measurement). Off by default: under Gaussian
+        /// blur it cuts the corner error of 14-40 px tags about threefold, but a motion blur's streak or
+        /// clipped paper, which the model does not hold, bias it (docs/detect.md, "The pattern fit").
+        pattern_fit: bool = true,
+        /// The pattern fit runs only where the edges alone place the corners worse than this (px, the
+        /// mean of [`Refined::sigma`]): sharper than that, the pattern has little to add.
+        pattern_min_sigma: f64 = 0.02,
+        /// The pattern fit's corners are taken only when its misfit ([`PatternFit::misfit`]: the edges'
+        /// residual over the noise) is at most this: about 1 where the model holds. On the `hard` set
+        /// every fit up to 2 improved the corners; on a rendered two-tag hand-held clip (streaks,
+        /// clipped paper, H.264) 2 let 23 of 600 tags' corners get over 20% worse, 1.5 none.
+        pattern_max_misfit: f64 = 1.5,
+        /// The pattern fit declines a tag when more than this fraction of the pixels on its white side
+        /// read 255 (or on its black side 0): on clipped, streaked paper it was measured to move the
+        /// corners away. Noise alone puts well under 1% of unclipped paper there.
+        pattern_max_clipped: f64 = 0.1,
+        /// At most this many pixels are read by the pattern fit (a regular subsample of larger tags).
+        pattern_max_pixels: usize = 1500,
     }
 }
 

@@ -17,7 +17,7 @@
 /// Φ(z) and φ(z) of the standard normal with one `exp`: Abramowitz & Stegun 7.1.26 for erf
 /// (|error| ≤ 1.5·10⁻⁷), whose `exp(−x²)` at x = z/√2 is √(2π)·φ(z).
 #[inline]
-fn normal_cdf_pdf(z: f64) -> (f64, f64) {
+pub(super) fn normal_cdf_pdf(z: f64) -> (f64, f64) {
     const P: f64 = 0.327_591_1;
     const A: [f64; 5] = [0.254_829_592, -0.284_496_736, 1.421_413_741, -1.453_152_027, 1.061_405_429];
     let x = z.abs() * std::f64::consts::FRAC_1_SQRT_2;

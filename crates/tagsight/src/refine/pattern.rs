@@ -1,0 +1,599 @@
+//! The whole marker's forward model, fitted to its corners once its ID is known (see [`super`] and
+//! [`pattern_fit`]).
+//!
+//! Once a tag has read, every cell of it is known, so every edge inside it is a measurement of its
+//! homography, not only the four sides of the border. The model of pixel `p`:
+//!
+//! `I(p) = (a0 + a1·x + a2·y) + (b0 + b1·x + b2·y) · T(H⁻¹ p)`
+//!
+//! - `T` is the pattern (white 1, black 0, white outside) blurred by a Gaussian of `σ` px in the image
+//!   (defocus and the pixel's own area: `σ² + 1/12`), mapped into the tag's cells through the local scale
+//!   of `H⁻¹` along each of the tag's axes. A blurred cell is a product of two differences of normal
+//!   CDFs, so `T` and its derivatives are closed-form.
+//! - The two planes are the ink and paper levels under a lighting gradient; they are linear, solved by
+//!   least squares for every trial of the non-linear parameters (variable projection).
+//! - A pixel at 0 or 255 is censored: it says only that the model is at or beyond the clip.
+//! - Huber weights at 2.5 robust standard deviations, so an occluder or a stray edge does not drag the
+//!   fit.
+//!
+//! The non-linear parameters are the four corners and `σ`, fitted by Levenberg–Marquardt. What the model
+//! does not hold: a motion blur's line-shaped PSF (a symmetric Gaussian fitted to a streak moves the
+//! edges of cells one streak apart) and a tone curve. Measured in docs/detect.md ("The pattern fit"):
+//! that is why it is opt-in.
+
+use super::P2;
+use crate::image::ImageView;
+use nalgebra::{Matrix3, SMatrix, SVector};
+
+/// A marker's known pattern: `side x side` cells row-major (`true` white, cells outside white), and
+/// where the detected square lies in it: its top-left corner at cell `(offset, offset)`, its side
+/// `quad_cells` cells.
+#[derive(Clone, Debug)]
+pub struct Pattern {
+    /// Cells per side of `white`.
+    pub side: usize,
+    /// The cells, row-major, `true` white.
+    pub white: Vec<bool>,
+    /// Cell coordinate of the detected square's top-left corner (the same on both axes).
+    pub offset: f64,
+    /// Side of the detected square in cells.
+    pub quad_cells: f64,
+}
+
+impl Pattern {
+    /// Cell coordinates `[lo, hi]` of the region the fit reads: the non-white cells and half a cell of
+    /// the white around them.
+    fn region(&self) -> Option<(f64, f64)> {
+        let n = self.side;
+        let (mut lo, mut hi) = (usize::MAX, 0);
+        for r in 0..n {
+            for c in 0..n {
+                if !self.white[r * n + c] {
+                    lo = lo.min(r).min(c);
+                    hi = hi.max(r + 1).max(c + 1);
+                }
+            }
+        }
+        (lo < hi).then_some((lo as f64 - 0.5, hi as f64 + 0.5))
+    }
+}
+
+/// The fitted corners and what the fit says about them.
+#[derive(Clone, Copy, Debug)]
+pub struct PatternFit {
+    /// The corners, in the order given.
+    pub corners: [P2; 4],
+    /// Per-corner standard deviation of each coordinate (px), from the fit's covariance.
+    pub sigma: [f64; 4],
+    /// The fitted blur (px, the Gaussian's standard deviation before the pixel's area).
+    pub blur: f64,
+    /// How far the model is from explaining the tag: the RMS residual where the fitted pattern changes
+    /// (between 0.1 and 0.9 of its range) over the RMS residual where it is flat (the noise; at least
+    /// 0.5 gray level). About 1 where the model holds; a streak or a tone curve the model lacks leaves
+    /// its misfit at the edges.
+    pub misfit: f64,
+}
+
+const NP: usize = 9;
+/// Levenberg–Marquardt steps, and trials of each (the damping ×10 after a failed one).
+const ITERS: usize = 5;
+const TRIALS: usize = 3;
+type Jac = SVector<f64, NP>;
+
+/// One pixel of the fit: position, normalised position for the lighting planes, value.
+struct Px {
+    x: f64,
+    y: f64,
+    xs: f64,
+    ys: f64,
+    v: f64,
+}
+
+/// Φ(z) and φ(z), linearly interpolated in a table of the border model's values on |z| ≤ 6 (step
+/// 1/512: error below 10⁻⁶; the fit evaluates some 10 of them per pixel and pass, and `exp` was most
+/// of its time).
+#[inline]
+fn cdf_pdf(z: f64) -> (f64, f64) {
+    const STEPS: f64 = 512.0;
+    const ZMAX: f64 = 6.0;
+    static TABLE: std::sync::OnceLock<Vec<(f64, f64)>> = std::sync::OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        let n = (2.0 * ZMAX * STEPS) as usize;
+        (0..=n + 1).map(|i| super::border_model::normal_cdf_pdf(i as f64 / STEPS - ZMAX)).collect()
+    });
+    if z <= -ZMAX {
+        return (0.0, 0.0);
+    }
+    if z >= ZMAX {
+        return (1.0, 0.0);
+    }
+    let x = (z + ZMAX) * STEPS;
+    let i = x as usize;
+    let f = x - i as f64;
+    let (a, b) = (table[i], table[i + 1]);
+    (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1))
+}
+
+/// `H⁻¹` of the unit square → image homography of `c`.
+fn inverse(c: &[P2; 4]) -> Option<Matrix3<f64>> {
+    crate::homography::square_to_quad(c)?.try_inverse()
+}
+
+/// The pattern's value and derivatives at cell coordinates (cu, cv) with blur (su, sv) in cells:
+/// [T, dT/dcu, dT/dcv, dT/dsu, dT/dsv].
+fn pattern_at(p: &Pattern, cu: f64, cv: f64, su: f64, sv: f64) -> [f64; 5] {
+    const W: usize = 16;
+    let n = p.side as isize;
+    let span = |c: f64, s: f64| {
+        let a = ((c - 4.0 * s).floor() as isize).max(0);
+        let b = ((c + 4.0 * s).floor() as isize).min(n - 1);
+        let b = b.min(a + W as isize - 1);
+        (a, b)
+    };
+    let (c0, c1) = span(cu, su);
+    let (r0, r1) = span(cv, sv);
+    if c0 > c1 || r0 > r1 {
+        return [1.0, 0.0, 0.0, 0.0, 0.0];
+    }
+    // One axis: a cell's factor, its derivative by the coordinate and by the blur.
+    let factors = |c: f64, s: f64, a: isize, b: isize, f: &mut [[f64; 3]; W]| {
+        let (mut p0, mut d0) = cdf_pdf((c - a as f64) / s);
+        let mut z0 = (c - a as f64) / s;
+        for k in a..=b {
+            let z1 = (c - k as f64 - 1.0) / s;
+            let (p1, d1) = cdf_pdf(z1);
+            f[(k - a) as usize] = [p0 - p1, (d0 - d1) / s, -(z0 * d0 - z1 * d1) / s];
+            p0 = p1;
+            d0 = d1;
+            z0 = z1;
+        }
+    };
+    let mut fu = [[0.0; 3]; W];
+    let mut fv = [[0.0; 3]; W];
+    factors(cu, su, c0, c1, &mut fu);
+    factors(cv, sv, r0, r1, &mut fv);
+    let mut out = [1.0, 0.0, 0.0, 0.0, 0.0];
+    for r in r0..=r1 {
+        let row = &p.white[r as usize * p.side..(r as usize + 1) * p.side];
+        let (mut s, mut du, mut ds) = (0.0, 0.0, 0.0);
+        for c in c0..=c1 {
+            if !row[c as usize] {
+                let f = fu[(c - c0) as usize];
+                s += f[0];
+                du += f[1];
+                ds += f[2];
+            }
+        }
+        let g = fv[(r - r0) as usize];
+        out[0] -= g[0] * s;
+        out[1] -= g[0] * du;
+        out[2] -= g[1] * s;
+        out[3] -= g[0] * ds;
+        out[4] -= g[2] * s;
+    }
+    out
+}
+
+/// The pattern's value at every pixel and (with `derivs`) its derivatives by the 8 corner coordinates and σ.
+fn model(p: &Pattern, px: &[Px], c: &[P2; 4], sigma: f64, derivs: bool, t: &mut Vec<(f64, Jac)>) -> bool {
+    let Some(hi) = inverse(c) else { return false };
+    const EPS: f64 = 1e-4;
+    let mut his = [Matrix3::zeros(); 8];
+    for (k, h) in his.iter_mut().enumerate().filter(|_| derivs) {
+        let mut ck = *c;
+        ck[k / 2][k % 2] += EPS;
+        let Some(m) = inverse(&ck) else { return false };
+        *h = m;
+    }
+    let se = (sigma * sigma + 1.0 / 12.0).sqrt();
+    let dse = sigma / se;
+    let q = p.quad_cells;
+    t.clear();
+    for s in px {
+        let uv = |h: &Matrix3<f64>| {
+            let w = h[(2, 0)] * s.x + h[(2, 1)] * s.y + h[(2, 2)];
+            let u = (h[(0, 0)] * s.x + h[(0, 1)] * s.y + h[(0, 2)]) / w;
+            let v = (h[(1, 0)] * s.x + h[(1, 1)] * s.y + h[(1, 2)]) / w;
+            (u, v, w)
+        };
+        let (u, v, w) = uv(&hi);
+        // The local scale of H⁻¹ along each of the tag's axes (cells per pixel).
+        let gu = (((hi[(0, 0)] - u * hi[(2, 0)]).powi(2) + (hi[(0, 1)] - u * hi[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
+        let gv = (((hi[(1, 0)] - v * hi[(2, 0)]).powi(2) + (hi[(1, 1)] - v * hi[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
+        let (su, sv) = ((se * gu).max(1e-3), (se * gv).max(1e-3));
+        let f = pattern_at(p, p.offset + u * q, p.offset + v * q, su, sv);
+        let mut j = Jac::zeros();
+        if !derivs {
+            t.push((f[0], j));
+            continue;
+        }
+        for (k, h) in his.iter().enumerate() {
+            let (uk, vk, _) = uv(h);
+            j[k] = (f[1] * (uk - u) + f[2] * (vk - v)) * q / EPS;
+        }
+        j[8] = (f[3] * gu + f[4] * gv) * dse;
+        t.push((f[0], j));
+    }
+    true
+}
+
+/// Cost and residual derivatives of the fit at one set of parameters, the planes solved.
+struct Eval {
+    cost: f64,
+    /// Per pixel: residual and its derivative by the non-linear parameters.
+    r: Vec<(f64, Jac)>,
+}
+
+/// Solves the planes for pattern values `t` (censored pixels iterated) and returns the residuals,
+/// weighted by `w` (Huber weights, 1 when `None`).
+fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
+    let mut beta = SVector::<f64, 6>::zeros();
+    let basis = |s: &Px, tv: f64| SVector::<f64, 6>::from([1.0, s.xs, s.ys, tv, tv * s.xs, tv * s.ys]);
+    let censored = px.iter().any(|s| s.v >= 255.0 || s.v <= 0.0);
+    for pass in 0..if censored { 3 } else { 1 } {
+        let mut ata = SMatrix::<f64, 6, 6>::zeros();
+        let mut atb = SVector::<f64, 6>::zeros();
+        for (i, (s, (tv, _))) in px.iter().zip(t).enumerate() {
+            let a = basis(s, *tv);
+            let pred = a.dot(&beta);
+            // Censored: a clipped pixel pulls only while the model is short of its clip.
+            let target = if s.v >= 255.0 {
+                if pass == 0 {
+                    continue;
+                }
+                s.v.max(pred)
+            } else if s.v <= 0.0 {
+                if pass == 0 {
+                    continue;
+                }
+                s.v.min(pred)
+            } else {
+                s.v
+            };
+            let wi = w.map_or(1.0, |w| w[i]);
+            ata += a * a.transpose() * wi;
+            atb += a * (target * wi);
+        }
+        for k in 0..6 {
+            ata[(k, k)] += 1e-9;
+        }
+        beta = ata.cholesky()?.solve(&atb);
+    }
+    let mut cost = 0.0;
+    let r = px
+        .iter()
+        .zip(t)
+        .enumerate()
+        .map(|(i, (s, (tv, jt)))| {
+            let pred = basis(s, *tv).dot(&beta);
+            let gain = beta[3] + beta[4] * s.xs + beta[5] * s.ys;
+            let (ri, active) = if (s.v >= 255.0 && pred >= 255.0) || (s.v <= 0.0 && pred <= 0.0) {
+                (0.0, false)
+            } else {
+                (pred - s.v, true)
+            };
+            cost += w.map_or(1.0, |w| w[i]) * ri * ri;
+            (ri, if active { jt * gain } else { Jac::zeros() })
+        })
+        .collect();
+    Some(Eval { cost, r })
+}
+
+/// Huber weights at 2.5 robust standard deviations of the residuals (MAD), and that deviation.
+fn huber(r: &[(f64, Jac)]) -> (Vec<f64>, f64) {
+    let mut a: Vec<f64> = r.iter().map(|(x, _)| x.abs()).collect();
+    let mid = a.len() / 2;
+    let med = *a.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let s = (1.4826 * med).max(0.5);
+    (r.iter().map(|(x, _)| if x.abs() <= 2.5 * s { 1.0 } else { 2.5 * s / x.abs() }).collect(), s)
+}
+
+/// The corners of a marker whose pattern is known, fitted under the pattern's forward model (module doc)
+/// from `corners` (TL, TR, BR, BL of the upright marker, as `pattern` is upright), reading at most
+/// `max_pixels` pixels near the pattern's edges (a pseudo-random subsample of larger tags) and a sparse
+/// subsample of the flat ones. `None` when there is too little to fit, the
+/// fit fails, it moved a corner by more than half a cell (it did not converge on this tag), or more
+/// than the fraction `max_clipped` of its white side reads 255 (or of its black side 0).
+pub fn pattern_fit(
+    img: &ImageView,
+    corners: &[P2; 4],
+    pattern: &Pattern,
+    max_pixels: usize,
+    max_clipped: f64,
+) -> Option<PatternFit> {
+    let (lo, hi) = pattern.region()?;
+    let h = crate::homography::square_to_quad(corners)?;
+    let hinv = h.try_inverse()?;
+    let q = pattern.quad_cells;
+    let to_unit = |c: f64| (c - pattern.offset) / q;
+    let (ulo, uhi) = (to_unit(lo), to_unit(hi));
+    let mut xs = [0.0f64; 4];
+    let mut ys = [0.0f64; 4];
+    for (k, (u, v)) in [(ulo, ulo), (uhi, ulo), (uhi, uhi), (ulo, uhi)].into_iter().enumerate() {
+        let p = crate::homography::apply(&h, [u, v])?;
+        xs[k] = p[0];
+        ys[k] = p[1];
+    }
+    let fmin = |a: &[f64; 4]| a.iter().copied().fold(f64::INFINITY, f64::min);
+    let fmax = |a: &[f64; 4]| a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let x0 = fmin(&xs).floor().max(0.0) as usize;
+    let y0 = fmin(&ys).floor().max(0.0) as usize;
+    let x1 = (fmax(&xs).ceil().max(0.0) as usize).min(img.width.checked_sub(1)?);
+    let y1 = (fmax(&ys).ceil().max(0.0) as usize).min(img.height.checked_sub(1)?);
+    if x1 <= x0 || y1 <= y0 {
+        return None;
+    }
+    let (cx, cy) = (0.5 * (x0 + x1) as f64, 0.5 * (y0 + y1) as f64);
+    let scale = 0.5 * ((x1 - x0).max(y1 - y0) as f64).max(1.0);
+    // Edge pixels: a colour change of the sharp pattern within `BAND` px along either of the tag's axes.
+    // The rest (flat) only pin the ink and paper planes: every `FLAT`-th of them is read.
+    const BAND: f64 = 3.0;
+    const FLAT: u32 = 8;
+    let white_at = |cu: f64, cv: f64| {
+        let (r, c) = (cv.floor(), cu.floor());
+        let n = pattern.side as f64;
+        if r < 0.0 || c < 0.0 || r >= n || c >= n {
+            return true;
+        }
+        pattern.white[r as usize * pattern.side + c as usize]
+    };
+    let mut edge = Vec::new();
+    let mut flat = Vec::new();
+    let mut count = 0u32;
+    // A large tag: every `pre`-th pixel of each row (each row's start shifted) is a candidate, so the
+    // scan stays near 8 candidates per pixel of the budget.
+    let area = ((x1 - x0 + 1) * (y1 - y0 + 1)) as f64;
+    let pre = ((area / (8 * max_pixels.max(64)) as f64).sqrt().floor() as usize).max(1);
+    for y in y0..=y1 {
+        let row = img.row(y);
+        let start = x0 + (y.wrapping_mul(7919) >> 3) % pre;
+        for x in (start..=x1).step_by(pre) {
+            let (xf, yf) = (x as f64, y as f64);
+            let Some([u, v]) = crate::homography::apply(&hinv, [xf, yf]) else { continue };
+            if u < ulo || u > uhi || v < ulo || v > uhi {
+                continue;
+            }
+            let value = row[x * img.channels];
+            let w = hinv[(2, 0)] * xf + hinv[(2, 1)] * yf + hinv[(2, 2)];
+            let gu = (((hinv[(0, 0)] - u * hinv[(2, 0)]).powi(2) + (hinv[(0, 1)] - u * hinv[(2, 1)]).powi(2)).sqrt()
+                / w)
+                .abs()
+                * q;
+            let gv = (((hinv[(1, 0)] - v * hinv[(2, 0)]).powi(2) + (hinv[(1, 1)] - v * hinv[(2, 1)]).powi(2)).sqrt()
+                / w)
+                .abs()
+                * q;
+            let (cu, cv) = (pattern.offset + u * q, pattern.offset + v * q);
+            let (bu, bv) = (BAND * gu, BAND * gv);
+            let here = white_at(cu, cv);
+            let near = [(-bu, 0.0), (bu, 0.0), (0.0, -bv), (0.0, bv), (-bu, -bv), (bu, -bv), (-bu, bv), (bu, bv)];
+            let is_edge = near.iter().any(|&(du, dv)| white_at(cu + du, cv + dv) != here);
+            let s = Px { x: xf, y: yf, xs: (xf - cx) / scale, ys: (yf - cy) / scale, v: value as f64 };
+            if is_edge {
+                edge.push(s);
+            } else {
+                count += 1;
+                if count.is_multiple_of(FLAT) {
+                    flat.push(s);
+                }
+            }
+        }
+    }
+    // Over the budget: a deterministic pseudo-random subsample of the edge pixels (a regular one aliases
+    // with the edges' phase).
+    let budget = max_pixels.max(64);
+    if edge.len() > budget {
+        let keep = budget as f64 / edge.len() as f64;
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        edge.retain(|_| {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) < keep
+        });
+        let fk = (budget / 4).max(16);
+        if flat.len() > fk {
+            let stride = flat.len().div_ceil(fk);
+            flat = flat.into_iter().step_by(stride).collect();
+        }
+    }
+    let mut px = edge;
+    px.extend(flat);
+    if px.len() < 4 * NP {
+        return None;
+    }
+    let mut c = *corners;
+    let mut t = Vec::with_capacity(px.len());
+    // The blur's start: the best of a few on the corners as given.
+    let mut sigma = 0.0;
+    let mut best = f64::INFINITY;
+    for s in [0.5, 1.2] {
+        if model(pattern, &px, &c, s, false, &mut t) {
+            if let Some(e) = evaluate(&px, &t, None) {
+                if e.cost < best {
+                    best = e.cost;
+                    sigma = s;
+                }
+            }
+        }
+    }
+    if !best.is_finite() {
+        return None;
+    }
+    // Clipped paper (or crushed ink): the model's censored pixels make it identifiable in principle,
+    // but on renders of hand-held footage (over-exposed paper, streaks, H.264) it moved the corners
+    // away from the truth (docs/detect.md, "The pattern fit"); there the edges' own model stands. The
+    // test: the share of the pixels the start's pattern puts on the white side (above 0.9) that read
+    // 255, and of those on the black side (below 0.1) that read 0. (On the sharp cells instead, the
+    // blurred pixels beside the edges dilute it: 25 of the hand-held clip's 600 tags got worse.)
+    if !model(pattern, &px, &c, sigma, false, &mut t) {
+        return None;
+    }
+    let mut clip = [0usize; 4];
+    for (s, (tv, _)) in px.iter().zip(&t) {
+        if *tv > 0.9 {
+            clip[0] += 1;
+            clip[1] += (s.v >= 255.0) as usize;
+        } else if *tv < 0.1 {
+            clip[2] += 1;
+            clip[3] += (s.v <= 0.0) as usize;
+        }
+    }
+    if clip[1] as f64 > max_clipped * clip[0] as f64 || clip[3] as f64 > max_clipped * clip[2] as f64 {
+        return None;
+    }
+    let mut lambda = 1e-3;
+    // Huber weights from the start's residuals, then from each accepted step's.
+    let (mut w, mut s) = huber(&evaluate(&px, &t, None)?.r);
+    let mut last: Option<(f64, SMatrix<f64, NP, NP>)> = None;
+    for _ in 0..ITERS {
+        if !model(pattern, &px, &c, sigma, true, &mut t) {
+            return None;
+        }
+        let e = evaluate(&px, &t, Some(&w))?;
+        let mut jtj = SMatrix::<f64, NP, NP>::zeros();
+        let mut jtr = Jac::zeros();
+        for ((ri, j), wi) in e.r.iter().zip(&w) {
+            jtj += j * j.transpose() * *wi;
+            jtr += j * (*ri * *wi);
+        }
+        last = Some((s, jtj));
+        let mut moved = None;
+        for _ in 0..TRIALS {
+            let mut a = jtj;
+            for k in 0..NP {
+                a[(k, k)] += lambda * jtj[(k, k)].max(1e-9);
+            }
+            let Some(ch) = a.cholesky() else {
+                lambda *= 10.0;
+                continue;
+            };
+            let d = ch.solve(&(-jtr));
+            let mut c2 = c;
+            for k in 0..8 {
+                c2[k / 2][k % 2] += d[k];
+            }
+            let s2 = (sigma + d[8]).abs();
+            if model(pattern, &px, &c2, s2, false, &mut t) {
+                if let Some(e2) = evaluate(&px, &t, Some(&w)) {
+                    if e2.cost < e.cost {
+                        c = c2;
+                        sigma = s2;
+                        (w, s) = huber(&e2.r);
+                        lambda = (lambda * 0.3).max(1e-7);
+                        moved = Some((0..8).map(|k| d[k].abs()).fold(0.0, f64::max));
+                        break;
+                    }
+                }
+            }
+            lambda *= 10.0;
+        }
+        match moved {
+            Some(m) if m > 1e-3 => {}
+            _ => break,
+        }
+    }
+    let (s, jtj) = last?;
+    let cell = (0..4)
+        .map(|i| {
+            let (a, b) = (corners[i], corners[(i + 1) % 4]);
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        })
+        .sum::<f64>()
+        / (4.0 * q);
+    let far = (0..4).any(|i| (c[i][0] - corners[i][0]).hypot(c[i][1] - corners[i][1]) > 0.5 * cell);
+    if far || !sigma.is_finite() || sigma > cell {
+        return None;
+    }
+    let cov = jtj.try_inverse()? * (s * s);
+    let sd = std::array::from_fn(|i| (0.5 * (cov[(2 * i, 2 * i)] + cov[(2 * i + 1, 2 * i + 1)])).max(0.0).sqrt());
+    // The misfit: the residuals where the pattern changes against those where it is flat (the noise).
+    if !model(pattern, &px, &c, sigma, false, &mut t) {
+        return None;
+    }
+    let e = evaluate(&px, &t, None)?;
+    let (mut se, mut ne, mut sf, mut nf) = (0.0, 0usize, 0.0, 0usize);
+    for ((s, (tv, _)), (r, _)) in px.iter().zip(&t).zip(&e.r) {
+        if s.v >= 255.0 || s.v <= 0.0 {
+            continue;
+        }
+        if *tv > 0.1 && *tv < 0.9 {
+            se += r * r;
+            ne += 1;
+        } else if *tv < 0.02 || *tv > 0.98 {
+            sf += r * r;
+            nf += 1;
+        }
+    }
+    let noise = (sf / nf.max(1) as f64).sqrt().max(0.5);
+    let misfit = if ne > 0 { (se / ne as f64).sqrt() / noise } else { f64::INFINITY };
+    Some(PatternFit { corners: c, sigma: sd, blur: sigma, misfit })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::{self as filter, Canvas};
+
+    /// Marker `id` of `family` rendered on white at `corners` (ink 30, paper `paper`, clipped at 255),
+    /// blurred by `blur` px and with noise of `noise` gray levels.
+    fn scene(family: &str, id: usize, corners: &[P2; 4], paper: f64, blur: f64, noise: f64) -> (Vec<u8>, Pattern) {
+        let fam = crate::family::lookup(family).unwrap();
+        let (side, white) = fam.printable(id, 0).unwrap();
+        let pattern = Pattern {
+            side,
+            white,
+            offset: (fam.quiet_zone() + fam.quad_offset) as f64,
+            quad_cells: fam.quad_cells as f64,
+        };
+        let hinv = crate::homography::square_to_quad(corners).unwrap().try_inverse().unwrap();
+        let (w, h) = (64, 64);
+        let p = pattern.clone();
+        let mut d = crate::testutil::supersample(w, h, 8, |x, y| {
+            let [u, v] = crate::homography::apply(&hinv, [x, y]).unwrap();
+            let (c, r) = ((p.offset + u * p.quad_cells).floor(), (p.offset + v * p.quad_cells).floor());
+            let n = p.side as f64;
+            let inside = c >= 0.0 && r >= 0.0 && c < n && r < n;
+            if inside && !p.white[r as usize * p.side + c as usize] {
+                30.0
+            } else {
+                paper.min(255.0)
+            }
+        });
+        let mut canvas = Canvas::new(&mut d, w, h, w, 1).unwrap();
+        filter::gaussian_blur(&mut canvas, blur).unwrap();
+        filter::add_noise(&mut canvas, noise, 7).unwrap();
+        (d, pattern)
+    }
+
+    fn rms(a: &[P2; 4], b: &[P2; 4]) -> f64 {
+        ((0..4).map(|i| (a[i][0] - b[i][0]).powi(2) + (a[i][1] - b[i][1]).powi(2)).sum::<f64>() / 4.0).sqrt()
+    }
+
+    #[test]
+    fn fits_small_blurred_noisy_markers_to_a_few_hundredths() {
+        // 24-28 px markers, a mild perspective, blur of 1 px and noise of 4 levels: the corners of a
+        // 0.3 px perturbed start come back to within 0.06 px, with a misfit near 1.
+        let truth = [[18.3, 19.6], [44.1, 17.2], [46.4, 43.8], [16.9, 45.1]];
+        for family in ["course", "tag36h11", "aruco_4x4_50"] {
+            let (d, pattern) = scene(family, 3, &truth, 220.0, 1.0, 4.0);
+            let img = ImageView::gray(&d, 64, 64).unwrap();
+            let start = [[18.6, 19.4], [43.8, 17.5], [46.7, 43.6], [16.7, 44.8]];
+            let f = pattern_fit(&img, &start, &pattern, 4000, 0.1).expect("fitted");
+            let e = rms(&f.corners, &truth);
+            assert!(e < 0.06, "{family}: {e} px from the truth ({:?})", f.corners);
+            assert!(f.misfit < 1.5, "{family}: misfit {}", f.misfit);
+            assert!((f.blur - 1.0).abs() < 0.3, "{family}: blur {}", f.blur);
+            assert!(f.sigma.iter().all(|s| *s > 0.0 && *s < 0.1), "{family}: sigma {:?}", f.sigma);
+        }
+    }
+
+    #[test]
+    fn declines_clipped_paper() {
+        // Paper at 1.8x the clip: the white side reads 255; the same scene unclipped fits.
+        let truth = [[10.3, 11.6], [52.1, 9.2], [54.4, 51.8], [8.9, 53.1]];
+        for (paper, fits) in [(400.0, false), (220.0, true)] {
+            let (d, pattern) = scene("course", 3, &truth, paper, 0.6, 0.0);
+            let img = ImageView::gray(&d, 64, 64).unwrap();
+            assert_eq!(pattern_fit(&img, &truth, &pattern, 4000, 0.1).is_some(), fits, "paper {paper}");
+        }
+    }
+}
