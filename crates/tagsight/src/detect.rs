@@ -710,8 +710,8 @@ impl Detector {
             offset: (fam.quiet_zone() + fam.quad_offset) as f64,
             quad_cells: fam.quad_cells as f64,
         };
-        refine::pattern_fit(gray, corners, &pattern, p.refine.pattern_max_pixels, p.refine.pattern_max_clipped)
-            .filter(|f| f.misfit <= p.refine.pattern_max_misfit)
+        let r = &p.refine;
+        refine::pattern_fit(gray, corners, &pattern, r.pattern_max_pixels, r.pattern_max_clipped, r.pattern_max_misfit)
     }
 
     /// The course tag's reading of refined corners, with the IDs in use (`ids`) as the hypotheses: the

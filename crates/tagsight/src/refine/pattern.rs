@@ -279,6 +279,30 @@ fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
     Some(Eval { cost, r })
 }
 
+/// The misfit (see [`PatternFit::misfit`]) of pattern values `t` with residuals `r`: the RMS residual
+/// where the pattern changes over the RMS residual where it is flat (the noise), clipped pixels aside.
+fn misfit_of(px: &[Px], t: &[(f64, Jac)], r: &[(f64, Jac)]) -> f64 {
+    let (mut se, mut ne, mut sf, mut nf) = (0.0, 0usize, 0.0, 0usize);
+    for ((s, (tv, _)), (r, _)) in px.iter().zip(t).zip(r) {
+        if s.v >= 255.0 || s.v <= 0.0 {
+            continue;
+        }
+        if *tv > 0.1 && *tv < 0.9 {
+            se += r * r;
+            ne += 1;
+        } else if *tv < 0.02 || *tv > 0.98 {
+            sf += r * r;
+            nf += 1;
+        }
+    }
+    let noise = (sf / nf.max(1) as f64).sqrt().max(0.5);
+    if ne > 0 {
+        (se / ne as f64).sqrt() / noise
+    } else {
+        f64::INFINITY
+    }
+}
+
 /// Huber weights at 2.5 robust standard deviations of the residuals (MAD), and that deviation.
 fn huber(r: &[(f64, Jac)]) -> (Vec<f64>, f64) {
     let mut a: Vec<f64> = r.iter().map(|(x, _)| x.abs()).collect();
@@ -293,13 +317,15 @@ fn huber(r: &[(f64, Jac)]) -> (Vec<f64>, f64) {
 /// `max_pixels` pixels near the pattern's edges (a pseudo-random subsample of larger tags) and a sparse
 /// subsample of the flat ones. `None` when there is too little to fit, the
 /// fit fails, it moved a corner by more than half a cell (it did not converge on this tag), or more
-/// than the fraction `max_clipped` of its white side reads 255 (or of its black side 0).
+/// than the fraction `max_clipped` of its white side reads 255 (or of its black side 0), or its misfit is
+/// above `max_misfit`.
 pub fn pattern_fit(
     img: &ImageView,
     corners: &[P2; 4],
     pattern: &Pattern,
     max_pixels: usize,
     max_clipped: f64,
+    max_misfit: f64,
 ) -> Option<PatternFit> {
     let (lo, hi) = pattern.region()?;
     let h = crate::homography::square_to_quad(corners)?;
@@ -444,11 +470,17 @@ pub fn pattern_fit(
     // Huber weights from the start's residuals, then from each accepted step's.
     let (mut w, mut s) = huber(&evaluate(&px, &t, None)?.r);
     let mut last: Option<(f64, SMatrix<f64, NP, NP>)> = None;
-    for _ in 0..ITERS {
+    for it in 0..ITERS {
         if !model(pattern, &px, &c, sigma, true, &mut t) {
             return None;
         }
         let e = evaluate(&px, &t, Some(&w))?;
+        // After a step the corners are close to where they settle: a misfit still twice the limit will
+        // not come under it (sharp, low-noise tags, whose pixel-area blur the model only approximates),
+        // and the rest of the fit is not paid for.
+        if it >= 1 && misfit_of(&px, &t, &e.r) > 2.0 * max_misfit {
+            return None;
+        }
         let mut jtj = SMatrix::<f64, NP, NP>::zeros();
         let mut jtr = Jac::zeros();
         for ((ri, j), wi) in e.r.iter().zip(&w) {
@@ -505,26 +537,13 @@ pub fn pattern_fit(
     }
     let cov = jtj.try_inverse()? * (s * s);
     let sd = std::array::from_fn(|i| (0.5 * (cov[(2 * i, 2 * i)] + cov[(2 * i + 1, 2 * i + 1)])).max(0.0).sqrt());
-    // The misfit: the residuals where the pattern changes against those where it is flat (the noise).
     if !model(pattern, &px, &c, sigma, false, &mut t) {
         return None;
     }
-    let e = evaluate(&px, &t, None)?;
-    let (mut se, mut ne, mut sf, mut nf) = (0.0, 0usize, 0.0, 0usize);
-    for ((s, (tv, _)), (r, _)) in px.iter().zip(&t).zip(&e.r) {
-        if s.v >= 255.0 || s.v <= 0.0 {
-            continue;
-        }
-        if *tv > 0.1 && *tv < 0.9 {
-            se += r * r;
-            ne += 1;
-        } else if *tv < 0.02 || *tv > 0.98 {
-            sf += r * r;
-            nf += 1;
-        }
+    let misfit = misfit_of(&px, &t, &evaluate(&px, &t, None)?.r);
+    if misfit > max_misfit {
+        return None;
     }
-    let noise = (sf / nf.max(1) as f64).sqrt().max(0.5);
-    let misfit = if ne > 0 { (se / ne as f64).sqrt() / noise } else { f64::INFINITY };
     Some(PatternFit { corners: c, sigma: sd, blur: sigma, misfit })
 }
 
@@ -577,10 +596,10 @@ mod tests {
             let (d, pattern) = scene(family, 3, &truth, 220.0, 1.0, 4.0);
             let img = ImageView::gray(&d, 64, 64).unwrap();
             let start = [[18.6, 19.4], [43.8, 17.5], [46.7, 43.6], [16.7, 44.8]];
-            let f = pattern_fit(&img, &start, &pattern, 4000, 0.1).expect("fitted");
+            let f = pattern_fit(&img, &start, &pattern, 4000, 0.1, 1.5).expect("fitted");
             let e = rms(&f.corners, &truth);
             assert!(e < 0.06, "{family}: {e} px from the truth ({:?})", f.corners);
-            assert!(f.misfit < 1.5, "{family}: misfit {}", f.misfit);
+            assert!(f.misfit < 1.2, "{family}: misfit {}", f.misfit);
             assert!((f.blur - 1.0).abs() < 0.3, "{family}: blur {}", f.blur);
             assert!(f.sigma.iter().all(|s| *s > 0.0 && *s < 0.1), "{family}: sigma {:?}", f.sigma);
         }
@@ -588,12 +607,13 @@ mod tests {
 
     #[test]
     fn declines_clipped_paper() {
-        // Paper at 1.8x the clip: the white side reads 255; the same scene unclipped fits.
+        // Paper at 1.8x the clip: the white side reads 255 and the fit declines; the same scene unclipped
+        // fits.
         let truth = [[10.3, 11.6], [52.1, 9.2], [54.4, 51.8], [8.9, 53.1]];
         for (paper, fits) in [(400.0, false), (220.0, true)] {
-            let (d, pattern) = scene("course", 3, &truth, paper, 0.6, 0.0);
+            let (d, pattern) = scene("course", 3, &truth, paper, 1.0, 4.0);
             let img = ImageView::gray(&d, 64, 64).unwrap();
-            assert_eq!(pattern_fit(&img, &truth, &pattern, 4000, 0.1).is_some(), fits, "paper {paper}");
+            assert_eq!(pattern_fit(&img, &truth, &pattern, 4000, 0.1, 1.5).is_some(), fits, "paper {paper}");
         }
     }
 }
