@@ -63,3 +63,33 @@ def test_pattern_fit_declines_clipped_paper():
     # Over-exposed, streaked paper (the model lacks the streak): every corner is the edges' own.
     on, off = _errors("overexposed_motion", 12, 11, "course")
     np.testing.assert_array_equal(on, off)
+
+
+def test_cli_pattern_fit_flag(tmp_path):
+    # `tagsight detect --pattern-fit` asks for the fit: on small blurred tags its corners are closer to the
+    # truth than without it, summed over a few frames.
+    import json
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    err = {False: 0.0, True: 0.0}
+    n = 0
+    for k, (im, truth) in enumerate(synth.make_dataset("hard", 6, seed=11)):
+        path = tmp_path / f"f{k}.png"
+        Image.fromarray(_gray(im)).save(path)
+        t = truth["tags"][0]
+        got = {}
+        for flag in (False, True):
+            cmd = [sys.executable, "-m", "tagsight", "detect", "--json", str(path)] + (["--pattern-fit"] if flag else [])
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+            dets = [d for d in json.loads(out.splitlines()[0])["detections"] if d["id"] == t["id"]]
+            got[flag] = np.asarray(dets[0]["corners"]) if dets else None
+        if got[False] is None or got[True] is None:
+            continue
+        n += 1
+        for flag in (False, True):
+            err[flag] += float(np.sqrt(((got[flag] - np.asarray(t["corners"])) ** 2).sum(1).mean()))
+    assert n >= 4
+    assert err[True] < 0.8 * err[False], err
