@@ -587,10 +587,7 @@ impl Detector {
                     // Upright corner j is image corner (j + k) % 4 (decode's rotation), and so is its sigma.
                     let mut corner_sigma = std::array::from_fn(|j| sigma[(j + d.rotation) % 4]);
                     if candidates == 1 << d.id {
-                        let fit = crate::family::lookup(COURSE)
-                            .ok()
-                            .and_then(|fam| self.pattern_fit(gray, fam, d.id, &d.corners, &sigma, quad));
-                        if let Some(f) = fit {
+                        if let Some(f) = self.pattern_fit(gray, None, d.id, &d.corners, &sigma, quad) {
                             (d.corners, corner_sigma) = (f.corners, f.sigma);
                         }
                     }
@@ -646,7 +643,7 @@ impl Detector {
                 }
             }
         }
-        let fitted = self.pattern_fit(gray, &f.family, d.id, &d.corners, &sigma, quad);
+        let fitted = self.pattern_fit(gray, Some(&f.family), d.id, &d.corners, &sigma, quad);
         if let Some(fit) = &fitted {
             d.corners = fit.corners;
         }
@@ -683,14 +680,14 @@ impl Detector {
         })
     }
 
-    /// With `refine_pattern_fit` on and the corners refined, marker `id` of `fam`'s corners
-    /// fitted under its whole pattern ([`refine::pattern_fit`]); `None` when off, when the tag is covered,
+    /// With `refine_pattern_fit` on and the corners refined, marker `id` of `fam`'s (`None`: the course
+    /// tag's, looked up only past the gates) corners fitted under its whole pattern ([`refine::pattern_fit`]); `None` when off, when the tag is covered,
     /// when the edges' own `sigma` is already below `refine_pattern_min_sigma`, when the fit declines, or
     /// when its misfit is above `refine_pattern_max_misfit`.
     fn pattern_fit(
         &self,
         gray: &ImageView,
-        fam: &crate::family::Family,
+        fam: Option<&crate::family::Family>,
         id: u32,
         corners: &[[f64; 2]; 4],
         sigma: &[f64; 4],
@@ -703,13 +700,11 @@ impl Detector {
         {
             return None;
         }
-        let (side, white) = fam.printable(id as usize, 0).ok()?;
-        let pattern = refine::Pattern {
-            side,
-            white,
-            offset: (fam.quiet_zone() + fam.quad_offset) as f64,
-            quad_cells: fam.quad_cells as f64,
+        let fam = match fam {
+            Some(f) => f,
+            None => crate::family::lookup(COURSE).ok()?,
         };
+        let pattern = refine::Pattern::of(fam, id as usize).ok()?;
         let r = &p.refine;
         refine::pattern_fit(gray, corners, &pattern, r.pattern_max_pixels, r.pattern_max_clipped, r.pattern_max_misfit)
     }

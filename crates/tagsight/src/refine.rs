@@ -76,13 +76,15 @@ crate::params! {
         /// The pattern fit's corners are taken only when its misfit ([`PatternFit::misfit`]: the edges'
         /// residual over the noise) is at most this: about 1 where the model holds. On the `hard` set
         /// every fit up to 2 improved the corners; on a rendered two-tag hand-held clip (streaks,
-        /// clipped paper, H.264) 2 let 23 of 600 tags' corners get over 20% worse, 1.5 none.
+        /// clipped paper, H.264) 2 let 23 of 600 tags' corners get over 20% worse, 1.5 about half as
+        /// many.
         pattern_max_misfit: f64 = 1.5,
         /// The pattern fit declines a tag when more than this fraction of the pixels on its white side
         /// read 255 (or on its black side 0): on clipped, streaked paper it was measured to move the
         /// corners away. Noise alone puts well under 1% of unclipped paper there.
         pattern_max_clipped: f64 = 0.1,
-        /// At most this many pixels are read by the pattern fit (a regular subsample of larger tags).
+        /// At most this many of a tag's pixels near its pattern's edges are read by the pattern fit (a
+        /// pseudo-random subsample of larger tags; the flat ones sparser still).
         pattern_max_pixels: usize = 1500,
     }
 }

@@ -22,6 +22,8 @@
 //! that is why it is opt-in.
 
 use super::P2;
+use crate::error::Result;
+use crate::family::Family;
 use crate::image::ImageView;
 use nalgebra::{Matrix3, SMatrix, SVector};
 
@@ -41,6 +43,28 @@ pub struct Pattern {
 }
 
 impl Pattern {
+    /// Marker `id` of `fam`, upright: its printable pattern ([`Family::printable`]), the detected square
+    /// at the family's quiet zone plus quad offset.
+    pub fn of(fam: &Family, id: usize) -> Result<Pattern> {
+        let (side, white) = fam.printable(id, 0)?;
+        Ok(Pattern {
+            side,
+            white,
+            offset: (fam.quiet_zone() + fam.quad_offset) as f64,
+            quad_cells: fam.quad_cells as f64,
+        })
+    }
+
+    /// Whether the cell at cell coordinates (cu, cv) is white (outside the pattern: white).
+    fn white_at(&self, cu: f64, cv: f64) -> bool {
+        let (r, c) = (cv.floor(), cu.floor());
+        let n = self.side as f64;
+        if r < 0.0 || c < 0.0 || r >= n || c >= n {
+            return true;
+        }
+        self.white[r as usize * self.side + c as usize]
+    }
+
     /// Cell coordinates `[lo, hi]` of the region the fit reads: the non-white cells and half a cell of
     /// the white around them.
     fn region(&self) -> Option<(f64, f64)> {
@@ -112,6 +136,19 @@ fn cdf_pdf(z: f64) -> (f64, f64) {
     let f = x - i as f64;
     let (a, b) = (table[i], table[i + 1]);
     (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1))
+}
+
+/// Pixel (x, y) under `hinv` (image → unit square): its unit-square point (u, v) and the local scale of
+/// `hinv` along each of the tag's axes in cells per pixel (`q` cells across the square).
+#[inline]
+fn tag_point(hinv: &Matrix3<f64>, x: f64, y: f64, q: f64) -> (f64, f64, f64, f64) {
+    let h = hinv;
+    let w = h[(2, 0)] * x + h[(2, 1)] * y + h[(2, 2)];
+    let u = (h[(0, 0)] * x + h[(0, 1)] * y + h[(0, 2)]) / w;
+    let v = (h[(1, 0)] * x + h[(1, 1)] * y + h[(1, 2)]) / w;
+    let gu = (((h[(0, 0)] - u * h[(2, 0)]).powi(2) + (h[(0, 1)] - u * h[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
+    let gv = (((h[(1, 0)] - v * h[(2, 0)]).powi(2) + (h[(1, 1)] - v * h[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
+    (u, v, gu, gv)
 }
 
 /// `H⁻¹` of the unit square → image homography of `c`.
@@ -190,16 +227,7 @@ fn model(p: &Pattern, px: &[Px], c: &[P2; 4], sigma: f64, derivs: bool, t: &mut 
     let q = p.quad_cells;
     t.clear();
     for s in px {
-        let uv = |h: &Matrix3<f64>| {
-            let w = h[(2, 0)] * s.x + h[(2, 1)] * s.y + h[(2, 2)];
-            let u = (h[(0, 0)] * s.x + h[(0, 1)] * s.y + h[(0, 2)]) / w;
-            let v = (h[(1, 0)] * s.x + h[(1, 1)] * s.y + h[(1, 2)]) / w;
-            (u, v, w)
-        };
-        let (u, v, w) = uv(&hi);
-        // The local scale of H⁻¹ along each of the tag's axes (cells per pixel).
-        let gu = (((hi[(0, 0)] - u * hi[(2, 0)]).powi(2) + (hi[(0, 1)] - u * hi[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
-        let gv = (((hi[(1, 0)] - v * hi[(2, 0)]).powi(2) + (hi[(1, 1)] - v * hi[(2, 1)]).powi(2)).sqrt() / w).abs() * q;
+        let (u, v, gu, gv) = tag_point(&hi, s.x, s.y, q);
         let (su, sv) = ((se * gu).max(1e-3), (se * gv).max(1e-3));
         let f = pattern_at(p, p.offset + u * q, p.offset + v * q, su, sv);
         let mut j = Jac::zeros();
@@ -208,7 +236,7 @@ fn model(p: &Pattern, px: &[Px], c: &[P2; 4], sigma: f64, derivs: bool, t: &mut 
             continue;
         }
         for (k, h) in his.iter().enumerate() {
-            let (uk, vk, _) = uv(h);
+            let [uk, vk] = crate::homography::apply_unchecked(h, [s.x, s.y]);
             j[k] = (f[1] * (uk - u) + f[2] * (vk - v)) * q / EPS;
         }
         j[8] = (f[3] * gu + f[4] * gv) * dse;
@@ -355,14 +383,6 @@ pub fn pattern_fit(
     // The rest (flat) only pin the ink and paper planes: every `FLAT`-th of them is read.
     const BAND: f64 = 3.0;
     const FLAT: u32 = 8;
-    let white_at = |cu: f64, cv: f64| {
-        let (r, c) = (cv.floor(), cu.floor());
-        let n = pattern.side as f64;
-        if r < 0.0 || c < 0.0 || r >= n || c >= n {
-            return true;
-        }
-        pattern.white[r as usize * pattern.side + c as usize]
-    };
     let mut edge = Vec::new();
     let mut flat = Vec::new();
     let mut count = 0u32;
@@ -375,25 +395,17 @@ pub fn pattern_fit(
         let start = x0 + (y.wrapping_mul(7919) >> 3) % pre;
         for x in (start..=x1).step_by(pre) {
             let (xf, yf) = (x as f64, y as f64);
-            let Some([u, v]) = crate::homography::apply(&hinv, [xf, yf]) else { continue };
-            if u < ulo || u > uhi || v < ulo || v > uhi {
+            let (u, v, gu, gv) = tag_point(&hinv, xf, yf, q);
+            // (A point off the region, or not finite, is not read.)
+            if !(u >= ulo && u <= uhi && v >= ulo && v <= uhi) {
                 continue;
             }
             let value = row[x * img.channels];
-            let w = hinv[(2, 0)] * xf + hinv[(2, 1)] * yf + hinv[(2, 2)];
-            let gu = (((hinv[(0, 0)] - u * hinv[(2, 0)]).powi(2) + (hinv[(0, 1)] - u * hinv[(2, 1)]).powi(2)).sqrt()
-                / w)
-                .abs()
-                * q;
-            let gv = (((hinv[(1, 0)] - v * hinv[(2, 0)]).powi(2) + (hinv[(1, 1)] - v * hinv[(2, 1)]).powi(2)).sqrt()
-                / w)
-                .abs()
-                * q;
             let (cu, cv) = (pattern.offset + u * q, pattern.offset + v * q);
             let (bu, bv) = (BAND * gu, BAND * gv);
-            let here = white_at(cu, cv);
+            let here = pattern.white_at(cu, cv);
             let near = [(-bu, 0.0), (bu, 0.0), (0.0, -bv), (0.0, bv), (-bu, -bv), (bu, -bv), (-bu, bv), (bu, bv)];
-            let is_edge = near.iter().any(|&(du, dv)| white_at(cu + du, cv + dv) != here);
+            let is_edge = near.iter().any(|&(du, dv)| pattern.white_at(cu + du, cv + dv) != here);
             let s = Px { x: xf, y: yf, xs: (xf - cx) / scale, ys: (yf - cy) / scale, v: value as f64 };
             if is_edge {
                 edge.push(s);
@@ -555,23 +567,13 @@ mod tests {
     /// Marker `id` of `family` rendered on white at `corners` (ink 30, paper `paper`, clipped at 255),
     /// blurred by `blur` px and with noise of `noise` gray levels.
     fn scene(family: &str, id: usize, corners: &[P2; 4], paper: f64, blur: f64, noise: f64) -> (Vec<u8>, Pattern) {
-        let fam = crate::family::lookup(family).unwrap();
-        let (side, white) = fam.printable(id, 0).unwrap();
-        let pattern = Pattern {
-            side,
-            white,
-            offset: (fam.quiet_zone() + fam.quad_offset) as f64,
-            quad_cells: fam.quad_cells as f64,
-        };
+        let pattern = Pattern::of(crate::family::lookup(family).unwrap(), id).unwrap();
         let hinv = crate::homography::square_to_quad(corners).unwrap().try_inverse().unwrap();
         let (w, h) = (64, 64);
         let p = pattern.clone();
         let mut d = crate::testutil::supersample(w, h, 8, |x, y| {
             let [u, v] = crate::homography::apply(&hinv, [x, y]).unwrap();
-            let (c, r) = ((p.offset + u * p.quad_cells).floor(), (p.offset + v * p.quad_cells).floor());
-            let n = p.side as f64;
-            let inside = c >= 0.0 && r >= 0.0 && c < n && r < n;
-            if inside && !p.white[r as usize * p.side + c as usize] {
+            if !p.white_at(p.offset + u * p.quad_cells, p.offset + v * p.quad_cells) {
                 30.0
             } else {
                 paper.min(255.0)
