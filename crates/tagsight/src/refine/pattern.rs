@@ -105,6 +105,7 @@ const TRIALS: usize = 3;
 type Jac = SVector<f64, NP>;
 
 /// One pixel of the fit: position, normalised position for the lighting planes, value.
+#[derive(Clone, Copy)]
 struct Px {
     x: f64,
     y: f64,
@@ -178,7 +179,7 @@ fn inverse(c: &[P2; 4]) -> Option<Matrix3<f64>> {
 /// The pattern's value and derivatives at cell coordinates (cu, cv) with blur (su, sv) in cells:
 /// [T, dT/dcu, dT/dcv, dT/dsu, dT/dsv].
 fn pattern_at(p: &Pattern, cu: f64, cv: f64, su: f64, sv: f64) -> [f64; 5] {
-    const W: usize = 16;
+    const W: usize = 12;
     let n = p.side as isize;
     let span = |c: f64, s: f64| {
         let a = (floor(c - 4.0 * s) as isize).max(0);
@@ -317,11 +318,19 @@ fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
                 s.v
             };
             let wi = w.map_or(1.0, |w| w[i]);
-            ata.ger(wi, &a, &a, 1.0);
-            atb.axpy(target * wi, &a, 1.0);
+            for c in 0..6 {
+                let wa = wi * a[c];
+                atb[c] += wa * target;
+                for r in 0..=c {
+                    ata[(r, c)] += wa * a[r];
+                }
+            }
         }
-        for k in 0..6 {
-            ata[(k, k)] += 1e-9;
+        for c in 0..6 {
+            ata[(c, c)] += 1e-9;
+            for r in c + 1..6 {
+                ata[(r, c)] = ata[(c, r)];
+            }
         }
         beta = ata.cholesky()?.solve(&atb);
         normal = ata;
@@ -487,22 +496,23 @@ pub fn pattern_fit(
     }
     let mut c = *corners;
     let mut t = Vec::with_capacity(px.len());
-    // The blur's start: the best of a few on the corners as given.
-    let mut sigma = 0.0;
+    // The blur's start: the better of two on the corners as given, judged on every 4th pixel.
+    let sub: Vec<Px> = px.iter().step_by(4).copied().collect();
+    let mut sigma = f64::NAN;
     let mut best = f64::INFINITY;
-    let mut trial = Vec::with_capacity(px.len());
     for s in [0.5, 1.2] {
-        if model(pattern, &px, &c, s, false, &mut trial) {
-            if let Some(e) = evaluate(&px, &trial, None) {
+        if model(pattern, &sub, &c, s, false, &mut t) {
+            if let Some(e) = evaluate(&sub, &t, None) {
                 if e.cost < best {
                     best = e.cost;
                     sigma = s;
-                    std::mem::swap(&mut t, &mut trial);
                 }
             }
         }
     }
-    if !best.is_finite() {
+    // The linearisation at the start; after an accepted step, the trial's own (a trial is evaluated
+    // with its derivatives, so accepting it costs no second pass over the pixels).
+    if !best.is_finite() || !model(pattern, &px, &c, sigma, true, &mut t) {
         return None;
     }
     // Clipped paper (or crushed ink): the model's censored pixels make it identifiable in principle,
@@ -525,11 +535,7 @@ pub fn pattern_fit(
         return None;
     }
     let mut lambda = 1e-3;
-    // The linearisation at the start; after an accepted step, the trial's own (a trial is evaluated
-    // with its derivatives, so accepting it costs no second pass over the pixels).
-    if !model(pattern, &px, &c, sigma, true, &mut t) {
-        return None;
-    }
+    let mut trial = Vec::with_capacity(px.len());
     // Huber weights from the start's residuals, then from each accepted step's.
     let (mut w, mut s) = huber(&evaluate(&px, &t, None)?.r);
     let mut e = evaluate(&px, &t, Some(&w))?;
@@ -550,9 +556,25 @@ pub fn pattern_fit(
         let mut jta = SMatrix::<f64, NP, 6>::zeros();
         let mut jtr = Jac::zeros();
         for (((ri, j), wi), (sp, (tv, _))) in e.r.iter().zip(&w).zip(px.iter().zip(&t)) {
-            jtj.ger(*wi, j, j, 1.0);
-            jta.ger(*wi, j, &basis(sp, *tv), 1.0);
-            jtr.axpy(*ri * *wi, j, 1.0);
+            let a = basis(sp, *tv);
+            for c in 0..NP {
+                let wj = *wi * j[c];
+                if wj == 0.0 {
+                    continue;
+                }
+                jtr[c] += wj * *ri;
+                for r in 0..=c {
+                    jtj[(r, c)] += wj * j[r];
+                }
+                for k in 0..6 {
+                    jta[(c, k)] += wj * a[k];
+                }
+            }
+        }
+        for c in 0..NP {
+            for r in c + 1..NP {
+                jtj[(r, c)] = jtj[(c, r)];
+            }
         }
         let planes = e.ata.cholesky()?;
         jtj -= jta * planes.solve(&jta.transpose());
@@ -583,8 +605,10 @@ pub fn pattern_fit(
                         c = c2;
                         sigma = s2;
                         std::mem::swap(&mut t, &mut trial);
+                        // The new weights, and the cost under them of the trial's residuals (the
+                        // planes as solved under the old weights: one pass fewer per step).
                         (w, s) = huber(&e2.r);
-                        e = evaluate(&px, &t, Some(&w))?;
+                        e = Eval { cost: e2.r.iter().zip(&w).map(|((r, _), wi)| wi * r * r).sum(), ..e2 };
                         lambda = (lambda * 0.3).max(1e-7);
                         moved = Some((0..8).map(|k| d[k].abs()).fold(0.0, f64::max));
                         break;
