@@ -102,6 +102,10 @@ const NP: usize = 9;
 /// Levenberg–Marquardt steps, and trials of each (the damping ×10 after a failed one).
 const ITERS: usize = 5;
 const TRIALS: usize = 3;
+/// Convergence: a step that moves no corner coordinate by more than this (px) is the last. A quarter of
+/// `refine_pattern_min_sigma`, the smallest corner σ the fit runs on; the steps shrink quadratically
+/// (0.39, 0.066, 0.002 px on the unit test's tags), so a tighter one buys a pass and nothing else.
+const TOL: f64 = 5e-3;
 type Jac = SVector<f64, NP>;
 
 /// One pixel of the fit: position, normalised position for the lighting planes, value.
@@ -459,9 +463,13 @@ pub fn pattern_fit(
             let value = row[x * img.channels];
             let (cu, cv) = (pattern.offset + u * q, pattern.offset + v * q);
             let (bu, bv) = (BAND * gu, BAND * gv);
-            let here = pattern.white_at(cu, cv);
-            let near = [(-bu, 0.0), (bu, 0.0), (0.0, -bv), (0.0, bv), (-bu, -bv), (bu, -bv), (-bu, bv), (bu, bv)];
-            let is_edge = near.iter().any(|&(du, dv)| pattern.white_at(cu + du, cv + dv) != here);
+            // (The band inside one cell: no colour change in it, and no lookups.)
+            let one_cell = floor(cu - bu) == floor(cu + bu) && floor(cv - bv) == floor(cv + bv);
+            let is_edge = !one_cell && {
+                let here = pattern.white_at(cu, cv);
+                let near = [(-bu, 0.0), (bu, 0.0), (0.0, -bv), (0.0, bv), (-bu, -bv), (bu, -bv), (-bu, bv), (bu, bv)];
+                near.iter().any(|&(du, dv)| pattern.white_at(cu + du, cv + dv) != here)
+            };
             let s = Px { x: xf, y: yf, xs: (xf - cx) / scale, ys: (yf - cy) / scale, v: value as f64 };
             if is_edge {
                 edge.push(s);
@@ -590,8 +598,8 @@ pub fn pattern_fit(
                 continue;
             };
             let d = ch.solve(&(-jtr));
-            // A step that moves no corner by a thousandth of a pixel: converged, not worth a pass.
-            if (0..8).all(|k| d[k].abs() <= 1e-3) {
+            // A step that moves no corner by more than `TOL`: converged, not worth a pass.
+            if (0..8).all(|k| d[k].abs() <= TOL) {
                 break;
             }
             let mut c2 = c;
@@ -618,7 +626,7 @@ pub fn pattern_fit(
             lambda *= 10.0;
         }
         match moved {
-            Some(m) if m > 1e-3 => {}
+            Some(m) if m > TOL => {}
             _ => break,
         }
     }
