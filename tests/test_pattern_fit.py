@@ -65,9 +65,9 @@ def test_pattern_fit_declines_clipped_paper():
     np.testing.assert_array_equal(on, off)
 
 
-def test_cli_pattern_fit_flag(tmp_path):
-    # `tagsight detect --pattern-fit` asks for the fit: on small blurred tags its corners are closer to the
-    # truth than without it, summed over a few frames.
+def test_cli_no_pattern_fit_flag(tmp_path):
+    # The fit is on by default; `tagsight detect --no-pattern-fit` keeps the edges' corners: on small blurred
+    # tags the default's corners are closer to the truth than those, summed over a few frames.
     import json
     import subprocess
     import sys
@@ -82,7 +82,7 @@ def test_cli_pattern_fit_flag(tmp_path):
         t = truth["tags"][0]
         got = {}
         for flag in (False, True):
-            cmd = [sys.executable, "-m", "tagsight", "detect", "--json", str(path)] + (["--pattern-fit"] if flag else [])
+            cmd = [sys.executable, "-m", "tagsight", "detect", "--json", str(path)] + ([] if flag else ["--no-pattern-fit"])
             out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
             dets = [d for d in json.loads(out.splitlines()[0])["detections"] if d["id"] == t["id"]]
             got[flag] = np.asarray(dets[0]["corners"]) if dets else None

@@ -560,9 +560,10 @@ def add_detector_options(p) -> None:
                    help="the tag IDs in use, e.g. 7,15 or 0-3,9 (default all): other IDs are not reported; for the "
                    "course tag (0..15) a degraded tag compatible with exactly one of them is read as that one; "
                    "with --family, each family reads those of its IDs")
-    p.add_argument("--pattern-fit", action="store_true",
-                   help="fit each read tag's corners under its whole pattern (refine_pattern_fit): 2-4x finer "
-                   "corners on small blurred tags, about 3 ms more per such tag")
+    p.add_argument("--no-pattern-fit", action="store_true",
+                   help="keep the edges' own corners instead of fitting each read tag's whole pattern "
+                   "(refine_pattern_fit=False): faster on frames of many small blurred tags (the fit costs "
+                   "about 1 ms per such tag), 2-4x coarser corners on them")
 
 
 def detector_options(args) -> dict:
@@ -571,8 +572,8 @@ def detector_options(args) -> dict:
     out = {}
     if getattr(args, "decimate", None) is not None:
         out["decimate"] = args.decimate
-    if getattr(args, "pattern_fit", False):
-        out["refine_pattern_fit"] = True
+    if getattr(args, "no_pattern_fit", False):
+        out["refine_pattern_fit"] = False
     if getattr(args, "ids", None) is not None:
         try:
             course = not getattr(args, "family", None)

@@ -66,10 +66,10 @@ crate::params! {
         ruler_min_z: f64 = 3.0,
         /// Once a tag has read, fit its corners under the whole marker's forward model ([`pattern_fit`]:
         /// every cell known, every edge inside the tag a measurement). It halves (course tag) to quarters
-        /// (tag36h11) the corner error of small blurred tags, but costs 2.5-3.5 ms per fitted tag: on by
-        /// default it made tag36h11 frames 0.64x -> 0.94x ArUco's time and AprilTag's test photos 4x
-        /// slower, so it is opt-in (docs/detect.md, "The pattern fit").
-        pattern_fit: bool = false,
+        /// (tag36h11) the corner error of small blurred tags, for about 1 ms per fitted tag; `false`
+        /// keeps the edges' corners, faster on frames of many small tags (docs/detect.md, "The pattern
+        /// fit").
+        pattern_fit: bool = true,
         /// The pattern fit runs only where the edges alone place the corners worse than this (px, the
         /// mean of [`Refined::sigma`]): sharper than that, the pattern has little to add.
         pattern_min_sigma: f64 = 0.02,
