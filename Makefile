@@ -44,8 +44,9 @@ demo: setup
 docs-picture: setup
 	$(PY) -m tagsight demo --docs-frame docs/demo_frame.png
 
+# (numpy's OpenBLAS threads spin between calls and take CPU from whichever detector is being timed.)
 bench: setup
-	$(PY) bench/run_all.py
+	OPENBLAS_NUM_THREADS=1 $(PY) bench/run_all.py
 
 clean:
 	rm -rf target out .venv python/tagsight/*.so

@@ -391,6 +391,37 @@ fn misfit_of(px: &[Px], t: &[(f64, Jac)], r: &[(f64, Jac)]) -> f64 {
     }
 }
 
+/// The interquartile range of the values in `hist` (gray levels).
+fn iqr(hist: &[usize; 256]) -> f64 {
+    let n: usize = hist.iter().sum();
+    let quantile = |q: f64| {
+        let k = (q * n as f64) as usize;
+        let mut acc = 0;
+        (0..256).find(|&i| {
+            acc += hist[i];
+            acc > k
+        })
+    };
+    match (quantile(0.25), quantile(0.75)) {
+        (Some(a), Some(b)) => (b - a) as f64,
+        _ => 0.0,
+    }
+}
+
+/// Whether the tone response is compressed at the paper: the white side's values (`white`: the pixels the
+/// start puts above 0.9) spread over less than `COMPRESSED` of the range the black side's (below 0.1)
+/// do. Both sides hold the same share of each edge's ramp and the same noise (more on paper, in a
+/// camera: photon noise), so unclipped their spreads are alike; a clip squeezes the paper's. Ratio of the
+/// interquartile ranges, measured: course `hard` p5 0.50, median 1.5; `hard_tilted` p5 0.82; tag36h11
+/// `hard` p1 0.53; `Tag0.mp4`'s BGR frames at most 0.14 (median 0.03). The clip need not be at 255 there:
+/// the clipped white of a colour video converted to gray reads 250–255, under 10% of it at 255, and the
+/// fit, run, moved corners by 1–3 px in 99 frames and flipped 15 of its poses.
+fn compressed(white: &[usize; 256], black: &[usize; 256]) -> bool {
+    const COMPRESSED: f64 = 0.25;
+    let (w, b) = (iqr(white), iqr(black));
+    b > 0.0 && w < COMPRESSED * b
+}
+
 /// Huber weights at 2.5 robust standard deviations of the residuals (MAD), and that deviation.
 fn huber(r: &[(f64, Jac)]) -> (Vec<f64>, f64) {
     let mut a: Vec<f64> = r.iter().map(|(x, _)| x.abs()).collect();
@@ -526,20 +557,25 @@ pub fn pattern_fit(
     // Clipped paper (or crushed ink): the model's censored pixels make it identifiable in principle,
     // but on renders of hand-held footage (over-exposed paper, streaks, H.264) it moved the corners
     // away from the truth (docs/detect.md, "The pattern fit"); there the edges' own model stands. The
-    // test: the share of the pixels the start's pattern puts on the white side (above 0.9) that read
-    // 255, and of those on the black side (below 0.1) that read 0. (On the sharp cells instead, the
-    // blurred pixels beside the edges dilute it: 25 of the hand-held clip's 600 tags got worse.)
-    let mut clip = [0usize; 4];
+    // test: the share of the pixels the start's pattern puts on the white side (above 0.9) that read at
+    // or above the white clip, and of those on the black side (below 0.1) at or below the black clip
+    // ([`clip_share`]). (On the sharp cells instead, the blurred pixels beside the edges dilute it: 25
+    // of the hand-held clip's 600 tags got worse.)
+    let mut hist = [[0usize; 256]; 2];
     for (s, (tv, _)) in px.iter().zip(&t) {
         if *tv > 0.9 {
-            clip[0] += 1;
-            clip[1] += (s.v >= 255.0) as usize;
+            hist[0][s.v as usize] += 1;
         } else if *tv < 0.1 {
-            clip[2] += 1;
-            clip[3] += (s.v <= 0.0) as usize;
+            hist[1][s.v as usize] += 1;
         }
     }
-    if clip[1] as f64 > max_clipped * clip[0] as f64 || clip[3] as f64 > max_clipped * clip[2] as f64 {
+    let share = |h: &[usize; 256], range: std::ops::RangeInclusive<usize>| {
+        h[range].iter().sum::<usize>() as f64 / h.iter().sum::<usize>().max(1) as f64
+    };
+    if share(&hist[0], 255..=255) > max_clipped
+        || share(&hist[1], 0..=0) > max_clipped
+        || compressed(&hist[0], &hist[1])
+    {
         return None;
     }
     let mut lambda = 1e-3;
@@ -707,6 +743,24 @@ mod tests {
         let truth = [[10.3, 11.6], [52.1, 9.2], [54.4, 51.8], [8.9, 53.1]];
         for (paper, fits) in [(400.0, false), (220.0, true)] {
             let (d, pattern) = scene("course", 3, &truth, paper, 1.0, 4.0);
+            let img = ImageView::gray(&d, 64, 64).unwrap();
+            assert_eq!(pattern_fit(&img, &truth, &pattern, 4000, 0.1, 1.5).is_some(), fits, "paper {paper}");
+        }
+    }
+
+    #[test]
+    fn declines_paper_clipped_below_255() {
+        // Paper exposed far over the clip, as in a colour video whose clipped white, converted to gray,
+        // reads 252-253, not 255: a test at 255 passes it; that its values are squeezed to a level or two
+        // while the ink's noise spreads over several is what says it is clipped. The same scene with the
+        // paper under the clip (220) fits.
+        let truth = [[10.3, 11.6], [52.1, 9.2], [54.4, 51.8], [8.9, 53.1]];
+        for (paper, fits) in [(255.0, false), (220.0, true)] {
+            let (mut d, pattern) = scene("course", 3, &truth, paper, 1.0, 4.0);
+            for (i, v) in d.iter_mut().enumerate().filter(|(_, v)| **v >= 236) {
+                *v = 253 - (i * 7919 % 10 == 0) as u8;
+            }
+            assert!(d.iter().all(|v| *v < 255));
             let img = ImageView::gray(&d, 64, 64).unwrap();
             assert_eq!(pattern_fit(&img, &truth, &pattern, 4000, 0.1, 1.5).is_some(), fits, "paper {paper}");
         }
