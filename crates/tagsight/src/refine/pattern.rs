@@ -339,11 +339,14 @@ fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
         beta = ata.cholesky()?.solve(&atb);
         normal = ata;
         // Every clipped pixel predicted at or beyond its clip: the next pass's solution is this one.
+        // (Without clipped pixels there is no next pass, and nothing to check.)
         let short = |(s, (tv, _)): (&Px, &(f64, Jac))| {
-            let pred = basis(s, *tv).dot(&beta);
-            (s.v >= 255.0 && pred < 255.0) || (s.v <= 0.0 && pred > 0.0)
+            (s.v >= 255.0 || s.v <= 0.0) && {
+                let pred = basis(s, *tv).dot(&beta);
+                (s.v >= 255.0 && pred < 255.0) || (s.v <= 0.0 && pred > 0.0)
+            }
         };
-        if !px.iter().zip(t).any(short) {
+        if !censored || !px.iter().zip(t).any(short) {
             break;
         }
     }
