@@ -16,10 +16,12 @@
 //! - Huber weights at 2.5 robust standard deviations, so an occluder or a stray edge does not drag the
 //!   fit.
 //!
-//! The non-linear parameters are the four corners and `σ`, fitted by Levenberg–Marquardt. What the model
-//! does not hold: a motion blur's line-shaped PSF (a symmetric Gaussian fitted to a streak moves the
-//! edges of cells one streak apart) and a tone curve. Measured in docs/detect.md ("The pattern fit"):
-//! that is why it is opt-in.
+//! The non-linear parameters are the four corners and `σ`, fitted by Levenberg–Marquardt with the planes
+//! eliminated from its normal equations (variable projection). What the model does not hold: a motion
+//! blur's line-shaped PSF (a symmetric Gaussian fitted to a streak moves the edges of cells one streak
+//! apart) and a tone curve. Measured in docs/detect.md ("The pattern fit"): that is why the fit declines
+//! clipped paper (at 255, or compressed below it) and tags whose misfit says the model does not explain
+//! them, and the edges' corners stand there.
 
 use super::P2;
 use crate::error::Result;
