@@ -681,9 +681,10 @@ impl Detector {
     }
 
     /// With `refine_pattern_fit` on and the corners refined, marker `id` of `fam`'s (`None`: the course
-    /// tag's, looked up only past the gates) corners fitted under its whole pattern ([`refine::pattern_fit`]); `None` when off, when the tag is covered,
-    /// when the edges' own `sigma` is already below `refine_pattern_min_sigma`, when the fit declines, or
-    /// when its misfit is above `refine_pattern_max_misfit`.
+    /// tag's, looked up only past the gates) corners fitted under its whole pattern
+    /// ([`refine::pattern_fit`]); `None` when off, when the tag is covered, when the edges' own `sigma` is
+    /// already below `refine_pattern_min_sigma`, or when the fit declines (clipped paper, a misfit above
+    /// `refine_pattern_max_misfit`, no convergence).
     fn pattern_fit(
         &self,
         gray: &ImageView,

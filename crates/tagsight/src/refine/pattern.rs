@@ -120,6 +120,13 @@ struct Px {
     v: f64,
 }
 
+impl Px {
+    /// Whether the pixel reads at a clip of the 8-bit range (255 or 0): censored.
+    fn clipped(&self) -> bool {
+        self.v >= 255.0 || self.v <= 0.0
+    }
+}
+
 /// Φ(z) and φ(z), linearly interpolated in a table of the border model's values on |z| ≤ 6 (step
 /// 1/128: error below 10⁻⁵, a 25 kB table that stays in the L1 cache; the fit evaluates some 10 of
 /// them per pixel and pass, and `exp` was most of its time).
@@ -157,17 +164,11 @@ fn floor(x: f64) -> f64 {
     }
 }
 
-/// Pixel (x, y) under `hinv` (image → unit square): its unit-square point (u, v) and the local scale of
-/// `hinv` along each of the tag's axes in cells per pixel (`q` cells across the square).
+/// Pixel (x, y) under `hinv` (image → unit square): its unit-square point (u, v), the local scale of
+/// `hinv` along each of the tag's axes in cells per pixel (`q` cells across the square), and `1 / w`, the
+/// reciprocal of the pixel's homogeneous coordinate.
 #[inline]
-fn tag_point(hinv: &Matrix3<f64>, x: f64, y: f64, q: f64) -> (f64, f64, f64, f64) {
-    let (u, v, gu, gv, _) = tag_point_w(hinv, x, y, q);
-    (u, v, gu, gv)
-}
-
-/// [`tag_point`] and `1 / w`, the reciprocal of the pixel's homogeneous coordinate under `hinv`.
-#[inline]
-fn tag_point_w(hinv: &Matrix3<f64>, x: f64, y: f64, q: f64) -> (f64, f64, f64, f64, f64) {
+fn tag_point(hinv: &Matrix3<f64>, x: f64, y: f64, q: f64) -> (f64, f64, f64, f64, f64) {
     let h = hinv;
     let iw = 1.0 / (h[(2, 0)] * x + h[(2, 1)] * y + h[(2, 2)]);
     let u = (h[(0, 0)] * x + h[(0, 1)] * y + h[(0, 2)]) * iw;
@@ -261,7 +262,7 @@ fn model(p: &Pattern, px: &[Px], c: &[P2; 4], sigma: f64, derivs: bool, t: &mut 
     let q = p.quad_cells;
     t.clear();
     for s in px {
-        let (u, v, gu, gv, iw) = tag_point_w(&hi, s.x, s.y, q);
+        let (u, v, gu, gv, iw) = tag_point(&hi, s.x, s.y, q);
         let (su, sv) = ((se * gu).max(1e-3), (se * gv).max(1e-3));
         let f = pattern_at(p, p.offset + u * q, p.offset + v * q, su, sv);
         let mut j = Jac::zeros();
@@ -302,7 +303,7 @@ fn basis(s: &Px, tv: f64) -> SVector<f64, 6> {
 fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
     let mut beta = SVector::<f64, 6>::zeros();
     let mut normal = SMatrix::<f64, 6, 6>::zeros();
-    let censored = px.iter().any(|s| s.v >= 255.0 || s.v <= 0.0);
+    let censored = px.iter().any(Px::clipped);
     for pass in 0..if censored { 3 } else { 1 } {
         let mut ata = SMatrix::<f64, 6, 6>::zeros();
         let mut atb = SVector::<f64, 6>::zeros();
@@ -340,10 +341,11 @@ fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
         }
         beta = ata.cholesky()?.solve(&atb);
         normal = ata;
-        // Every clipped pixel predicted at or beyond its clip: the next pass's solution is this one.
-        // (Without clipped pixels there is no next pass, and nothing to check.)
+        // Every clipped pixel predicted at or beyond its clip: no clipped pixel pulls the planes any
+        // more (after the first pass, the next pass's solution would be this one exactly), and the
+        // passes stop. (Without clipped pixels there is no next pass, and nothing to check.)
         let short = |(s, (tv, _)): (&Px, &(f64, Jac))| {
-            (s.v >= 255.0 || s.v <= 0.0) && {
+            s.clipped() && {
                 let pred = basis(s, *tv).dot(&beta);
                 (s.v >= 255.0 && pred < 255.0) || (s.v <= 0.0 && pred > 0.0)
             }
@@ -377,7 +379,7 @@ fn evaluate(px: &[Px], t: &[(f64, Jac)], w: Option<&[f64]>) -> Option<Eval> {
 fn misfit_of(px: &[Px], t: &[(f64, Jac)], r: &[(f64, Jac)]) -> f64 {
     let (mut se, mut ne, mut sf, mut nf) = (0.0, 0usize, 0.0, 0usize);
     for ((s, (tv, _)), (r, _)) in px.iter().zip(t).zip(r) {
-        if s.v >= 255.0 || s.v <= 0.0 {
+        if s.clipped() {
             continue;
         }
         if *tv > 0.1 && *tv < 0.9 {
@@ -441,8 +443,8 @@ fn huber(r: &[(f64, Jac)]) -> (Vec<f64>, f64) {
 /// `max_pixels` pixels near the pattern's edges (a pseudo-random subsample of larger tags) and a sparse
 /// subsample of the flat ones. `None` when there is too little to fit, the
 /// fit fails, it moved a corner by more than half a cell (it did not converge on this tag), or more
-/// than the fraction `max_clipped` of its white side reads 255 (or of its black side 0), or its misfit is
-/// above `max_misfit`.
+/// than the fraction `max_clipped` of its white side reads 255 (or of its black side 0), or its paper's
+/// values are squeezed by a clip below 255 ([`compressed`]), or its misfit is above `max_misfit`.
 pub fn pattern_fit(
     img: &ImageView,
     corners: &[P2; 4],
@@ -491,7 +493,7 @@ pub fn pattern_fit(
         let start = x0 + (y.wrapping_mul(7919) >> 3) % pre;
         for x in (start..=x1).step_by(pre) {
             let (xf, yf) = (x as f64, y as f64);
-            let (u, v, gu, gv) = tag_point(&hinv, xf, yf, q);
+            let (u, v, gu, gv, _) = tag_point(&hinv, xf, yf, q);
             // (A point off the region, or not finite, is not read.)
             if !(u >= ulo && u <= uhi && v >= ulo && v <= uhi) {
                 continue;
@@ -562,10 +564,10 @@ pub fn pattern_fit(
     // Clipped paper (or crushed ink): the model's censored pixels make it identifiable in principle,
     // but on renders of hand-held footage (over-exposed paper, streaks, H.264) it moved the corners
     // away from the truth (docs/detect.md, "The pattern fit"); there the edges' own model stands. The
-    // test: the share of the pixels the start's pattern puts on the white side (above 0.9) that read at
-    // or above the white clip, and of those on the black side (below 0.1) at or below the black clip
-    // ([`clip_share`]). (On the sharp cells instead, the blurred pixels beside the edges dilute it: 25
-    // of the hand-held clip's 600 tags got worse.)
+    // tests: the share of the pixels the start's pattern puts on the white side (above 0.9) that read
+    // 255, and of those on the black side (below 0.1) that read 0; and a clip below 255, the paper's
+    // values squeezed ([`compressed`]). (On the sharp cells instead, the blurred pixels beside the edges
+    // dilute it: 25 of the hand-held clip's 600 tags got worse.)
     let mut hist = [[0usize; 256]; 2];
     for (s, (tv, _)) in px.iter().zip(&t) {
         if *tv > 0.9 {
