@@ -151,10 +151,23 @@ const CLEAR_LO: f64 = 0.25;
 fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Option<(f64, f64)> {
     let mut acc = 0.0;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for j in -1..=1 {
-        for i in -1..=1 {
-            let p = apply(h, [u + 0.2 * cell * i as f64, v + 0.2 * cell * j as f64])?;
-            let x = sample_bilinear(img, p[0], p[1])?;
+    // The samples' homogeneous points step by fixed vectors across the 3x3 pattern: one product here,
+    // then additions (the grid is read for every candidate quad).
+    let d = 0.2 * cell;
+    let row = |k: usize| [h[(k, 0)], h[(k, 1)], h[(k, 2)]];
+    let (r0, r1, r2) = (row(0), row(1), row(2));
+    let at = |r: [f64; 3], a: f64, b: f64| r[0] * a + r[1] * b + r[2];
+    let base = [at(r0, u - d, v - d), at(r1, u - d, v - d), at(r2, u - d, v - d)];
+    let (su, sv) = ([r0[0] * d, r1[0] * d, r2[0] * d], [r0[1] * d, r1[1] * d, r2[1] * d]);
+    for j in 0..3 {
+        for i in 0..3 {
+            let (fi, fj) = (i as f64, j as f64);
+            let q = |k: usize| base[k] + fi * su[k] + fj * sv[k];
+            let w = q(2);
+            if !(w.abs() > 1e-12) {
+                return None;
+            }
+            let x = sample_bilinear(img, q(0) / w, q(1) / w)?;
             acc += x;
             lo = lo.min(x);
             hi = hi.max(x);

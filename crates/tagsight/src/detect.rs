@@ -542,15 +542,13 @@ impl Detector {
             let t = ((pt[0] - a[0]) * dx + (pt[1] - a[1]) * dy) / (dx * dx + dy * dy).max(1e-9);
             t < h[0] - grow || t > h[1] + grow
         };
-        // The families' reading gates the refine stage after its first pass (corners then within a
+        // The families' reading gates the refine stage after a scout pass (corners then within a
         // fraction of a pixel): a quad whose reading there is far from every code of every family
-        // (`FamilyDecoder::could_read`) is not refined further — most quads are texture, and the later
-        // passes were most of their time.
+        // (`FamilyDecoder::could_read`) is not refined further — most quads are texture, and the
+        // refinement proper was most of their time. (The course tag has no gate: its decoder wants the
+        // refined corners.)
         let mut gated: Option<Reject> = None;
         let mut gate = |q: &[[f64; 2]; 4]| {
-            if course || candidates.is_empty() {
-                return true;
-            }
             let mut err = "no family reads it";
             for f in &candidates {
                 match f.could_read(gray, q, &quad.hidden, &p.family) {
@@ -563,7 +561,8 @@ impl Detector {
         };
         let refined = if p.refine_edges {
             let visible: Option<&dyn Fn(usize, [f64; 2]) -> bool> = quad.is_occluded().then_some(&visible);
-            let r = refine::refine_gated(search, &c, &rp, ruler, visible, &mut gate);
+            let gate: Option<refine::Gate> = (!course && !candidates.is_empty()).then_some(&mut gate);
+            let r = refine::refine_gated(search, &c, &rp, ruler, visible, gate);
             r.ok_or_else(|| gated.take().unwrap_or(Reject::RefineFailed))?
         } else {
             // Corners of the decimated quad fit: about a decimated pixel's uncertainty.

@@ -162,9 +162,10 @@ pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {
     if !(x >= 0.0 && y >= 0.0) {
         return None;
     }
-    let x0 = x.floor() as usize;
-    let y0 = y.floor() as usize;
-    if x0 + 1 >= img.width || y0 + 1 >= img.height {
+    // x, y >= 0: truncation is the floor (and no libm call; `as` saturates far outside the image).
+    let x0 = x as usize;
+    let y0 = y as usize;
+    if x0.saturating_add(1) >= img.width || y0.saturating_add(1) >= img.height {
         // Exactly on the last row/column is still inside.
         if x0 < img.width && y0 < img.height && (x - x0 as f64) == 0.0 && (y - y0 as f64) == 0.0 {
             return Some(img.get(x0, y0) as f64);

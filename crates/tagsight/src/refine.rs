@@ -48,7 +48,8 @@ crate::params! {
         /// ends the window grows, up to this. The detector caps it by the tag's geometry (1.5 cells of
         /// the course tag, one cell of the others: the next edge of the same sign is farther).
         max_radius: f64 = 24.0,
-        /// Upper bound on samples per edge.
+        /// Upper bound on samples per edge (a gated refinement's scout pass takes a quarter of it, see
+        /// [`refine_gated`]).
         max_samples: usize = 64,
         /// Use the tag's own border as a ruler to undo the edge shift of clipping and blur (see
         /// [`ruler`]); off: the corners are where the edges' gradient centroids put them.
@@ -578,7 +579,7 @@ pub fn refine_with(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
 ) -> Option<Refined> {
-    refine_full(img, corners, params, border, keep, false, &mut |_| true)
+    refine_full(img, corners, params, border, keep, false, None)
 }
 
 /// [`refine_with`] for a partly covered border (see [`crate::quad`]): edges measured where `keep` holds
@@ -592,19 +593,20 @@ pub fn refine_visible(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
 ) -> Option<Refined> {
-    refine_gated(img, corners, params, border, Some(keep), &mut |_| true)
+    refine_gated(img, corners, params, border, Some(keep), None)
 }
 
 /// The detector's refine stage: [`refine_ruled`], or with `visible` [`refine_visible`]; and `gate`, a test
-/// of the first pass's corners (already within a fraction of a pixel) that the caller can use to stop
-/// there: when it returns false, the later passes and the ruler are not run and the result is `None`.
+/// of a scout pass's corners (pass 1 with a quarter of the samples: already within a fraction of a
+/// pixel) that the caller can use to stop there: when it returns false, the refinement proper is not
+/// run and the result is `None`. With `None`, or a single pass, there is no scout.
 pub fn refine_gated(
     img: &ImageView,
     corners: &[P2; 4],
     params: &RefineParams,
     border: Option<&BorderRuler>,
     visible: Option<&dyn Fn(usize, P2) -> bool>,
-    gate: &mut dyn FnMut(&[P2; 4]) -> bool,
+    gate: Option<Gate>,
 ) -> Option<Refined> {
     match visible {
         Some(keep) => {
@@ -615,6 +617,83 @@ pub fn refine_gated(
     }
 }
 
+/// A test of a quad's corners that can stop its refinement (see [`refine_gated`]).
+pub type Gate<'a> = &'a mut dyn FnMut(&[P2; 4]) -> bool;
+
+/// The state the refine stage's passes carry from one to the next.
+#[derive(Clone)]
+struct Passes {
+    profile: Profile,
+    lines: [Option<Line>; 4],
+    noise: [EdgeNoise; 4],
+    c: [P2; 4],
+    radius: [f64; 4],
+    widest: f64,
+    halves: [f64; 4],
+}
+
+impl Passes {
+    fn new(corners: &[P2; 4], params: &RefineParams, check_profile: bool) -> Self {
+        Passes {
+            profile: Profile { on: check_profile, ..Default::default() },
+            lines: [None; 4],
+            noise: [EdgeNoise::default(); 4],
+            c: *corners,
+            radius: [params.search_radius; 4],
+            widest: params.search_radius,
+            halves: [0.0; 4],
+        }
+    }
+
+    /// One pass: every edge measured about the current corners (`step` px across it), the corners
+    /// moved to where the fitted lines meet.
+    fn run(
+        &mut self,
+        img: &ImageView,
+        params: &RefineParams,
+        step: f64,
+        keep: &dyn Fn(usize, P2) -> bool,
+    ) -> Option<()> {
+        let max_radius = params.max_radius.max(params.search_radius);
+        let c = self.c;
+        let mut new_lines = [None; 4];
+        for i in 0..4 {
+            let (a, b) = (c[i], c[(i + 1) % 4]);
+            let (line, profile) = (self.lines[i], &mut self.profile);
+            let mut measure = |r: f64| {
+                // At most 128 samples across: the step grows with a wide window.
+                let st = step.max(r / 64.0);
+                match measure_edge(img, a, b, line, r, st, params, &|pt| keep(i, pt), profile) {
+                    Some(m) => Some(m),
+                    None => measure_edge(img, a, b, line, r, st, params, &|_| true, profile),
+                }
+            };
+            let (mut l, mut half, mut nz, mut cut) = measure(self.radius[i])?;
+            // Most of the edge's runs are cut by the window: the edge is wider than it (motion blur), so read
+            // it again in a window that holds it, up to `max_radius`.
+            while cut && self.radius[i] < max_radius {
+                self.radius[i] = (2.0 * self.radius[i]).min(max_radius);
+                self.widest = self.widest.max(self.radius[i]);
+                match measure(self.radius[i]) {
+                    Some(m) => (l, half, nz, cut) = m,
+                    None => break,
+                }
+            }
+            self.halves[i] = half;
+            self.noise[i] = nz;
+            new_lines[i] = Some(l);
+            self.radius[i] = (half + 1.5).clamp(1.5, max_radius.max(params.search_radius.max(2.0) * 2.0));
+        }
+        for i in 0..4 {
+            // Corner i joins edge i-1 (into it) and edge i (out of it).
+            self.c[i] = intersect(new_lines[(i + 3) % 4].as_ref().unwrap(), new_lines[i].as_ref().unwrap())?;
+        }
+        self.lines = new_lines;
+        self.profile.learn();
+        Some(())
+    }
+}
+
 fn refine_full(
     img: &ImageView,
     corners: &[P2; 4],
@@ -622,59 +701,27 @@ fn refine_full(
     border: Option<&BorderRuler>,
     keep: &dyn Fn(usize, P2) -> bool,
     check_profile: bool,
-    gate: &mut dyn FnMut(&[P2; 4]) -> bool,
+    gate: Option<Gate>,
 ) -> Option<Refined> {
-    let mut profile = Profile { on: check_profile, ..Default::default() };
-    let mut lines: [Option<Line>; 4] = [None; 4];
-    let mut noise = [EdgeNoise::default(); 4];
-    let mut c = *corners;
     // Pass 1 searches the whole window coarsely; later passes sit on the fitted line, with a window
     // that holds the measured edge profile (half-width + 1.5 px) and a fine step.
-    let mut radius = [params.search_radius; 4];
-    let max_radius = params.max_radius.max(params.search_radius);
-    let mut widest = params.search_radius;
-    let mut halves = [0.0f64; 4];
-    for it in 0..params.iterations.max(1) {
-        let step = if it == 0 { (2.0 * params.step).min(0.5) } else { params.step };
-        let mut new_lines = [None; 4];
-        for i in 0..4 {
-            let (a, b) = (c[i], c[(i + 1) % 4]);
-            let mut measure = |r: f64| {
-                // At most 128 samples across: the step grows with a wide window.
-                let st = step.max(r / 64.0);
-                match measure_edge(img, a, b, lines[i], r, st, params, &|pt| keep(i, pt), &mut profile) {
-                    Some(m) => Some(m),
-                    None => measure_edge(img, a, b, lines[i], r, st, params, &|_| true, &mut profile),
-                }
-            };
-            let (mut l, mut half, mut nz, mut cut) = measure(radius[i])?;
-            // Most of the edge's runs are cut by the window: the edge is wider than it (motion blur), so read
-            // it again in a window that holds it, up to `max_radius`.
-            while cut && radius[i] < max_radius {
-                radius[i] = (2.0 * radius[i]).min(max_radius);
-                widest = widest.max(radius[i]);
-                match measure(radius[i]) {
-                    Some(m) => (l, half, nz, cut) = m,
-                    None => break,
-                }
-            }
-            halves[i] = half;
-            noise[i] = nz;
-            new_lines[i] = Some(l);
-            radius[i] = (half + 1.5).clamp(1.5, max_radius.max(params.search_radius.max(2.0) * 2.0));
-        }
-        let mut nc = c;
-        for i in 0..4 {
-            // Corner i joins edge i-1 (into it) and edge i (out of it).
-            nc[i] = intersect(new_lines[(i + 3) % 4].as_ref().unwrap(), new_lines[i].as_ref().unwrap())?;
-        }
-        lines = new_lines;
-        c = nc;
-        profile.learn();
-        if it == 0 && params.iterations > 1 && !gate(&c) {
+    let mut st = Passes::new(corners, params, check_profile);
+    let coarse_step = (2.0 * params.step).min(0.5);
+    // The gate first sees a scout pass: pass 1 with a quarter of the samples along each edge, which
+    // brings the corners within a fraction of a pixel too. Every candidate quad pays for it, most of
+    // them texture that the gate turns away; a quad it lets through is refined from its coarse corners
+    // as if there had been no scout (a scout that fails to measure decides nothing).
+    if let (Some(gate), true) = (gate, params.iterations > 1) {
+        let mut scout = st.clone();
+        let sp = RefineParams { max_samples: (params.max_samples / 4).max(8), ..params.clone() };
+        if scout.run(img, &sp, coarse_step, keep).is_some() && !gate(&scout.c) {
             return None;
         }
     }
+    for it in 0..params.iterations.max(1) {
+        st.run(img, params, if it == 0 { coarse_step } else { params.step }, keep)?;
+    }
+    let Passes { lines, noise, mut c, widest, halves, .. } = st;
     let centroid = c;
     let mut blur_wide = false;
     if let (true, Some(b)) = (params.ruler, border) {
@@ -1059,6 +1106,33 @@ mod tests {
             let e = ((r[i][0] - poly[i][0]).powi(2) + (r[i][1] - poly[i][1]).powi(2)).sqrt();
             assert!(e < 0.03, "corner {i}: {:?} vs {:?} ({e})", r[i], poly[i]);
         }
+    }
+
+    #[test]
+    fn the_gate_sees_a_scout_pass_and_changes_nothing_it_lets_through() {
+        // The scout's corners are already within a fraction of a pixel; a quad the gate turns away is
+        // not refined; one it lets through is refined exactly as without a gate.
+        let poly = [[20.3, 15.7], [70.6, 22.1], [64.2, 71.9], [13.8, 63.4]];
+        let (w, h) = (90, 90);
+        let d = render_polygon(w, h, &poly);
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let coarse = [[21.0, 16.5], [69.5, 23.0], [63.0, 71.0], [14.5, 62.5]];
+        let p = RefineParams { ruler: false, ..RefineParams::default() };
+        let mut seen = None;
+        let mut no = |q: &[P2; 4]| {
+            seen = Some(*q);
+            false
+        };
+        assert!(refine_gated(&img, &coarse, &p, None, None, Some(&mut no)).is_none());
+        let scout = seen.expect("the gate was asked");
+        for i in 0..4 {
+            let e = (scout[i][0] - poly[i][0]).hypot(scout[i][1] - poly[i][1]);
+            assert!(e < 0.25, "scout corner {i}: {e} px off");
+        }
+        let mut yes = |_: &[P2; 4]| true;
+        let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut yes)).expect("refined");
+        let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
+        assert_eq!(gated.corners, plain.corners);
     }
 
     #[test]

@@ -487,7 +487,8 @@ pub fn pattern_fit(
     // A large tag: every `pre`-th pixel of each row (each row's start shifted) is a candidate, so the
     // scan stays near 8 candidates per pixel of the budget.
     let area = ((x1 - x0 + 1) * (y1 - y0 + 1)) as f64;
-    let pre = ((area / (8 * max_pixels.max(64)) as f64).sqrt().floor() as usize).max(1);
+    // (The stride is along rows only, so it is the area's ratio itself, not its square root.)
+    let pre = ((area / (8 * max_pixels.max(64)) as f64).floor() as usize).max(1);
     for y in y0..=y1 {
         let row = img.row(y);
         let start = x0 + (y.wrapping_mul(7919) >> 3) % pre;
