@@ -711,14 +711,24 @@ fn refine_full(
     // brings the corners within a fraction of a pixel too. Every candidate quad pays for it, most of
     // them texture that the gate turns away; a quad it lets through is refined from its coarse corners
     // as if there had been no scout (a scout that fails to measure decides nothing).
+    // On a quad whose sides are all at most that many samples long the scout *is* pass 1, and is kept.
+    let mut first = 0;
     if let (Some(gate), true) = (gate, params.iterations > 1) {
         let mut scout = st.clone();
         let sp = RefineParams { max_samples: (params.max_samples / 4).max(8), ..params.clone() };
-        if scout.run(img, &sp, coarse_step, keep).is_some() && !gate(&scout.c) {
+        let is_pass_1 = (0..4).all(|i| {
+            let (a, b) = (corners[i], corners[(i + 1) % 4]);
+            (a[0] - b[0]).hypot(a[1] - b[1]) < (sp.max_samples + 1) as f64
+        });
+        let measured = scout.run(img, &sp, coarse_step, keep).is_some();
+        if measured && !gate(&scout.c) || !measured && is_pass_1 {
             return None;
         }
+        if is_pass_1 {
+            (st, first) = (scout, 1);
+        }
     }
-    for it in 0..params.iterations.max(1) {
+    for it in first..params.iterations.max(1) {
         st.run(img, params, if it == 0 { coarse_step } else { params.step }, keep)?;
     }
     let Passes { lines, noise, mut c, widest, halves, .. } = st;
@@ -1111,7 +1121,8 @@ mod tests {
     #[test]
     fn the_gate_sees_a_scout_pass_and_changes_nothing_it_lets_through() {
         // The scout's corners are already within a fraction of a pixel; a quad the gate turns away is
-        // not refined; one it lets through is refined exactly as without a gate.
+        // not refined; one it lets through is refined exactly as without a gate (from its coarse
+        // corners, or from the scout where that is pass 1).
         let poly = [[20.3, 15.7], [70.6, 22.1], [64.2, 71.9], [13.8, 63.4]];
         let (w, h) = (90, 90);
         let d = render_polygon(w, h, &poly);
@@ -1130,6 +1141,14 @@ mod tests {
             assert!(e < 0.25, "scout corner {i}: {e} px off");
         }
         let mut yes = |_: &[P2; 4]| true;
+        let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut yes)).expect("refined");
+        let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
+        assert_eq!(gated.corners, plain.corners);
+        // A quad of 14 px sides: the scout is pass 1 itself, and is kept.
+        let small = [[30.3, 30.7], [44.6, 31.1], [44.2, 45.4], [29.8, 44.9]];
+        let d = render_polygon(w, h, &small);
+        let img = ImageView::gray(&d, w, h).unwrap();
+        let coarse = [[30.8, 31.2], [44.1, 31.5], [43.7, 44.9], [30.2, 44.4]];
         let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut yes)).expect("refined");
         let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
         assert_eq!(gated.corners, plain.corners);
