@@ -278,10 +278,11 @@ _S_CURVE_MISREAD = [124, 247, 298, 446, 467, 647, 673, 693, 798, 886, 1026]
 
 
 def test_the_tone_free_model_rules_out_hidden_cells_before_certainty():
-    # Opt-in (decode_tau_certain=20): under blur, a shift of the quad's edges and any monotone tone
-    # response (decode/tone.rs), an ID with those cells black explains each render better: the tag is
-    # reported unsure, the truth among its candidates.
-    det = tagsight.Detector(decode_tau_certain=20)
+    # On by default (decode_tau_certain=20, where the corners bend by over decode_min_corner_blur=0.2
+    # cell): under blur, a shift of the quad's edges and any monotone tone response (decode/tone.rs), an
+    # ID with those cells black explains each render better: the tag is reported unsure, the truth
+    # among its candidates.
+    det = tagsight.Detector()
     reported = 0
     for i in _S_CURVE_MISREAD:
         img, truth_id = _s_curve_stress_render(i)
@@ -289,14 +290,24 @@ def test_the_tone_free_model_rules_out_hidden_cells_before_certainty():
         reported += len(dets)
         assert all(d.id == truth_id for d in _certain(dets, truth_id)), i
     assert reported >= 10  # reported unsure rather than dropped
-    # Off (the default): the checks alone misread them.
+    # Off: the checks alone misread them.
+    off = tagsight.Detector(decode_tau_certain=0)
     wrong = sum(d.id_certain and d.id != t for i in _S_CURVE_MISREAD[:4]
-                for img, t in [_s_curve_stress_render(i)] for d in tagsight.detect(img))
+                for img, t in [_s_curve_stress_render(i)] for d in off.detect(img))
     assert wrong >= 3
-    # A sharp tag stays certain: every alternative fits far worse.
+    # The trigger: with it at 0.35 cell (above the bend of most of these renders' corners) the test is
+    # not run on them, and they are misread again.
+    loose = tagsight.Detector(decode_min_corner_blur=0.35)
+    wrong = sum(d.id_certain and d.id != t for i in _S_CURVE_MISREAD
+                for img, t in [_s_curve_stress_render(i)] for d in loose.detect(img))
+    assert wrong >= 2
+    # A sharp tag stays certain: its corners show no blur to hide a cell in (the test is not run: an
+    # infinite margin), and when the test is run anyway every alternative fits far worse.
     img, _ = _over_exposed(7, blur=0, exposure=1.0)
     d = det.detect(img)
-    assert [(x.id, x.id_certain) for x in d] == [(7, True)] and d[0].llr_margin > 100, d
+    assert [(x.id, x.id_certain) for x in d] == [(7, True)] and d[0].llr_margin == float("inf"), d
+    d = tagsight.Detector(decode_min_corner_blur=0).detect(img)
+    assert [(x.id, x.id_certain) for x in d] == [(7, True)] and 100 < d[0].llr_margin < float("inf"), d
 
 
 def test_expect_id_reads_degraded_tags_only_when_compatible():

@@ -793,10 +793,11 @@ impl Detector {
     }
 
     /// A reading the checks accept, with its candidates mask and log-likelihood ratio: certain unless
-    /// the opt-in tone-free test (`decode_tau_certain`, see `decode::tone_free_ll`) finds an ID in use it
-    /// could be with black cells hidden that explains the image within `tau_certain` nats (a steep
-    /// S-curve after blur hides them from the checks). Those IDs are then its candidates, the most
-    /// likely its `id`, unless a prior among them settles it.
+    /// the tone-free test (`decode_tau_certain`, see `decode::tone_free_ll`; run where the corners show
+    /// blur, `decode_min_corner_blur`) finds an ID in use it could be with black cells hidden that
+    /// explains the image within `tau_certain` nats (a steep S-curve after blur hides them from the
+    /// checks). Those IDs are then its candidates, the most likely its `id`, unless a prior among them
+    /// settles it.
     fn certify(
         &self,
         gray: &ImageView,
@@ -814,6 +815,10 @@ impl Detector {
         }
         // The reading's corners (those of its grid) back in the order the cells were read.
         let image_order: [[f64; 2]; 4] = std::array::from_fn(|i| d.corners[(i + 4 - d.rotation) % 4]);
+        // Corners that show no blur a cell could hide in, whatever the tone curve: nothing to test.
+        if decode::corner_blur(gray, &image_order, unknown).is_some_and(|b| b <= p.decode.min_corner_blur) {
+            return certain;
+        }
         let Some(ll) = decode::tone_free_ll(gray, &image_order, d.rotation, d.id, hidden, &p.decode, unknown) else {
             return certain;
         };

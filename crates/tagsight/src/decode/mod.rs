@@ -35,7 +35,7 @@ pub(crate) use likelihood::soft_read;
 use model::*;
 use sampling::*;
 pub(crate) use sampling::{estimate_bloom, fit_plane, plane_at, quick_check, read_cells, Grids};
-pub(crate) use tone::tone_free_ll;
+pub(crate) use tone::{corner_blur, tone_free_ll};
 
 crate::params! {
     /// Parameters of the decode stage.
@@ -117,14 +117,23 @@ crate::params! {
         /// Likelihood reading: the noise floor (fraction of the contrast) under the model's residuals, so
         /// that a crisp render's near-zero residuals do not make every ratio infinite.
         noise_floor: f64 = 0.02,
-        /// Opt-in (0 = off): a reading the checks accept is certain only when, under the tone-free
-        /// image-formation model (`tone::tone_free_ll`: blur, a shift of the quad's edges, then any
-        /// monotone tone response), every ID in use that it could be with black ID cells hidden fits
-        /// worse by at least this many nats; otherwise those IDs are its candidates and it is unsure.
-        /// At 20 on the stress sets: 1 wrong certain ID in 25,000 renders (28 with it off), 35 of 8,139
-        /// right ones made unsure; but about 2x the time per tag, and 63 of Tag0's 375 certain
-        /// readings made unsure (docs/detect.md, step 10).
-        tau_certain: f64 = 0.0,
+        /// A reading the checks accept is certain only when, under the tone-free image-formation model
+        /// (`tone::tone_free_ll`: blur, a shift of the quad's edges, then any monotone tone response),
+        /// every ID in use that it could be with black ID cells hidden fits worse by at least this many
+        /// nats; otherwise those IDs are its candidates and it is unsure (0 = off). Run only where the
+        /// tag's corners show a blur that could hide a cell (`min_corner_blur`). At 20, on the stress
+        /// sets: 1 wrong certain ID in 25,000 renders (25 with it off; the one left is a tag at the
+        /// image's edge); on `Tag0.mp4` 371 of the 375 certain readings stay certain (docs/detect.md,
+        /// step 10).
+        tau_certain: f64 = 20.0,
+        /// The tone-free test (`tau_certain`) runs only where the tag's outer corners show a blur before
+        /// the tone response above this (cells; `tone::corner_blur`: how far the image's level set
+        /// through the edges bends inside each corner, as a tone curve cannot change). The 25 S-curve
+        /// readings the checks got wrong bend 0.28-0.52 cells; Tag0's certain readings 0.15 in median,
+        /// 0.24 at p90 and 0.35 at most; 0.2 keeps a margin of 0.08 below the smallest wrong one and
+        /// tests 82 of Tag0's 375 (at 0.25: 34 tested, but a margin of 0.03; at 0.3 two wrong IDs get
+        /// through).
+        min_corner_blur: f64 = 0.2,
     }
 }
 

@@ -365,3 +365,28 @@ fn the_quick_check_allows_the_coarse_corners_error_and_rejects_a_dark_ring_cell(
     let view = ImageView::gray(&img, 68, 68).unwrap();
     assert!(!quick_check(&view, &base, p.min_contrast, p.quick_min_ring, 1.0));
 }
+
+#[test]
+fn the_corners_show_the_blur_before_any_tone_curve() {
+    // A 56 px tag (7 px cells): sharp, its corners bend by under 0.15 cell (the pixels' area rounds them), through a steep
+    // S-curve too; box-blurred by about 0.3 cell (6 passes of a 3x3 box: σ = 2 px) and then through the
+    // S-curve, which makes the edges look sharp again, the corners still bend by over 0.2 cell (the
+    // tone-free test's trigger, `min_corner_blur`), as much as without the curve.
+    let base = [[20.0, 20.0], [76.0, 20.0], [76.0, 76.0], [20.0, 76.0]];
+    let h = square_to_quad(&base).unwrap();
+    let s_curve = |v: u8| {
+        let f = |x: f64| 1.0 / (1.0 + (-12.0 * (x - 0.5)).exp());
+        (255.0 * (f(v as f64 / 255.0) - f(0.0)) / (f(1.0) - f(0.0))).round() as u8
+    };
+    let bend = |img: &[u8]| corner_blur(&ImageView::gray(img, 96, 96).unwrap(), &base, &Unknown::NONE).expect("measured");
+    for id in [3u32, 15] {
+        let sharp = render_tag(96, 96, id, &h);
+        let curved: Vec<u8> = sharp.iter().map(|&v| s_curve(v)).collect();
+        assert!(bend(&sharp) < 0.15 && bend(&curved) < 0.15, "id {id}: {} {}", bend(&sharp), bend(&curved));
+        let mut blurred = sharp.clone();
+        box_blur(&mut blurred, 96, 96, 6);
+        let curved: Vec<u8> = blurred.iter().map(|&v| s_curve(v)).collect();
+        let (b, c) = (bend(&blurred), bend(&curved));
+        assert!(b > 0.2 && c > 0.2 && (b - c).abs() < 0.1, "id {id}: blurred {b}, then the S-curve {c}");
+    }
+}

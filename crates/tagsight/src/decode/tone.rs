@@ -19,21 +19,24 @@
 //! reading and once under its best alternative. A hypothesis's score is its profile log-likelihood
 //! under Gaussian noise of unknown level, `−(n/2)·ln(SSE/n + σ0²)`, as in the likelihood reading.
 //!
-//! Off by default (`DecodeParams::tau_certain` = 0): at 20 nats it removes 27 of the 28 wrong certain
-//! IDs of the stress sets (25,000 renders), but it costs about 2x the detection time per tag and, on
-//! `Tag0.mp4`, 63 of the 375 certain readings, sharp frames that a person reads at once (a Gaussian
-//! blur along the tag's axes does not fit real footage's blur, glare and codec well enough); see
-//! docs/detect.md, step 10.
+//! On by default (`DecodeParams::tau_certain` = 20 nats), where the tag's corners show a blur a cell
+//! could hide in ([`corner_blur`] above `DecodeParams::min_corner_blur` = 0.2 cell: a monotone tone
+//! curve keeps the image's level sets, so the corners' bend is the blur's whatever the curve). It
+//! leaves 1 wrong certain ID of the 25 the checks made on the stress sets (25,000 renders; the one left
+//! is a tag at the image's edge) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about 1 to 6
+//! samples per pixel of the cell (4 to 6 per cell), where 4 on every tag had made 63 of Tag0's readings
+//! unsure. See docs/detect.md, step 10.
 
 use super::*;
 
-/// Samples per cell along each axis. Two resolve too little of the geometry: on Tag0 a blur of a cell
-/// and a step-like tone response then fit a sharp tag with one black ID cell as well as the truth.
-const PER_CELL: usize = 4;
-/// The samples cover the tag and half a cell of paper around it (without the paper and the outer half
-/// of the border, margins on Tag0 fell from a median of 55 nats to 47 and their 10th percentile from
-/// 29 to 3): positions per axis.
-const N_AXIS: usize = (GRID + 1) * PER_CELL;
+/// Samples per cell along each axis: about one per pixel of the cell, from 4 to 6. Two resolve too little
+/// of the geometry: on Tag0 a blur of a cell and a step-like tone response then fit a sharp tag with one
+/// black ID cell as well as the truth; 4 on every tag made 63 of Tag0's 375 certain readings unsure, 6
+/// on its cells of 11-25 px 5 (finer than a pixel adds only interpolation). The samples cover the tag
+/// and half a cell of paper around it (without the paper and the outer half of the border, margins on
+/// Tag0 fell from a median of 55 nats to 47 and their 10th percentile from 29 to 3): (GRID + 1) x per
+/// positions per axis.
+const PER_CELL: (usize, usize) = (4, 6);
 /// The blur standard deviations searched, per axis (cells).
 const SIGMAS: [f64; 7] = [0.08, 0.2, 0.33, 0.5, 0.7, 0.95, 1.3];
 /// The shifts of the quad's edges searched (cells; positive: the tag is smaller than the quad found).
@@ -46,8 +49,8 @@ const REGISTRATION_BIAS: f64 = 110.0;
 const BINS: usize = 512;
 
 /// Sample position `i` along an axis, in cells from the tag's top-left corner.
-fn pos(i: usize) -> f64 {
-    -0.5 + (i as f64 + 0.5) / PER_CELL as f64
+fn pos(i: usize, per: usize) -> f64 {
+    -0.5 + (i as f64 + 0.5) / per as f64
 }
 
 /// Φ, the standard normal distribution function (Abramowitz and Stegun 7.1.26 for erf; error below
@@ -67,10 +70,10 @@ fn phi(x: f64) -> f64 {
 
 /// The fraction of a 1-D Gaussian of standard deviation `s` centred at each sample position that falls
 /// in cell `c` (`[c, c + 1]`), for every position and cell.
-fn weights(s: f64) -> [[f64; GRID]; N_AXIS] {
-    let mut w = [[0.0; GRID]; N_AXIS];
+fn weights(s: f64, per: usize) -> Vec<[f64; GRID]> {
+    let mut w = vec![[0.0; GRID]; (GRID + 1) * per];
     for (i, row) in w.iter_mut().enumerate() {
-        let x = pos(i);
+        let x = pos(i, per);
         for (c, v) in row.iter_mut().enumerate() {
             *v = phi((x - c as f64) / s) - phi((x - c as f64 - 1.0) / s);
         }
@@ -111,6 +114,110 @@ fn isotonic_sse(l: &[f64], o: &[f64]) -> f64 {
     (ss - blocks.iter().map(|&(cn, cs)| cs * cs / cn).sum::<f64>()).max(0.0)
 }
 
+/// The blur before the tone response, in cells, as the tag's outer corners show it: the largest, over
+/// the four corners, of how far inside the corner of its two edges the image's level set bends away
+/// along the bisector.
+///
+/// A monotone tone response keeps the image's level sets, so their shape is the blur's whatever the
+/// curve. At a right-angled corner blurred by a Gaussian of σ, the level set through a straight edge's
+/// line (any level from 0.16 to 0.84) cuts the bisector 0.5σ–1.05σ inside the lines' corner; a sharp
+/// corner, 0. The level used is halfway between the paper a cell outside each edge and the border a cell
+/// inside it; each edge's crossing of it is the median of five profiles along its normal, 0.9–1.3 cells
+/// from the corner, so the measure is relative to where the edges' own level lines run, not to where the
+/// corners were fitted. `None` when no corner could be measured (covered, outside the image).
+pub(crate) fn corner_blur(img: &ImageView, corners: &[[f64; 2]; 4], unknown: &Unknown) -> Option<f64> {
+    type V = [f64; 2];
+    let (add, sc) = (|a: V, b: V| [a[0] + b[0], a[1] + b[1]], |a: V, k: f64| [a[0] * k, a[1] * k]);
+    let dot = |a: V, b: V| a[0] * b[0] + a[1] * b[1];
+    let unit = |a: V| {
+        let n = dot(a, a).sqrt();
+        [a[0] / n, a[1] / n]
+    };
+    let side = (0..4)
+        .map(|i| {
+            let (a, b) = (corners[i], corners[(i + 1) % 4]);
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        })
+        .sum::<f64>()
+        / 4.0;
+    let cell = side / GRID as f64;
+    if !(cell > 1.0) {
+        return None;
+    }
+    let value = |p: V| sample_bilinear(img, p[0], p[1]);
+    let median = |mut v: Vec<f64>| -> Option<f64> {
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_unstable_by(f64::total_cmp);
+        Some(v[v.len() / 2])
+    };
+    // Where the image first falls below `lv` going from `p + lo·d` towards `p + hi·d` (0.1 px steps).
+    let crossing = |p: V, d: V, lo: f64, hi: f64, lv: f64| -> Option<f64> {
+        let n = ((hi - lo) / 0.1) as usize;
+        let mut prev = value(add(p, sc(d, lo)))?;
+        if prev < lv {
+            return None;
+        }
+        for k in 1..=n {
+            let s = lo + k as f64 * 0.1;
+            let v = value(add(p, sc(d, s)))?;
+            if v < lv {
+                return Some(s - 0.1 + 0.1 * (prev - lv) / (prev - v));
+            }
+            prev = v;
+        }
+        None
+    };
+    // The cells at each corner (image order: corner 0 at cell (0, 0), 1 at (0, 7), 2 at (7, 7), 3 at (7, 0)).
+    let at = [(0, 0), (0, 7), (7, 7), (7, 0)];
+    let mut worst: Option<f64> = None;
+    for i in 0..4 {
+        let (r0, c0) = at[i];
+        if (-1..=1).any(|dr| (-1..=1).any(|dc| unknown.has(r0 + dr, c0 + dc))) {
+            continue;
+        }
+        let p = corners[i];
+        let e1 = unit(add(corners[(i + 1) % 4], sc(p, -1.0)));
+        let e2 = unit(add(corners[(i + 3) % 4], sc(p, -1.0)));
+        let b = unit(add(e1, e2));
+        let n1 = unit(add(b, sc(e1, -dot(b, e1))));
+        let n2 = unit(add(b, sc(e2, -dot(b, e2))));
+        let along = |k: usize| (0.75 + 0.125 * k as f64) * cell;
+        let level = |depth: f64| {
+            let v: Vec<f64> = [(e1, n1), (e2, n2)]
+                .iter()
+                .flat_map(|&(e, n)| (0..5).filter_map(move |k| value(add(add(p, sc(e, along(k))), sc(n, depth)))))
+                .collect();
+            median(v)
+        };
+        let (Some(white), Some(black)) = (level(-cell), level(cell)) else { continue };
+        if white - black < 10.0 {
+            continue;
+        }
+        let lv = 0.5 * (white + black);
+        let offset = |e: V, n: V| {
+            let v: Vec<f64> = (0..5)
+                .filter_map(|k| crossing(add(p, sc(e, (0.9 + 0.1 * k as f64) * cell)), n, -cell, 1.2 * cell, lv))
+                .collect();
+            median(v)
+        };
+        let (Some(o1), Some(o2), Some(t)) = (offset(e1, n1), offset(e2, n2), crossing(p, b, -cell, 1.8 * cell, lv))
+        else {
+            continue;
+        };
+        // Where the two level lines n1·q = o1, n2·q = o2 meet, along the bisector.
+        let det = n1[0] * n2[1] - n1[1] * n2[0];
+        if det.abs() < 1e-6 {
+            continue;
+        }
+        let q = [(o1 * n2[1] - o2 * n1[1]) / det, (n1[0] * o2 - n2[0] * o1) / det];
+        let bend = (t - dot(q, b)) / cell;
+        worst = Some(worst.map_or(bend, |w: f64| w.max(bend)));
+    }
+    worst
+}
+
 /// Under the tone-free model, the log-likelihood (nats) of every ID at rotation `k` (quarter turns
 /// clockwise, as [`Decoded::rotation`]) relative to the ID `id` (0 for it; −∞ for IDs not tried), for
 /// the IDs in `alternatives` (a bit per ID). The quad's corners are in image order, clockwise on
@@ -127,16 +234,21 @@ pub(crate) fn tone_free_ll(
 ) -> Option<[f64; tag::NUM_IDS as usize]> {
     let h = square_to_quad(corners)?;
     let g = GRID as f64;
+    let side = (0..4).map(|i| (corners[i][0] - corners[(i + 1) % 4][0]).hypot(corners[i][1] - corners[(i + 1) % 4][1]));
+    let per = ((side.sum::<f64>() / (4.0 * g)).round() as usize).clamp(PER_CELL.0, PER_CELL.1);
+    let n_axis = (GRID + 1) * per;
+    let pos = |i: usize| pos(i, per);
+    let weights = |s: f64| weights(s, per);
     // The sample positions (by index), those in unknown cells left out.
-    let idx: Vec<(usize, usize)> = (0..N_AXIS * N_AXIS)
-        .map(|q| (q / N_AXIS, q % N_AXIS))
+    let idx: Vec<(usize, usize)> = (0..n_axis * n_axis)
+        .map(|q| (q / n_axis, q % n_axis))
         .filter(|&(j, i)| !unknown.has(pos(j).floor() as i32, pos(i).floor() as i32))
         .filter(|&(j, i)| {
             // Outside the image: not seen, left out like a cell under an occluder.
             apply(&h, [pos(i) / g, pos(j) / g]).is_some_and(|p| sample_bilinear(img, p[0], p[1]).is_some())
         })
         .collect();
-    if idx.len() < N_AXIS * N_AXIS / 2 {
+    if idx.len() < n_axis * n_axis / 2 {
         return None;
     }
     // The image at the samples with the quad's outer edges moved inwards by (dx, dy) cells (outwards
@@ -171,12 +283,12 @@ pub(crate) fn tone_free_ll(
             ID_CELLS.iter().copied().filter(|&(r, c)| !p[r][c]).collect()
         })
         .collect();
-    let wts: Vec<[[f64; GRID]; N_AXIS]> = SIGMAS.iter().map(|&s| weights(s)).collect();
+    let wts: Vec<Vec<[f64; GRID]>> = SIGMAS.iter().map(|&s| weights(s)).collect();
     // L of the all-white-ID pattern (1 minus the blurred black cells) for blur (σx, σy) = (SIGMAS[a],
     // SIGMAS[b]).
-    type W = [[f64; GRID]; N_AXIS];
+    type W = [[f64; GRID]];
     let base_for = |wx: &W, wy: &W| -> Vec<f64> {
-        let mut rows = [[0.0; GRID]; N_AXIS];
+        let mut rows = vec![[0.0; GRID]; n_axis];
         for (i, ri) in rows.iter_mut().enumerate() {
             for (r, v) in ri.iter_mut().enumerate() {
                 *v = (0..GRID).filter(|&c| !white[r][c]).map(|c| wx[i][c]).sum();
