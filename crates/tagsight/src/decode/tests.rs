@@ -378,7 +378,8 @@ fn the_corners_show_the_blur_before_any_tone_curve() {
         let f = |x: f64| 1.0 / (1.0 + (-12.0 * (x - 0.5)).exp());
         (255.0 * (f(v as f64 / 255.0) - f(0.0)) / (f(1.0) - f(0.0))).round() as u8
     };
-    let bend = |img: &[u8]| corner_blur(&ImageView::gray(img, 96, 96).unwrap(), &base, &Unknown::NONE).expect("measured");
+    let bend =
+        |img: &[u8]| corner_blur(&ImageView::gray(img, 96, 96).unwrap(), &base, &Unknown::NONE).expect("measured");
     for id in [3u32, 15] {
         let sharp = render_tag(96, 96, id, &h);
         let curved: Vec<u8> = sharp.iter().map(|&v| s_curve(v)).collect();
