@@ -83,11 +83,17 @@ fn weights(s: f64, per: usize) -> Vec<[f64; GRID]> {
 
 /// The least sum of squares of `o` about a non-decreasing function of `l` (both in 0..1): the
 /// samples binned by `l`, then pool-adjacent-violators on the bins' means, weighted by their counts.
+#[cfg(test)]
 fn isotonic_sse(l: &[f64], o: &[f64]) -> f64 {
+    isotonic_sse_of(l.iter().copied().zip(o.iter().copied()))
+}
+
+/// [`isotonic_sse`] of the pairs `(l, o)` as they come (no buffer: the fit runs some 450 times a tag).
+fn isotonic_sse_of(pairs: impl Iterator<Item = (f64, f64)>) -> f64 {
     let mut n = [0.0f64; BINS];
     let mut s = [0.0f64; BINS];
     let mut ss = 0.0;
-    for (&li, &oi) in l.iter().zip(o) {
+    for (li, oi) in pairs {
         let b = ((li * BINS as f64) as usize).min(BINS - 1);
         n[b] += 1.0;
         s[b] += oi;
@@ -95,23 +101,27 @@ fn isotonic_sse(l: &[f64], o: &[f64]) -> f64 {
     }
     // Blocks of pooled bins: (count, sum). The fitted value of a block is its mean, and
     // SSE = Σo² − Σ_blocks sum²/count.
-    let mut blocks: Vec<(f64, f64)> = Vec::with_capacity(BINS);
+    let mut blocks = [(0.0f64, 0.0f64); BINS];
+    let mut len = 0;
     for b in 0..BINS {
         if n[b] == 0.0 {
             continue;
         }
         let (mut cn, mut cs) = (n[b], s[b]);
-        while let Some(&(pn, ps)) = blocks.last() {
-            if ps / pn <= cs / cn {
+        while len > 0 {
+            let (pn, ps) = blocks[len - 1];
+            // (Means compared without dividing: both counts are positive.)
+            if ps * cn <= cs * pn {
                 break;
             }
             cn += pn;
             cs += ps;
-            blocks.pop();
+            len -= 1;
         }
-        blocks.push((cn, cs));
+        blocks[len] = (cn, cs);
+        len += 1;
     }
-    (ss - blocks.iter().map(|&(cn, cs)| cs * cs / cn).sum::<f64>()).max(0.0)
+    (ss - blocks[..len].iter().map(|&(cn, cs)| cs * cs / cn).sum::<f64>()).max(0.0)
 }
 
 /// The blur before the tone response, in cells, as the tag's outer corners show it: the largest, over
@@ -299,12 +309,11 @@ pub(crate) fn tone_free_ll(
     // The SSE of hypothesis h_i (an index into `ids`) against observation `obs` at blur (wx, wy).
     let sse_for = |wx: &W, wy: &W, base: &[f64], h_i: usize, obs: &[f64]| {
         let cells = &black_id_cells[h_i];
-        let l: Vec<f64> = base
+        let l = base
             .iter()
             .zip(&idx)
-            .map(|(&b, &(j, i))| (b - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0))
-            .collect();
-        isotonic_sse(&l, obs)
+            .map(|(&b, &(j, i))| (b - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0));
+        isotonic_sse_of(l.zip(obs.iter().copied()))
     };
     let me = ids.iter().position(|&x| x == id).expect("id among them");
     let argmin = |v: &[f64]| (0..v.len()).min_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(0);
