@@ -23,8 +23,8 @@
 //! could hide in ([`corner_blur`] above `DecodeParams::min_corner_blur` = 0.2 cell: a monotone tone
 //! curve keeps the image's level sets, so the corners' bend is the blur's whatever the curve). It
 //! leaves 1 wrong certain ID of the 25 the checks made on the stress sets (25,000 renders; the one left
-//! is a tag at the image's edge) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about 1 to 6
-//! samples per pixel of the cell (4 to 6 per cell), where 4 on every tag had made 63 of Tag0's readings
+//! is a tag at the image's edge) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about one
+//! sample per pixel of the cell (4 to 6 per cell), where 4 on every tag had made 63 of Tag0's readings
 //! unsure. See docs/detect.md, step 10.
 
 use super::*;
