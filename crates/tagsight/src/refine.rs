@@ -296,6 +296,12 @@ fn fit_line(pts: &[(P2, f64)], n_hint: P2) -> Option<Line> {
     Some(Line { n: [nx, ny], c: nx * mx + ny * my })
 }
 
+/// How many places along an edge `len` px long [`measure_edge`] measures: one per pixel, 4 to
+/// `max_samples`.
+fn edge_samples(len: f64, params: &RefineParams) -> usize {
+    (len.floor() as usize).clamp(4, params.max_samples)
+}
+
 /// Measures one edge from corner `a` to corner `b` (the black side on the right of a→b when walking
 /// clockwise on screen, i.e. the outward normal is to the left in y-down coordinates).
 #[allow(clippy::too_many_arguments)]
@@ -321,7 +327,7 @@ fn measure_edge(
         Some(l) => l.n,
         None => [u[1], -u[0]],
     };
-    let n_samples = (len.floor() as usize).clamp(4, params.max_samples);
+    let n_samples = edge_samples(len, params);
     // Stay clear of the corners, where the other edge's gradient mixes in.
     let margin = (radius + 0.5).min(0.25 * len);
     let mut pts: Vec<(P2, f64)> = Vec::with_capacity(n_samples);
@@ -711,14 +717,16 @@ fn refine_full(
     // brings the corners within a fraction of a pixel too. Every candidate quad pays for it, most of
     // them texture that the gate turns away; a quad it lets through is refined from its coarse corners
     // as if there had been no scout (a scout that fails to measure decides nothing).
-    // On a quad whose sides are all at most that many samples long the scout *is* pass 1, and is kept.
+    // On a quad whose edges all get as many samples from it as from pass 1 the scout *is* pass 1, and is
+    // kept.
     let mut first = 0;
     if let (Some(gate), true) = (gate, params.iterations > 1) {
         let mut scout = st.clone();
         let sp = RefineParams { max_samples: (params.max_samples / 4).max(8), ..params.clone() };
         let is_pass_1 = (0..4).all(|i| {
             let (a, b) = (corners[i], corners[(i + 1) % 4]);
-            (a[0] - b[0]).hypot(a[1] - b[1]) < (sp.max_samples + 1) as f64
+            let len = (a[0] - b[0]).hypot(a[1] - b[1]);
+            edge_samples(len, &sp) == edge_samples(len, params)
         });
         let measured = scout.run(img, &sp, coarse_step, keep).is_some();
         if measured && !gate(&scout.c) || !measured && is_pass_1 {
@@ -1140,18 +1148,16 @@ mod tests {
             let e = (scout[i][0] - poly[i][0]).hypot(scout[i][1] - poly[i][1]);
             assert!(e < 0.25, "scout corner {i}: {e} px off");
         }
-        let mut yes = |_: &[P2; 4]| true;
-        let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut yes)).expect("refined");
-        let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
-        assert_eq!(gated.corners, plain.corners);
-        // A quad of 14 px sides: the scout is pass 1 itself, and is kept.
+        // That quad, and one of 14 px sides, where the scout is pass 1 itself and is kept.
         let small = [[30.3, 30.7], [44.6, 31.1], [44.2, 45.4], [29.8, 44.9]];
-        let d = render_polygon(w, h, &small);
-        let img = ImageView::gray(&d, w, h).unwrap();
-        let coarse = [[30.8, 31.2], [44.1, 31.5], [43.7, 44.9], [30.2, 44.4]];
-        let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut yes)).expect("refined");
-        let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
-        assert_eq!(gated.corners, plain.corners);
+        let small_coarse = [[30.8, 31.2], [44.1, 31.5], [43.7, 44.9], [30.2, 44.4]];
+        for (truth, coarse) in [(poly, coarse), (small, small_coarse)] {
+            let d = render_polygon(w, h, &truth);
+            let img = ImageView::gray(&d, w, h).unwrap();
+            let gated = refine_gated(&img, &coarse, &p, None, None, Some(&mut |_| true)).expect("refined");
+            let plain = refine_gated(&img, &coarse, &p, None, None, None).expect("refined");
+            assert_eq!(gated.corners, plain.corners);
+        }
     }
 
     #[test]

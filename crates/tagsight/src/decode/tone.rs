@@ -124,6 +124,11 @@ fn isotonic_sse_of(pairs: impl Iterator<Item = (f64, f64)>) -> f64 {
     (ss - blocks[..len].iter().map(|&(cn, cs)| cs * cs / cn).sum::<f64>()).max(0.0)
 }
 
+/// A cell's size in the image (px): the quad's mean side over the grid.
+fn cell_px(corners: &[[f64; 2]; 4]) -> f64 {
+    crate::track::quad_size(corners) / GRID as f64
+}
+
 /// The blur before the tone response, in cells, as the tag's outer corners show it: the largest, over
 /// the four corners, of how far inside the corner of its two edges the image's level set bends away
 /// along the bisector.
@@ -143,14 +148,7 @@ pub(crate) fn corner_blur(img: &ImageView, corners: &[[f64; 2]; 4], unknown: &Un
         let n = dot(a, a).sqrt();
         [a[0] / n, a[1] / n]
     };
-    let side = (0..4)
-        .map(|i| {
-            let (a, b) = (corners[i], corners[(i + 1) % 4]);
-            (a[0] - b[0]).hypot(a[1] - b[1])
-        })
-        .sum::<f64>()
-        / 4.0;
-    let cell = side / GRID as f64;
+    let cell = cell_px(corners);
     if !(cell > 1.0) {
         return None;
     }
@@ -244,8 +242,7 @@ pub(crate) fn tone_free_ll(
 ) -> Option<[f64; tag::NUM_IDS as usize]> {
     let h = square_to_quad(corners)?;
     let g = GRID as f64;
-    let side = (0..4).map(|i| (corners[i][0] - corners[(i + 1) % 4][0]).hypot(corners[i][1] - corners[(i + 1) % 4][1]));
-    let per = ((side.sum::<f64>() / (4.0 * g)).round() as usize).clamp(PER_CELL.0, PER_CELL.1);
+    let per = (cell_px(corners).round() as usize).clamp(PER_CELL.0, PER_CELL.1);
     let n_axis = (GRID + 1) * per;
     let pos = |i: usize| pos(i, per);
     let weights = |s: f64| weights(s, per);

@@ -675,13 +675,7 @@ pub fn pattern_fit(
         }
     }
     let (s, jtj) = last?;
-    let cell = (0..4)
-        .map(|i| {
-            let (a, b) = (corners[i], corners[(i + 1) % 4]);
-            (a[0] - b[0]).hypot(a[1] - b[1])
-        })
-        .sum::<f64>()
-        / (4.0 * q);
+    let cell = crate::track::quad_size(corners) / q;
     let far = (0..4).any(|i| (c[i][0] - corners[i][0]).hypot(c[i][1] - corners[i][1]) > 0.5 * cell);
     if far || !sigma.is_finite() || sigma > cell {
         return None;
