@@ -272,8 +272,8 @@ def _s_curve_stress_render(i):
 
 
 # Renders of that set which the checks read, certain, with black ID cells lost (as ID 15): the S-curve
-# after blur squeezes the border's lifts back to black, so the image looks sharp to them. (Render 960,
-# ID 4 read 12 at the image's edge, stays wrong under the tone-free model too: 12 by 90 nats.)
+# after blur squeezes the border's lifts back to black, so the image looks sharp to them. (Render 960:
+# see the next test but one.)
 _S_CURVE_MISREAD = [124, 247, 298, 446, 467, 647, 673, 693, 798, 886, 1026]
 
 
@@ -308,6 +308,22 @@ def test_the_tone_free_model_rules_out_hidden_cells_before_certainty():
     assert [(x.id, x.id_certain) for x in d] == [(7, True)] and d[0].llr_margin == float("inf"), d
     d = tagsight.Detector(decode_min_corner_blur=0).detect(img)
     assert [(x.id, x.id_certain) for x in d] == [(7, True)] and 100 < d[0].llr_margin < float("inf"), d
+
+
+def test_the_tone_free_model_follows_a_diagonal_streak_at_the_image_edge():
+    # Render 960 of the S-curve set: ID 4, 76 px, 17 px of motion blur at 38 degrees, its quad found
+    # 0.3 cell small and 4 px from the image's bottom edge. The checks read 12 (a black ID cell lost);
+    # the tone-free model read 12 too, by 232 nats, until (1) its samples were those inside the image
+    # under every shift of the quad it searches (outward shifts had been refused), and (2) its blur
+    # could run across the tag's axes (a streak, not only a Gaussian along each axis). Now 4 wins by
+    # about 300 nats; the checks' reading stays a candidate (a model that overrides them does not make
+    # a tag certain on its own).
+    img, truth_id = _s_curve_stress_render(960)
+    assert truth_id == 4
+    (d,) = tagsight.Detector().detect(img)
+    assert (d.id, d.id_certain, d.id_candidates) == (4, False, [4, 12]) and d.llr_margin > 100, d
+    (d,) = tagsight.Detector(decode_tau_certain=0).detect(img)
+    assert (d.id, d.id_certain) == (12, True)  # the checks alone: certain and wrong
 
 
 def test_expect_id_reads_degraded_tags_only_when_compatible():

@@ -5,13 +5,15 @@
 //! Model: the image at tag point (x, y) (in cells from the tag's top-left corner) is `T(L_H(x, y)) +
 //! noise`, where `L_H` is the pattern of hypothesis H (1 white, 0 black; white paper outside the tag)
 //! blurred by a Gaussian with standard deviations σx, σy along the tag's axes (defocus, and motion
-//! blur where it runs along an axis), and `T` is any non-decreasing function: gain, clipping at either
-//! end, gamma, an S-curve after blur. The checks cannot see through a steep S-curve applied after blur:
-//! it pushes the border's lifts back to black, so the image looks sharp, while a blurred lone black ID
-//! cell, lifted past the curve's midpoint, comes out white. Its trace is in the geometry instead: the
-//! rounded corners of the white interior, the shrunken black orientation corners, a faint shadow where
-//! the cell was. Under this model they are evidence: a sharp ID 15 cannot produce them, a blurred ID 15
-//! with an S-curve produces some, and the true ID with the same blur produces all.
+//! blur where it runs along an axis) or by the same spread with the axes correlated, a narrower
+//! Gaussian along a straight streak (motion blur along a diagonal), and `T` is any non-decreasing
+//! function: gain, clipping at either end, gamma, an S-curve after blur. The checks cannot see through
+//! a steep S-curve applied after blur: it pushes the border's lifts back to black, so the image looks
+//! sharp, while a blurred lone black ID cell, lifted past the curve's midpoint, comes out white. Its
+//! trace is in the geometry instead: the rounded corners of the white interior, the shrunken black
+//! orientation corners, a faint shadow where the cell was. Under this model they are evidence: a sharp
+//! ID 15 cannot produce them, a blurred ID 15 with an S-curve produces some, and the true ID with the
+//! same blur produces all.
 //!
 //! `T` is fitted by isotonic regression (pool-adjacent-violators on the samples binned by `L`); the
 //! blur and a shift of the quad's edges (blur and a tone curve move the edges the corners were fitted
@@ -22,8 +24,9 @@
 //! On by default (`DecodeParams::tau_certain` = 20 nats), where the tag's corners show a blur a cell
 //! could hide in ([`corner_blur`] above `DecodeParams::min_corner_blur` = 0.2 cell: a monotone tone
 //! curve keeps the image's level sets, so the corners' bend is the blur's whatever the curve). It
-//! leaves 1 wrong certain ID of the 25 the checks made on the stress sets (25,000 renders; the one left
-//! is a tag at the image's edge) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about one
+//! leaves none of the 25 wrong certain IDs the checks made on the stress sets (25,000 renders; the
+//! last, a diagonal streak at the image's edge, needed the streak and the samples inside the image
+//! under every shift) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about one
 //! sample per pixel of the cell (4 to 6 per cell), where 4 on every tag had made 63 of Tag0's readings
 //! unsure. See docs/detect.md, step 10.
 
@@ -41,6 +44,14 @@ const PER_CELL: (usize, usize) = (4, 6);
 const SIGMAS: [f64; 7] = [0.08, 0.2, 0.33, 0.5, 0.7, 0.95, 1.3];
 /// The shifts of the quad's edges searched (cells; positive: the tag is smaller than the quad found).
 const DELTAS: [f64; 9] = [-0.4, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.4];
+/// The correlations between the blur's spread along the two axes searched (either sign): a streak
+/// across the axes (motion blur along a diagonal), which a Gaussian along each axis cannot follow.
+/// On the S-curve render that needed it (17 px of motion blur at 38° on a 76 px tag), 0.5, 0.8 and
+/// 0.95 with points 0.15 cell apart and these two with points 0.25 cell apart gave the same verdict
+/// (the truth by 290 and 316 nats).
+const STREAKS: [f64; 2] = [0.6, 0.9];
+/// The spacing of a streak's points (cells): about the samples' (4 to 6 a cell).
+const STREAK_STEP: f64 = 0.25;
 /// Hypotheses further than this (nats) below the reading under its own registration are not
 /// registered again (see `tone_free_ll`, step 3): twice the largest bias a registration was seen to give.
 const REGISTRATION_BIAS: f64 = 110.0;
@@ -68,12 +79,12 @@ fn phi(x: f64) -> f64 {
     }
 }
 
-/// The fraction of a 1-D Gaussian of standard deviation `s` centred at each sample position that falls
-/// in cell `c` (`[c, c + 1]`), for every position and cell.
-fn weights(s: f64, per: usize) -> Vec<[f64; GRID]> {
+/// The fraction of a 1-D Gaussian of standard deviation `s` centred at each sample position moved by
+/// `t` cells that falls in cell `c` (`[c, c + 1]`), for every position and cell.
+fn weights(s: f64, per: usize, t: f64) -> Vec<[f64; GRID]> {
     let mut w = vec![[0.0; GRID]; (GRID + 1) * per];
     for (i, row) in w.iter_mut().enumerate() {
-        let x = pos(i, per);
+        let x = pos(i, per) + t;
         for (c, v) in row.iter_mut().enumerate() {
             *v = phi((x - c as f64) / s) - phi((x - c as f64 - 1.0) / s);
         }
@@ -245,31 +256,34 @@ pub(crate) fn tone_free_ll(
     let per = (cell_px(corners).round() as usize).clamp(PER_CELL.0, PER_CELL.1);
     let n_axis = (GRID + 1) * per;
     let pos = |i: usize| pos(i, per);
-    let weights = |s: f64| weights(s, per);
-    // The sample positions (by index), those in unknown cells left out.
+    let wt = |s: f64| weights(s, per, 0.0);
+    // The image at sample (j, i) with the quad's outer edges moved inwards by (dx, dy) cells (outwards
+    // when negative): blur and a tone curve move the edges the corners were fitted to.
+    let seen = |j: usize, i: usize, dx: f64, dy: f64| -> Option<f64> {
+        let x = 0.5 * g + (pos(i) - 0.5 * g) * (1.0 - 2.0 * dx / g);
+        let y = 0.5 * g + (pos(j) - 0.5 * g) * (1.0 - 2.0 * dy / g);
+        let p = apply(&h, [x / g, y / g])?;
+        sample_bilinear(img, p[0], p[1])
+    };
+    // The sample positions (by index), those in unknown cells left out, and those outside the image
+    // under any of the shifts searched: not seen, left out like a cell under an occluder. Every shift
+    // and every hypothesis is then scored on the same samples (a sample is inside under every shift
+    // when it is under the four extreme ones: it moves along a segment as a shift grows). Kept only
+    // where they were inside unshifted, a tag near the image's edge could not be registered larger
+    // than its quad: on an S-curve render whose quad was 0.3 cell small and 4 px from the edge, every
+    // outward shift was refused, and the tag read 12 instead of 4 by 232 nats.
+    let (d_lo, d_hi) = (DELTAS[0], DELTAS[DELTAS.len() - 1]);
     let idx: Vec<(usize, usize)> = (0..n_axis * n_axis)
         .map(|q| (q / n_axis, q % n_axis))
         .filter(|&(j, i)| !unknown.has(pos(j).floor() as i32, pos(i).floor() as i32))
         .filter(|&(j, i)| {
-            // Outside the image: not seen, left out like a cell under an occluder.
-            apply(&h, [pos(i) / g, pos(j) / g]).is_some_and(|p| sample_bilinear(img, p[0], p[1]).is_some())
+            [(d_lo, d_lo), (d_lo, d_hi), (d_hi, d_lo), (d_hi, d_hi)].iter().all(|&(a, b)| seen(j, i, a, b).is_some())
         })
         .collect();
     if idx.len() < n_axis * n_axis / 2 {
         return None;
     }
-    // The image at the samples with the quad's outer edges moved inwards by (dx, dy) cells (outwards
-    // when negative): blur and a tone curve move the edges the corners were fitted to.
-    let observe = |dx: f64, dy: f64| -> Option<Vec<f64>> {
-        idx.iter()
-            .map(|&(j, i)| {
-                let x = 0.5 * g + (pos(i) - 0.5 * g) * (1.0 - 2.0 * dx / g);
-                let y = 0.5 * g + (pos(j) - 0.5 * g) * (1.0 - 2.0 * dy / g);
-                let p = apply(&h, [x / g, y / g])?;
-                sample_bilinear(img, p[0], p[1])
-            })
-            .collect()
-    };
+    let observe = |dx: f64, dy: f64| -> Option<Vec<f64>> { idx.iter().map(|&(j, i)| seen(j, i, dx, dy)).collect() };
     let raw = observe(0.0, 0.0)?;
     let lo = raw.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = raw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -290,7 +304,7 @@ pub(crate) fn tone_free_ll(
             ID_CELLS.iter().copied().filter(|&(r, c)| !p[r][c]).collect()
         })
         .collect();
-    let wts: Vec<Vec<[f64; GRID]>> = SIGMAS.iter().map(|&s| weights(s)).collect();
+    let wts: Vec<Vec<[f64; GRID]>> = SIGMAS.iter().map(|&s| wt(s)).collect();
     // L of the all-white-ID pattern (1 minus the blurred black cells) for blur (σx, σy) = (SIGMAS[a],
     // SIGMAS[b]).
     type W = [[f64; GRID]];
@@ -311,6 +325,30 @@ pub(crate) fn tone_free_ll(
             .zip(&idx)
             .map(|(&b, &(j, i))| (b - cells.iter().map(|&(r, c)| wy[j][r] * wx[i][c]).sum::<f64>()).clamp(0.0, 1.0));
         isotonic_sse_of(l.zip(obs.iter().copied()))
+    };
+    // L of the all-white-ID pattern and of each ID cell alone (in `tag::ID_CELLS` order) under a blur
+    // whose spread along the tag's axes is (sx, sy) and whose axes are correlated by ±rho: a Gaussian
+    // of (sx, sy)·√(1 − rho) along a straight streak of the rest of the spread, a uniform motion
+    // (midpoint rule, STREAK_STEP cells between its points).
+    let streak = |sx: f64, sy: f64, rho: f64, sign: f64| -> (Vec<f64>, Vec<Vec<f64>>) {
+        let keep = (1.0 - rho).sqrt();
+        let half = [(3.0 * rho).sqrt() * sx, sign * (3.0 * rho).sqrt() * sy];
+        let m = ((2.0 * half[0].hypot(half[1]) / STREAK_STEP).ceil() as usize).clamp(3, 12);
+        let mut base = vec![0.0; idx.len()];
+        let mut cells = vec![vec![0.0; idx.len()]; tag::ID_CELLS.len()];
+        for k in 0..m {
+            let t = (2 * k + 1) as f64 / m as f64 - 1.0;
+            let (wx, wy) = (weights(sx * keep, per, t * half[0]), weights(sy * keep, per, t * half[1]));
+            for (acc, b) in base.iter_mut().zip(base_for(&wx, &wy)) {
+                *acc += b / m as f64;
+            }
+            for (q, &(r, c)) in tag::ID_CELLS.iter().enumerate() {
+                for (acc, &(j, i)) in cells[q].iter_mut().zip(&idx) {
+                    *acc += wy[j][r] * wx[i][c] / m as f64;
+                }
+            }
+        }
+        (base, cells)
     };
     let me = ids.iter().position(|&x| x == id).expect("id among them");
     let argmin = |v: &[f64]| (0..v.len()).min_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(0);
@@ -376,9 +414,29 @@ pub(crate) fn tone_free_ll(
             let t = &table[h_i];
             let s_a = vertex(xs, [t[0][1], t[1][1], t[2][1]]);
             let s_b = vertex(ys, [t[1][0], t[1][1], t[1][2]]);
-            let (wa, wb) = (weights(s_a), weights(s_b));
+            let (wa, wb) = (wt(s_a), wt(s_b));
             let grid_best = PLUS.iter().map(|&(da, db)| t[da][db]).fold(f64::INFINITY, f64::min);
             out[h_i] = grid_best.min(sse_for(&wa, &wb, &base_for(&wa, &wb), h_i, obs));
+        }
+        // The same spread along the tag's axes with a direction: a streak across them (motion blur
+        // not along an axis), each hypothesis taking its best.
+        let (sx, sy) = (SIGMAS[sa], SIGMAS[sb]);
+        for &rho in &STREAKS {
+            for sign in [1.0, -1.0] {
+                let (base, cells) = streak(sx, sy, rho, sign);
+                for &h_i in which {
+                    let black: Vec<&Vec<f64>> = black_id_cells[h_i]
+                        .iter()
+                        .map(|rc| &cells[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
+                        .collect();
+                    let l = base
+                        .iter()
+                        .enumerate()
+                        .map(|(q, &b)| (b - black.iter().map(|m| m[q]).sum::<f64>()).clamp(0.0, 1.0));
+                    let e = isotonic_sse_of(l.zip(obs.iter().copied()));
+                    out[h_i] = out[h_i].min(e);
+                }
+            }
         }
         out
     };
