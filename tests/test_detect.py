@@ -324,6 +324,12 @@ def test_the_tone_free_model_follows_a_diagonal_streak_at_the_image_edge():
     assert (d.id, d.id_certain, d.id_candidates) == (4, False, [4, 12]) and d.llr_margin > 100, d
     (d,) = tagsight.Detector(decode_tau_certain=0).detect(img)
     assert (d.id, d.id_certain) == (12, True)  # the checks alone: certain and wrong
+    # A prior among the candidates settles it; llr_margin is then the reported ID's ratio to the next,
+    # negative when the prior picked the ID the image supports less.
+    (d,) = tagsight.Detector().detect(img, expect_id=4)
+    assert (d.id, d.id_certain) == (4, True) and d.llr_margin > 100, d
+    (d,) = tagsight.Detector().detect(img, expect_id=12)
+    assert (d.id, d.id_certain) == (12, True) and d.llr_margin < -100, d
 
 
 def test_expect_id_reads_degraded_tags_only_when_compatible():

@@ -59,7 +59,8 @@ class Detection:
         llr_margin: log-likelihood ratio (nats) of the decoded code and rotation to the next most likely
             one (a lower bound). Course tag: of the ID to the next under the tone-free test (docs/detect.md,
             step 10) where it ran, or under the likelihood reading where the checks could not read the
-            tag; infinite where the checks read it and the test did not run.
+            tag; infinite where the checks read it and the test did not run (no blur at the corners, no
+            ID in use with more black cells, or too little of the tag in the image).
         occluded: True when part of the black border was covered (a thumb or a coin on a corner or a
             side): the tag was found from the lines fitted to the visible parts of its sides, a covered
             corner as the intersection of its two sides' lines, and the cells under the cover were read

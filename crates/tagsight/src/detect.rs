@@ -826,16 +826,18 @@ impl Detector {
         // tau_certain of the reading or better (the reading among them: a model that overrides the checks
         // does not make a tag certain on its own, as in `read_course`; and on an S-curve render the
         // model's best, 14, was more than tau_certain ahead of the truth, 10, which was within it of the
-        // reading, 15). The ratio reported is the most likely ID's to the next.
+        // reading, 15). The ratio reported is the reported ID's to the next most likely.
         let ids = |mask: u32| (0..16u32).filter(move |&x| mask >> x & 1 == 1);
         let mask = ids(u32::MAX).filter(|&x| ll[x as usize] > -p.decode.tau_certain).fold(0, |a, x| a | 1 << x);
         let top = ids(mask).max_by(|&a, &b| ll[a as usize].total_cmp(&ll[b as usize])).unwrap_or(d.id);
-        let llr = ll[top as usize]
-            - ids(mask | hidden).filter(|&x| x != top).map(|x| ll[x as usize]).fold(f64::NEG_INFINITY, f64::max);
+        let llr = |id: u32| {
+            ll[id as usize]
+                - ids(mask | hidden).filter(|&x| x != id).map(|x| ll[x as usize]).fold(f64::NEG_INFINITY, f64::max)
+        };
         match expect {
             // A prior among the candidates settles it.
-            Some(x) if mask >> x & 1 == 1 => (decode::Decoded { id: x, id_from_prior: x != d.id, ..d }, 1 << x, llr),
-            _ => (decode::Decoded { id: top, ..d }, mask, llr),
+            Some(x) if mask >> x & 1 == 1 => (decode::Decoded { id: x, id_from_prior: x != d.id, ..d }, 1 << x, llr(x)),
+            _ => (decode::Decoded { id: top, ..d }, mask, llr(top)),
         }
     }
 

@@ -122,9 +122,8 @@ crate::params! {
         /// every ID in use that it could be with black ID cells hidden fits worse by at least this many
         /// nats; otherwise those IDs are its candidates and it is unsure (0 = off). Run only where the
         /// tag's corners show a blur that could hide a cell (`min_corner_blur`). At 20, on the stress
-        /// sets: 1 wrong certain ID in 25,000 renders (25 with it off; the one left is a tag at the
-        /// image's edge); on `Tag0.mp4` 371 of the 375 certain readings stay certain (docs/detect.md,
-        /// step 10).
+        /// sets: 0 wrong certain IDs in 25,000 renders (25 with it off); on `Tag0.mp4` 373 of the 375
+        /// certain readings stay certain (docs/detect.md, step 10).
         tau_certain: f64 = 20.0,
         /// The tone-free test (`tau_certain`) runs only where the tag's outer corners show a blur before
         /// the tone response above this (cells; `tone::corner_blur`: how far the image's level set

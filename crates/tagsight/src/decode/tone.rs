@@ -26,7 +26,7 @@
 //! curve keeps the image's level sets, so the corners' bend is the blur's whatever the curve). It
 //! leaves none of the 25 wrong certain IDs the checks made on the stress sets (25,000 renders; the
 //! last, a diagonal streak at the image's edge, needed the streak and the samples inside the image
-//! under every shift) and keeps 371 of `Tag0.mp4`'s 375 certain readings; about one
+//! under every shift) and keeps 373 of `Tag0.mp4`'s 375 certain readings; about one
 //! sample per pixel of the cell (4 to 6 per cell), where 4 on every tag had made 63 of Tag0's readings
 //! unsure. See docs/detect.md, step 10.
 
@@ -240,8 +240,9 @@ pub(crate) fn corner_blur(img: &ImageView, corners: &[[f64; 2]; 4], unknown: &Un
 /// Under the tone-free model, the log-likelihood (nats) of every ID at rotation `k` (quarter turns
 /// clockwise, as [`Decoded::rotation`]) relative to the ID `id` (0 for it; −∞ for IDs not tried), for
 /// the IDs in `alternatives` (a bit per ID). The quad's corners are in image order, clockwise on
-/// screen, as the checks read them. Samples outside the image are left out. `None` when more than half
-/// are, or the samples show too little contrast.
+/// screen, as the checks read them. Samples outside the image under any of the quad's shifts searched
+/// are left out. `None` when more than half are (a tag at the image's edge then stays as the checks
+/// read it), or the samples show too little contrast.
 pub(crate) fn tone_free_ll(
     img: &ImageView,
     corners: &[[f64; 2]; 4],
@@ -268,7 +269,8 @@ pub(crate) fn tone_free_ll(
     // The sample positions (by index), those in unknown cells left out, and those outside the image
     // under any of the shifts searched: not seen, left out like a cell under an occluder. Every shift
     // and every hypothesis is then scored on the same samples (a sample is inside under every shift
-    // when it is under the four extreme ones: it moves along a segment as a shift grows). Kept only
+    // when it is under the four extreme ones: as (dx, dy) ranges over their rectangle it ranges over a
+    // convex quad in the image, whose corners those are). Kept only
     // where they were inside unshifted, a tag near the image's edge could not be registered larger
     // than its quad: on an S-curve render whose quad was 0.3 cell small and 4 px from the edge, every
     // outward shift was refused, and the tag read 12 instead of 4 by 232 nats.
@@ -328,8 +330,15 @@ pub(crate) fn tone_free_ll(
     };
     // L of the all-white-ID pattern and of each ID cell alone (in `tag::ID_CELLS` order) under a blur
     // whose spread along the tag's axes is (sx, sy) and whose axes are correlated by ±rho: a Gaussian
-    // of (sx, sy)·√(1 − rho) along a straight streak of the rest of the spread, a uniform motion
-    // (midpoint rule, STREAK_STEP cells between its points).
+    // moved along a straight streak, a uniform motion carrying the share rho of the spread. The motion
+    // is the midpoint rule over m points at most STREAK_STEP cells apart (coarser where 12 do not
+    // reach), whose variance is (1 − 1/m²) of the continuous streak's, so the spread along each axis is
+    // that much under (sx, sy) (up to 10% at m = 3). Not compensated, and not a calibrated choice: the
+    // exact spread (the Gaussian keeping 1 − rho·(1 − 1/m²)) made S-curve render 2833 (ID 3, 16.6 px
+    // of motion blur at 52°) certain as 15 by 23.9 nats, where this one leaves it unsure, 15 by 10.1
+    // (3 by 147 without the streak): the streak is evaluated at the spread registered under the
+    // Gaussian blur, not fitted with the registration, and the verdict there hangs on it (docs/detect.md,
+    // step 10).
     let streak = |sx: f64, sy: f64, rho: f64, sign: f64| -> (Vec<f64>, Vec<Vec<f64>>) {
         let keep = (1.0 - rho).sqrt();
         let half = [(3.0 * rho).sqrt() * sx, sign * (3.0 * rho).sqrt() * sy];
@@ -361,7 +370,7 @@ pub(crate) fn tone_free_ll(
     let register = |h: usize| -> Option<(usize, usize, Vec<f64>)> {
         let at = |g_i: usize, o: &Option<Vec<f64>>| match o {
             Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o),
-            None => f64::INFINITY, // a shifted sample outside the image: that shift is not tried
+            None => f64::INFINITY, // a shift that cannot be sampled (the homography fails): not tried
         };
         let shifted = |dx: f64, dy: f64| observe(dx, dy).map(norm);
         let (mut d0, mut e0, mut obs) = (0.0, f64::INFINITY, None);
