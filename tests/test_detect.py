@@ -316,7 +316,7 @@ def test_the_tone_free_model_follows_a_diagonal_streak_at_the_image_edge():
     # the tone-free model read 12 too, by 232 nats, until (1) its samples were those inside the image
     # under every shift of the quad it searches (outward shifts had been refused), and (2) its blur
     # could run across the tag's axes (a streak, not only a Gaussian along each axis). Now 4 wins by
-    # about 300 nats; the checks' reading stays a candidate (a model that overrides them does not make
+    # about 200 nats; the checks' reading stays a candidate (a model that overrides them does not make
     # a tag certain on its own).
     img, truth_id = _s_curve_stress_render(960)
     assert truth_id == 4

@@ -332,17 +332,12 @@ pub(crate) fn tone_free_ll(
     // whose spread along the tag's axes is (sx, sy) and whose axes are correlated by ±rho: a Gaussian
     // moved along a straight streak, a uniform motion carrying the share rho of the spread. The motion
     // is the midpoint rule over m points at most STREAK_STEP cells apart (coarser where 12 do not
-    // reach), whose variance is (1 − 1/m²) of the continuous streak's, so the spread along each axis is
-    // that much under (sx, sy) (up to 10% at m = 3). Not compensated, and not a calibrated choice: the
-    // exact spread (the Gaussian keeping 1 − rho·(1 − 1/m²)) made S-curve render 2833 (ID 3, 16.6 px
-    // of motion blur at 52°) certain as 15 by 23.9 nats, where this one leaves it unsure, 15 by 10.1
-    // (3 by 147 without the streak): the streak is evaluated at the spread registered under the
-    // Gaussian blur, not fitted with the registration, and the verdict there hangs on it (docs/detect.md,
-    // step 10).
+    // reach), whose variance is (1 − 1/m²) of the continuous streak's: the Gaussian keeps the rest, so
+    // the spread along each axis stays (sx, sy).
     let streak = |sx: f64, sy: f64, rho: f64, sign: f64| -> (Vec<f64>, Vec<Vec<f64>>) {
-        let keep = (1.0 - rho).sqrt();
         let half = [(3.0 * rho).sqrt() * sx, sign * (3.0 * rho).sqrt() * sy];
         let m = ((2.0 * half[0].hypot(half[1]) / STREAK_STEP).ceil() as usize).clamp(3, 12);
+        let keep = (1.0 - rho * (1.0 - 1.0 / (m * m) as f64)).sqrt();
         let mut base = vec![0.0; idx.len()];
         let mut cells = vec![vec![0.0; idx.len()]; tag::ID_CELLS.len()];
         for k in 0..m {
@@ -367,7 +362,8 @@ pub(crate) fn tone_free_ll(
     let grid: Vec<(usize, usize)> = (0..SIGMAS.len()).flat_map(|a| (0..SIGMAS.len()).map(move |b| (a, b))).collect();
     let bases: Vec<Vec<f64>> = grid.iter().map(|&(a, b)| base_for(&wts[a], &wts[b])).collect();
     let obs0 = norm(raw);
-    let register = |h: usize| -> Option<(usize, usize, Vec<f64>)> {
+    type Streaks = Vec<(Vec<f64>, Vec<Vec<f64>>)>;
+    let register = |h: usize| -> Option<(usize, usize, Vec<f64>, Streaks)> {
         let at = |g_i: usize, o: &Option<Vec<f64>>| match o {
             Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o),
             None => f64::INFINITY, // a shift that cannot be sampled (the homography fails): not tried
@@ -389,7 +385,35 @@ pub(crate) fn tone_free_ll(
         let mut cands: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(dx, d)).collect();
         let e: Vec<f64> = cands.iter().map(|o| at(g_best, o)).collect();
         let j = argmin(&e);
-        Some((grid[g_best].0, grid[g_best].1, cands.swap_remove(j)?))
+        let (sa, sb) = grid[g_best];
+        let mut obs = cands.swap_remove(j)?;
+        // Where a streak at that spread fits this hypothesis better, the shift again under it: the
+        // shift found under the Gaussian blur favours the hypothesis it was found for (S-curve render
+        // 2833, ID 3, 16.6 px of motion blur at 52°: 15 by 10 nats with the streak only evaluated at
+        // each registration, certain as 15 by 24 with its variance exact; 3 by 69 with this).
+        let maps: Streaks =
+            STREAKS.iter().flat_map(|&rho| [1.0, -1.0].map(|sg| streak(SIGMAS[sa], SIGMAS[sb], rho, sg))).collect();
+        let by = |m: &(Vec<f64>, Vec<Vec<f64>>), o: &Option<Vec<f64>>| -> f64 {
+            let Some(o) = o else { return f64::INFINITY };
+            let black: Vec<&Vec<f64>> = black_id_cells[h]
+                .iter()
+                .map(|rc| &m.1[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
+                .collect();
+            let l = m.0.iter().enumerate().map(|(q, &b)| (b - black.iter().map(|c| c[q]).sum::<f64>()).clamp(0.0, 1.0));
+            isotonic_sse_of(l.zip(o.iter().copied()))
+        };
+        let here = Some(obs.clone());
+        let e: Vec<f64> = maps.iter().map(|m| by(m, &here)).collect();
+        let k = argmin(&e);
+        if e[k] < at(g_best, &here) {
+            let c: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(d, DELTAS[j])).collect();
+            let e: Vec<f64> = c.iter().map(|o| by(&maps[k], o)).collect();
+            let dx = DELTAS[argmin(&e)];
+            let mut c: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(dx, d)).collect();
+            let e: Vec<f64> = c.iter().map(|o| by(&maps[k], o)).collect();
+            obs = c.swap_remove(argmin(&e)).unwrap_or(obs);
+        }
+        Some((sa, sb, obs, maps))
     };
     // 2. Every hypothesis at the blurs around a registration's, on its grid, each hypothesis's blur then
     //    refined between the grid's values: the vertex of the parabola through its best grid value and
@@ -404,7 +428,7 @@ pub(crate) fn tone_free_ll(
         }
         (0.5 * (x[0] + x[1]) - d1 / (2.0 * curv)).clamp(x[0], x[2])
     };
-    let evaluate = |sa: usize, sb: usize, obs: &[f64], which: &[usize]| -> Vec<f64> {
+    let evaluate = |sa: usize, sb: usize, obs: &[f64], maps: &Streaks, which: &[usize]| -> Vec<f64> {
         let (ra, rb) = (sa.clamp(1, SIGMAS.len() - 2), sb.clamp(1, SIGMAS.len() - 2));
         // The blurs of a "+" around the registration's: the centre and one step either way on each axis.
         const PLUS: [(usize, usize); 5] = [(1, 1), (0, 1), (2, 1), (1, 0), (1, 2)];
@@ -429,22 +453,18 @@ pub(crate) fn tone_free_ll(
         }
         // The same spread along the tag's axes with a direction: a streak across them (motion blur
         // not along an axis), each hypothesis taking its best.
-        let (sx, sy) = (SIGMAS[sa], SIGMAS[sb]);
-        for &rho in &STREAKS {
-            for sign in [1.0, -1.0] {
-                let (base, cells) = streak(sx, sy, rho, sign);
-                for &h_i in which {
-                    let black: Vec<&Vec<f64>> = black_id_cells[h_i]
-                        .iter()
-                        .map(|rc| &cells[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
-                        .collect();
-                    let l = base
-                        .iter()
-                        .enumerate()
-                        .map(|(q, &b)| (b - black.iter().map(|m| m[q]).sum::<f64>()).clamp(0.0, 1.0));
-                    let e = isotonic_sse_of(l.zip(obs.iter().copied()));
-                    out[h_i] = out[h_i].min(e);
-                }
+        // (The registration's streaks, at its spread.)
+        for (base, cells) in maps {
+            for &h_i in which {
+                let black: Vec<&Vec<f64>> = black_id_cells[h_i]
+                    .iter()
+                    .map(|rc| &cells[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
+                    .collect();
+                let l = base
+                    .iter()
+                    .enumerate()
+                    .map(|(q, &b)| (b - black.iter().map(|m| m[q]).sum::<f64>()).clamp(0.0, 1.0));
+                out[h_i] = out[h_i].min(isotonic_sse_of(l.zip(obs.iter().copied())));
             }
         }
         out
@@ -455,8 +475,8 @@ pub(crate) fn tone_free_ll(
     //    so the two contenders get one each.
     let ll = |sse: f64| -0.5 * n * (sse / n + params.noise_floor.powi(2)).ln();
     let everyone: Vec<usize> = (0..ids.len()).collect();
-    let (sa, sb, obs) = register(me)?;
-    let mut best = evaluate(sa, sb, &obs, &everyone);
+    let (sa, sb, obs, maps) = register(me)?;
+    let mut best = evaluate(sa, sb, &obs, &maps, &everyone);
     // The second registration for the hypotheses within REGISTRATION_BIAS nats of the reading (the
     // bias one registration gave its hypothesis reached 54 nats on the stress sets; the rest are out
     // of reach).
@@ -464,8 +484,8 @@ pub(crate) fn tone_free_ll(
         everyone.iter().copied().filter(|&h| h == me || ll(best[h]) > ll(best[me]) - REGISTRATION_BIAS).collect();
     let alt = near.iter().copied().filter(|&h| h != me).min_by(|&a, &b| best[a].total_cmp(&best[b]));
     if let Some(h) = alt {
-        let (sa2, sb2, obs2) = register(h)?;
-        let again = evaluate(sa2, sb2, &obs2, &near);
+        let (sa2, sb2, obs2, maps2) = register(h)?;
+        let again = evaluate(sa2, sb2, &obs2, &maps2, &near);
         for &h_i in &near {
             best[h_i] = best[h_i].min(again[h_i]);
         }
