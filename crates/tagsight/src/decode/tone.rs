@@ -270,10 +270,10 @@ pub(crate) fn tone_free_ll(
     // under any of the shifts searched: not seen, left out like a cell under an occluder. Every shift
     // and every hypothesis is then scored on the same samples (a sample is inside under every shift
     // when it is under the four extreme ones: as (dx, dy) ranges over their rectangle it ranges over a
-    // convex quad in the image, whose corners those are). Kept only
-    // where they were inside unshifted, a tag near the image's edge could not be registered larger
-    // than its quad: on an S-curve render whose quad was 0.3 cell small and 4 px from the edge, every
-    // outward shift was refused, and the tag read 12 instead of 4 by 232 nats.
+    // convex quad in the image, whose corners those are). Kept only where they were inside unshifted, a
+    // tag near the image's edge could not be registered larger than its quad: on an S-curve render
+    // whose quad was 0.3 cell small and 4 px from the edge, every outward shift was refused, and the tag
+    // read 12 instead of 4 by 232 nats.
     let (d_lo, d_hi) = (DELTAS[0], DELTAS[DELTAS.len() - 1]);
     let idx: Vec<(usize, usize)> = (0..n_axis * n_axis)
         .map(|q| (q / n_axis, q % n_axis))
@@ -354,6 +354,16 @@ pub(crate) fn tone_free_ll(
         }
         (base, cells)
     };
+    type Streak = (Vec<f64>, Vec<Vec<f64>>);
+    // The SSE of hypothesis h_i against observation `obs` under a streak's maps.
+    let streak_sse = |(base, cells): &Streak, h_i: usize, obs: &[f64]| -> f64 {
+        let black: Vec<&Vec<f64>> = black_id_cells[h_i]
+            .iter()
+            .map(|rc| &cells[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
+            .collect();
+        let l = base.iter().enumerate().map(|(q, &b)| (b - black.iter().map(|m| m[q]).sum::<f64>()).clamp(0.0, 1.0));
+        isotonic_sse_of(l.zip(obs.iter().copied()))
+    };
     let me = ids.iter().position(|&x| x == id).expect("id among them");
     let argmin = |v: &[f64]| (0..v.len()).min_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(0);
     // 1. The registration under hypothesis h: blur and the edges' shift (isotropic, jointly: they trade
@@ -362,7 +372,7 @@ pub(crate) fn tone_free_ll(
     let grid: Vec<(usize, usize)> = (0..SIGMAS.len()).flat_map(|a| (0..SIGMAS.len()).map(move |b| (a, b))).collect();
     let bases: Vec<Vec<f64>> = grid.iter().map(|&(a, b)| base_for(&wts[a], &wts[b])).collect();
     let obs0 = norm(raw);
-    type Streaks = Vec<(Vec<f64>, Vec<Vec<f64>>)>;
+    type Streaks = Vec<Streak>;
     let register = |h: usize| -> Option<(usize, usize, Vec<f64>, Streaks)> {
         let at = |g_i: usize, o: &Option<Vec<f64>>| match o {
             Some(o) => sse_for(&wts[grid[g_i].0], &wts[grid[g_i].1], &bases[g_i], h, o),
@@ -393,15 +403,7 @@ pub(crate) fn tone_free_ll(
         // each registration, certain as 15 by 24 with its variance exact; 3 by 69 with this).
         let maps: Streaks =
             STREAKS.iter().flat_map(|&rho| [1.0, -1.0].map(|sg| streak(SIGMAS[sa], SIGMAS[sb], rho, sg))).collect();
-        let by = |m: &(Vec<f64>, Vec<Vec<f64>>), o: &Option<Vec<f64>>| -> f64 {
-            let Some(o) = o else { return f64::INFINITY };
-            let black: Vec<&Vec<f64>> = black_id_cells[h]
-                .iter()
-                .map(|rc| &m.1[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
-                .collect();
-            let l = m.0.iter().enumerate().map(|(q, &b)| (b - black.iter().map(|c| c[q]).sum::<f64>()).clamp(0.0, 1.0));
-            isotonic_sse_of(l.zip(o.iter().copied()))
-        };
+        let by = |m: &Streak, o: &Option<Vec<f64>>| o.as_ref().map_or(f64::INFINITY, |o| streak_sse(m, h, o));
         let here = Some(obs.clone());
         let e: Vec<f64> = maps.iter().map(|m| by(m, &here)).collect();
         let k = argmin(&e);
@@ -451,20 +453,11 @@ pub(crate) fn tone_free_ll(
             let grid_best = PLUS.iter().map(|&(da, db)| t[da][db]).fold(f64::INFINITY, f64::min);
             out[h_i] = grid_best.min(sse_for(&wa, &wb, &base_for(&wa, &wb), h_i, obs));
         }
-        // The same spread along the tag's axes with a direction: a streak across them (motion blur
-        // not along an axis), each hypothesis taking its best.
-        // (The registration's streaks, at its spread.)
-        for (base, cells) in maps {
+        // The same spread along the tag's axes with a direction: the registration's streaks across
+        // them (motion blur not along an axis), each hypothesis taking its best.
+        for m in maps {
             for &h_i in which {
-                let black: Vec<&Vec<f64>> = black_id_cells[h_i]
-                    .iter()
-                    .map(|rc| &cells[tag::ID_CELLS.iter().position(|x| x == rc).expect("an ID cell")])
-                    .collect();
-                let l = base
-                    .iter()
-                    .enumerate()
-                    .map(|(q, &b)| (b - black.iter().map(|m| m[q]).sum::<f64>()).clamp(0.0, 1.0));
-                out[h_i] = out[h_i].min(isotonic_sse_of(l.zip(obs.iter().copied())));
+                out[h_i] = out[h_i].min(streak_sse(m, h_i, obs));
             }
         }
         out
