@@ -22,6 +22,11 @@ import time
 import numpy as np
 import tagsight
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import heap  # noqa: E402
+
+heap.steady()  # the OpenCV pipeline's buffers as steady as ours (see heap.py)
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TAG0 = ROOT.parent / "shared" / "data" / "course_artag" / "Tag0.mp4"
 K_TAG0 = np.array([[1406.08415449821, 2.20679787308599, 1014.13643417416],

@@ -22,6 +22,10 @@ import numpy as np
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+import heap  # noqa: E402
+
+heap.steady()  # no detector's time a page-fault artefact (see heap.py)
+
 import cv2  # noqa: E402
 
 import tagsight  # noqa: E402

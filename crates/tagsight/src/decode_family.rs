@@ -159,6 +159,7 @@ fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Op
     let at = |r: [f64; 3], a: f64, b: f64| r[0] * a + r[1] * b + r[2];
     let base = [at(r0, u - d, v - d), at(r1, u - d, v - d), at(r2, u - d, v - d)];
     let (su, sv) = ([r0[0] * d, r1[0] * d, r2[0] * d], [r0[1] * d, r1[1] * d, r2[1] * d]);
+    let mut pts = [[0.0f64; 2]; 9];
     for j in 0..3 {
         for i in 0..3 {
             let (fi, fj) = (i as f64, j as f64);
@@ -167,11 +168,16 @@ fn cell_mean(img: &ImageView, h: &Matrix3<f64>, u: f64, v: f64, cell: f64) -> Op
             if !(w.abs() > 1e-12) {
                 return None;
             }
-            let x = sample_bilinear(img, q(0) / w, q(1) / w)?;
-            acc += x;
-            lo = lo.min(x);
-            hi = hi.max(x);
+            pts[3 * j + i] = [q(0) / w, q(1) / w];
         }
+    }
+    // All inside (the usual case): sampled without a test and an `Option` per sample.
+    let inside = crate::image::inside_for_bilinear(img, &pts.map(|p| p[0]), &pts.map(|p| p[1]));
+    for p in pts {
+        let x = if inside { crate::image::bilinear_inside(img, p[0], p[1]) } else { sample_bilinear(img, p[0], p[1])? };
+        acc += x;
+        lo = lo.min(x);
+        hi = hi.max(x);
     }
     Some((acc / 9.0, hi - lo))
 }

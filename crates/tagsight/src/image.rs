@@ -156,6 +156,31 @@ impl ImageBuf {
     }
 }
 
+/// Bilinear sample of a gray view at a real position (pixel centres at integers), for a position known to
+/// be inside: `0 <= x < width - 1` and `0 <= y < height - 1` (the caller checks a whole run of samples
+/// at once, e.g. the corners of a convex patch; outside, the slice's own bounds check panics or the
+/// value is a neighbour's). The hot loops' sampler: no per-sample range test, no `Option`.
+#[inline(always)]
+pub fn bilinear_inside(img: &ImageView, x: f64, y: f64) -> f64 {
+    debug_assert!(x >= 0.0 && y >= 0.0 && x < (img.width - 1) as f64 && y < (img.height - 1) as f64);
+    let (xi, yi) = (x as usize, y as usize); // x, y >= 0: truncation is the floor
+    let (fx, fy) = (x - xi as f64, y - yi as f64);
+    let (stride, ch) = (img.stride, img.channels);
+    let o = yi * stride + xi * ch;
+    let d = img.data;
+    let (a, b) = (d[o] as f64, d[o + ch] as f64);
+    let (c, e) = (d[o + stride] as f64, d[o + stride + ch] as f64);
+    (a + (b - a) * fx) * (1.0 - fy) + (c + (e - c) * fx) * fy
+}
+
+/// Whether the positions with these coordinates are inside for [`bilinear_inside`], and with them every
+/// position of their convex hull (a straight run of samples between its two ends, say).
+#[inline]
+pub fn inside_for_bilinear(img: &ImageView, xs: &[f64], ys: &[f64]) -> bool {
+    let (wl, hl) = ((img.width as f64) - 1.0, (img.height as f64) - 1.0);
+    xs.iter().all(|&x| x >= 0.0 && x < wl) && ys.iter().all(|&y| y >= 0.0 && y < hl)
+}
+
 /// Bilinear sample of a gray view at a real position (pixel centres at integers); `None` outside.
 #[inline]
 pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {

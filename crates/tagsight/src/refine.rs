@@ -150,26 +150,12 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
     let s0 = -(k as f64) * step;
     let (x0, y0) = (p[0] + s0 * n[0], p[1] + s0 * n[1]);
     let (x1, y1) = (p[0] - s0 * n[0], p[1] - s0 * n[1]);
-    let (wl, hl) = (img.width as f64 - 1.0, img.height as f64 - 1.0);
-    if !(x0 >= 0.0 && y0 >= 0.0 && x1 >= 0.0 && y1 >= 0.0 && x0 < wl && x1 < wl && y0 < hl && y1 < hl) {
+    if !crate::image::inside_for_bilinear(img, &[x0, x1], &[y0, y1]) {
         return None;
     }
     let (dx, dy) = (step * n[0], step * n[1]);
-    let stride = img.stride;
-    let ch = img.channels;
-    let data = img.data;
     for (i, v) in vals.iter_mut().enumerate().take(nv) {
-        let x = x0 + i as f64 * dx;
-        let y = y0 + i as f64 * dy;
-        let xi = x as usize; // x, y >= 0: truncation is floor
-        let yi = y as usize;
-        let (fx, fy) = (x - xi as f64, y - yi as f64);
-        let o = yi * stride + xi * ch;
-        let a = data[o] as f64;
-        let b = data[o + ch] as f64;
-        let c = data[o + stride] as f64;
-        let d = data[o + stride + ch] as f64;
-        *v = (a + (b - a) * fx) * (1.0 - fy) + (c + (d - c) * fx) * fy;
+        *v = crate::image::bilinear_inside(img, x0 + i as f64 * dx, y0 + i as f64 * dy);
     }
     if nv < 3 {
         return None;
