@@ -163,10 +163,13 @@ impl ImageBuf {
 #[inline(always)]
 pub fn bilinear_inside(img: &ImageView, x: f64, y: f64) -> f64 {
     debug_assert!(x >= 0.0 && y >= 0.0 && x < (img.width - 1) as f64 && y < (img.height - 1) as f64);
-    let (xi, yi) = (x as usize, y as usize); // x, y >= 0: truncation is the floor
+    // x, y >= 0: truncation is the floor. Through i32 (exact: images are under 2^31 px a side): a
+    // saturating f64 -> usize conversion is a dozen instructions on x86-64, and this is the hottest
+    // conversion of the detector (it was 4% of a tag36h11 frame's instructions).
+    let (xi, yi) = (x as i32, y as i32);
     let (fx, fy) = (x - xi as f64, y - yi as f64);
     let (stride, ch) = (img.stride, img.channels);
-    let o = yi * stride + xi * ch;
+    let o = yi as usize * stride + xi as usize * ch;
     let d = img.data;
     let (a, b) = (d[o] as f64, d[o + ch] as f64);
     let (c, e) = (d[o + stride] as f64, d[o + stride + ch] as f64);
@@ -187,9 +190,10 @@ pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {
     if !(x >= 0.0 && y >= 0.0) {
         return None;
     }
-    // x, y >= 0: truncation is the floor (and no libm call; `as` saturates far outside the image).
-    let x0 = x as usize;
-    let y0 = y as usize;
+    // x, y >= 0: truncation is the floor (and no libm call; `as` saturates far outside the image, at
+    // i32::MAX through the cheaper i32 conversion: see `bilinear_inside`).
+    let x0 = x as i32 as usize;
+    let y0 = y as i32 as usize;
     if x0.saturating_add(1) >= img.width || y0.saturating_add(1) >= img.height {
         // Exactly on the last row/column is still inside.
         if x0 < img.width && y0 < img.height && (x - x0 as f64) == 0.0 && (y - y0 as f64) == 0.0 {

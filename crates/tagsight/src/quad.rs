@@ -238,7 +238,9 @@ fn max_area_quad(hull: &[[f64; 2]]) -> Option<[usize; 4]> {
     if n < 4 {
         return None;
     }
-    let at = |i: usize| hull[i % n];
+    // The hull twice over: every index below stays under 2n, with no remainder per lookup.
+    let twice: Vec<[f64; 2]> = hull.iter().chain(hull).copied().collect();
+    let at = |i: usize| twice[i];
     let mut best = (0.0, [0usize; 4]);
     for i in 0..n {
         // For diagonal (i, k), the best j in (i, k) and l in (k, i + n) maximise the triangle areas;

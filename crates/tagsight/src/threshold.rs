@@ -210,8 +210,8 @@ fn binarize(img: &ImageView, thr: &[u8], tw: usize, ts: usize) -> ImageBuf {
     for y in 0..h {
         let ty = y / ts;
         if y % ts == 0 {
-            for (x, t) in thr_row.iter_mut().enumerate() {
-                *t = thr[ty * tw + x / ts];
+            for (run, &t) in thr_row.chunks_mut(ts).zip(&thr[ty * tw..]) {
+                run.fill(t);
             }
         }
         let row = img.row(y);

@@ -146,17 +146,18 @@ fn cdf_pdf(z: f64) -> (f64, f64) {
         return (1.0, 0.0);
     }
     let x = (z + ZMAX) * STEPS;
-    let i = x as usize;
+    let i = x as i32 as usize; // (0 <= x < 2 ZMAX STEPS: through i32, the cheaper conversion)
     let f = x - i as f64;
     let (a, b) = (table[i], table[i + 1]);
     (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1))
 }
 
 /// `x.floor()` without the call into libm that the baseline x86-64 target makes of it (the fit takes
-/// some 10 per pixel and pass). Exact on the range the fit uses (|x| < 2⁵³); NaN gives 0.
+/// some 10 per pixel and pass). Exact on the range the fit uses (cell coordinates, |x| < 2³¹; through
+/// i32, the cheaper saturating conversion); NaN gives 0.
 #[inline]
 fn floor(x: f64) -> f64 {
-    let t = x as i64 as f64;
+    let t = x as i32 as f64;
     if t > x {
         t - 1.0
     } else {
