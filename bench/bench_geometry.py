@@ -21,6 +21,9 @@ import tagsight as ts
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from run_all import machine  # noqa: E402
+import heap  # noqa: E402
+
+heap.steady()  # OpenCV's buffers as steady as ours (see heap.py)
 
 SCALE = float(os.environ.get("TAGSIGHT_BENCH_SCALE", "1"))
 cv2.setNumThreads(1)

@@ -33,6 +33,11 @@ import numpy as np
 import tagsight
 from tagsight import synth
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import heap  # noqa: E402
+
+heap.steady()  # OpenCV's per-call buffers as steady as ours (see heap.py)
+
 W, H = 1920, 1080
 K = tagsight.default_camera(W, H)
 OUT = pathlib.Path(__file__).resolve().parent / "out"
