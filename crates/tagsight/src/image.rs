@@ -201,18 +201,38 @@ pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {
         }
         return None;
     }
-    let fx = x - x0 as f64;
-    let fy = y - y0 as f64;
-    let a = img.get(x0, y0) as f64;
-    let b = img.get(x0 + 1, y0) as f64;
-    let c = img.get(x0, y0 + 1) as f64;
-    let d = img.get(x0 + 1, y0 + 1) as f64;
-    Some((a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy)
+    Some(bilinear_inside(img, x, y))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_inside_sampler_agrees_with_the_checked_one() {
+        // A 3-channel view with a stride wider than its rows: positions on a grid that includes whole
+        // pixels, the last inside column and row, and fractions; outside positions are refused by the
+        // range test.
+        let (w, h, stride) = (7usize, 5usize, 7 * 3 + 2);
+        let d: Vec<u8> = (0..stride * h).map(|i| ((i * 37) % 251) as u8).collect();
+        let v = ImageView::new(&d, w, h, stride, 3).unwrap();
+        let mut n = 0;
+        for i in 0..=60 {
+            for j in 0..=40 {
+                let (x, y) = (i as f64 * 0.1, j as f64 * 0.1);
+                if !inside_for_bilinear(&v, &[x], &[y]) {
+                    assert!(x >= (w - 1) as f64 || y >= (h - 1) as f64, "({x}, {y}) refused");
+                    continue;
+                }
+                assert_eq!(bilinear_inside(&v, x, y), sample_bilinear(&v, x, y).unwrap(), "({x}, {y})");
+                n += 1;
+            }
+        }
+        assert_eq!(n, 60 * 40);
+        assert!(!inside_for_bilinear(&v, &[-0.01, 2.0], &[1.0]));
+        assert!(!inside_for_bilinear(&v, &[1.0], &[f64::NAN]));
+        assert!(inside_for_bilinear(&v, &[0.0, 5.99], &[0.0, 3.99]));
+    }
 
     #[test]
     fn view_checks_sizes() {
