@@ -108,6 +108,14 @@ const TRIALS: usize = 3;
 /// `refine_pattern_min_sigma`, the smallest corner σ the fit runs on; the steps shrink quadratically
 /// (0.39, 0.066, 0.002 px on the unit test's tags), so a tighter one buys a pass and nothing else.
 const TOL: f64 = 5e-3;
+/// The misfit after the first step, as a multiple of the limit, past which the fit stops (see
+/// [`pattern_fit`]). Measured on 402 fits (tag36h11 `standard`, `hard`, `hard_tilted`, course `hard`,
+/// `hard_tilted`): 70 ended declined, 29 of them over 1.2x the limit after the first step (16 over
+/// 1.33x, 3 over 1.67x); of the 332 accepted, 2 were over 1.2x there (the largest 1.62x). At 1.2 (2
+/// before) those 29 stop a step or three earlier, the two accepted ones keep their edges' corners, the
+/// `hard` sets' corner medians are unchanged, and a tag36h11 `standard` frame takes 3.4% fewer
+/// instructions (the markers in its background photos are most of its declined fits).
+const EARLY_MISFIT: f64 = 1.2;
 type Jac = SVector<f64, NP>;
 
 /// One pixel of the fit: position, normalised position for the lighting planes, value.
@@ -594,10 +602,10 @@ pub fn pattern_fit(
     let mut e = evaluate(&px, &t, Some(&w))?;
     let mut last: Option<(f64, SMatrix<f64, NP, NP>)> = None;
     for it in 0..ITERS {
-        // After a step the corners are close to where they settle: a misfit still twice the limit will
-        // not come under it (sharp, low-noise tags, whose pixel-area blur the model only approximates),
-        // and the rest of the fit is not paid for.
-        if it >= 1 && misfit_of(&px, &t, &e.r) > 2.0 * max_misfit {
+        // After a step the corners are close to where they settle: a misfit still `EARLY_MISFIT` times
+        // the limit will not come under it (sharp, low-noise tags, whose pixel-area blur the model only
+        // approximates; markers in photos), and the rest of the fit is not paid for.
+        if it >= 1 && misfit_of(&px, &t, &e.r) > EARLY_MISFIT * max_misfit {
             return None;
         }
         // The normal equations of the corners and the blur with the planes eliminated (variable
