@@ -51,6 +51,45 @@ def test_pattern_fit_sharpens_small_blurred_tags(family):
     assert np.percentile(on, 90) < np.percentile(off, 90), (np.percentile(on, 90), np.percentile(off, 90))
 
 
+def _large_low_contrast(n, seed=5):
+    """tag36h11 markers of 90-220 px on grey, ink 60-100 and paper 150-190, blur 1-2 px, noise 3-6: large
+    tags whose edges alone are noisy enough for the fit to run, with more edge pixels than its budget."""
+    w, h = 1280, 720
+    K = tagsight.default_camera(w, h)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        s = synth.random_sheet(rng, K, w, h, (90, 220), 40)
+        s["black"], s["white"] = float(rng.uniform(60, 100)), float(rng.uniform(150, 190))
+        s["pattern"] = synth.tag36h11_pattern(s["id"])
+        img, truth = synth.render_scene(w, h, K, [s], background=128, gaussian_blur=float(rng.uniform(1.0, 2.0)),
+                                        noise_sigma=float(rng.uniform(3, 6)), seed=i)
+        yield _gray(img), truth["tags"][0]
+
+
+def test_pattern_fit_on_large_low_contrast_tags_and_its_pixel_budget():
+    # Measured on 80 such renders: corner RMS median 0.069 px from the edges, 0.036 with the fit at its
+    # default 1500 pixels, 0.047 at 1000, 0.057 at 700 (the budget is not free time: see README, Known
+    # limits). Required here on 24: the fit at least 1.5x better than the edges, and the default budget
+    # better than 700 pixels.
+    frames = list(_large_low_contrast(24))
+
+    def median_error(**kw):
+        det = tagsight.Detector(family="tag36h11", threads=1, **kw)
+        errs = []
+        for g, t in frames:
+            tc = np.asarray(t["corners"])
+            es = [min(float(np.sqrt(((np.roll(np.asarray(d.corners), k, 0) - tc) ** 2).sum(1).mean()))
+                      for k in range(4)) for d in det.detect(g) if d.id == t["id"]]
+            assert es and min(es) < 3, "tag not found"
+            errs.append(min(es))
+        return float(np.median(errs))
+
+    edges, fit, small = (median_error(refine_pattern_fit=False), median_error(),
+                         median_error(refine_pattern_max_pixels=700))
+    assert fit < edges / 1.5, (fit, edges)
+    assert fit < small, (fit, small)
+
+
 def test_pattern_fit_leaves_sharp_tags_to_the_edges():
     # Large sharp tags: the edges alone place the corners to better than `refine_pattern_min_sigma`, so the
     # fit does not run and the corners are the same.
