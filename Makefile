@@ -22,8 +22,8 @@ $(VENV)/.deps-stamp: pyproject.toml
 # Builds the Rust extension (release) and installs tagsight into .venv in development mode, for this
 # machine's CPU (-C target-cpu=native: POPCNT for the codebook scans, SSE4.1's rounding, AVX2 where the
 # compiler vectorises; 8-11% less time per frame here, the same results bit for bit, since Rust never
-# fuses or reorders floating-point operations on its own). `make setup PORTABLE=1` builds for any
-# x86-64 instead, as `pip install .` and `maturin build` do.
+# fuses or reorders floating-point operations on its own). `make setup PORTABLE=1` builds for any CPU
+# of the architecture instead, as `pip install .` and `maturin build` do.
 ifeq ($(PORTABLE),)
 NATIVE := RUSTFLAGS="$(RUSTFLAGS) -C target-cpu=native"
 endif
