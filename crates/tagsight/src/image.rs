@@ -187,21 +187,19 @@ pub fn inside_for_bilinear(img: &ImageView, xs: &[f64], ys: &[f64]) -> bool {
 /// Bilinear sample of a gray view at a real position (pixel centres at integers); `None` outside.
 #[inline]
 pub fn sample_bilinear(img: &ImageView, x: f64, y: f64) -> Option<f64> {
+    if inside_for_bilinear(img, &[x], &[y]) {
+        return Some(bilinear_inside(img, x, y));
+    }
     if !(x >= 0.0 && y >= 0.0) {
         return None;
     }
-    // x, y >= 0: truncation is the floor (and no libm call; `as` saturates far outside the image, at
-    // i32::MAX through the cheaper i32 conversion: see `bilinear_inside`).
-    let x0 = x as i32 as usize;
-    let y0 = y as i32 as usize;
-    if x0.saturating_add(1) >= img.width || y0.saturating_add(1) >= img.height {
-        // Exactly on the last row/column is still inside.
-        if x0 < img.width && y0 < img.height && (x - x0 as f64) == 0.0 && (y - y0 as f64) == 0.0 {
-            return Some(img.get(x0, y0) as f64);
-        }
-        return None;
+    // Exactly on the last row/column is still inside. (x, y >= 0: truncation is the floor; `as`
+    // saturates far outside the image, at i32::MAX through the cheaper i32 conversion.)
+    let (x0, y0) = (x as i32 as usize, y as i32 as usize);
+    if x0 < img.width && y0 < img.height && (x - x0 as f64) == 0.0 && (y - y0 as f64) == 0.0 {
+        return Some(img.get(x0, y0) as f64);
     }
-    Some(bilinear_inside(img, x, y))
+    None
 }
 
 #[cfg(test)]

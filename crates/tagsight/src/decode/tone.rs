@@ -396,6 +396,7 @@ pub(crate) fn tone_free_ll(
         let e: Vec<f64> = cands.iter().map(|o| at(g_best, o)).collect();
         let j = argmin(&e);
         let (sa, sb) = grid[g_best];
+        let gauss = e[j];
         let mut obs = cands.swap_remove(j)?;
         // Where a streak at that spread fits this hypothesis better, the shift again under it: the
         // shift found under the Gaussian blur favours the hypothesis it was found for (S-curve render
@@ -404,10 +405,9 @@ pub(crate) fn tone_free_ll(
         let maps: Streaks =
             STREAKS.iter().flat_map(|&rho| [1.0, -1.0].map(|sg| streak(SIGMAS[sa], SIGMAS[sb], rho, sg))).collect();
         let by = |m: &Streak, o: &Option<Vec<f64>>| o.as_ref().map_or(f64::INFINITY, |o| streak_sse(m, h, o));
-        let here = Some(obs.clone());
-        let e: Vec<f64> = maps.iter().map(|m| by(m, &here)).collect();
+        let e: Vec<f64> = maps.iter().map(|m| streak_sse(m, h, &obs)).collect();
         let k = argmin(&e);
-        if e[k] < at(g_best, &here) {
+        if e[k] < gauss {
             let c: Vec<Option<Vec<f64>>> = DELTAS.iter().map(|&d| shifted(d, DELTAS[j])).collect();
             let e: Vec<f64> = c.iter().map(|o| by(&maps[k], o)).collect();
             let dx = DELTAS[argmin(&e)];
