@@ -66,7 +66,10 @@ crate::params! {
         /// bench sets: at 0 or 1, one 29 px marker of the hard set's background (read with one
         /// corrected bit after the full refinement) was lost; at 2 every set and photo reads as without
         /// the gate, and the detector takes 0.82-0.85x the time on the tag36h11 sets (most quads are
-        /// texture, and the later passes were most of their time).
+        /// texture, and the later passes were most of their time). A border that does not read as the
+        /// family's is judged by the same count (its data cells are read all the same): on six synthetic
+        /// sets and `apriltag_test` that stopped 80% of the quads that were refined in full and then
+        /// did not read, and no marker (docs/families.md).
         first_pass_bits: u32 = 2,
         /// Largest fraction of the known cells (border, white ring) allowed to read the wrong colour.
         max_structure_errors: f64 = 0.15,
@@ -472,9 +475,10 @@ impl FamilyDecoder {
             ss += (x - w) * (x - w);
         }
         let nk = black.len() + nknown;
-        if wrong as f64 > params.max_structure_errors * nk as f64 {
-            return Err(("the border does not read as the family's", None));
-        }
+        // A border that does not read as the family's is the verdict, but only once the data cells are
+        // read too: the refine stage's gate asks how far they are from every code (`could_read`), and a
+        // scout pass's corners can leave a real marker's border wrong where its data cells are not.
+        let structure_bad = wrong as f64 > params.max_structure_errors * nk as f64;
         let dof = (black.len() + white.len()).saturating_sub(6).max(1) as f64;
         let sigma = (ss / dof).sqrt().max(params.min_noise * contrast).max(1.0);
         let inv_var = 1.0 / (sigma * sigma);
@@ -554,6 +558,9 @@ impl FamilyDecoder {
                     best = Some((p, t, d));
                 }
             }
+        }
+        if structure_bad {
+            return Err(("the border does not read as the family's", Some(min_clear)));
         }
         if min_hard > max_h {
             return Err(("no code within the maximum correction", Some(min_clear)));
@@ -865,5 +872,32 @@ mod tests {
             stopped += dec.could_read(&view, &base, &[None; 4], &p).is_err() as usize;
         }
         assert!(stopped >= 295, "{stopped} of 300 stopped");
+        // A border that does not read as the family's (12 of its 64 known cells turned, over
+        // `max_structure_errors`) still leaves the verdict to the data cells: marker 7's go on refining
+        // (a scout pass's corners can turn a foreshortened marker's border cells), random ones stop.
+        let border: Vec<(usize, usize)> = (2..8).map(|c| (1, c)).chain((2..8).map(|r| (r, 8))).collect();
+        let turn_border = |img: &mut Vec<u8>| {
+            for &(r, c) in &border {
+                paint(img, r, c, 220);
+            }
+        };
+        let mut img = render_marker(96, 96, &fam, 7, 0, &h);
+        turn_border(&mut img);
+        let view = ImageView::gray(&img, 96, 96).unwrap();
+        assert_eq!(dec.decode(&view, &base, &p).err(), Some("the border does not read as the family's"));
+        assert!(dec.could_read(&view, &base, &[None; 4], &p).is_ok());
+        let mut stopped = 0;
+        for _ in 0..100 {
+            let mut img = render_marker(96, 96, &fam, 0, 0, &h);
+            turn_border(&mut img);
+            for r in 2..8 {
+                for c in 2..8 {
+                    paint(&mut img, r, c, if rng.uniform() < 0.5 { 30 } else { 220 });
+                }
+            }
+            let view = ImageView::gray(&img, 96, 96).unwrap();
+            stopped += dec.could_read(&view, &base, &[None; 4], &p).is_err() as usize;
+        }
+        assert!(stopped >= 98, "{stopped} of 100 wrong-border textures stopped");
     }
 }
