@@ -144,7 +144,24 @@ fn edge_run(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f6
 fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Option<(f64, f64, f64, [f64; 2], bool)> {
     const MAX: usize = 160;
     let k = ((radius / step).ceil() as i32).min((MAX as i32 - 1) / 2);
-    let mut vals = [0.0f64; MAX];
+    // The profile's buffers on the stack, zeroed on every call: the usual window (a search radius of a
+    // few px, 25 samples) in small ones (zeroing 2 x 1280 bytes was 10% of the call).
+    if k <= 15 {
+        edge_run_in::<32>(img, p, n, k, step)
+    } else {
+        edge_run_in::<MAX>(img, p, n, k, step)
+    }
+}
+
+/// [`edge_run_ends`] with `2k + 1 <= N` samples.
+fn edge_run_in<const N: usize>(
+    img: &ImageView,
+    p: P2,
+    n: P2,
+    k: i32,
+    step: f64,
+) -> Option<(f64, f64, f64, [f64; 2], bool)> {
+    let mut vals = [0.0f64; N];
     let nv = (2 * k + 1) as usize;
     // Both ends inside (then every sample between is): one check, then unchecked-fast bilinear.
     let s0 = -(k as f64) * step;
@@ -161,7 +178,7 @@ fn edge_run_ends(img: &ImageView, p: P2, n: P2, radius: f64, step: f64) -> Optio
         return None;
     }
     let ng = nv - 1;
-    let mut grads = [0.0f64; MAX];
+    let mut grads = [0.0f64; N];
     let mut peak = 0usize;
     for i in 0..ng {
         grads[i] = vals[i + 1] - vals[i];
