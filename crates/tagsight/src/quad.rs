@@ -94,6 +94,9 @@ const DIRS: [(i32, i32); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1
 pub(crate) fn trace_boundary(binary: &ImageBuf, start: (usize, usize), max_len: usize) -> Vec<(i32, i32)> {
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |x: i32, y: i32| x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK;
+    // A pixel off the image's outermost rows and columns has its 8 neighbours inside: they are read by
+    // their offsets in the buffer, without the four range tests per probe.
+    let offset: [isize; 8] = DIRS.map(|(dx, dy)| dy as isize * w as isize + dx as isize);
     let s = (start.0 as i32, start.1 as i32);
     let mut out = vec![s];
     // Pretend we arrived moving east: the backtrack pixel is west of the start.
@@ -102,12 +105,23 @@ pub(crate) fn trace_boundary(binary: &ImageBuf, start: (usize, usize), max_len: 
     let mut first_move: Option<usize> = None;
     loop {
         let mut found = None;
-        for k in 0..8 {
-            let nd = (d + 5 + k) % 8;
-            let (dx, dy) = DIRS[nd];
-            if black(p.0 + dx, p.1 + dy) {
-                found = Some(nd);
-                break;
+        if p.0 > 0 && p.1 > 0 && p.0 < w - 1 && p.1 < h - 1 {
+            let at = (p.1 * w + p.0) as isize;
+            for k in 0..8 {
+                let nd = (d + 5 + k) % 8;
+                if binary.data[(at + offset[nd]) as usize] == BLACK {
+                    found = Some(nd);
+                    break;
+                }
+            }
+        } else {
+            for k in 0..8 {
+                let nd = (d + 5 + k) % 8;
+                let (dx, dy) = DIRS[nd];
+                if black(p.0 + dx, p.1 + dy) {
+                    found = Some(nd);
+                    break;
+                }
             }
         }
         let Some(nd) = found else { break }; // isolated pixel
@@ -195,7 +209,8 @@ fn column_extremes(points: &[[f64; 2]]) -> Option<Vec<[f64; 2]>> {
     let mut lo = vec![f64::INFINITY; w];
     let mut hi = vec![f64::NEG_INFINITY; w];
     for p in points {
-        let i = (p[0] - x0) as usize;
+        // (0 <= p[0] - x0 <= points.len(): through i32, the cheaper conversion.)
+        let i = (p[0] - x0) as i32 as usize;
         lo[i] = lo[i].min(p[1]);
         hi[i] = hi[i].max(p[1]);
     }
@@ -269,12 +284,33 @@ fn max_area_quad(hull: &[[f64; 2]]) -> Option<[usize; 4]> {
     (best.0 > 0.0).then_some(best.1)
 }
 
+/// A segment from `a` with its direction and squared length, for many distances to it.
+struct Segment {
+    a: [f64; 2],
+    dx: f64,
+    dy: f64,
+    l2: f64,
+}
+
+impl Segment {
+    fn new(a: [f64; 2], b: [f64; 2]) -> Self {
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        Segment { a, dx, dy, l2: dx * dx + dy * dy }
+    }
+
+    /// Squared distance from `p` (see [`point_segment_dist2`]).
+    #[inline]
+    fn dist2(&self, p: [f64; 2]) -> f64 {
+        let (a, dx, dy, l2) = (self.a, self.dx, self.dy, self.l2);
+        let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        let (qx, qy) = (a[0] + t * dx - p[0], a[1] + t * dy - p[1]);
+        qx * qx + qy * qy
+    }
+}
+
+/// Squared distance from `p` to the segment from `a` to `b`.
 fn point_segment_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let l2 = dx * dx + dy * dy;
-    let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
-    let (qx, qy) = (a[0] + t * dx - p[0], a[1] + t * dy - p[1]);
-    qx * qx + qy * qy
+    Segment::new(a, b).dist2(p)
 }
 
 /// Fits quads to one component: `[hull or occluded quad, second reading, quad from the inner edge]`,
@@ -750,10 +786,11 @@ fn fit_hull_quad(pts: &[[f64; 2]], params: &QuadParams) -> (Option<Quad>, bool) 
     }
     // Boundary pixels must hug the quad.
     let mut sse = 0.0;
+    let segs: [Segment; 4] = std::array::from_fn(|i| Segment::new(q[i], q[(i + 1) % 4]));
     for &p in pts.iter() {
         let mut m = f64::INFINITY;
-        for i in 0..4 {
-            m = m.min(point_segment_dist2(p, q[i], q[(i + 1) % 4]));
+        for sg in &segs {
+            m = m.min(sg.dist2(p));
         }
         sse += m;
     }
