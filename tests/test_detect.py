@@ -618,6 +618,28 @@ def test_video_detector_never_carries_an_id_over_black_cells_it_sees():
         tagsight.VideoDetector(detector="fast")
 
 
+def test_the_track_orients_a_tag_its_cells_cannot():
+    """Tag0 frames 220 and 221: the bloom leaves the orientation corners as notches, and the likelihood
+    reading's orientation is short of tau_orientation; near the track's prediction the prior on the
+    rotation (its corners' order, docs/detect.md, "The track's prior") orients them: reported, ID 15 from
+    the track, top edge within 30 degrees of the frame before's (a wrong orientation turns it by 90 or
+    more). Frame by frame, neither is reported."""
+    frames = _tag0_gray(set(range(200, 222)))
+    det = tagsight.Detector()
+    vd = tagsight.VideoDetector(det)
+    prev = None
+    for i in range(200, 222):
+        dets = vd.detect(frames[i])
+        if i in (220, 221):
+            assert det.detect(frames[i]) == [], i
+            assert len(dets) == 1 and dets[0].id == 15 and dets[0].id_from_track and dets[0].id_certain, (i, dets)
+            a, b = dets[0].corners[1] - dets[0].corners[0], prev[1] - prev[0]
+            turn = np.degrees(np.arccos(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b)))
+            assert turn < 30, (i, turn)
+        if dets:
+            prev = dets[0].corners
+
+
 def test_cli_detect_tracks_tags_through_a_real_video():
     """Tag0.mp4 through `tagsight detect`: alone, the detector reports the tag in most frames, with an
     unsure ID (every candidate listed, 15 among them) where blur and clipping could hide a black cell;
@@ -649,7 +671,8 @@ def test_cli_detect_tracks_tags_through_a_real_video():
     assert len(bridged) == 554 and all(d["id"] == 15 for x in bridged for d in x["detections"])
     n_bridged = sum(bool(x["detections"]) for x in bridged)
     aligned = [d for x in bridged for d in x["detections"] if d.get("bridged")]
-    assert n_bridged >= 545 and len(aligned) >= 20, (n_tracked, n_bridged, len(aligned))  # 554, 33
+    # 554, 11 (22 before the track's rotation prior read some of them instead, docs/detect.md)
+    assert n_bridged >= 545 and len(aligned) >= 8, (n_tracked, n_bridged, len(aligned))
     assert all(d["margin"] == 0 for d in aligned)
 
 

@@ -60,6 +60,14 @@ crate::params! {
     }
 }
 
+/// What the caller knows of a tag it looks for (a video track): its course-tag ID and, from
+/// [`Detector::detect_near`], where its upright corners should be.
+#[derive(Clone, Copy, Debug)]
+struct Expect {
+    id: u32,
+    near: Option<[[f64; 2]; 4]>,
+}
+
 /// One detected tag.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Detection {
@@ -249,6 +257,10 @@ impl Detector {
     /// cells are accepted as `expect` when their reading is compatible (see
     /// [`decode::decode_expecting`]). Clean quads decode as usual, whatever their ID.
     pub fn detect_expecting(&self, img: &ImageView, expect: Option<u32>) -> Vec<Detection> {
+        self.detect_with(img, expect.map(|id| Expect { id, near: None }))
+    }
+
+    fn detect_with(&self, img: &ImageView, expect: Option<Expect>) -> Vec<Detection> {
         img.with_gray(|gray| match &self.pool {
             Some(p) if self.params.threads > 1 => p.install(|| self.run(gray, true, expect)),
             Some(_) => self.run(gray, false, expect),
@@ -259,7 +271,11 @@ impl Detector {
     /// Detects in a region of interest of `img`: the window [`crop_around`] `quad` (a tag's predicted
     /// corners) grown by `grow` times its size each way. Corners and homographies are in `img`'s
     /// coordinates. A tag touching the window's edge (not the image's) may be cut by it and is not
-    /// reported. `expect` as in [`detect_expecting`](Self::detect_expecting).
+    /// reported. `expect` as in [`detect_expecting`](Self::detect_expecting); with it, `quad` is also
+    /// the prior on the tag's orientation (its corners TL, TR, BR, BL of the upright tag, as a track
+    /// predicts them): a quad the likelihood reading cannot orient alone (the orientation corners
+    /// bloomed away) is oriented by its posterior ([`decode::rotation_prior`], docs/detect.md, "The
+    /// track's prior").
     pub fn detect_near(&self, img: &ImageView, quad: &[[f64; 2]; 4], grow: f64, expect: Option<u32>) -> Vec<Detection> {
         let Some(roi) = crop_around(quad, grow, img.width, img.height) else { return Vec::new() };
         let Ok(sub) = img.crop(roi.x0, roi.y0, roi.x1 - roi.x0, roi.y1 - roi.y0) else { return Vec::new() };
@@ -273,7 +289,8 @@ impl Detector {
                     || (c[1] > (roi.y1 - roi.y0) as f64 - 3.0 && roi.y1 < img.height)
             })
         };
-        self.detect_expecting(&sub, expect)
+        let near = quad.map(|c| [c[0] - ox, c[1] - oy]);
+        self.detect_with(&sub, expect.map(|id| Expect { id, near: Some(near) }))
             .into_iter()
             .filter(|d| !cut(d))
             .map(|mut d| {
@@ -288,7 +305,7 @@ impl Detector {
             .collect()
     }
 
-    fn run(&self, gray: &ImageView, parallel: bool, expect: Option<u32>) -> Vec<Detection> {
+    fn run(&self, gray: &ImageView, parallel: bool, expect: Option<Expect>) -> Vec<Detection> {
         if gray.width < 8 || gray.height < 8 {
             return Vec::new();
         }
@@ -328,7 +345,7 @@ impl Detector {
         light: bool,
         cut: bool,
         parallel: bool,
-        expect: Option<u32>,
+        expect: Option<Expect>,
     ) -> Vec<Detection> {
         if parallel {
             quads.par_iter().filter_map(|q| self.measure(gray, search, q, light, cut, expect).ok()).collect()
@@ -500,7 +517,7 @@ impl Detector {
         quad: &quad::Quad,
         light: bool,
         cut: bool,
-        expect: Option<u32>,
+        expect: Option<Expect>,
     ) -> std::result::Result<Detection, Reject> {
         let p = &self.params;
         let fs = p.decimate as f64;
@@ -716,12 +733,14 @@ impl Detector {
         &self,
         gray: &ImageView,
         refined: &[[f64; 2]; 4],
-        expect: Option<u32>,
+        expect: Option<Expect>,
         unknown: &decode::Unknown,
     ) -> std::result::Result<(decode::Decoded, u32, f64), Reject> {
         let p = &self.params;
         let in_use = |id: u32| p.ids >> id & 1 == 1;
-        let expect = expect.filter(|&e| e < 16 && in_use(e));
+        // Where a track predicts the tag's corners: the prior on its rotation (`detect_near`).
+        let prior = expect.and_then(|e| e.near).and_then(|q| decode::rotation_prior(refined, &q));
+        let expect = expect.map(|e| e.id).filter(|&e| e < 16 && in_use(e));
         let grids = decode::Grids::read(gray, refined, &p.decode, unknown)?;
         let e = match decode::decode_grids(&grids, &p.decode, expect, unknown) {
             Ok(d) if in_use(d.id) => return Ok(self.certify(gray, d, expect, unknown)),
@@ -730,7 +749,7 @@ impl Detector {
         };
         // Not read by the checks: reported, unsure, only when the likelihood says the orientation is
         // certain (see decode::soft_read).
-        let soft = match p.decode.likelihood.then(|| decode::soft_read(&grids, &p.decode, unknown)) {
+        let soft = match p.decode.likelihood.then(|| decode::soft_read(&grids, &p.decode, unknown, prior.as_ref())) {
             Some(Some(s)) if s.llr_orientation >= p.decode.tau_orientation => Some(s),
             Some(_) => return Err(e),
             None => None, // the checks alone

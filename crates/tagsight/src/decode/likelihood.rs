@@ -45,7 +45,16 @@ pub(crate) struct SoftReading {
 /// misfit, its true value being at least the reading), so that clipping alone does not count as noise.
 /// The reading kept is the one whose orientation is best supported. `None` without contrast, or when
 /// no hypothesis shows a tag pattern (the fitted contrast of the best below 0.15).
-pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> Option<SoftReading> {
+///
+/// `prior`: log-prior (nats) of each rotation k (a video track's prediction of the corners,
+/// [`rotation_prior`]), added to every hypothesis of that rotation: `llr_orientation` is then the
+/// posterior log-odds.
+pub(crate) fn soft_read(
+    g: &Grids,
+    params: &DecodeParams,
+    unknown: &Unknown,
+    prior: Option<&[f64; 4]>,
+) -> Option<SoftReading> {
     let n = (0..GRID * GRID).filter(|&i| !unknown.has((i / GRID) as i32, (i % GRID) as i32)).count() as f64;
     let mut best: Option<SoftReading> = None;
     for grid in g.grids.iter().flatten() {
@@ -59,15 +68,18 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
                 (0..GRID * GRID).filter(|&i| grid.cells[i / GRID][i % GRID] >= CLIPPED).fold(0u64, |m, i| m | 1 << i);
             for censor in [0, clipped].into_iter().take(if clipped == 0 { 1 } else { 2 }) {
                 let fits = fit_hypotheses_censored(&z, unknown, censor);
+                let hyps = hypotheses();
                 let ll: Vec<f64> = fits
                     .iter()
-                    .map(|f| match f {
-                        Some(f) => -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln(),
+                    .zip(hyps.iter())
+                    .map(|(f, hyp)| match f {
+                        Some(f) => {
+                            -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln() + prior.map_or(0.0, |p| p[hyp.k])
+                        }
                         None => f64::NEG_INFINITY,
                     })
                     .collect();
                 let Some(bi) = (0..ll.len()).max_by(|&a, &b| ll[a].total_cmp(&ll[b])) else { continue };
-                let hyps = hypotheses();
                 let Some(fit) = &fits[bi] else { continue };
                 let th = fit.th;
                 if th[1] < 0.15 {
@@ -94,3 +106,48 @@ pub(crate) fn soft_read(g: &Grids, params: &DecodeParams, unknown: &Unknown) -> 
     }
     best
 }
+
+/// Log-prior (nats, the best rotation 0) of each rotation k of a quad read with `corners` (in the order
+/// its cells were read: upright corner j is corner (j + k) % 4), given `near`, a prediction of its upright
+/// corners TL, TR, BR, BL (a video track's): each corner's prediction error Gaussian, with a standard
+/// deviation of [`PRIOR_CORNER_SIGMA`] times the prediction's size (mean side), its common shift aside
+/// (the track's lag behind a shake moves every corner alike and says nothing of the rotation). A
+/// quarter turn moves every corner by a side, so an exact prediction holds 32 nats against it, less
+/// than a clear reading's likelihood gives, more than `tau_orientation` (18). `None` when no rotation
+/// matches the prediction's shape within
+/// [`PRIOR_MATCH`] (RMS over the corners, a fraction of the size): then the quad is not the tracked
+/// tag's image (a fragment of a blur streak, another tag), and the track says nothing of it (a square
+/// turned in the image plane by 12° from the prediction is that far).
+pub(crate) fn rotation_prior(corners: &[[f64; 2]; 4], near: &[[f64; 2]; 4]) -> Option<[f64; 4]> {
+    let size = crate::track::quad_size(near);
+    let mean =
+        |q: &[[f64; 2]; 4]| [q.iter().map(|c| c[0]).sum::<f64>() / 4.0, q.iter().map(|c| c[1]).sum::<f64>() / 4.0];
+    let (mc, mn) = (mean(corners), mean(near));
+    let sq: [f64; 4] = std::array::from_fn(|k| {
+        (0..4)
+            .map(|j| {
+                let c = corners[(j + k) % 4];
+                let (dx, dy) = ((c[0] - mc[0]) - (near[j][0] - mn[0]), (c[1] - mc[1]) - (near[j][1] - mn[1]));
+                dx * dx + dy * dy
+            })
+            .sum()
+    });
+    let best = sq.iter().copied().fold(f64::INFINITY, f64::min);
+    if !(best / 4.0 <= (PRIOR_MATCH * size).powi(2)) {
+        return None;
+    }
+    let var = (PRIOR_CORNER_SIGMA * size).powi(2);
+    Some(sq.map(|x| -0.5 * (x - best) / var))
+}
+
+/// The rotation prior's corner error, as a fraction of the tag's size (see [`rotation_prior`]): a
+/// quarter. On `Tag0.mp4` (hand-held, strong shake) the track's constant-velocity prediction is off by
+/// 0.007 of the size in median (RMS over the corners, common shift aside), 0.036 at the 99th
+/// percentile, 0.090 at most (530 frames): the prior is far from over-confident.
+pub(crate) const PRIOR_CORNER_SIGMA: f64 = 0.25;
+
+/// Largest RMS corner error (common shift aside, a fraction of the size) of a quad the rotation prior
+/// applies to (see [`rotation_prior`]): 0.15, above the 0.090 the track's prediction reached on
+/// `Tag0.mp4`. The quad a blur streak left at its frame 504 (42 x 9 px where the tag is 52 px) is 0.34
+/// off; with the prior applied to it, it was reported and broke the AR tracker's bridge.
+pub(crate) const PRIOR_MATCH: f64 = 0.15;

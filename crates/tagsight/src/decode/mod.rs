@@ -31,7 +31,7 @@ mod tests;
 mod tone;
 
 use checks::*;
-pub(crate) use likelihood::soft_read;
+pub(crate) use likelihood::{rotation_prior, soft_read};
 use model::*;
 use sampling::*;
 pub(crate) use sampling::{estimate_bloom, fit_plane, plane_at, quick_check, read_cells, Grids};

@@ -30,12 +30,45 @@ fn decodes_every_id_in_every_rotation() {
             // true ID its best, the same upright corners.
             let p = DecodeParams::default();
             let g = Grids::read(&view, &q, &p, &Unknown::NONE).unwrap();
-            let s = soft_read(&g, &p, &Unknown::NONE).expect("read");
+            let s = soft_read(&g, &p, &Unknown::NONE, None).expect("read");
             assert!(s.llr_orientation > 3.0 * p.tau_orientation, "id {id}: {}", s.llr_orientation);
             assert_eq!(s.corners, base, "id {id} start {k}");
             assert_eq!(s.ll_id[id as usize], 0.0, "id {id}: {:?}", s.ll_id);
         }
     }
+}
+
+#[test]
+fn a_rotation_prior_adds_to_the_likelihood_and_is_blind_to_a_shift() {
+    let base = [[14.0, 12.0], [62.0, 16.0], [60.0, 63.0], [11.0, 58.0]];
+    let h = square_to_quad(&base).unwrap();
+    let img = render_tag(76, 76, 6, &h);
+    let view = ImageView::gray(&img, 76, 76).unwrap();
+    let p = DecodeParams::default();
+    let g = Grids::read(&view, &base, &p, &Unknown::NONE).unwrap();
+    let s0 = soft_read(&g, &p, &Unknown::NONE, None).expect("read");
+    // An exact prediction holds about 32 nats against each quarter turn (the quad's sides are 48 px of a
+    // 48 px size, sigma 12 px), more against the half turn; a common shift changes none of it.
+    let exact = rotation_prior(&base, &base).unwrap();
+    assert_eq!(exact[0], 0.0);
+    assert!((exact[1] + 32.0).abs() < 2.0 && (exact[3] + 32.0).abs() < 2.0 && exact[2] < -50.0, "{exact:?}");
+    let shifted = rotation_prior(&base, &base.map(|c| [c[0] + 9.0, c[1] - 6.0])).unwrap();
+    assert!((0..4).all(|k| (exact[k] - shifted[k]).abs() < 1e-9), "{exact:?} {shifted:?}");
+    // The prior adds to every hypothesis of its rotation: the posterior odds of the truth grow by at
+    // least the prior's...
+    let s2 = soft_read(&g, &p, &Unknown::NONE, Some(&exact)).expect("read");
+    assert_eq!(s2.corners, s0.corners);
+    assert!(s2.llr_orientation > s0.llr_orientation + 31.0, "{} {}", s2.llr_orientation, s0.llr_orientation);
+    // ... and a prediction a quarter turn off does not turn a clear reading, it only makes it less sure.
+    let turned: [[f64; 2]; 4] = std::array::from_fn(|j| base[(j + 1) % 4]);
+    let s1 = soft_read(&g, &p, &Unknown::NONE, Some(&rotation_prior(&base, &turned).unwrap())).expect("read");
+    assert_eq!(s1.corners, s0.corners);
+    assert!(s1.llr_orientation < s0.llr_orientation - 1.0, "{} {}", s1.llr_orientation, s0.llr_orientation);
+    assert!(s1.llr_orientation > p.tau_orientation);
+    // A quad of another shape than the prediction's (a fragment, half its size) is not the tracked tag:
+    // no prior.
+    let half = base.map(|c| [0.5 * c[0] + 20.0, 0.5 * c[1] + 20.0]);
+    assert!(rotation_prior(&half, &base).is_none());
 }
 
 #[test]
@@ -57,7 +90,7 @@ fn soft_read_has_no_orientation_for_a_blank_frame() {
     });
     let view = ImageView::gray(&blank, 76, 76).unwrap();
     let g = Grids::read(&view, &base, &p, &Unknown::NONE).unwrap();
-    assert!(soft_read(&g, &p, &Unknown::NONE).is_none_or(|s| s.llr_orientation < p.tau_orientation));
+    assert!(soft_read(&g, &p, &Unknown::NONE, None).is_none_or(|s| s.llr_orientation < p.tau_orientation));
 }
 
 /// Separable box blur of radius 1, `passes` times (approximates a Gaussian of sigma ~0.8·sqrt(passes)).
