@@ -289,7 +289,10 @@ class Detector:
         predicted position) grown by `grow` times its size each way, plus 16 px; corners and
         homographies are in `image` coordinates. `expect_id` as in `detect`. A tag touching the edge of
         that window (not the image's) may be cut by it, and is not reported. Cheaper than a full search
-        when the window is small."""
+        when the window is small. With `expect_id`, `quad` is also the prior on the tag's orientation: give
+        its corners TL, TR, BR, BL of the upright tag (a track's prediction); a quad of its shape that the
+        cells cannot orient alone (bloomed orientation corners) takes that orientation (docs/detect.md,
+        "The track's prior on the orientation")."""
         image = _as_image(image)
         try:
             q = np.asarray(quad, dtype=np.float64)
