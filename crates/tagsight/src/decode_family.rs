@@ -859,45 +859,43 @@ mod tests {
         }
         // Random clear cells inside a black border (texture): almost always far from every code (a
         // random 36-bit word lies within 4 bits of one of the 2,348 rotated codes with probability 0.002).
-        let mut rng = crate::testutil::Rng(7);
-        let mut stopped = 0;
-        for _ in 0..300 {
-            let mut img = render_marker(96, 96, &fam, 0, 0, &h);
-            for r in 2..8 {
-                for c in 2..8 {
-                    paint(&mut img, r, c, if rng.uniform() < 0.5 { 30 } else { 220 });
-                }
-            }
-            let view = ImageView::gray(&img, 96, 96).unwrap();
-            stopped += dec.could_read(&view, &base, &[None; 4], &p).is_err() as usize;
-        }
-        assert!(stopped >= 295, "{stopped} of 300 stopped");
-        // A border that does not read as the family's (12 of its 64 known cells turned, over
-        // `max_structure_errors`) still leaves the verdict to the data cells: marker 7's go on refining
-        // (a scout pass's corners can turn a foreshortened marker's border cells), random ones stop.
+        // A border that does not read as the family's: 12 of its 64 known cells turned, over
+        // `max_structure_errors`.
         let border: Vec<(usize, usize)> = (2..8).map(|c| (1, c)).chain((2..8).map(|r| (r, 8))).collect();
         let turn_border = |img: &mut Vec<u8>| {
             for &(r, c) in &border {
                 paint(img, r, c, 220);
             }
         };
+        // How many of `n` random textures of clear cells inside the border (turned or not) are stopped.
+        let mut rng = crate::testutil::Rng(7);
+        let mut stopped = |n: usize, turned: bool| {
+            (0..n)
+                .filter(|_| {
+                    let mut img = render_marker(96, 96, &fam, 0, 0, &h);
+                    if turned {
+                        turn_border(&mut img);
+                    }
+                    for r in 2..8 {
+                        for c in 2..8 {
+                            paint(&mut img, r, c, if rng.uniform() < 0.5 { 30 } else { 220 });
+                        }
+                    }
+                    let view = ImageView::gray(&img, 96, 96).unwrap();
+                    dec.could_read(&view, &base, &[None; 4], &p).is_err()
+                })
+                .count()
+        };
+        let s = stopped(300, false);
+        assert!(s >= 295, "{s} of 300 stopped");
+        // A wrong border still leaves the verdict to the data cells: marker 7's go on refining (a scout
+        // pass's corners can turn a foreshortened marker's border cells), random ones stop.
         let mut img = render_marker(96, 96, &fam, 7, 0, &h);
         turn_border(&mut img);
         let view = ImageView::gray(&img, 96, 96).unwrap();
         assert_eq!(dec.decode(&view, &base, &p).err(), Some("the border does not read as the family's"));
         assert!(dec.could_read(&view, &base, &[None; 4], &p).is_ok());
-        let mut stopped = 0;
-        for _ in 0..100 {
-            let mut img = render_marker(96, 96, &fam, 0, 0, &h);
-            turn_border(&mut img);
-            for r in 2..8 {
-                for c in 2..8 {
-                    paint(&mut img, r, c, if rng.uniform() < 0.5 { 30 } else { 220 });
-                }
-            }
-            let view = ImageView::gray(&img, 96, 96).unwrap();
-            stopped += dec.could_read(&view, &base, &[None; 4], &p).is_err() as usize;
-        }
-        assert!(stopped >= 98, "{stopped} of 100 wrong-border textures stopped");
+        let s = stopped(100, true);
+        assert!(s >= 98, "{s} of 100 wrong-border textures stopped");
     }
 }

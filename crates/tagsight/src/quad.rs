@@ -104,26 +104,15 @@ pub(crate) fn trace_boundary(binary: &ImageBuf, start: (usize, usize), max_len: 
     let mut p = s;
     let mut first_move: Option<usize> = None;
     loop {
-        let mut found = None;
-        if p.0 > 0 && p.1 > 0 && p.0 < w - 1 && p.1 < h - 1 {
-            let at = (p.1 * w + p.0) as isize;
-            for k in 0..8 {
-                let nd = (d + 5 + k) % 8;
-                if binary.data[(at + offset[nd]) as usize] == BLACK {
-                    found = Some(nd);
-                    break;
-                }
+        let interior = p.0 > 0 && p.1 > 0 && p.0 < w - 1 && p.1 < h - 1;
+        let at = (p.1 * w + p.0) as isize;
+        let found = (0..8).map(|k| (d + 5 + k) % 8).find(|&nd| {
+            if interior {
+                binary.data[(at + offset[nd]) as usize] == BLACK
+            } else {
+                black(p.0 + DIRS[nd].0, p.1 + DIRS[nd].1)
             }
-        } else {
-            for k in 0..8 {
-                let nd = (d + 5 + k) % 8;
-                let (dx, dy) = DIRS[nd];
-                if black(p.0 + dx, p.1 + dy) {
-                    found = Some(nd);
-                    break;
-                }
-            }
-        }
+        });
         let Some(nd) = found else { break }; // isolated pixel
         if p == s {
             match first_move {

@@ -114,15 +114,12 @@ pub(crate) fn soft_read(
 /// (the track's lag behind a shake moves every corner alike and says nothing of the rotation). A
 /// quarter turn moves every corner by a side, so an exact prediction holds 32 nats against it, less
 /// than a clear reading's likelihood gives, more than `tau_orientation` (18). `None` when no rotation
-/// matches the prediction's shape within
-/// [`PRIOR_MATCH`] (RMS over the corners, a fraction of the size): then the quad is not the tracked
-/// tag's image (a fragment of a blur streak, another tag), and the track says nothing of it (a square
+/// matches the prediction's shape within [`PRIOR_MATCH`] (RMS over the corners, a fraction of the
+/// size): then the quad is not the tracked tag's image (a fragment of a blur streak, another tag), and the track says nothing of it (a square
 /// turned in the image plane by 12° from the prediction is that far).
 pub(crate) fn rotation_prior(corners: &[[f64; 2]; 4], near: &[[f64; 2]; 4]) -> Option<[f64; 4]> {
     let size = crate::track::quad_size(near);
-    let mean =
-        |q: &[[f64; 2]; 4]| [q.iter().map(|c| c[0]).sum::<f64>() / 4.0, q.iter().map(|c| c[1]).sum::<f64>() / 4.0];
-    let (mc, mn) = (mean(corners), mean(near));
+    let (mc, mn) = (crate::quad::centre(corners), crate::quad::centre(near));
     let sq: [f64; 4] = std::array::from_fn(|k| {
         (0..4)
             .map(|j| {
