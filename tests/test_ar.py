@@ -41,13 +41,15 @@ def clip(tmp_path_factory, seq):
 
 
 def _occlude(frame, corners):
-    """A grey bar across the tag: the detector loses it, the aligner does not."""
+    """A grey bar over the middle 60% of the tag's width: the detector loses it, even near the track's
+    prediction (the top and bottom sides are less than half seen; a bar a cell wide, which leaves every
+    side half seen, is found there: `quad::fit_near`), the aligner does not."""
     img = frame.copy()
     c = np.asarray(corners)
     x0, y0 = c.min(0).astype(int)
     x1, y1 = c.max(0).astype(int)
-    xm = (x0 + x1) // 2
-    img[y0 - 3:y1 + 3, xm - 4:xm + 4] = 128
+    xm, hw = (x0 + x1) // 2, int(0.3 * (x1 - x0))
+    img[y0 - 3:y1 + 3, xm - hw:xm + hw] = 128
     return img
 
 
@@ -78,6 +80,25 @@ def test_frame_without_tag_passes_through(seq):
     blank = np.full((H, W, 3), 120, np.uint8)
     out, recs = pipe.process(blank, 0.0)
     assert recs == [] and out is blank
+
+
+def test_a_bar_across_the_tag_is_read_near_the_track(seq):
+    """A grey bar a cell wide across the tag cuts its border into two brackets: the detector alone loses
+    it, but near the track's prediction the edges of the predicted sides find it (`quad::fit_near`, every
+    side more than half seen): detected, not bridged, corners within 1 px of the truth."""
+    K = seq[0][1]["K"]
+    pipe = ARPipeline(camera=K, cube=True)
+    for i, (frame, truth) in enumerate(seq[:8]):
+        gt = np.asarray(truth["tags"][0]["corners"])
+        img = frame
+        if i in (5, 6):
+            img = frame.copy()
+            (x0, y0), (x1, y1) = gt.min(0).astype(int), gt.max(0).astype(int)
+            img[y0 - 3:y1 + 3, (x0 + x1) // 2 - 4:(x0 + x1) // 2 + 4] = 128
+            assert tagsight.detect(img) == []
+        _, recs = pipe.process(img, truth["time"])
+        assert len(recs) == 1 and recs[0]["state"] == "detected" and recs[0]["id"] == 15, (i, recs)
+        assert np.abs(np.asarray(recs[0]["corners"]) - gt).max() < 1.0
 
 
 def test_detection_dropout_is_bridged(seq):

@@ -640,6 +640,30 @@ def test_the_track_orients_a_tag_its_cells_cannot():
             prev = dets[0].corners
 
 
+def test_the_track_finds_a_border_a_bright_band_cut_in_two():
+    """Tag0 frame 401: a bright band (bloom along the motion) crosses the tag and cuts its black border
+    into two brackets, neither of them a quad, so no search finds it frame by frame. Near the track's
+    prediction (about 0.3 of the tag's size off: the camera jerks) the edges of the predicted sides give
+    it (`quad::fit_near`), the band's stretches hidden: reported as ID 15 from the track, flagged
+    `occluded`, each corner within 0.1 of the tag's size of the midpoint of the frames either side (the
+    tag moves 0.6 of its size a frame)."""
+    frames = _tag0_gray(set(range(385, 403)))
+    det = tagsight.Detector()
+    vd = tagsight.VideoDetector(det)
+    got = {}
+    for i in range(385, 403):
+        dets = [d for d in vd.detect(frames[i]) if d.id == 15]
+        if dets:
+            got[i] = dets[0]
+    assert det.detect(frames[401]) == []
+    assert 401 in got and got[401].id_from_track and got[401].id_certain and got[401].occluded, got.get(401)
+    assert not got[400].occluded and not got[402].occluded
+    mid = (got[400].corners + got[402].corners) / 2
+    (ax, ay), (bx, by) = mid[2] - mid[0], mid[3] - mid[1]
+    size = np.sqrt(abs(ax * by - ay * bx) / 2)
+    assert np.linalg.norm(got[401].corners - mid, axis=1).max() < 0.1 * size
+
+
 def test_cli_detect_tracks_tags_through_a_real_video():
     """Tag0.mp4 through `tagsight detect`: alone, the detector reports the tag in most frames, with an
     unsure ID (every candidate listed, 15 among them) where blur and clipping could hide a black cell;

@@ -311,17 +311,28 @@ impl Detector {
         }
         let mut dets: Vec<Detection> = Vec::new();
         if self.course || !self.dark.is_empty() {
-            let ((_, quads, cut, sigs), second) =
+            let ((first, quads, cut, sigs), second) =
                 self.first_search(gray, parallel, false, self.read_cut(), self.course);
             dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
             dets.extend(self.measure_all(gray, gray, &cut, false, true, parallel, expect));
+            let mut last = first;
             if let Some(second) = second {
                 // The second search, where the paper clips (see `ThresholdParams::level_clipped_256`): its
                 // quads are measured only where the first found no tag. (Skipping those within 1.5
                 // decimated pixels of a quad the first already tried saved little time and lost Tag0 frame
                 // 338, whose second quad, 1-3 px larger, reads.)
-                let quads = self.second_quads(second, parallel, &sigs, &dets);
+                let (quads, second) = self.second_quads(second, parallel, &sigs, &dets);
                 dets.extend(self.measure_all(gray, gray, &quads, false, false, parallel, expect));
+                last = second;
+            }
+            // A track's tag not found by any component's quad: its predicted quad, found by the edges of
+            // its sides in the last binary image (the second's holds more of a washed border).
+            if let Some(Expect { id, near: Some(near) }) = expect {
+                if !dets.iter().any(|d| d.id == id && inside(&near, quad::centre(&d.corners))) {
+                    if let Some(q) = self.quad_near(&last, &near) {
+                        dets.extend(self.measure_all(gray, gray, &[q], false, false, false, expect));
+                    }
+                }
             }
         }
         if !self.light.is_empty() {
@@ -416,10 +427,17 @@ impl Detector {
 
     /// The second search's quads, on its binary `bin`: of its components not among `sigs` (the first
     /// search's), those whose centre lies inside none of `found` (the first search's detections).
-    fn second_quads(&self, bin: ImageBuf, parallel: bool, sigs: &HashSet<Sig>, found: &[Detection]) -> Vec<quad::Quad> {
-        let (_, mut quads, _, _) = self.search_binary(bin, parallel, false, false, Some(sigs));
+    /// The binary image comes back with them.
+    fn second_quads(
+        &self,
+        bin: ImageBuf,
+        parallel: bool,
+        sigs: &HashSet<Sig>,
+        found: &[Detection],
+    ) -> (Vec<quad::Quad>, ImageBuf) {
+        let (bin, mut quads, _, _) = self.search_binary(bin, parallel, false, false, Some(sigs));
         quads.retain(|q| !found.iter().any(|d| inside(&d.corners, quad::centre(&q.corners))));
-        quads
+        (quads, bin)
     }
 
     /// The segment and quad stages on the binary image `bin` of the decimated image (see
@@ -485,25 +503,22 @@ impl Detector {
         };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
         let cut_quads: Vec<quad::Quad> = at_edge.iter().filter_map(|c| quad::fit_cut(&bin, c, &qp)).collect();
-        let fs = f as f64;
-        let off = (fs - 1.0) / 2.0;
-        let to_full = |q: &quad::Quad| {
-            // Decimated pixel centre i is full-resolution coordinate f*i + (f-1)/2; boundary pixels
-            // lie half a decimated pixel inside the edge, so push the corners out from the centre.
-            let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
-            let [cx, cy] = quad::centre(&c);
-            for p in c.iter_mut() {
-                let (dx, dy) = (p[0] - cx, p[1] - cy);
-                let d = (dx * dx + dy * dy).sqrt().max(1e-9);
-                let push = 0.5 * fs * std::f64::consts::SQRT_2;
-                p[0] += dx / d * push;
-                p[1] += dy / d * push;
-            }
-            quad::Quad { corners: c, ..q.clone() }
-        };
-        let full = quads.iter().map(to_full).collect();
-        let cut_full = cut_quads.iter().map(to_full).collect();
+        let full = quads.iter().map(|q| to_full(q, f)).collect();
+        let cut_full = cut_quads.iter().map(|q| to_full(q, f)).collect();
         (bin, full, cut_full, sigs)
+    }
+
+    /// The quad a track predicts (`near`, full-resolution corners), found in the binary image `bin` of the
+    /// search by the edges of its sides ([`quad::fit_near`]): for a tag whose border a bright band cut
+    /// into pieces that form no quad of their own. `None` when its sides are not seen.
+    fn quad_near(&self, bin: &ImageBuf, near: &[[f64; 2]; 4]) -> Option<quad::Quad> {
+        let p = &self.params;
+        let fs = p.decimate as f64;
+        let off = (fs - 1.0) / 2.0;
+        let pred = near.map(|[x, y]| [(x - off) / fs, (y - off) / fs]);
+        let min_size_dec = (p.min_tag_size / fs).max(3.0);
+        let qp = QuadParams { min_side: (0.6 * min_size_dec - 1.0).max(3.0).max(p.quad.min_side), ..p.quad.clone() };
+        quad::fit_near(bin, &pred, &qp).map(|q| to_full(&q, p.decimate))
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:
@@ -878,7 +893,7 @@ impl Detector {
                 if let Some(second) = second {
                     // The second search's own quads (where the paper clips), those `run` measures.
                     let found: Vec<Detection> = out.iter().filter_map(|(_, r)| r.as_ref().ok().cloned()).collect();
-                    let quads = self.second_quads(second, false, &sigs, &found);
+                    let (quads, _) = self.second_quads(second, false, &sigs, &found);
                     out.extend(quads.iter().map(|q| (q.corners, self.measure(gray, gray, q, false, false, None))));
                 }
                 bin = Some(b);
@@ -992,6 +1007,24 @@ type Sig = (usize, usize, usize, usize, usize);
 /// What a search returns: its binary image, the candidate quads, the quads of tags cut by the image's
 /// edge, and its components' signatures.
 type Search = (ImageBuf, Vec<quad::Quad>, Vec<quad::Quad>, HashSet<Sig>);
+
+/// A quad of the binary image decimated by `f`, in full-resolution coordinates: decimated pixel centre i
+/// is full-resolution coordinate f*i + (f-1)/2; boundary pixels lie half a decimated pixel inside the edge,
+/// so the corners are pushed out from the centre.
+fn to_full(q: &quad::Quad, f: usize) -> quad::Quad {
+    let fs = f as f64;
+    let off = (fs - 1.0) / 2.0;
+    let mut c = q.corners.map(|[x, y]| [fs * x + off, fs * y + off]);
+    let [cx, cy] = quad::centre(&c);
+    for p in c.iter_mut() {
+        let (dx, dy) = (p[0] - cx, p[1] - cy);
+        let d = (dx * dx + dy * dy).sqrt().max(1e-9);
+        let push = 0.5 * fs * std::f64::consts::SQRT_2;
+        p[0] += dx / d * push;
+        p[1] += dy / d * push;
+    }
+    quad::Quad { corners: c, ..q.clone() }
+}
 
 /// Detects with default parameters.
 pub fn detect(img: &ImageView) -> Vec<Detection> {

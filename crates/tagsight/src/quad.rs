@@ -418,6 +418,10 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         let out = [u[1], -u[0]];
         let (d0, d1) = match seed {
             Seed::InnerLine => (2.0, 0.75 * s),
+            // The predicted outer edge itself: from inside the border (a fifth of the tag in: the border
+            // is a quarter of the course tag; the prediction and the binary's edge are off by less, see
+            // [`fit_near`]) to the same error outside.
+            Seed::Prediction => (-NEAR_REACH * s, NEAR_REACH * s),
             // From the white inside, a cell in (past the line along the inner edge of a border flat
             // inside), to three cells out.
             Seed::Hole => {
@@ -428,8 +432,11 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
         let mut found: Vec<[f64; 2]> = Vec::new();
         // From the white inside, one ray per pixel of the outer side (small tags), at most 24.
         let steps = if seed == Seed::Hole { ((2.0 * l).ceil() as usize).min(24) } else { l.ceil() as usize };
+        // The outer side is about twice the inner one: from half a side before it to half a side past it;
+        // a predicted outer side is the side itself.
+        let (t0, span) = if seed == Seed::Prediction { (0.0, 1.0) } else { (-0.5, 2.0) };
         for k in 0..=steps {
-            let t = -0.5 + 2.0 * k as f64 / steps as f64;
+            let t = t0 + span * k as f64 / steps as f64;
             let o = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
             let mut d = d0;
             let mut prev: Option<[f64; 2]> = None;
@@ -466,8 +473,11 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
     let ratios = match seed {
         Seed::InnerLine => 2.0..=6.0,
         Seed::Hole => 3.3..=4.8,
+        // The predicted outer quad: the same tag, each side within `NEAR_REACH` of it.
+        Seed::Prediction => (1.0 - 2.0 * NEAR_REACH).powi(2)..=(1.0 + 2.0 * NEAR_REACH).powi(2),
     };
-    if !ratios.contains(&ratio) || !qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)) {
+    let inside = seed == Seed::Prediction || qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0));
+    if !ratios.contains(&ratio) || !inside {
         return None;
     }
     if seed == Seed::Hole {
@@ -504,7 +514,77 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
             }
         }
     }
-    visibility(&q, &edge_pts, tol)
+    // A predicted tag is vouched for by the track: every side at least half seen is enough (the bounds on
+    // the unseen perimeter are the contour's evidence that a quad is a tag).
+    visibility_of(&q, &edge_pts, tol, seed == Seed::Prediction)
+}
+
+/// How far (in tag sizes) [`fit_near`] searches across each predicted side for the border's outer edge,
+/// inwards and outwards: 0.2. On Tag0.mp4 a track's prediction is off by 0.007 of the tag's size in
+/// median, 0.036 p99, 0.090 at most (corners' RMS, the common shift aside), and the binary image's edge of
+/// a bloomed border lies up to about 0.1 inside the true one; the border's inner edge, the next edge of the
+/// same kind inwards, is 0.25 in (the course tag's two cells of eight).
+const NEAR_REACH: f64 = 0.2;
+
+/// The quad stage seeded by a prediction (a track's, in binary-image pixels, clockwise on screen): the
+/// border's outer edge searched for across each predicted side ([`NEAR_REACH`] each way) where the binary
+/// image steps from black to white outwards, a line fitted robustly to each side's edge points, and the
+/// stretches of the sides not seen hidden ([`Quad::hidden`]). This finds a tag whose border a bright band
+/// (bloom, a glare, a light cover crossing the tag) has cut into pieces, none of them a quad: the
+/// components' own contours cannot, and the track vouches for it being one tag. Every side must be at
+/// least half seen; `None` otherwise, or when the lines make no plausible quad of about the prediction's
+/// size.
+pub(crate) fn fit_near(binary: &ImageBuf, pred: &[[f64; 2]; 4], params: &QuadParams) -> Option<Quad> {
+    if !plausible(pred, params) {
+        return None;
+    }
+    let [dx, dy] = outline_shift(binary, pred)?;
+    let seed = pred.map(|p| [p[0] + dx, p[1] + dy]);
+    fit_from_inner(binary, &seed, 1.5, params, Seed::Prediction)
+}
+
+/// How far [`fit_near`] looks for the predicted outline, in tag sizes each way: 0.5. A track's prediction
+/// is off mostly by a common shift when the camera jerks (Tag0.mp4 frames 308 and 401: about 0.3 of the
+/// tag's size); a neighbouring tag is at least a size away.
+const NEAR_SHIFT: f64 = 0.5;
+
+/// The shift (binary-image pixels, within [`NEAR_SHIFT`] of the tag's size) that puts most of the outline
+/// of `pred` on the binary image's outward black-to-white steps (black a pixel inside, white a pixel
+/// outside): where the border's outer edge is, whatever parts of it are washed out. `None` when no shift
+/// puts a quarter of the outline on such steps.
+fn outline_shift(binary: &ImageBuf, pred: &[[f64; 2]; 4]) -> Option<[f64; 2]> {
+    let (w, h) = (binary.width as i32, binary.height as i32);
+    let black = |x: i32, y: i32| x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK;
+    // Samples a pixel apart along each side, with the pixel offsets of a step inwards and outwards.
+    let mut samples: Vec<([i32; 2], [i32; 2], [i32; 2])> = Vec::new();
+    let mut perim = 0.0;
+    for i in 0..4 {
+        let (a, b) = (pred[i], pred[(i + 1) % 4]);
+        let l = dist(a, b);
+        perim += l;
+        let out = [(b[1] - a[1]) / l, -(b[0] - a[0]) / l];
+        let steps = l.ceil() as usize;
+        for k in 0..=steps {
+            let t = k as f64 / steps as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let at = |d: f64| [(p[0] + d * out[0]).round() as i32, (p[1] + d * out[1]).round() as i32];
+            samples.push((at(0.0), at(-1.0), at(1.0)));
+        }
+    }
+    let r = (NEAR_SHIFT * (polygon_area(pred).sqrt())).ceil() as i32;
+    let mut best: Option<(usize, i32, [i32; 2])> = None;
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let hits =
+                samples.iter().filter(|(_, i, o)| black(i[0] + dx, i[1] + dy) && !black(o[0] + dx, o[1] + dy)).count();
+            let d2 = dx * dx + dy * dy;
+            if best.is_none_or(|(bh, bd, _)| hits > bh || (hits == bh && d2 < bd)) {
+                best = Some((hits, d2, [dx, dy]));
+            }
+        }
+    }
+    let (hits, _, [dx, dy]) = best?;
+    (hits as f64 >= 0.25 * perim).then_some([dx as f64, dy as f64])
 }
 
 /// What the inner quad of [`fit_from_inner`] is.
@@ -515,6 +595,8 @@ enum Seed {
     InnerLine,
     /// The white inside of the border ([`fit_from_hole`]): the inner edge itself.
     Hole,
+    /// A prediction of the outer edge ([`fit_near`]).
+    Prediction,
 }
 
 fn line_through(a: [f64; 2], b: [f64; 2]) -> Option<Line2> {
@@ -1025,9 +1107,10 @@ fn visibility(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64) -> Option<Quad> {
     visibility_of(q, pts, tol, false)
 }
 
-/// [`visibility`]; with `at_edge` (a tag cut by the image's edge, `pts` the contour inside the image), the
-/// bounds on how much of the perimeter is unseen do not apply (what lies beyond the image is no cover
-/// of unknown depth), only that every side is at least half seen.
+/// [`visibility`]; with `at_edge` (a tag cut by the image's edge, `pts` the contour inside the image; or a
+/// tag a track predicts, [`fit_near`]), the bounds on how much of the perimeter is unseen do not apply
+/// (what lies beyond the image is no cover of unknown depth; the track vouches for the predicted tag),
+/// only that every side is at least half seen.
 fn visibility_of(q: &[[f64; 2]; 4], pts: &[[f64; 2]], tol: f64, at_edge: bool) -> Option<Quad> {
     let q = *q;
     let sides: [f64; 4] = std::array::from_fn(|i| {
@@ -1349,6 +1432,76 @@ mod tests {
             let d = p.corners.iter().map(|c| (c[0] - poly[2][0]).hypot(c[1] - poly[2][1])).fold(f64::MAX, f64::min);
             assert!(d > 3.0, "the hull quad found it too ({d}): the test is too easy");
         }
+    }
+
+    #[test]
+    fn a_border_cut_in_two_by_a_bright_band_is_found_near_its_prediction() {
+        // A tilted course-tag border (two cells of eight, three black orientation cells) crossed by a
+        // bright band 1.4 cells wide: its two halves are brackets, neither a quad, so the search finds no
+        // quad of the tag. Near a prediction shifted by 0.3 of the tag's size, grown 8% and turned 3
+        // degrees (a jerking camera), the edges of its sides give the tag, with the band's stretches of
+        // the two sides it crosses hidden.
+        let (w, h) = (120usize, 120usize);
+        let (cx, cy, half, ang) = (60.0f64, 58.0f64, 24.0f64, 0.35f64);
+        let (ca, sa) = (ang.cos(), ang.sin());
+        // Tag coordinates (u, v) in [0, 8] cells -> image.
+        let to_img = |u: f64, v: f64| {
+            let (x, y) = ((u / 8.0 * 2.0 - 1.0) * half, (v / 8.0 * 2.0 - 1.0) * half);
+            [cx + ca * x - sa * y, cy + sa * x + ca * y]
+        };
+        let truth = [to_img(0.0, 0.0), to_img(8.0, 0.0), to_img(8.0, 8.0), to_img(0.0, 8.0)];
+        let mut b = ImageBuf::filled(w, h, 1, WHITE);
+        for y in 0..h {
+            for x in 0..w {
+                let (dx, dy) = (x as f64 - cx, y as f64 - cy);
+                let (u, v) = (((ca * dx + sa * dy) / half + 1.0) * 4.0, ((-sa * dx + ca * dy) / half + 1.0) * 4.0);
+                let cell = |c0: f64, r0: f64| u >= c0 && u < c0 + 1.0 && v >= r0 && v < r0 + 1.0;
+                let tag = (0.0..8.0).contains(&u) && (0.0..8.0).contains(&v);
+                let inside = (2.0..6.0).contains(&u) && (2.0..6.0).contains(&v);
+                let notch = cell(2.0, 2.0) || cell(5.0, 2.0) || cell(2.0, 5.0);
+                let band = (3.3..4.7).contains(&u);
+                if tag && (!inside || notch) && !band {
+                    b.set(x, y, BLACK);
+                }
+            }
+        }
+        let comps = segment(&b, &SegmentParams::default());
+        assert_eq!(comps.len(), 2, "the band cuts the border in two");
+        for c in &comps {
+            for q in fit_quad(&b, c, &QuadParams::default()).into_iter().flatten() {
+                let off = truth.iter().map(|p| q.corners.iter().map(|c| dist(*c, *p)).fold(f64::MAX, f64::min));
+                assert!(off.fold(0.0, f64::max) > 4.0, "a component's own quad is the tag: {q:?}");
+            }
+        }
+        let size = 2.0 * half;
+        let (t, g, r) = ([0.3 * size * 0.8, -0.3 * size * 0.6], 1.08, 0.05f64);
+        let centre = [cx, cy];
+        let pred = truth.map(|p| {
+            let (x, y) = ((p[0] - centre[0]) * g, (p[1] - centre[1]) * g);
+            [centre[0] + r.cos() * x - r.sin() * y + t[0], centre[1] + r.sin() * x + r.cos() * y + t[1]]
+        });
+        let q = fit_near(&b, &pred, &QuadParams::default()).expect("the tag near its prediction");
+        for p in truth {
+            // Boundary pixel centres: within about a pixel of the true corners.
+            let d = q.corners.iter().map(|c| dist(*c, p)).fold(f64::MAX, f64::min);
+            assert!(d < 1.5, "corner {p:?} not found: {:?}", q.corners);
+        }
+        // The band crosses the top and bottom sides over [3.3, 4.7] of 8 cells: those stretches are hidden,
+        // to within a pixel or so (side i of the quad as found; its corner 0 is the truth's corner 0).
+        assert!(dist(q.corners[0], truth[0]) < 1.5, "{q:?}");
+        let band = |a: f64, b: f64| a < 3.6 / 8.0 && b > 4.4 / 8.0 && a > 3.0 / 8.0 && b < 5.0 / 8.0;
+        for (i, hid) in q.hidden.iter().enumerate() {
+            match (i, hid) {
+                (0 | 2, Some([a, b])) => assert!(band(*a, *b), "side {i}: {q:?}"),
+                (1 | 3, None) => {}
+                _ => panic!("side {i}: {hid:?} ({q:?})"),
+            }
+        }
+        // A prediction off by more than the search reaches, or of a tag that is not there, finds none.
+        let far = pred.map(|p| [p[0] + 0.7 * size, p[1]]);
+        assert!(fit_near(&b, &far, &QuadParams::default()).is_none());
+        let empty = ImageBuf::filled(w, h, 1, WHITE);
+        assert!(fit_near(&empty, &pred, &QuadParams::default()).is_none());
     }
 
     #[test]
