@@ -551,40 +551,56 @@ const NEAR_SHIFT: f64 = 0.5;
 /// The shift (binary-image pixels, within [`NEAR_SHIFT`] of the tag's size) that puts most of the outline
 /// of `pred` on the binary image's outward black-to-white steps (black a pixel inside, white a pixel
 /// outside): where the border's outer edge is, whatever parts of it are washed out. `None` when no shift
-/// puts a quarter of the outline on such steps.
+/// puts a quarter of the outline on such steps. At most 160 samples of the outline, and on tags over 24
+/// px shifts two pixels apart, then the best one's neighbours (a step's test holds over about 2 px of
+/// shift): some 0.3 M pixel tests for a 200 px tag rather than 30 M.
 fn outline_shift(binary: &ImageBuf, pred: &[[f64; 2]; 4]) -> Option<[f64; 2]> {
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |x: i32, y: i32| x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK;
-    // Samples a pixel apart along each side, with the pixel offsets of a step inwards and outwards.
-    let mut samples: Vec<([i32; 2], [i32; 2], [i32; 2])> = Vec::new();
-    let mut perim = 0.0;
+    let perim: f64 = (0..4).map(|i| dist(pred[i], pred[(i + 1) % 4])).sum();
+    let spacing = (perim / 160.0).max(1.0);
+    // Samples along each side: the pixels a step inwards and a step outwards of the outline.
+    let mut samples: Vec<([i32; 2], [i32; 2])> = Vec::new();
     for i in 0..4 {
         let (a, b) = (pred[i], pred[(i + 1) % 4]);
         let l = dist(a, b);
-        perim += l;
         let out = [(b[1] - a[1]) / l, -(b[0] - a[0]) / l];
-        let steps = l.ceil() as usize;
-        for k in 0..=steps {
-            let t = k as f64 / steps as f64;
+        let steps = (l / spacing).ceil() as usize;
+        for k in 0..steps {
+            let t = (k as f64 + 0.5) / steps as f64;
             let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
             let at = |d: f64| [(p[0] + d * out[0]).round() as i32, (p[1] + d * out[1]).round() as i32];
-            samples.push((at(0.0), at(-1.0), at(1.0)));
+            samples.push((at(-1.0), at(1.0)));
         }
     }
-    let r = (NEAR_SHIFT * (polygon_area(pred).sqrt())).ceil() as i32;
+    let hits = |[dx, dy]: [i32; 2]| {
+        samples.iter().filter(|(i, o)| black(i[0] + dx, i[1] + dy) && !black(o[0] + dx, o[1] + dy)).count()
+    };
+    let r = (NEAR_SHIFT * polygon_area(pred).sqrt()).ceil() as i32;
+    let step = if r > 12 { 2 } else { 1 };
+    // The most hits; of equals, the smallest shift.
     let mut best: Option<(usize, i32, [i32; 2])> = None;
-    for dy in -r..=r {
-        for dx in -r..=r {
-            let hits =
-                samples.iter().filter(|(_, i, o)| black(i[0] + dx, i[1] + dy) && !black(o[0] + dx, o[1] + dy)).count();
-            let d2 = dx * dx + dy * dy;
-            if best.is_none_or(|(bh, bd, _)| hits > bh || (hits == bh && d2 < bd)) {
-                best = Some((hits, d2, [dx, dy]));
+    let consider = |d: [i32; 2], best: &mut Option<(usize, i32, [i32; 2])>| {
+        let (n, d2) = (hits(d), d[0] * d[0] + d[1] * d[1]);
+        if best.is_none_or(|(bn, bd, _)| n > bn || (n == bn && d2 < bd)) {
+            *best = Some((n, d2, d));
+        }
+    };
+    for dy in (-r..=r).step_by(step as usize) {
+        for dx in (-r..=r).step_by(step as usize) {
+            consider([dx, dy], &mut best);
+        }
+    }
+    if step > 1 {
+        let (_, _, [cx, cy]) = best?;
+        for dy in cy - 1..=cy + 1 {
+            for dx in cx - 1..=cx + 1 {
+                consider([dx, dy], &mut best);
             }
         }
     }
-    let (hits, _, [dx, dy]) = best?;
-    (hits as f64 >= 0.25 * perim).then_some([dx as f64, dy as f64])
+    let (n, _, [dx, dy]) = best?;
+    (n as f64 >= 0.25 * samples.len() as f64).then_some([dx as f64, dy as f64])
 }
 
 /// What the inner quad of [`fit_from_inner`] is.
