@@ -292,7 +292,10 @@ class Detector:
         when the window is small. With `expect_id`, `quad` is also the prior on the tag's orientation: give
         its corners TL, TR, BR, BL of the upright tag (a track's prediction); a quad of its shape that the
         cells cannot orient alone (bloomed orientation corners) takes that orientation (docs/detect.md,
-        "The track's prior on the orientation")."""
+        "The track's prior on the orientation"), and where no quad of the search is that tag, the
+        prediction itself seeds the quad: a border cut into pieces by a bright band (bloom, glare, a light
+        bar across the tag) is found by the edges of its sides, each at least half seen, the rest hidden
+        (``occluded``; docs/detect.md, "The track's quad")."""
         image = _as_image(image)
         try:
             q = np.asarray(quad, dtype=np.float64)

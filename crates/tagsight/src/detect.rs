@@ -275,7 +275,8 @@ impl Detector {
     /// the prior on the tag's orientation (its corners TL, TR, BR, BL of the upright tag, as a track
     /// predicts them): a quad the likelihood reading cannot orient alone (the orientation corners
     /// bloomed away) is oriented by its posterior ([`decode::rotation_prior`], docs/detect.md, "The
-    /// track's prior").
+    /// track's prior"), and where the search finds no tag of that ID near `quad`, `quad` itself seeds the
+    /// quad stage (`quad::fit_near`: a border a bright band cut into pieces, found by its sides' edges).
     pub fn detect_near(&self, img: &ImageView, quad: &[[f64; 2]; 4], grow: f64, expect: Option<u32>) -> Vec<Detection> {
         let Some(roi) = crop_around(quad, grow, img.width, img.height) else { return Vec::new() };
         let Ok(sub) = img.crop(roi.x0, roi.y0, roi.x1 - roi.x0, roi.y1 - roi.y0) else { return Vec::new() };
