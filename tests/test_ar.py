@@ -85,7 +85,7 @@ def test_frame_without_tag_passes_through(seq):
 def test_a_bar_across_the_tag_is_read_near_the_track(seq):
     """A grey bar a cell wide across the tag cuts its border into two brackets: the detector alone loses
     it, but near the track's prediction the edges of the predicted sides find it (`quad::fit_near`, every
-    side more than half seen): detected, not bridged, corners within 1 px of the truth."""
+    side more than half seen): detected (flagged occluded), not bridged, corners within 1 px of the truth."""
     K = seq[0][1]["K"]
     pipe = ARPipeline(camera=K, cube=True)
     for i, (frame, truth) in enumerate(seq[:8]):
@@ -96,6 +96,9 @@ def test_a_bar_across_the_tag_is_read_near_the_track(seq):
             (x0, y0), (x1, y1) = gt.min(0).astype(int), gt.max(0).astype(int)
             img[y0 - 3:y1 + 3, (x0 + x1) // 2 - 4:(x0 + x1) // 2 + 4] = 128
             assert tagsight.detect(img) == []
+            # Near the tag (here its true corners, 20 px off), the seeded fit finds it, the bar's stretches hidden.
+            near = tagsight.Detector().detect_near(img, gt + [12.0, -16.0], expect_id=15)
+            assert len(near) == 1 and near[0].occluded and np.abs(near[0].corners - gt).max() < 1.0, near
         _, recs = pipe.process(img, truth["time"])
         assert len(recs) == 1 and recs[0]["state"] == "detected" and recs[0]["id"] == 15, (i, recs)
         assert np.abs(np.asarray(recs[0]["corners"]) - gt).max() < 1.0

@@ -517,6 +517,8 @@ impl Detector {
         let fs = p.decimate as f64;
         let off = (fs - 1.0) / 2.0;
         let pred = near.map(|[x, y]| [(x - off) / fs, (y - off) / fs]);
+        // The search's bound on the sides (see `search_binary`; the seeded fit's own is the occluded fit's,
+        // `quad_occluded_min_side`, whichever is larger).
         let min_size_dec = (p.min_tag_size / fs).max(3.0);
         let qp = QuadParams { min_side: (0.6 * min_size_dec - 1.0).max(3.0).max(p.quad.min_side), ..p.quad.clone() };
         quad::fit_near(bin, &pred, &qp).map(|q| to_full(&q, p.decimate))

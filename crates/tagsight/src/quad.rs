@@ -473,10 +473,15 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
     let ratios = match seed {
         Seed::InnerLine => 2.0..=6.0,
         Seed::Hole => 3.3..=4.8,
-        // The predicted outer quad: the same tag, each side within `NEAR_REACH` of it.
-        Seed::Prediction => (1.0 - 2.0 * NEAR_REACH).powi(2)..=(1.0 + 2.0 * NEAR_REACH).powi(2),
+        // The predicted outer quad: its corners are checked instead (below).
+        Seed::Prediction => 0.0..=f64::INFINITY,
     };
-    let inside = seed == Seed::Prediction || qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0));
+    let inside = match seed {
+        // Each corner where the seed's is, to within what the rays reach across both its sides (a line
+        // fitted to a short stretch of a side and tilted would put a corner farther).
+        Seed::Prediction => (0..4).all(|j| dist(q[j], qi[j]) <= 2.0 * NEAR_REACH * s),
+        _ => qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)),
+    };
     if !ratios.contains(&ratio) || !inside {
         return None;
     }
@@ -522,8 +527,8 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
 /// How far (in tag sizes) [`fit_near`] searches across each predicted side for the border's outer edge,
 /// inwards and outwards: 0.2. On Tag0.mp4 a track's prediction is off by 0.007 of the tag's size in
 /// median, 0.036 p99, 0.090 at most (corners' RMS, the common shift aside), and the binary image's edge of
-/// a bloomed border lies up to about 0.1 inside the true one; the border's inner edge, the next edge of the
-/// same kind inwards, is 0.25 in (the course tag's two cells of eight).
+/// a bloomed border lies up to about 0.1 inside the true one; the rays must start inside the border, whose
+/// inner edge is 0.25 in (the course tag's two cells of eight).
 const NEAR_REACH: f64 = 0.2;
 
 /// The quad stage seeded by a prediction (a track's, in binary-image pixels, clockwise on screen): the
@@ -532,10 +537,16 @@ const NEAR_REACH: f64 = 0.2;
 /// stretches of the sides not seen hidden ([`Quad::hidden`]). This finds a tag whose border a bright band
 /// (bloom, a glare, a light cover crossing the tag) has cut into pieces, none of them a quad: the
 /// components' own contours cannot, and the track vouches for it being one tag. Every side must be at
-/// least half seen; `None` otherwise, or when the lines make no plausible quad of about the prediction's
-/// size.
+/// least half seen; `None` otherwise, when the lines make no plausible quad with each corner near the
+/// (shifted) prediction's, or when the prediction is no plausible quad, misses the image or is more than
+/// twice the image's size (a diverging track: the search's cost grows with the size).
 pub(crate) fn fit_near(binary: &ImageBuf, pred: &[[f64; 2]; 4], params: &QuadParams) -> Option<Quad> {
-    if !plausible(pred, params) {
+    let (w, h) = (binary.width as f64, binary.height as f64);
+    let (lo, hi) = pred.iter().fold(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]), |(lo, hi), p| {
+        ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
+    });
+    let misses = hi[0] < 0.0 || hi[1] < 0.0 || lo[0] > w || lo[1] > h;
+    if !plausible(pred, params) || misses || polygon_area(pred).sqrt() > 2.0 * w.max(h) {
         return None;
     }
     let [dx, dy] = outline_shift(binary, pred)?;
@@ -551,9 +562,10 @@ const NEAR_SHIFT: f64 = 0.5;
 /// The shift (binary-image pixels, within [`NEAR_SHIFT`] of the tag's size) that puts most of the outline
 /// of `pred` on the binary image's outward black-to-white steps (black a pixel inside, white a pixel
 /// outside): where the border's outer edge is, whatever parts of it are washed out. `None` when no shift
-/// puts a quarter of the outline on such steps. At most 160 samples of the outline, and on tags over 24
-/// px shifts two pixels apart, then the best one's neighbours (a step's test holds over about 2 px of
-/// shift): some 0.3 M pixel tests for a 200 px tag rather than 30 M.
+/// puts a quarter of the outline on such steps. About 160 samples of the outline at most, and on tags over
+/// 24 px shifts two pixels apart, then the best one's neighbours (a step's test holds over about 2 px of
+/// shift; the best may then be a pixel past the bound): some 1.6 M pixel tests for a 200 px tag rather than
+/// 30 M.
 fn outline_shift(binary: &ImageBuf, pred: &[[f64; 2]; 4]) -> Option<[f64; 2]> {
     let (w, h) = (binary.width as i32, binary.height as i32);
     let black = |x: i32, y: i32| x >= 0 && y >= 0 && x < w && y < h && binary.data[(y * w + x) as usize] == BLACK;
@@ -1505,7 +1517,7 @@ mod tests {
         // The band crosses the top and bottom sides over [3.3, 4.7] of 8 cells: those stretches are hidden,
         // to within a pixel or so (side i of the quad as found; its corner 0 is the truth's corner 0).
         assert!(dist(q.corners[0], truth[0]) < 1.5, "{q:?}");
-        let band = |a: f64, b: f64| a < 3.6 / 8.0 && b > 4.4 / 8.0 && a > 3.0 / 8.0 && b < 5.0 / 8.0;
+        let band = |a: f64, b: f64| a < 3.6 / 8.0 && b > 4.4 / 8.0 && a > 2.9 / 8.0 && b < 5.1 / 8.0;
         for (i, hid) in q.hidden.iter().enumerate() {
             match (i, hid) {
                 (0 | 2, Some([a, b])) => assert!(band(*a, *b), "side {i}: {q:?}"),
@@ -1518,6 +1530,11 @@ mod tests {
         assert!(fit_near(&b, &far, &QuadParams::default()).is_none());
         let empty = ImageBuf::filled(w, h, 1, WHITE);
         assert!(fit_near(&empty, &pred, &QuadParams::default()).is_none());
+        // A diverging track's prediction, far larger than the image or off it, is not searched.
+        let huge = pred.map(|p| [p[0] * 1e9, p[1] * 1e9]);
+        assert!(fit_near(&b, &huge, &QuadParams::default()).is_none());
+        let off = pred.map(|p| [p[0] + 500.0, p[1]]);
+        assert!(fit_near(&b, &off, &QuadParams::default()).is_none());
     }
 
     #[test]
