@@ -104,6 +104,33 @@ def test_a_bar_across_the_tag_is_read_near_the_track(seq):
         assert np.abs(np.asarray(recs[0]["corners"]) - gt).max() < 1.0
 
 
+def test_the_track_reads_no_tag_into_a_border_without_one(seq):
+    """The seeded fit near a track's prediction finds quads, not tags: the same bar a cell wide across the
+    tag, but its orientation cells painted white (a black frame around blank paper, no tag's pattern), is
+    not reported, neither certain nor as the track's ID, while the bar alone is (the test above)."""
+    vd = tagsight.VideoDetector(tagsight.Detector())
+    for i, (frame, truth) in enumerate(seq[:8]):
+        gt = np.asarray(truth["tags"][0]["corners"])
+        img = frame
+        if i >= 5:
+            img = frame.copy()
+            h = tagsight.square_homography(gt)
+            # Pixels inside the tag's inner 4x4 cells (tag units 0.25-0.75) take the paper's white there.
+            (x0, y0), (x1, y1) = gt.min(0).astype(int), gt.max(0).astype(int)
+            ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+            uv = np.linalg.solve(h, np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]))
+            u, v = uv[0] / uv[2], uv[1] / uv[2]
+            inner = (u > 0.25) & (u < 0.75) & (v > 0.25) & (v < 0.75)
+            centre = np.round(tagsight.apply_homography(h, np.array([[0.5, 0.5]]))[0]).astype(int)
+            img[ys.ravel()[inner], xs.ravel()[inner]] = img[centre[1], centre[0]]
+            img[y0 - 3:y1 + 3, (x0 + x1) // 2 - 4:(x0 + x1) // 2 + 4] = 128
+        dets = vd.detect(img)
+        if i < 5:
+            assert len(dets) == 1 and dets[0].id == 15 and dets[0].id_certain, (i, dets)
+        else:
+            assert dets == [], (i, dets)
+
+
 def test_detection_dropout_is_bridged(seq):
     K = seq[0][1]["K"]
     pipe = ARPipeline(camera=K, cube=True)

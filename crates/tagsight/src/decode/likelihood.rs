@@ -20,6 +20,27 @@ pub(super) fn cell_anomaly(
     0.5 * (r[r.len() - 1] / sigma).powi(2)
 }
 
+/// Whether the "no tag" hypothesis ([`blank`]: the 2-cell border around a white inside) fits the
+/// normalised cells `z` at least as well as the best tag hypothesis, whose log-likelihood (without any
+/// prior) is `ll_tag`: then the quad shows no tag pattern, whatever its orientation. A reading alone can
+/// only be oriented when its cells show the pattern, so this matters where a track's prior orients a quad
+/// ([`rotation_prior`]): a black frame around blank paper near the prediction is no tag in the predicted
+/// rotation. Measured: such a frame (a synthetic hand-held clip, the tag's inside painted white) scores
+/// the tag 16–128 nats below the blank; every likelihood reading near the track on `Tag0.mp4` (54, the
+/// bloomed orientation corners only notches) scores it 3.1 nats above or more. The rule is the
+/// likelihoods' own decision (the blank is the more likely), no threshold beyond it.
+fn blank_wins(
+    z: &[[f64; GRID]; GRID],
+    unknown: &Unknown,
+    censor: u64,
+    ll_tag: f64,
+    n: f64,
+    params: &DecodeParams,
+) -> bool {
+    fit_censored(z, unknown, censor, blank())
+        .is_some_and(|f| -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln() >= ll_tag)
+}
+
 /// A quad read by likelihood alone: the orientation its cells support and how well each ID fits.
 #[derive(Clone, Debug)]
 pub(crate) struct SoftReading {
@@ -86,6 +107,11 @@ pub(crate) fn soft_read(
                     continue;
                 }
                 let k = hyps[bi].k;
+                // No tag: the blank pattern (the border around a white inside) explains the cells at least
+                // as well as the best tag does, likelihoods alone (see [`blank_wins`]).
+                if blank_wins(&z, unknown, censor, ll[bi] - prior.map_or(0.0, |p| p[k]), n, params) {
+                    continue;
+                }
                 let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
                 let llr_orientation = ll[bi] - other;
                 if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)

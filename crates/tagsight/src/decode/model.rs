@@ -13,41 +13,61 @@ pub(super) struct Hypothesis {
 }
 
 pub(super) fn hypotheses() -> &'static [Hypothesis] {
-    use nalgebra::{SMatrix, SVector};
     static H: std::sync::OnceLock<Vec<Hypothesis>> = std::sync::OnceLock::new();
     H.get_or_init(|| {
         let mut out = Vec::with_capacity(64);
         for id in 0..tag::NUM_IDS {
             let up = tag::pattern(id).expect("id in range");
             for k in 0..4 {
-                let p = tag::rotate_cw(&up, k);
-                let at = |r: i32, c: i32| -> f64 {
-                    if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
-                        1.0
-                    } else {
-                        p[r as usize][c as usize] as u8 as f64
-                    }
-                };
-                let mut feats = [[0.0f64; 5]; GRID * GRID];
-                let mut ata = SMatrix::<f64, 5, 5>::zeros();
-                for r in 0..GRID as i32 {
-                    for c in 0..GRID as i32 {
-                        // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
-                        let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
-                        let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
-                        let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
-                        let f = SVector::<f64, 5>::new(1.0, at(r, c), nv, nh, nd);
-                        feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
-                        ata += f * f.transpose();
-                    }
-                }
-                if let Some(inv) = ata.try_inverse() {
-                    out.push(Hypothesis { id, k, feats, inv });
-                }
+                out.extend(hypothesis(&tag::rotate_cw(&up, k), id, k));
             }
         }
         out
     })
+}
+
+/// The "no tag" hypothesis of the likelihood reading ([`super::likelihood::soft_read`]): the 2-cell black
+/// border around a white inside, no orientation or ID cell black (a black frame on blank paper, or a tag
+/// whose every black inside cell is gone). Its `id` is [`tag::NUM_IDS`], its rotation 0 (it has none).
+pub(super) fn blank() -> &'static Hypothesis {
+    static B: std::sync::OnceLock<Hypothesis> = std::sync::OnceLock::new();
+    B.get_or_init(|| {
+        let mut p = [[false; GRID]; GRID];
+        for row in p.iter_mut().take(GRID - 2).skip(2) {
+            for cell in row.iter_mut().take(GRID - 2).skip(2) {
+                *cell = true;
+            }
+        }
+        hypothesis(&p, tag::NUM_IDS, 0).expect("the blank pattern determines the model")
+    })
+}
+
+/// The hypothesis of pattern `p` (true: white; rows top to bottom): its design matrix (each cell's own
+/// value and its vertical, horizontal and diagonal neighbours' means, paper white outside the tag) and the
+/// inverse of its normal matrix; `None` when the pattern leaves the model undetermined.
+fn hypothesis(p: &[[bool; GRID]; GRID], id: u32, k: usize) -> Option<Hypothesis> {
+    use nalgebra::{SMatrix, SVector};
+    let at = |r: i32, c: i32| -> f64 {
+        if r < 0 || c < 0 || r >= GRID as i32 || c >= GRID as i32 {
+            1.0
+        } else {
+            p[r as usize][c as usize] as u8 as f64
+        }
+    };
+    let mut feats = [[0.0f64; 5]; GRID * GRID];
+    let mut ata = SMatrix::<f64, 5, 5>::zeros();
+    for r in 0..GRID as i32 {
+        for c in 0..GRID as i32 {
+            // Vertical and horizontal neighbours apart: motion blur mixes along one direction.
+            let nv = (at(r - 1, c) + at(r + 1, c)) / 2.0;
+            let nh = (at(r, c - 1) + at(r, c + 1)) / 2.0;
+            let nd = (at(r - 1, c - 1) + at(r - 1, c + 1) + at(r + 1, c - 1) + at(r + 1, c + 1)) / 4.0;
+            let f = SVector::<f64, 5>::new(1.0, at(r, c), nv, nh, nd);
+            feats[(r as usize) * GRID + c as usize] = [f[0], f[1], f[2], f[3], f[4]];
+            ata += f * f.transpose();
+        }
+    }
+    ata.try_inverse().map(|inv| Hypothesis { id, k, feats, inv })
 }
 
 /// The model of [`model_decode`] fitted under every hypothesis (index as [`hypotheses`]): its residual
@@ -120,33 +140,37 @@ pub(super) fn fit_hypotheses_censored(
     unknown: &Unknown,
     clipped: u64,
 ) -> Vec<Option<CensoredFit>> {
-    let cells: Vec<usize> = (0..GRID * GRID)
-        .filter(|&i| clipped >> i & 1 == 1 && !unknown.has((i / GRID) as i32, (i % GRID) as i32))
-        .collect();
-    hypotheses()
-        .iter()
-        .map(|hyp| {
-            let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
-            let mut th = inv * atb;
-            let mut sse = (zz - atb.dot(&th)).max(0.0);
-            let mut completed = 0u64;
-            for _ in 0..8 {
-                let above = cells
-                    .iter()
-                    .filter(|&&i| (0..5).map(|j| th[j] * hyp.feats[i][j]).sum::<f64>() > z[i / GRID][i % GRID])
-                    .fold(0u64, |m, &i| m | 1 << i);
-                if above == completed {
-                    break;
-                }
-                // Too few cells left to determine the model: keep the last fit.
-                let Some((inv, atb, zz)) = normal_equations(z, hyp, &unknown.with_cells(above)) else { break };
-                th = inv * atb;
-                sse = (zz - atb.dot(&th)).max(0.0);
-                completed = above;
-            }
-            Some(CensoredFit { sse, th, completed })
-        })
-        .collect()
+    hypotheses().iter().map(|hyp| fit_censored(z, unknown, clipped, hyp)).collect()
+}
+
+/// One hypothesis of [`fit_hypotheses_censored`].
+pub(super) fn fit_censored(
+    z: &[[f64; GRID]; GRID],
+    unknown: &Unknown,
+    clipped: u64,
+    hyp: &Hypothesis,
+) -> Option<CensoredFit> {
+    let cells =
+        (0..GRID * GRID).filter(|&i| clipped >> i & 1 == 1 && !unknown.has((i / GRID) as i32, (i % GRID) as i32));
+    let (inv, atb, zz) = normal_equations(z, hyp, unknown)?;
+    let mut th = inv * atb;
+    let mut sse = (zz - atb.dot(&th)).max(0.0);
+    let mut completed = 0u64;
+    for _ in 0..8 {
+        let above = cells
+            .clone()
+            .filter(|&i| (0..5).map(|j| th[j] * hyp.feats[i][j]).sum::<f64>() > z[i / GRID][i % GRID])
+            .fold(0u64, |m, i| m | 1 << i);
+        if above == completed {
+            break;
+        }
+        // Too few cells left to determine the model: keep the last fit.
+        let Some((inv, atb, zz)) = normal_equations(z, hyp, &unknown.with_cells(above)) else { break };
+        th = inv * atb;
+        sse = (zz - atb.dot(&th)).max(0.0);
+        completed = above;
+    }
+    Some(CensoredFit { sse, th, completed })
 }
 
 /// The residuals (observed minus predicted, normalised cells) of hypothesis `hyp` with coefficients

@@ -91,6 +91,11 @@ fn soft_read_has_no_orientation_for_a_blank_frame() {
     let view = ImageView::gray(&blank, 76, 76).unwrap();
     let g = Grids::read(&view, &base, &p, &Unknown::NONE).unwrap();
     assert!(soft_read(&g, &p, &Unknown::NONE, None).is_none_or(|s| s.llr_orientation < p.tau_orientation));
+    // A track's prior separates the rotations by itself (32 nats), but the "no tag" pattern explains the
+    // cells better than any tag: no reading (before that hypothesis, the prior oriented the blank frame
+    // as the tracked tag).
+    let exact = rotation_prior(&base, &base).unwrap();
+    assert!(soft_read(&g, &p, &Unknown::NONE, Some(&exact)).is_none());
 }
 
 /// Separable box blur of radius 1, `passes` times (approximates a Gaussian of sigma ~0.8·sqrt(passes)).
