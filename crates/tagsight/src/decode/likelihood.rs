@@ -21,8 +21,9 @@ pub(super) fn cell_anomaly(
 }
 
 /// Whether the "no tag" hypothesis ([`blank`]: the 2-cell border around a white inside) fits the
-/// normalised cells `z` at least as well as the best tag hypothesis, whose log-likelihood (without any
-/// prior) is `ll_tag`: then the quad shows no tag pattern, whatever its orientation. A reading alone can
+/// normalised cells `z` at least as well as every tag hypothesis, the best of whose log-likelihoods
+/// (without any prior) is `ll_tag`: then the quad shows no tag pattern, whatever its orientation. (When
+/// the known cells leave the blank's model undetermined, it does not win: the rule only removes readings.) A reading alone can
 /// only be oriented when its cells show the pattern, so this matters where a track's prior orients a quad
 /// ([`rotation_prior`]): a black frame around blank paper near the prediction is no tag in the predicted
 /// rotation. Measured: such a frame (a synthetic hand-held clip, the tag's inside painted white) scores
@@ -65,7 +66,9 @@ pub(crate) struct SoftReading {
 /// censored ([`fit_hypotheses_censored`]: a clipped cell read below the model's prediction is no
 /// misfit, its true value being at least the reading), so that clipping alone does not count as noise.
 /// The reading kept is the one whose orientation is best supported. `None` without contrast, or when
-/// no hypothesis shows a tag pattern (the fitted contrast of the best below 0.15).
+/// no hypothesis shows a tag pattern: the fitted contrast of the best below 0.15, its worst cell an
+/// outlier ([`cell_anomaly`]), or the "no tag" pattern fitting at least as well as every tag
+/// ([`blank_wins`]).
 ///
 /// `prior`: log-prior (nats) of each rotation k (a video track's prediction of the corners,
 /// [`rotation_prior`]), added to every hypothesis of that rotation: `llr_orientation` is then the
@@ -107,17 +110,20 @@ pub(crate) fn soft_read(
                     continue;
                 }
                 let k = hyps[bi].k;
-                // No tag: the blank pattern (the border around a white inside) explains the cells at least
-                // as well as the best tag does, likelihoods alone (see [`blank_wins`]).
-                if blank_wins(&z, unknown, censor, ll[bi] - prior.map_or(0.0, |p| p[k]), n, params) {
-                    continue;
-                }
                 let other = (0..ll.len()).filter(|&i| hyps[i].k != k).map(|i| ll[i]).fold(f64::NEG_INFINITY, f64::max);
                 let llr_orientation = ll[bi] - other;
                 if best.as_ref().is_some_and(|b| llr_orientation <= b.llr_orientation)
                     || cell_anomaly(&z, &hyps[bi], &th, &unknown.with_cells(fit.completed), params.noise_floor)
                         > params.max_outlier
                 {
+                    continue;
+                }
+                // No tag: the blank pattern (the border around a white inside) explains the cells at least
+                // as well as every tag does, likelihoods alone (see [`blank_wins`]).
+                let ll_tag = (0..ll.len())
+                    .map(|i| ll[i] - prior.map_or(0.0, |p| p[hyps[i].k]))
+                    .fold(f64::NEG_INFINITY, f64::max);
+                if blank_wins(&z, unknown, censor, ll_tag, n, params) {
                     continue;
                 }
                 let mut ll_id = [f64::NEG_INFINITY; tag::NUM_IDS as usize];

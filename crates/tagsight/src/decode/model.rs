@@ -3,8 +3,9 @@
 
 use super::*;
 
-/// One hypothesis of the model reading: a tag (id, rotation k), its 64x5 design matrix and the inverse
-/// of its normal matrix — both independent of the image, so they are built once for all 64 hypotheses.
+/// One hypothesis of the model reading: a tag (id, rotation k), or the "no tag" pattern ([`blank`]), its
+/// 64x5 design matrix and the inverse of its normal matrix — both independent of the image, so they are
+/// built once for all 65 hypotheses.
 pub(super) struct Hypothesis {
     pub(super) id: u32,
     pub(super) k: usize,
