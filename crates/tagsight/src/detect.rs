@@ -455,12 +455,7 @@ impl Detector {
         let clipped = skip.is_some();
         let p = &self.params;
         let f = p.decimate;
-        // The quad stage's bounds (decimated pixels) from min_tag_size: the quad's size (square root of
-        // its area, of the quad through the boundary pixels grown by half a pixel to the edges) at least
-        // min_tag_size, each side (through the boundary pixels) at least 0.6 of that (a slanted tag; the
-        // slanted tags of apriltag_test are 0.65 of their size and more).
-        let min_size_dec = (p.min_tag_size / f as f64).max(3.0);
-        let min_side_dec = (0.6 * min_size_dec - 1.0).max(3.0);
+        let (min_size_dec, min_side_dec) = self.min_quad_dec();
         let seg_params = SegmentParams {
             min_area: ((min_size_dec * min_size_dec) * 0.4).max(8.0) as usize,
             min_extent: min_side_dec as usize,
@@ -495,13 +490,7 @@ impl Detector {
             at_edge = comps.iter().filter(|c| touches(c)).cloned().collect();
             comps.retain(|c| !touches(c));
         }
-        // The quad stage's own bounds or the ones min_tag_size implies, whichever are larger.
-        let qp = QuadParams {
-            min_side: min_side_dec.max(p.quad.min_side),
-            min_size: min_size_dec.max(p.quad.min_size),
-            occluded_hole: hole_seed,
-            ..p.quad.clone()
-        };
+        let qp = QuadParams { occluded_hole: hole_seed, ..self.quad_params() };
         let quads = quad::fit_quads_with(&bin, &comps, holes.as_ref(), &qp, parallel);
         let cut_quads: Vec<quad::Quad> = at_edge.iter().filter_map(|c| quad::fit_cut(&bin, c, &qp)).collect();
         let full = quads.iter().map(|q| to_full(q, f)).collect();
@@ -509,19 +498,30 @@ impl Detector {
         (bin, full, cut_full, sigs)
     }
 
+    /// The quad stage's bounds (decimated pixels) from `min_tag_size`: `(size, side)`. The quad's size
+    /// (square root of its area, of the quad through the boundary pixels grown by half a pixel to the
+    /// edges) at least `min_tag_size`, each side (through the boundary pixels) at least 0.6 of that (a
+    /// slanted tag; the slanted tags of apriltag_test are 0.65 of their size and more).
+    fn min_quad_dec(&self) -> (f64, f64) {
+        let min_size_dec = (self.params.min_tag_size / self.params.decimate as f64).max(3.0);
+        (min_size_dec, (0.6 * min_size_dec - 1.0).max(3.0))
+    }
+
+    /// The quad stage's parameters: its own bounds or the ones `min_tag_size` implies, whichever are larger.
+    fn quad_params(&self) -> QuadParams {
+        let (min_size_dec, min_side_dec) = self.min_quad_dec();
+        let q = &self.params.quad;
+        QuadParams { min_side: min_side_dec.max(q.min_side), min_size: min_size_dec.max(q.min_size), ..q.clone() }
+    }
+
     /// The quad a track predicts (`near`, full-resolution corners), found in the binary image `bin` of the
     /// search by the edges of its sides ([`quad::fit_near`]): for a tag whose border a bright band cut
     /// into pieces that form no quad of their own. `None` when its sides are not seen.
     fn quad_near(&self, bin: &ImageBuf, near: &[[f64; 2]; 4]) -> Option<quad::Quad> {
-        let p = &self.params;
-        let fs = p.decimate as f64;
-        let off = (fs - 1.0) / 2.0;
+        let f = self.params.decimate;
+        let (fs, off) = (f as f64, (f as f64 - 1.0) / 2.0);
         let pred = near.map(|[x, y]| [(x - off) / fs, (y - off) / fs]);
-        // The search's bound on the sides (see `search_binary`; the seeded fit's own is the occluded fit's,
-        // `quad_occluded_min_side`, whichever is larger).
-        let min_size_dec = (p.min_tag_size / fs).max(3.0);
-        let qp = QuadParams { min_side: (0.6 * min_size_dec - 1.0).max(3.0).max(p.quad.min_side), ..p.quad.clone() };
-        quad::fit_near(bin, &pred, &qp).map(|q| to_full(&q, p.decimate))
+        quad::fit_near(bin, &pred, &self.quad_params()).map(|q| to_full(&q, f))
     }
 
     /// Full-resolution stages for one candidate: refine (on `search`, the image the quad was found in:

@@ -468,21 +468,17 @@ fn fit_from_inner(binary: &ImageBuf, qi: &[[f64; 2]; 4], tol: f64, params: &Quad
     // A two-cell border around a four-cell inner square: the outer quad has about four times the inner
     // one's area (less the width of the inner line, which the contour lies outside of).
     let ratio = polygon_area(&q) / polygon_area(&qi);
-    // From the white inside: four times (3.64-4.01 on the `occluded` preset: the quad is at the boundary
-    // pixels, about half a pixel in, the white eaten into by the threshold).
-    let ratios = match seed {
-        Seed::InnerLine => 2.0..=6.0,
-        Seed::Hole => 3.3..=4.8,
-        // The predicted outer quad: its corners are checked instead (below).
-        Seed::Prediction => 0.0..=f64::INFINITY,
-    };
-    let inside = match seed {
-        // Each corner where the seed's is, to within what the rays reach across both its sides (a line
-        // fitted to a short stretch of a side and tilted would put a corner farther).
+    let inside = || qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0));
+    let shaped = match seed {
+        Seed::InnerLine => (2.0..=6.0).contains(&ratio) && inside(),
+        // From the white inside: four times (3.64-4.01 on the `occluded` preset: the quad is at the boundary
+        // pixels, about half a pixel in, the white eaten into by the threshold).
+        Seed::Hole => (3.3..=4.8).contains(&ratio) && inside(),
+        // The predicted outer quad: each corner where the seed's is, to within what the rays reach across
+        // both its sides (a line fitted to a short stretch of a side and tilted would put a corner farther).
         Seed::Prediction => (0..4).all(|j| dist(q[j], qi[j]) <= 2.0 * NEAR_REACH * s),
-        _ => qi.iter().all(|&p| (0..4).all(|j| cross(q[j], q[(j + 1) % 4], p) > 0.0)),
     };
-    if !ratios.contains(&ratio) || !inside {
+    if !shaped {
         return None;
     }
     if seed == Seed::Hole {

@@ -38,8 +38,13 @@ fn blank_wins(
     n: f64,
     params: &DecodeParams,
 ) -> bool {
-    fit_censored(z, unknown, censor, blank())
-        .is_some_and(|f| -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln() >= ll_tag)
+    fit_censored(z, unknown, censor, blank()).is_some_and(|f| profile_ll(f.sse, n, params) >= ll_tag)
+}
+
+/// The profile log-likelihood (nats) of a fit with residual sum of squares `sse` over `n` known cells,
+/// under Gaussian noise of unknown level floored at [`DecodeParams::noise_floor`] (see [`soft_read`]).
+fn profile_ll(sse: f64, n: f64, params: &DecodeParams) -> f64 {
+    -0.5 * n * (sse / n + params.noise_floor.powi(2)).ln()
 }
 
 /// A quad read by likelihood alone: the orientation its cells support and how well each ID fits.
@@ -97,9 +102,7 @@ pub(crate) fn soft_read(
                     .iter()
                     .zip(hyps.iter())
                     .map(|(f, hyp)| match f {
-                        Some(f) => {
-                            -0.5 * n * (f.sse / n + params.noise_floor.powi(2)).ln() + prior.map_or(0.0, |p| p[hyp.k])
-                        }
+                        Some(f) => profile_ll(f.sse, n, params) + prior.map_or(0.0, |p| p[hyp.k]),
                         None => f64::NEG_INFINITY,
                     })
                     .collect();
